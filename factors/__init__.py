@@ -1,0 +1,1 @@
+"""Custom GTSAM factors for hiball-graph (one module per factor family)."""
