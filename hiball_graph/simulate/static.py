@@ -1,0 +1,388 @@
+"""Static campaigns: bar calibration campaigns and validation sets (thesis §4.2-4.3, SPEC §6-7, §10).
+
+Truth first, then noise, one seeded stream per source (``numpy.random.SeedSequence.spawn``):
+1. truth: the real ceiling (``ceiling_truth``), the true head, the bar and its defects, the true
+   head poses (bar placements, or random validation poses);
+2. which LEDs each view sees from each true pose (``visibility``), on the true ceiling;
+3. measurements: ideal (u, v) through the true head, then ``lepd.measure_sightings`` (100 DLD
+   readings per sighting, averaged, with their standard error);
+4. initial pose guesses as the vendor tracker would report them (SPEC §10): each pose solved from
+   its own sightings against the *nominal* map with the head model the user has (``resection``).
+
+Everything is returned in memory (``StaticSimulation``); ``write_static_datasets`` writes the
+measurement dataset and, apart, the truth dataset.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from hiball_graph import lepd
+from hiball_graph.ceiling import CeilingLayout, nominal_map
+from hiball_graph.geometry import quat_from_rotation
+from hiball_graph.head import (
+    VIEW_LENS,
+    HeadGeometry,
+    HeadModel,
+    head_to_dict,
+    model_from_geometry,
+    nominal_geometry,
+    ray_plane_measurement,
+)
+from hiball_graph.resection import resect
+from hiball_graph.simulate.bar import (
+    Bar,
+    BarImperfections,
+    BarPlacement,
+    bar_head_poses,
+    edge_positions,
+    make_bar,
+    random_validation_poses,
+    thesis_positions,
+)
+from hiball_graph.simulate.ceiling_truth import simulated_real_ceiling
+from hiball_graph.simulate.output import MEASUREMENTS, TRUTH, simulation_output
+from hiball_graph.visibility import visible_sightings_batch
+
+STREAMS = ("ceiling", "head", "bar", "placement", "poses", "lepd")
+
+
+@dataclass(frozen=True)
+class StaticOptions:
+    """Options of a static simulation (defaults: SPEC §4, §6, §10)."""
+
+    layout: CeilingLayout = field(default_factory=CeilingLayout)
+    kind: str = "campaign"  # "campaign" (bar) or "validation"
+    n_bar_positions: int = 22  # campaign: 14, 22 or 27 predefined positions
+    placements: tuple[BarPlacement, ...] = ()  # explicit bar positions (override n_bar_positions)
+    validation: str = "random"  # validation: "random" (1000 poses) or "bar" (15 edge positions)
+    n_random_poses: int = 1000
+    head_depth_m: float = 1.35  # head below the ceiling during campaigns (SPEC §10)
+    validation_depth_m: float = 1.5
+    bar_spacing_m: float = 0.250
+    bar_imperfect: bool = True
+    n_readings: int = 100
+    intensity: float = 1.0
+    head: str = "nominal"  # true head: "nominal" or "perturbed"
+    seed: int = 0
+    lepd_config: lepd.LepdConfig = field(default_factory=lepd.LepdConfig)
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("campaign", "validation"):
+            raise ValueError(f"kind must be 'campaign' or 'validation', not {self.kind!r}")
+        if self.validation not in ("random", "bar"):
+            raise ValueError(f"validation must be 'random' or 'bar', not {self.validation!r}")
+        if self.n_readings < 2:
+            raise ValueError("n_readings must be >= 2 (the sample sigma needs two readings)")
+        if self.head not in ("nominal", "perturbed"):
+            raise ValueError(f"head must be 'nominal' or 'perturbed', not {self.head!r}")
+
+
+@dataclass(frozen=True)
+class StaticSimulation:
+    """A simulated static campaign: measurements and, apart, the truth."""
+
+    options: StaticOptions
+    # what the user has
+    head_model: HeadModel  # the head model written with the measurements
+    nominal_leds: np.ndarray  # (n, 3)
+    pose_bar_position: np.ndarray  # (P,) -1 when not on a bar
+    pose_station: np.ndarray  # (P,)
+    pose_orientation_deg: np.ndarray  # (P,)
+    initial_R: np.ndarray  # (P, 3, 3) vendor-tracker guesses on the nominal map
+    initial_t: np.ndarray  # (P, 3)
+    bar_lengths: list[tuple[int, int, float]]
+    sighting_pose: np.ndarray  # (N,)
+    sighting_led: np.ndarray  # (N,)
+    sighting_view: np.ndarray  # (N,)
+    uv: np.ndarray  # (N, 2) averaged measurements
+    sem: np.ndarray  # (N, 2) standard errors of the means
+    n_readings: np.ndarray  # (N,)
+    # truth
+    true_leds: np.ndarray  # (n, 3)
+    true_geometry: HeadGeometry
+    true_R: np.ndarray  # (P, 3, 3)
+    true_t: np.ndarray  # (P, 3)
+    bar: Bar | None
+    dropped_sightings: int  # rejected by the LEPD (too dark, saturated)
+
+
+def _true_head(options: StaticOptions, rng: np.random.Generator):
+    """(geometry, measure function) of the true head."""
+    if options.head == "perturbed":
+        from hiball_graph.simulate.head_truth import perturbed_head
+
+        true_head = perturbed_head(rng)
+        return true_head.geometry, true_head.measure
+    geometry = nominal_geometry()
+    return geometry, lambda views, p_H: ray_plane_measurement(geometry, views, p_H)
+
+
+def _true_poses(options: StaticOptions, bar: Bar | None, rngs: dict) -> tuple:
+    layout = options.layout
+    extent = layout.extent_m()
+    if options.kind == "validation" and options.validation == "random":
+        R, t = random_validation_poses(
+            rngs["poses"], extent, options.n_random_poses, depth_m=options.validation_depth_m
+        )
+        n = len(t)
+        minus = -np.ones(n, dtype=np.int64)
+        return R, t, minus, minus.copy(), minus.copy()
+    if options.placements:
+        placements = list(options.placements)
+    elif options.kind == "validation":
+        placements = edge_positions(extent, -options.validation_depth_m)
+    else:
+        placements = thesis_positions(extent, -options.head_depth_m, options.n_bar_positions)
+    Rs, ts, bp, st, orient = [], [], [], [], []
+    for k, placement in enumerate(placements):
+        R, t, s, o = bar_head_poses(bar, placement, rngs["placement"])
+        Rs.append(R)
+        ts.append(t)
+        bp.append(np.full(len(t), k))
+        st.append(s)
+        orient.append(o)
+    return (
+        np.concatenate(Rs),
+        np.concatenate(ts),
+        np.concatenate(bp),
+        np.concatenate(st),
+        np.concatenate(orient),
+    )
+
+
+def simulate_static(options: StaticOptions, progress=None) -> StaticSimulation:
+    """Simulate a campaign or validation set; ``progress(step: str)`` is called between stages."""
+    say = progress or (lambda step: None)
+    seeds = np.random.SeedSequence(options.seed).spawn(len(STREAMS))
+    rngs = {name: np.random.default_rng(s) for name, s in zip(STREAMS, seeds, strict=True)}
+    layout = options.layout
+
+    say("truth: ceiling, head, bar, poses")
+    true_leds = simulated_real_ceiling(layout, rngs["ceiling"])
+    geometry, measure = _true_head(options, rngs["head"])
+    head_model = model_from_geometry(geometry, description="true head pinhole model (simulation)")
+    bar = None
+    if options.kind == "campaign" or options.validation == "bar" or options.placements:
+        imperfections = BarImperfections() if options.bar_imperfect else BarImperfections.perfect()
+        bar = make_bar(rngs["bar"], options.bar_spacing_m, imperfections)
+    true_R, true_t, bar_pos, station, orient = _true_poses(options, bar, rngs)
+
+    say(f"visibility: {len(true_t)} poses x 26 views")
+    seen = visible_sightings_batch(head_model, true_R, true_t, true_leds, layout)
+
+    say(f"measurements: {len(seen.led_ids)} sightings x {options.n_readings} DLD readings")
+    p_W = true_leds[seen.led_ids]
+    R = true_R[seen.pose_index]
+    p_H = np.einsum("nji,nj->ni", R, p_W - true_t[seen.pose_index])
+    uv_true = measure(seen.views, p_H)
+    distance = np.linalg.norm(p_H - geometry.lens_centres[VIEW_LENS[seen.views]], axis=1)
+    avg = lepd.measure_sightings(
+        uv_true[:, 0],
+        uv_true[:, 1],
+        distance,
+        np.full(len(distance), options.intensity),
+        options.n_readings,
+        rngs["lepd"],
+        options.lepd_config,
+    )
+    keep = avg.valid & (np.abs(avg.u) <= 1.0) & (np.abs(avg.v) <= 1.0)
+    uv = np.stack([avg.u, avg.v], axis=1)[keep]
+    sem = np.stack([avg.sem_u, avg.sem_v], axis=1)[keep]
+    sighting_pose = seen.pose_index[keep]
+    sighting_led = seen.led_ids[keep]
+    sighting_view = seen.views[keep]
+
+    say("initial guesses: resection of every pose on the nominal map")
+    nominal = nominal_map(layout)
+    initial_R, initial_t = vendor_pose_guesses(
+        head_model, nominal, sighting_pose, sighting_led, sighting_view, uv, sem, len(true_t)
+    )
+    return StaticSimulation(
+        options=options,
+        head_model=head_model,
+        nominal_leds=nominal,
+        pose_bar_position=bar_pos,
+        pose_station=station,
+        pose_orientation_deg=orient,
+        initial_R=initial_R,
+        initial_t=initial_t,
+        bar_lengths=bar.known_lengths() if bar is not None else [],
+        sighting_pose=sighting_pose,
+        sighting_led=sighting_led,
+        sighting_view=sighting_view,
+        uv=uv,
+        sem=sem,
+        n_readings=avg.n_used[keep].astype(np.int64),
+        true_leds=true_leds,
+        true_geometry=geometry,
+        true_R=true_R,
+        true_t=true_t,
+        bar=bar,
+        dropped_sightings=int(np.count_nonzero(~keep)),
+    )
+
+
+def vendor_pose_guesses(
+    head_model: HeadModel,
+    leds: np.ndarray,
+    sighting_pose: np.ndarray,
+    sighting_led: np.ndarray,
+    views: np.ndarray,
+    uv: np.ndarray,
+    sem: np.ndarray,
+    n_poses: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each pose solved from its own sightings on a map (homography, then refinement)."""
+    order = np.argsort(sighting_pose, kind="stable")
+    bounds = np.searchsorted(sighting_pose[order], np.arange(n_poses + 1))
+    R0 = np.empty((n_poses, 3, 3))
+    t0 = np.empty((n_poses, 3))
+    for i in range(n_poses):
+        idx = order[bounds[i] : bounds[i + 1]]
+        if len(idx) < 4:
+            raise ValueError(f"pose {i} has only {len(idx)} sightings: cannot solve its pose")
+        result = resect(head_model, views[idx], uv[idx], sem[idx], leds[sighting_led[idx]])
+        R0[i], t0[i] = result.R, result.t
+    return R0, t0
+
+
+def expected_leds_per_pose(sim: StaticSimulation) -> np.ndarray:
+    """Distinct LEDs sighted per pose (the thesis saw about 150)."""
+    counts = np.zeros(len(sim.true_t), dtype=np.int64)
+    pairs = np.unique(np.stack([sim.sighting_pose, sim.sighting_led], axis=1), axis=0)
+    np.add.at(counts, pairs[:, 0], 1)
+    return counts
+
+
+def _pose_columns(R: np.ndarray, t: np.ndarray) -> dict[str, np.ndarray]:
+    q = quat_from_rotation(R)
+    return {
+        "x": t[:, 0],
+        "y": t[:, 1],
+        "z": t[:, 2],
+        "qw": q[:, 0],
+        "qx": q[:, 1],
+        "qy": q[:, 2],
+        "qz": q[:, 3],
+    }
+
+
+def write_static_datasets(
+    sim: StaticSimulation, out: str | Path, dataset_id: str, overwrite: bool = False
+) -> Path:
+    """Write ``out/measurements`` (what a real campaign records) and ``out/truth`` atomically."""
+    from hiball_graph import __version__
+    from hiball_graph.dataset import DatasetWriter
+
+    opts = sim.options
+    n_poses = len(sim.true_t)
+    pose_ids = np.arange(n_poses)
+    metadata = {
+        "n_leds": opts.layout.n_leds,
+        "layout": opts.layout.to_dict(),
+        "seed": opts.seed,
+        "streams": list(STREAMS),
+        "n_readings": opts.n_readings,
+        "intensity": opts.intensity,
+        "head_depth_m": opts.head_depth_m if opts.kind == "campaign" else opts.validation_depth_m,
+        "bar_spacing_m": opts.bar_spacing_m,
+        "validation": opts.validation if opts.kind == "validation" else None,
+        "dropped_sightings": sim.dropped_sightings,
+        "initial_poses": "resection of each pose on the nominal map (vendor-tracker stand-in)",
+    }
+    created_by = f"hiball simulate {opts.kind} (hiball-graph {__version__})"
+    with simulation_output(out, overwrite) as tmp:
+        with DatasetWriter(tmp / MEASUREMENTS, opts.kind, dataset_id, created_by) as w:
+            w.set_metadata(metadata)
+            w.add_table(
+                "sightings",
+                {
+                    "sighting_id": np.arange(len(sim.sighting_led)),
+                    "pose_id": sim.sighting_pose,
+                    "led_id": sim.sighting_led,
+                    "view": sim.sighting_view,
+                    "u": sim.uv[:, 0],
+                    "v": sim.uv[:, 1],
+                    "sigma_u": sim.sem[:, 0],
+                    "sigma_v": sim.sem[:, 1],
+                    "n_readings": sim.n_readings,
+                },
+            )
+            w.add_table(
+                "poses",
+                {
+                    "pose_id": pose_ids,
+                    "bar_position": sim.pose_bar_position,
+                    "station": sim.pose_station,
+                    "orientation_deg": sim.pose_orientation_deg,
+                    **_pose_columns(sim.initial_R, sim.initial_t),
+                },
+            )
+            if sim.bar_lengths:
+                a, b, length = zip(*sim.bar_lengths, strict=True)
+                w.add_table(
+                    "bar",
+                    {
+                        "station_a": np.array(a),
+                        "station_b": np.array(b),
+                        "length_m": np.array(length),
+                    },
+                )
+            n = opts.layout.n_leds
+            w.add_table(
+                "nominal_ceiling",
+                {
+                    "led_id": np.arange(n),
+                    "x": sim.nominal_leds[:, 0],
+                    "y": sim.nominal_leds[:, 1],
+                    "z": sim.nominal_leds[:, 2],
+                },
+            )
+            w.add_file(
+                "head", json.dumps(head_to_dict(sim.head_model), indent=1).encode(), "head.json"
+            )
+        truth_meta = {
+            "true_head": opts.head,
+            "bar_imperfect": opts.bar_imperfect,
+        }
+        if sim.bar is not None:
+            truth_meta["bar"] = {
+                "station_x_m": sim.bar.station_x_m.tolist(),
+                "station_yaw_rad": sim.bar.station_yaw_rad.tolist(),
+                "station_tilt_rad": sim.bar.station_tilt_rad.tolist(),
+                "imperfections": sim.bar.imperfections.to_dict(),
+            }
+        with DatasetWriter(
+            tmp / TRUTH,
+            "truth",
+            f"{dataset_id}-truth",
+            created_by,
+            measurement_dataset_id=dataset_id,
+        ) as w:
+            w.set_metadata(truth_meta)
+            w.add_table(
+                "truth_poses", {"pose_id": pose_ids, **_pose_columns(sim.true_R, sim.true_t)}
+            )
+            w.add_table(
+                "truth_ceiling",
+                {
+                    "led_id": np.arange(n),
+                    "x": sim.true_leds[:, 0],
+                    "y": sim.true_leds[:, 1],
+                    "z": sim.true_leds[:, 2],
+                },
+            )
+            true_model = model_from_geometry(
+                sim.true_geometry, description="true head (simulation)"
+            )
+            w.add_file(
+                "head_truth",
+                json.dumps(head_to_dict(true_model), indent=1).encode(),
+                "head_truth.json",
+            )
+    return Path(out)
