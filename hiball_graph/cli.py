@@ -54,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("hiball: interrupted; no partial output was left behind", file=sys.stderr)
         return 130
-    except (ValueError, FileNotFoundError) as exc:
+    except (ValueError, OSError) as exc:
         print(f"hiball {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

@@ -246,7 +246,11 @@ def vendor_pose_guesses(
         idx = order[bounds[i] : bounds[i + 1]]
         if len(idx) < 4:
             raise ValueError(f"pose {i} has only {len(idx)} sightings: cannot solve its pose")
-        result = resect(head_model, views[idx], uv[idx], sem[idx], leds[sighting_led[idx]])
+        result = resect(
+            head_model, views[idx], uv[idx], sem[idx], leds[sighting_led[idx]], max_iter=50
+        )
+        if not np.all(np.isfinite(result.t)):
+            raise ValueError(f"pose {i}: the vendor-tracker stand-in failed ({result.message})")
         R0[i], t0[i] = result.R, result.t
     return R0, t0
 
