@@ -43,6 +43,12 @@ def _add_static_arguments(p: argparse.ArgumentParser, kind: str) -> None:
         help="true head: the nominal design, or one with machining errors and distortion",
     )
     p.add_argument(
+        "--head-model",
+        metavar="HEAD_JSON",
+        help="head model the user has (written with the measurements and used for the vendor "
+        "pose guesses), e.g. from `hiball intrinsics`; default: the true head's pinhole model",
+    )
+    p.add_argument(
         "--perfect-bar",
         action="store_true",
         help="switch off the bar imperfections of thesis tables 5.3-5.4 (on by default)",
@@ -106,6 +112,7 @@ def _run_static(args: argparse.Namespace) -> int:
         "bar_imperfect": not args.perfect_bar,
         "bar_spacing_m": args.bar_spacing,
         "seed": args.seed,
+        "user_head_path": args.head_model,
     }
     if args.kind == "campaign":
         options = StaticOptions(n_bar_positions=args.positions, head_depth_m=args.depth, **common)

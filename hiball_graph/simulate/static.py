@@ -29,6 +29,7 @@ from hiball_graph.head import (
     HeadGeometry,
     HeadModel,
     head_to_dict,
+    load_head,
     model_from_geometry,
     nominal_geometry,
     ray_plane_measurement,
@@ -69,6 +70,7 @@ class StaticOptions:
     intensity: float = 1.0
     head: str = "nominal"  # true head: "nominal" or "perturbed"
     seed: int = 0
+    user_head_path: str | None = None  # head model the user has; None: the true pinhole model
     lepd_config: lepd.LepdConfig = field(default_factory=lepd.LepdConfig)
 
     def __post_init__(self) -> None:
@@ -165,7 +167,8 @@ def simulate_static(options: StaticOptions, progress=None) -> StaticSimulation:
     say("truth: ceiling, head, bar, poses")
     true_leds = simulated_real_ceiling(layout, rngs["ceiling"])
     geometry, measure = _true_head(options, rngs["head"])
-    head_model = model_from_geometry(geometry, description="true head pinhole model (simulation)")
+    true_pinhole = model_from_geometry(geometry, description="true head pinhole model (simulation)")
+    head_model = load_head(options.user_head_path) if options.user_head_path else true_pinhole
     bar = None
     if options.kind == "campaign" or options.validation == "bar" or options.placements:
         imperfections = BarImperfections() if options.bar_imperfect else BarImperfections.perfect()
@@ -173,7 +176,7 @@ def simulate_static(options: StaticOptions, progress=None) -> StaticSimulation:
     true_R, true_t, bar_pos, station, orient = _true_poses(options, bar, rngs)
 
     say(f"visibility: {len(true_t)} poses x 26 views")
-    seen = visible_sightings_batch(head_model, true_R, true_t, true_leds, layout)
+    seen = visible_sightings_batch(true_pinhole, true_R, true_t, true_leds, layout)
 
     say(f"measurements: {len(seen.led_ids)} sightings x {options.n_readings} DLD readings")
     p_W = true_leds[seen.led_ids]
