@@ -194,17 +194,21 @@ def brute_force_sightings(
     leds_W: np.ndarray,
     limit: float | None = None,
     max_range_m: float | None = None,
+    views: np.ndarray | None = None,
 ) -> Sightings:
-    """Reference: tests every LED (n, 3) in W against every view, for one pose (R (3,3), t (3,))
-    or many (R (P,3,3), t (P,3)). Sorted by pose, view, LED."""
+    """Reference: tests every LED (n, 3) in W against every view (or the subset ``views``), for
+    one pose (R (3,3), t (3,)) or many (R (P,3,3), t (P,3)). Sorted by pose, view, LED."""
     R, t = _as_poses(R_wh, t_wh)
     leds_W = np.asarray(leds_W, dtype=float)
     lim = _limit(model, limit)
     n = len(leds_W)
-    views = np.repeat(np.arange(N_VIEWS), n)
-    led_ids = np.tile(np.arange(n), N_VIEWS)
+    sel = _view_subset(views)
+    all_views = np.repeat(sel, n)
+    led_ids = np.tile(np.arange(n), len(sel))
     parts = [
-        _exact(model, R, t, leds_W, np.full(len(views), i), views, led_ids, lim, max_range_m)
+        _exact(
+            model, R, t, leds_W, np.full(len(all_views), i), all_views, led_ids, lim, max_range_m
+        )
         for i in range(len(R))
     ]
     return _concat(parts)
@@ -222,11 +226,19 @@ def _concat(parts: list[Sightings]) -> Sightings:
     )
 
 
-def _corner_rays_H(model: HeadModel, limit: float) -> np.ndarray:
-    """Unit directions (26, 4, 3) in H of the usable-square corners of every view."""
-    views = np.repeat(np.arange(N_VIEWS), 4)
-    _, d = backproject(model, views, np.tile(sensor_corners(limit), (N_VIEWS, 1)))
-    return d.reshape(N_VIEWS, 4, 3)
+def _view_subset(views: np.ndarray | None) -> np.ndarray:
+    if views is None:
+        return np.arange(N_VIEWS)
+    v = np.unique(np.asarray(views, dtype=np.int64))
+    if v.size and (v[0] < 0 or v[-1] >= N_VIEWS):
+        raise ValueError(f"views must lie in 0..{N_VIEWS - 1}")
+    return v
+
+
+def _corner_rays_H(model: HeadModel, limit: float, views: np.ndarray) -> np.ndarray:
+    """Unit directions (V, 4, 3) in H of the usable-square corners of the given views."""
+    _, d = backproject(model, np.repeat(views, 4), np.tile(sensor_corners(limit), (len(views), 1)))
+    return d.reshape(len(views), 4, 3)
 
 
 def view_footprint(
@@ -241,7 +253,7 @@ def view_footprint(
     (4, 2) xy points in m, in sensor-corner order (a convex quadrilateral), or None when a corner
     ray does not reach the plane in front of the lens."""
     R, t = _as_poses(R_wh, t_wh)
-    d_H = _corner_rays_H(model, _limit(model, limit))[view]
+    d_H = _corner_rays_H(model, _limit(model, limit), np.array([view]))[0]
     d = d_H @ R[0].T
     a = R[0] @ model.view_centres[view] + t[0]
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -296,6 +308,7 @@ def _candidates(
     R: np.ndarray,
     t: np.ndarray,
     index: LedGridIndex,
+    views: np.ndarray,
     d_H: np.ndarray,
     max_range_m: float | None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -307,9 +320,9 @@ def _candidates(
     z_min <= p_z <= z_max. So (p_xy - A) / s is in U = (pyramid's unit-height section) clipped to
     the square |w| <= tan 65 deg, and s in [s_lo, s_hi]: p_xy lies in the union of A + s U.
     """
-    P = len(R)
-    a = np.einsum("pij,vj->pvi", R, model.view_centres) + t[:, None, :]  # (P, 26, 3) lens centres
-    d = np.einsum("pij,vkj->pvki", R, d_H)  # (P, 26, 4, 3) corner rays in W
+    P, V = len(R), len(views)
+    a = np.einsum("pij,vj->pvi", R, model.view_centres[views]) + t[:, None, :]  # (P, V, 3) lenses
+    d = np.einsum("pij,vkj->pvki", R, d_H)  # (P, V, 4, 3) corner rays in W
     s_hi = index.z_max_m - a[..., 2]  # height of the highest LED above the lens
     if max_range_m is not None:
         s_hi = np.minimum(s_hi, max_range_m)  # an LED within range is at most that far above
@@ -343,7 +356,7 @@ def _candidates(
     i0 = i0.reshape(-1, 2)
     nc, nr = extent[:, 0], extent[:, 1]
     counts = nc * nr
-    pair = np.repeat(np.arange(P * N_VIEWS), counts)
+    pair = np.repeat(np.arange(P * V), counts)
     local = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts)
     nc_p = nc[pair]
     led = index.grid_ids[i0[pair, 1] + local // nc_p, i0[pair, 0] + local % nc_p]
@@ -358,7 +371,7 @@ def _candidates(
         axis=1,
     )
     pair, led = pair[inside], led[inside]
-    return pair // N_VIEWS, pair % N_VIEWS, led
+    return pair // V, views[pair % V], led
 
 
 def _check_index(index: LedGridIndex | None, leds_W: np.ndarray, layout: CeilingLayout):
@@ -378,19 +391,22 @@ def visible_sightings_batch(
     limit: float | None = None,
     max_range_m: float | None = None,
     index: LedGridIndex | None = None,
+    views: np.ndarray | None = None,
 ) -> Sightings:
     """Every (pose, LED, view) seen from poses world_from_head R (P,3,3), t (P,3), by the
     footprint search; the same set as ``brute_force_sightings``. ``leds_W`` (n_leds, 3) in W is
     indexed by chain address; ``index`` (from ``build_index(leds_W, layout)``) saves rebuilding
-    it on every call. Sorted by pose, view, LED."""
+    it on every call; ``views`` restricts the search to a subset of the 26 views (default all).
+    Sorted by pose, view, LED."""
     R, t = _as_poses(R_wh, t_wh)
     index = _check_index(index, leds_W, layout)
     lim = _limit(model, limit)
-    d_H = _corner_rays_H(model, lim)
+    sel = _view_subset(views)
+    d_H = _corner_rays_H(model, lim, sel)
     parts = []
     for start in range(0, len(R), _CHUNK_POSES):
         Rc, tc = R[start : start + _CHUNK_POSES], t[start : start + _CHUNK_POSES]
-        pose, view, led = _candidates(model, Rc, tc, index, d_H, max_range_m)
+        pose, view, led = _candidates(model, Rc, tc, index, sel, d_H, max_range_m)
         s = _exact(model, Rc, tc, index.leds_W, pose, view, led, lim, max_range_m)
         order = np.lexsort((s.led_ids, s.views, s.pose_index))
         parts.append(
@@ -414,10 +430,11 @@ def visible_sightings(
     limit: float | None = None,
     max_range_m: float | None = None,
     index: LedGridIndex | None = None,
+    views: np.ndarray | None = None,
 ) -> Sightings:
     """Every (LED, view) seen from one pose world_from_head R (3,3), t (3,) (pose_index all 0);
     see ``visible_sightings_batch``. Sorted by view, then LED."""
     R = np.asarray(R_wh, dtype=float)
     if R.shape != (3, 3):
         raise ValueError(f"visible_sightings takes one pose; R has shape {R.shape}")
-    return visible_sightings_batch(model, R, t_wh, leds_W, layout, limit, max_range_m, index)
+    return visible_sightings_batch(model, R, t_wh, leds_W, layout, limit, max_range_m, index, views)

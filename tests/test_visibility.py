@@ -147,6 +147,11 @@ def test_single_pose_matches_batch_and_index_reuse():
         sel = batch.pose_index == i
         np.testing.assert_array_equal(one.led_ids, batch.led_ids[sel])
         np.testing.assert_array_equal(one.views, batch.views[sel])
+    # A subset of views (what a SCAAT step asks for) is the matching part of the full answer.
+    subset = visible_sightings_batch(model, R, t, leds, LAYOUT, index=index, views=[20, 3, 7])
+    ref = brute_force_sightings(model, R, t, leds, views=np.array([3, 7, 20]))
+    _assert_same(subset, ref)
+    assert subset.pairs() == {p for p in batch.pairs() if p[2] in (3, 7, 20)} != set()
     with pytest.raises(ValueError, match="another map"):
         visible_sightings(model, R[0], t[0], leds + 1e-3, LAYOUT, index=index)
 
