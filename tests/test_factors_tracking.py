@@ -1,0 +1,205 @@
+"""Tests of factors/tracking.py: errors at the truth, Jacobians vs central differences, tiny graphs."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+
+from factors.tracking import (
+    BEHIND_ERROR,
+    constant_velocity_covariance,
+    constant_velocity_error,
+    constant_velocity_factor,
+    projection_error,
+    projection_factor,
+)
+from hiball_graph import keys
+from hiball_graph.ceiling import CeilingLayout, nominal_map
+from hiball_graph.geometry import so3_exp
+from hiball_graph.head import nominal_head, project
+from hiball_graph.visibility import visible_sightings
+
+MODEL = nominal_head()
+LAYOUT = CeilingLayout(n_rows=12, strips_per_row=3)
+LEDS = nominal_map(LAYOUT)
+# Relative tolerance of the Jacobians: central differences with h = 1e-6 have truncation error
+# ~h^2 |h'''| and rounding ~1e-16 / h; both are below 1e-7 of the Jacobian's scale here.
+JAC_RTOL = 1e-6
+
+
+def _pose(rng: np.random.Generator) -> gtsam.Pose3:
+    R = so3_exp(rng.normal(0, 0.15, 3))
+    t = np.array([1.0, 1.1, -1.5]) + rng.normal(0, 0.05, 3)
+    return gtsam.Pose3(gtsam.Rot3(R), t)
+
+
+def _seen(pose: gtsam.Pose3, n: int, rng: np.random.Generator):
+    s = visible_sightings(MODEL, pose.rotation().matrix(), pose.translation(), LEDS, LAYOUT)
+    assert len(s) >= n
+    pick = rng.choice(len(s), n, replace=False)
+    return s.views[pick], s.led_ids[pick], s.uv[pick]
+
+
+def _numeric(f, x0: np.ndarray, h: float = 1e-6) -> np.ndarray:
+    cols = []
+    for k in range(len(x0)):
+        d = np.zeros(len(x0))
+        d[k] = h
+        cols.append((f(x0 + d) - f(x0 - d)) / (2 * h))
+    return np.stack(cols, axis=1)
+
+
+def test_projection_error_zero_at_truth_and_matches_head_project():
+    rng = np.random.default_rng(1)
+    pose = _pose(rng)
+    views, leds, uv = _seen(pose, 5, rng)
+    err, _, _ = projection_error(MODEL, views, LEDS[leds], uv, pose)
+    assert np.max(np.abs(err)) < 1e-12
+    # hand-made offset: shifting the measurement shifts the error by the same amount
+    err2, _, _ = projection_error(MODEL, views, LEDS[leds], uv + 0.01, pose)
+    assert np.allclose(err2, -0.01, atol=1e-12)
+
+
+def test_projection_with_time_offset_equals_pose_at_sighting_time():
+    rng = np.random.default_rng(2)
+    pose = _pose(rng)
+    twist = np.array([0.5, -1.0, 2.0, 0.3, -0.6, 0.2])
+    tau = np.array([-0.004, -0.002, 0.0])
+    views, leds, _ = _seen(pose, 3, rng)
+    for k in range(3):
+        Xs = pose.compose(gtsam.Pose3.Expmap(tau[k] * twist))
+        uv = project(
+            MODEL, views[k : k + 1], Xs.rotation().matrix(), Xs.translation(), LEDS[leds[k : k + 1]]
+        ).uv
+        err, _, _ = projection_error(
+            MODEL, views[k : k + 1], LEDS[leds[k : k + 1]], uv, pose, twist, tau[k : k + 1]
+        )
+        assert np.max(np.abs(err)) < 1e-12
+
+
+@pytest.mark.parametrize("seed", [3, 4, 5])
+def test_projection_jacobians_central_differences(seed):
+    rng = np.random.default_rng(seed)
+    pose = _pose(rng)
+    twist = rng.normal(0, 1.0, 6)
+    tau = rng.uniform(-0.005, 0.0, 4)
+    views, leds, uv = _seen(pose, 4, rng)
+    P = LEDS[leds]
+    _, JX, JV = projection_error(MODEL, views, P, uv, pose, twist, tau, jacobians=True)
+    nX = _numeric(
+        lambda d: projection_error(MODEL, views, P, uv, pose.retract(d), twist, tau)[0], np.zeros(6)
+    )
+    nV = _numeric(lambda v: projection_error(MODEL, views, P, uv, pose, v, tau)[0], twist)
+    scale = np.max(np.abs(nX))
+    assert np.max(np.abs(JX - nX)) < JAC_RTOL * scale
+    assert np.max(np.abs(JV - nV)) < JAC_RTOL * max(np.max(np.abs(nV)), 1e-12)
+
+
+def test_projection_behind_lens_is_constant_with_zero_jacobian():
+    pose = gtsam.Pose3(gtsam.Rot3(), np.array([1.0, 1.0, -1.5]))
+    below = np.array([[1.0, 1.0, -3.0]])  # an "LED" under the head: behind lens 0
+    err, JX, _ = projection_error(
+        MODEL, np.array([0]), below, np.zeros((1, 2)), pose, jacobians=True
+    )
+    assert np.all(err == BEHIND_ERROR)
+    assert np.all(JX == 0.0)
+
+
+def test_constant_velocity_error_zero_on_screw_motion():
+    rng = np.random.default_rng(6)
+    X1 = _pose(rng)
+    V = np.array([0.3, -0.2, 1.5, 0.4, 0.1, -0.3])
+    dt = 0.005
+    X2 = X1.compose(gtsam.Pose3.Expmap(dt * V))
+    err, _ = constant_velocity_error(X1, V, X2, V, dt)
+    assert np.max(np.abs(err)) < 1e-12
+
+
+@pytest.mark.parametrize("seed", [7, 8])
+def test_constant_velocity_jacobians_central_differences(seed):
+    rng = np.random.default_rng(seed)
+    X1 = _pose(rng)
+    X2 = X1.compose(gtsam.Pose3.Expmap(rng.normal(0, 0.05, 6)))
+    V1, V2 = rng.normal(0, 1, 6), rng.normal(0, 1, 6)
+    dt = 0.01
+    _, J = constant_velocity_error(X1, V1, X2, V2, dt, jacobians=True)
+    n = [
+        _numeric(lambda d: constant_velocity_error(X1.retract(d), V1, X2, V2, dt)[0], np.zeros(6)),
+        _numeric(lambda v: constant_velocity_error(X1, v, X2, V2, dt)[0], V1),
+        _numeric(lambda d: constant_velocity_error(X1, V1, X2.retract(d), V2, dt)[0], np.zeros(6)),
+        _numeric(lambda v: constant_velocity_error(X1, V1, X2, v, dt)[0], V2),
+    ]
+    for Ja, Jn in zip(J, n):
+        assert np.max(np.abs(Ja - Jn)) < JAC_RTOL * max(1.0, np.max(np.abs(Jn)))
+
+
+def test_constant_velocity_covariance_blocks():
+    q = np.arange(1.0, 7.0)
+    Q = constant_velocity_covariance(0.1, q)
+    assert np.allclose(np.diag(Q)[:6], 0.1**3 / 3 * q)
+    assert np.allclose(np.diag(Q)[6:], 0.1 * q)
+    assert np.allclose(Q[0, 6], 0.1**2 / 2 * q[0])
+    assert np.all(np.linalg.eigvalsh(Q) > 0)
+
+
+def test_tiny_graph_recovers_pose_from_exact_sightings():
+    """One pose, 12 exact sightings, wrong initial guess: the optimum is the truth."""
+    rng = np.random.default_rng(9)
+    truth = _pose(rng)
+    views, leds, uv = _seen(truth, 12, rng)
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(projection_factor(MODEL, views, LEDS[leds], uv, np.full(12, 1e-3), keys.X(0)))
+    init = gtsam.Values()
+    init.insert(keys.X(0), truth.retract(np.array([0.01, -0.02, 0.01, 0.02, 0.01, -0.03])))
+    result = gtsam.LevenbergMarquardtOptimizer(graph, init).optimize()
+    est = result.atPose3(keys.X(0))
+    assert np.linalg.norm(est.translation() - truth.translation()) < 1e-9
+    assert np.linalg.norm(gtsam.Rot3.Logmap(est.rotation().between(truth.rotation()))) < 1e-9
+
+
+def test_tiny_graph_two_states_recovers_twist():
+    """Two states 10 ms apart joined by the motion factor, sightings at offsets on each: the
+    exact screw motion (poses and twist) is a zero-error solution and the optimizer finds it."""
+    rng = np.random.default_rng(10)
+    X0 = _pose(rng)
+    V = np.array([0.4, -0.3, 1.2, 0.5, -0.2, 0.1])
+    dt = 0.01
+    X1 = X0.compose(gtsam.Pose3.Expmap(dt * V))
+    graph = gtsam.NonlinearFactorGraph()
+    q = np.full(6, 1.0)
+    graph.add(constant_velocity_factor(keys.X(0), keys.V(0), keys.X(1), keys.V(1), dt, q))
+    for i, X in enumerate((X0, X1)):
+        tau = np.linspace(-0.004, 0.0, 10)
+        views, leds, _ = _seen(X, 10, rng)
+        uv = np.vstack(
+            [
+                project(
+                    MODEL,
+                    views[k : k + 1],
+                    *(lambda P: (P.rotation().matrix(), P.translation()))(
+                        X.compose(gtsam.Pose3.Expmap(tau[k] * V))
+                    ),
+                    LEDS[leds[k : k + 1]],
+                ).uv
+                for k in range(10)
+            ]
+        )
+        graph.add(
+            projection_factor(
+                MODEL, views, LEDS[leds], uv, np.full(10, 1e-3), keys.X(i), keys.V(i), tau
+            )
+        )
+    init = gtsam.Values()
+    init.insert(keys.X(0), X0.retract(np.full(6, 0.003)))
+    init.insert(keys.X(1), X1.retract(np.full(6, -0.003)))
+    init.insert(keys.V(0), np.zeros(6))
+    init.insert(keys.V(1), np.zeros(6))
+    params = gtsam.LevenbergMarquardtParams()
+    params.setRelativeErrorTol(1e-15)
+    params.setAbsoluteErrorTol(1e-20)
+    result = gtsam.LevenbergMarquardtOptimizer(graph, init, params).optimize()
+    assert graph.error(result) < 1e-12
+    for i, X in enumerate((X0, X1)):
+        assert np.linalg.norm(result.atPose3(keys.X(i)).translation() - X.translation()) < 1e-8
+        assert np.allclose(result.atVector(keys.V(i)), V, atol=1e-4)
