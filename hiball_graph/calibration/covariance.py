@@ -1,0 +1,108 @@
+"""Marginal covariances of the calibrated LEDs (3x3 each, m²).
+
+Two methods, same numbers (a test checks one against the other):
+- ``"schur"`` (default): the whitened sparse Jacobian J of the linearized graph at the solution
+  (``GaussianFactorGraph.sparseJacobian_``: robust weights and noise models baked in), the
+  information H = JᵀJ, split into the LED blocks C (block-diagonal: no factor links two LEDs) and
+  the rest (poses, bar translations) P. With the reduced system S = H_pp - H_pl C⁻¹ H_lp:
+      Σ_pp = S⁻¹ (dense, 6·poses + 3·bar translations),
+      Σ_jj = C_j⁻¹ + W_j Σ_pp W_jᵀ,  W_j = C_j⁻¹ H_{l_j p}.
+  One sparse product, one dense inverse of S and a few sparse-dense products: about a second for
+  a thesis-scale campaign (2,800 LEDs, 432 poses).
+- ``"gtsam"``: ``gtsam.Marginals(graph, values).marginalCovariance(L(j))`` per LED; exact too,
+  but the per-key Bayes-tree shortcuts make it slower on large ceilings (see tools/bench).
+
+The covariance is that of the gauge the graph defines (LED priors at the nominal map, or the
+first pose fixed); see ``solve`` for the frame the result is finally expressed in.
+"""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import scipy.linalg
+import scipy.sparse as sp
+
+from hiball_graph.keys import L, parse
+
+METHODS = ("schur", "gtsam")
+
+
+def _column_layout(values: gtsam.Values, keys: list[int]) -> dict[int, tuple[int, int]]:
+    """(offset, dim) of each key in GTSAM's default ordering (sorted keys)."""
+    layout, offset = {}, 0
+    for key in sorted(keys):
+        dim = 6 if parse(key)[0] == "pose" else 3
+        layout[key] = (offset, dim)
+        offset += dim
+    return layout
+
+
+def whitened_jacobian(
+    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values
+) -> tuple[sp.csc_matrix, dict[int, tuple[int, int]]]:
+    """Sparse whitened Jacobian of ``graph`` at ``values`` and the (offset, dim) of each key."""
+    lin = graph.linearize(values)
+    keys = list(lin.keys())
+    layout = _column_layout(values, keys)
+    n = sum(d for _, d in layout.values())
+    ijs = lin.sparseJacobian_()
+    i = ijs[0].astype(np.int64) - 1
+    j = ijs[1].astype(np.int64) - 1
+    keep = j < n  # the last column is the right-hand side b
+    m = int(i.max()) + 1 if i.size else 0
+    J = sp.csc_matrix((ijs[2][keep], (i[keep], j[keep])), shape=(m, n))
+    return J, layout
+
+
+def led_covariances_schur(
+    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, led_ids: np.ndarray
+) -> np.ndarray:
+    """(m, 3, 3) marginal covariances of LEDs ``led_ids`` by the Schur complement (see module)."""
+    J, layout = whitened_jacobian(graph, values)
+    H = (J.T @ J).tocsc()
+    is_led = np.zeros(H.shape[0], dtype=bool)
+    for key, (off, dim) in layout.items():
+        if parse(key)[0] == "led":
+            is_led[off : off + dim] = True
+    led_cols = np.flatnonzero(is_led)  # every LED is eliminated (blocks of 3, sorted keys)
+    other_cols = np.flatnonzero(~is_led)
+    n_l = len(led_cols) // 3
+    coo = H[led_cols][:, led_cols].tocoo()
+    same = (coo.row // 3) == (coo.col // 3)  # H_ll is block-diagonal: keep its 3x3 blocks
+    blocks = np.zeros((n_l, 3, 3))
+    np.add.at(blocks, (coo.row[same] // 3, coo.row[same] % 3, coo.col[same] % 3), coo.data[same])
+    C_inv = np.linalg.inv(blocks)
+    Hpl = H[other_cols][:, led_cols].tocsr()
+    W = (sp.block_diag(list(C_inv), format="csr") @ Hpl.T).tocsr()  # C^-1 H_lp, (3 n_l, n_p)
+    S = H[other_cols][:, other_cols].toarray() - (Hpl @ W).toarray()
+    S = 0.5 * (S + S.T)
+    Sigma_pp = scipy.linalg.cho_solve(scipy.linalg.cho_factor(S), np.eye(S.shape[0]))
+    block_of = {int(led_cols[3 * b]): b for b in range(n_l)}
+    want = np.array([block_of[layout[L(int(j))][0]] for j in led_ids], dtype=np.int64)
+    Wsub = W[(3 * want[:, None] + np.arange(3)[None, :]).reshape(-1)]
+    M = Wsub @ Sigma_pp  # dense (3m, n_p)
+    out = C_inv[want].copy()
+    for a in range(3):
+        for b in range(3):
+            out[:, a, b] += np.asarray(Wsub[b::3].multiply(M[a::3]).sum(axis=1)).reshape(-1)
+    return 0.5 * (out + np.swapaxes(out, 1, 2))
+
+
+def led_covariances_gtsam(
+    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, led_ids: np.ndarray
+) -> np.ndarray:
+    """(m, 3, 3) marginal covariances from ``gtsam.Marginals`` (one call per LED)."""
+    marginals = gtsam.Marginals(graph, values)
+    return np.array([marginals.marginalCovariance(L(int(j))) for j in led_ids]).reshape(-1, 3, 3)
+
+
+def led_covariances(
+    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, led_ids: np.ndarray, method: str
+) -> np.ndarray:
+    """Marginal LED covariances (m, 3, 3) by ``method`` in METHODS."""
+    if method == "schur":
+        return led_covariances_schur(graph, values, led_ids)
+    if method == "gtsam":
+        return led_covariances_gtsam(graph, values, led_ids)
+    raise ValueError(f"covariance method {method!r} is not one of {METHODS}")
