@@ -1,0 +1,101 @@
+"""``hiball compare A.csv B.csv [-o OUTDIR] [--json] [--partial]``: compare two ceiling maps.
+
+LEDs are matched by id (SPEC §4), A is aligned onto B rigidly (Umeyama/Kabsch on the matched
+points, never ICP), the best similarity scale is reported as (s − 1) in ppm, and the per-LED
+differences are summarized in mm, raw and after the rigid alignment; with σ columns in both
+maps, the fraction of LEDs within 3 combined σ. ``-o`` writes ``compare.json`` and
+``map_differences.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+HELP = "compare two ceiling maps: id matching, rigid + scale alignment, per-LED differences (mm)"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("a", metavar="A.csv", help="first ceiling map (aligned onto B)")
+    parser.add_argument("b", metavar="B.csv", help="second ceiling map (reference frame)")
+    parser.add_argument("-o", "--out", help="write OUTDIR/compare.json and map_differences.png")
+    parser.add_argument("--json", action="store_true", help="print the JSON summary to stdout")
+    parser.add_argument(
+        "--partial",
+        action="store_true",
+        help="compare the LEDs present in both maps instead of failing on different id sets",
+    )
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from hiball_graph.compare import CHI3_WITHIN_3SIGMA, map_differences
+    from hiball_graph.dataset import read_ceiling_csv
+
+    ids_a, xyz_a, sig_a = read_ceiling_csv(args.a)
+    ids_b, xyz_b, sig_b = read_ceiling_csv(args.b)
+    d = map_differences(
+        ids_a, xyz_a, ids_b, xyz_b, sig_a, sig_b, str(args.a), str(args.b), args.partial
+    )
+    report = {"a": str(args.a), "b": str(args.b), **d.summary_dict()}
+    ax = d.rms_axes * 1e3
+    rax = d.raw_rms_axes * 1e3
+    worst = int(d.ids[np.argmax(d.aligned_norm)])
+    lines = [
+        f"compare {args.a} -> {args.b}: {len(d.ids)} LEDs matched by id"
+        + (
+            f" ({d.n_only_a} only in A, {d.n_only_b} only in B)" if d.n_only_a or d.n_only_b else ""
+        ),
+        f"  raw (no alignment): RMS {d.raw_rms * 1e3:.4f} mm, max {d.raw_max * 1e3:.4f} mm, "
+        f"RMS x/y/z {rax[0]:.4f} / {rax[1]:.4f} / {rax[2]:.4f} mm",
+        f"  rigid alignment: rotation {d.rotation_deg:.5f} deg, translation "
+        f"{np.linalg.norm(d.t) * 1e3:.4f} mm",
+        f"  after rigid alignment: RMS {d.rms * 1e3:.4f} mm, max {d.max * 1e3:.4f} mm (LED "
+        f"{worst}), RMS x/y/z {ax[0]:.4f} / {ax[1]:.4f} / {ax[2]:.4f} mm",
+        f"  best similarity scale: s - 1 = {d.scale_ppm:.2f} ppm",
+    ]
+    if d.within_3sigma is not None:
+        lines.append(
+            f"  within 3 combined sigma: {100 * d.within_3sigma:.1f} % of LEDs "
+            f"(expected {100 * CHI3_WITHIN_3SIGMA:.1f} % if the sigmas are right)"
+        )
+    else:
+        lines.append("  sigma check: skipped (both maps need sx, sy, sz columns)")
+    if args.out:
+        from hiball_graph.fileio import atomic_write_text
+        from hiball_graph.viz.validation import plot_map_differences
+
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        # intersect1d returns the common ids sorted, as d.ids: ib follows d.ids' order.
+        _, ib, _ = np.intersect1d(ids_b, d.ids, assume_unique=True, return_indices=True)
+        xy = xyz_b[ib][:, :2]
+        png = plot_map_differences(d, xy, out / "map_differences.png")
+        per_led = {
+            "led_id": d.ids.tolist(),
+            "aligned_m": d.aligned.tolist(),
+            "raw_m": d.raw.tolist(),
+        }
+        atomic_write_text(
+            out / "compare.json",
+            json.dumps(_jsonable({**report, "per_led": per_led}), indent=1, allow_nan=False) + "\n",
+        )
+        lines.append(f"written: {out / 'compare.json'}, {png}")
+    if args.json:
+        print(json.dumps(_jsonable(report), indent=1, allow_nan=False))
+    else:
+        print("\n".join(lines))
+    return 0

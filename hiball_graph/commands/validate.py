@@ -1,0 +1,261 @@
+"""``hiball validate DATASET --ceiling MAP.csv [--head H.json] [--truth T] [-o OUTDIR] [--json]``.
+
+Validation of a ceiling map (SPEC §7, thesis §4.2.4, §4.3.1): every pose of a campaign or
+validation dataset is solved from its own sightings on the given map (homography, then
+refinement); then the bar metric (when the dataset has bar poses) and, when a truth dataset is
+found (``OUT/truth`` beside ``OUT/measurements``, or ``--truth``), the pose errors against the
+true poses. Prints mm / degrees; ``-o`` writes ``validation.json`` and PNG plots.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+HELP = "validate a ceiling map: poses from sightings, bar metric, errors vs truth (SPEC §7)"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("dataset", help="campaign or validation dataset: OUT or OUT/measurements")
+    parser.add_argument(
+        "--ceiling", required=True, help="ceiling map CSV (led_id,x,y,z[,sx,sy,sz])"
+    )
+    parser.add_argument("--head", help="head model JSON (default: the dataset's head.json)")
+    parser.add_argument(
+        "--truth", help="truth dataset (default: OUT/truth beside OUT/measurements, if present)"
+    )
+    parser.add_argument("-o", "--out", help="write OUTDIR/validation.json and PNG plots")
+    parser.add_argument("--json", action="store_true", help="print the JSON summary to stdout")
+    parser.add_argument(
+        "--reject-k",
+        type=float,
+        default=None,
+        help="drop sightings whose normalized residual exceeds K sigma and refine again",
+    )
+
+
+def resolve_dataset(path: str | Path) -> tuple[Path, Path | None]:
+    """(measurement dataset dir, truth dir found beside it or None) for OUT or OUT/measurements."""
+    from hiball_graph.dataset import MANIFEST_NAME
+
+    p = Path(path)
+    if not (p / MANIFEST_NAME).exists() and (p / "measurements" / MANIFEST_NAME).exists():
+        p = p / "measurements"
+    truth = None
+    if p.name == "measurements" and (p.parent / "truth" / MANIFEST_NAME).exists():
+        truth = p.parent / "truth"
+    return p, truth
+
+
+def _load_head(args, ds):
+    from hiball_graph.head import head_from_dict, load_head
+
+    if args.head:
+        return load_head(args.head), str(args.head)
+    if not ds.has_file("head"):
+        raise ValueError(f"{ds.path}: no head.json attachment; give --head")
+    data = json.loads(ds.read_file("head"))
+    return head_from_dict(data, str(ds.file_path("head"))), str(ds.file_path("head"))
+
+
+def _truth_rows(truth, pose_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    from hiball_graph.geometry import rotation_from_quat
+
+    tp = truth.table("truth_poses")
+    index = {int(p): i for i, p in enumerate(tp["pose_id"])}
+    rows = np.array([index[int(p)] for p in pose_ids], dtype=np.int64)
+    q = np.column_stack([tp["qw"], tp["qx"], tp["qy"], tp["qz"]])[rows]
+    t = np.column_stack([tp["x"], tp["y"], tp["z"]])[rows]
+    return rotation_from_quat(q).reshape(-1, 3, 3), t.reshape(-1, 3)
+
+
+def _jsonable(x):
+    """The report with NaN / inf floats replaced by None (strict JSON)."""
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def _deg(x: float) -> float:
+    return math.degrees(x)
+
+
+def run(args: argparse.Namespace) -> int:
+    from hiball_graph import validation as val
+    from hiball_graph.compare import map_differences
+    from hiball_graph.dataset import check_truth, load_dataset, read_ceiling_csv
+    from hiball_graph.geometry import quat_from_rotation
+
+    t_start = time.perf_counter()
+    meas_dir, truth_dir = resolve_dataset(args.dataset)
+    if args.truth:
+        truth_dir = Path(args.truth)
+    ds = load_dataset(meas_dir, expected_kind=("campaign", "validation"))
+    model, head_source = _load_head(args, ds)
+    map_ids, map_xyz, _ = read_ceiling_csv(args.ceiling)
+    truth = None
+    if truth_dir is not None:
+        truth = load_dataset(truth_dir, expected_kind="truth")
+        check_truth(truth, ds)
+
+    poses = ds.table("poses")
+    pose_ids = poses["pose_id"]
+    sightings = val.sightings_from_dataset(ds)
+    t0 = time.perf_counter()
+    solved = val.solve_poses(model, sightings, map_ids, map_xyz, pose_ids, reject_k=args.reject_k)
+    t_solve = time.perf_counter() - t0
+    ok = solved.converged
+
+    lines = [
+        f"validation of {args.ceiling} on {meas_dir} ({ds.kind}, id {ds.dataset_id!r})",
+        f"  head model: {head_source}",
+        f"  poses: {len(pose_ids)}, solved {int(ok.sum())}, failed {int((~ok).sum())} "
+        f"({t_solve:.1f} s); normalized residual RMS median "
+        f"{np.nanmedian(solved.rms) if ok.any() else float('nan'):.2f}",
+    ]
+    if solved.n_unmapped:
+        lines.append(f"  {solved.n_unmapped} sightings of LEDs absent from the map were ignored")
+    for pid, msg in solved.failed[:20]:
+        lines.append(f"  failed pose {pid}: {msg}")
+    if len(solved.failed) > 20:
+        lines.append(f"  ... and {len(solved.failed) - 20} more failed poses")
+
+    report: dict = {
+        "dataset": str(meas_dir),
+        "dataset_id": ds.dataset_id,
+        "kind": ds.kind,
+        "ceiling": str(args.ceiling),
+        "head": head_source,
+        "truth": str(truth_dir) if truth is not None else None,
+        "n_poses": len(pose_ids),
+        "n_solved": int(ok.sum()),
+        "failed": [{"pose_id": p, "message": m} for p, m in solved.failed],
+        "n_unmapped_sightings": solved.n_unmapped,
+        "requirement": {
+            "max_position_m": val.REQUIREMENT_POSITION_M,
+            "max_orientation_rad": val.REQUIREMENT_ORIENTATION_RAD,
+            "source": "thesis table 1.1",
+        },
+    }
+
+    metric = None
+    on_bar = poses["bar_position"] >= 0
+    if ds.has_table("bar") and on_bar.any():
+        lengths = val.bar_lengths_from_table(ds.table("bar"))
+        metric = val.bar_metric(
+            solved.R,
+            solved.t,
+            poses["bar_position"],
+            poses["station"],
+            poses["orientation_deg"],
+            lengths,
+            valid=ok,
+            pose_ids=pose_ids,
+        )
+        lines += val.format_bar_metric(metric)
+        report["bar_metric"] = metric.summary_dict()
+    elif on_bar.any():
+        lines.append("bar metric: the dataset has bar poses but no 'bar' table of known lengths")
+
+    errors = None
+    if truth is not None:
+        R_true, t_true = _truth_rows(truth, pose_ids)
+        errors = val.pose_errors(solved.R[ok], solved.t[ok], R_true[ok], t_true[ok], pose_ids[ok])
+        lines += val.format_pose_errors(errors, f"pose errors vs truth ({truth_dir})")
+        report["pose_errors"] = errors.summary_dict()
+        if ok.sum() >= 3:
+            al = val.align_poses(solved.t[ok], t_true[ok])
+            Ra, ta = val.apply_alignment(solved.R[ok], solved.t[ok], al)
+            aligned = val.pose_errors(Ra, ta, R_true[ok], t_true[ok], pose_ids[ok])
+            p = aligned.position
+            lines.append(
+                f"  after a rigid alignment of the frames (gauge removed): position max "
+                f"{p['max'] * 1e3:.4f} mm, RMS {p['rms'] * 1e3:.4f} mm; orientation max "
+                f"{_deg(aligned.orientation['max']):.5f} deg"
+            )
+            report["pose_errors_aligned"] = aligned.summary_dict()
+        if truth.has_table("truth_ceiling"):
+            tc = truth.table("truth_ceiling")
+            d = map_differences(
+                tc["led_id"],
+                np.column_stack([tc["x"], tc["y"], tc["z"]]),
+                map_ids,
+                map_xyz,
+                name_a=str(truth_dir),
+                name_b=str(args.ceiling),
+                allow_partial=True,
+            )
+            lines.append(
+                f"  map vs truth_ceiling ({len(d.ids)} LEDs): raw RMS {d.raw_rms * 1e3:.4f} mm, "
+                f"after rigid alignment RMS {d.rms * 1e3:.4f} mm, max {d.max * 1e3:.4f} mm"
+            )
+            report["map_vs_truth"] = {
+                k: v for k, v in d.summary_dict().items() if k in ("n_leds", "aligned", "raw")
+            }
+    per_pose = []
+    q = quat_from_rotation(np.where(ok[:, None, None], solved.R, np.eye(3)))
+    err_by_id = {}
+    if errors is not None:
+        err_by_id = {
+            int(p): (float(a), float(b))
+            for p, a, b in zip(errors.pose_ids, errors.position_norm_m, errors.angle_rad)
+        }
+    for i, pid in enumerate(pose_ids):
+        row = {
+            "pose_id": int(pid),
+            "converged": bool(ok[i]),
+            "n_sightings": int(solved.n_sightings[i]),
+        }
+        if ok[i]:
+            row.update(
+                t_m=solved.t[i].tolist(),
+                q_wxyz=q[i].tolist(),
+                n_used=int(solved.n_used[i]),
+                rms=float(solved.rms[i]),
+            )
+            if int(pid) in err_by_id:
+                row["position_error_m"], row["orientation_error_rad"] = err_by_id[int(pid)]
+        per_pose.append(row)
+    report["poses"] = per_pose
+    report["runtime_s"] = time.perf_counter() - t_start
+
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        from hiball_graph.fileio import atomic_write_text
+        from hiball_graph.viz.validation import plot_bar_errors, plot_pose_error_map
+
+        written = [out / "validation.json"]
+        if metric is not None and metric.n_pairs:
+            written.append(plot_bar_errors(metric, out / "bar_errors.png"))
+        t_init = np.column_stack([poses["x"], poses["y"], poses["z"]])
+        leds_xy = map_xyz[:, :2]
+        if errors is not None and len(errors.pose_ids):
+            written.append(
+                plot_pose_error_map(
+                    solved.t[ok][:, :2],
+                    errors.position_norm_m,
+                    leds_xy,
+                    out / "pose_errors.png",
+                    failed_xy=t_init[~ok][:, :2],
+                )
+            )
+        atomic_write_text(
+            written[0], json.dumps(_jsonable(report), indent=1, allow_nan=False) + "\n"
+        )
+        lines.append("written: " + ", ".join(str(w) for w in written))
+    lines.append(f"run time {time.perf_counter() - t_start:.1f} s")
+    if args.json:
+        print(json.dumps(_jsonable(report), indent=1, allow_nan=False))
+    else:
+        print("\n".join(lines))
+    return 0

@@ -1,0 +1,576 @@
+"""Validation of a ceiling map: poses from sightings, the bar metric, pose errors (SPEC §7).
+
+Thesis §4.2.4 and §4.3.1. With a calibrated (or any given) map, every static pose is solved from
+its own sightings (``solve_poses``: measured (u, v) through the head's correction tables, then
+``resection.resect``: ceiling-sensor homography for the initial guess, then non-linear
+refinement on the map). Two measures of quality follow:
+
+- the *bar metric* (``bar_metric``, §4.2.4): for every bar position and plate orientation, and
+  every pair of stations (a, b), the translation error |known − estimated distance| between the
+  head origins at the two stations (known lengths from the dataset's ``bar`` table), and the
+  orientation error: the relative rotation R_b R_a^T between the two stations, which is the
+  identity for a perfect bar, as a rotation vector in W (x, y, z of the ceiling, so the three
+  axes mean the same thing for every orientation). The thesis keeps the maximum; we also give the
+  RMS, median, 95th percentile and the distribution. The orientation figures are meaningful only
+  with a perfect bar: a real bar's stations are rotated by up to ~0.5° (thesis §5.2).
+- *pose errors against truth* (``pose_errors``, §4.3.1): position error t_est − t_true in W
+  (m) and rotation error log(R_true^T R_est) in H (rad; the body-frame tangent of GTSAM's Pose3,
+  T_est = T_true Exp([ω, ·])). ``align_poses`` gives the rigid motion of W that best maps the
+  estimated head positions onto the true ones, to separate a gauge (frame) difference between
+  a calibrated map and the truth from the errors proper.
+
+The requirement of thesis table 1.1 is max ≤ 0.5 mm in position and ≤ 0.1° in orientation.
+SI units (m, rad) in the data types; ``format_*`` helpers print mm and degrees.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from hiball_graph import head as head_mod
+from hiball_graph.compare import align_maps
+from hiball_graph.geometry import so3_log
+from hiball_graph.resection import resect
+
+__all__ = [
+    "REQUIREMENT_ORIENTATION_RAD",
+    "REQUIREMENT_POSITION_M",
+    "BarMetric",
+    "PoseErrors",
+    "Sightings",
+    "SolvedPoses",
+    "align_poses",
+    "apply_alignment",
+    "bar_lengths_from_table",
+    "bar_metric",
+    "format_bar_metric",
+    "format_pose_errors",
+    "pose_errors",
+    "sightings_from_dataset",
+    "solve_poses",
+]
+
+REQUIREMENT_POSITION_M = 0.5e-3  # thesis table 1.1: max position error
+REQUIREMENT_ORIENTATION_RAD = math.radians(0.1)  # thesis table 1.1: max orientation error
+
+
+def _stats(x: np.ndarray) -> dict[str, float]:
+    """max, rms, median, p95 of non-negative magnitudes x (NaN when empty)."""
+    x = np.asarray(x, dtype=float)
+    if x.size == 0:
+        nan = float("nan")
+        return {"max": nan, "rms": nan, "median": nan, "p95": nan}
+    return {
+        "max": float(np.max(x)),
+        "rms": float(np.sqrt(np.mean(x**2))),
+        "median": float(np.median(x)),
+        "p95": float(np.percentile(x, 95)),
+    }
+
+
+# -- poses from sightings ------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Sightings:
+    """Averaged sightings of static poses: pose id, LED id, view (N,), *measured* (u, v) and their
+    σ (N, 2), normalized sensor units (the columns of a dataset's ``sightings`` table)."""
+
+    pose_id: np.ndarray
+    led_id: np.ndarray
+    view: np.ndarray
+    uv: np.ndarray
+    sigma: np.ndarray
+
+    def __post_init__(self) -> None:
+        n = len(np.asarray(self.pose_id))
+        for name, shape, dtype in (
+            ("pose_id", (n,), np.int64),
+            ("led_id", (n,), np.int64),
+            ("view", (n,), np.int64),
+            ("uv", (n, 2), float),
+            ("sigma", (n, 2), float),
+        ):
+            arr = np.asarray(getattr(self, name), dtype=dtype)
+            if arr.shape != shape:
+                raise ValueError(f"Sightings.{name}: expected shape {shape}, got {arr.shape}")
+            object.__setattr__(self, name, arr)
+
+
+def sightings_from_dataset(dataset) -> Sightings:
+    """The ``sightings`` table of a loaded campaign or validation ``dataset.Dataset``."""
+    s = dataset.table("sightings")
+    return Sightings(
+        s["pose_id"],
+        s["led_id"],
+        s["view"],
+        np.column_stack([s["u"], s["v"]]),
+        np.column_stack([s["sigma_u"], s["sigma_v"]]),
+    )
+
+
+@dataclass(frozen=True)
+class SolvedPoses:
+    """world_from_head of each pose solved on a map.
+
+    pose_ids (P,); R (P, 3, 3), t (P, 3) in W (m), NaN where the resection failed; converged (P,);
+    n_sightings (P,) sightings of the pose on the map, n_used (P,) kept by the refinement;
+    rms (P,) RMS of the normalized residuals (≈ 1 when map, head and σ are right);
+    sigmas (P, 6) 1-σ of [ω (rad), v (m)] from the covariance; messages (P,) why a pose failed.
+    n_unmapped: sightings dropped because their LED is not in the map.
+    """
+
+    pose_ids: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    converged: np.ndarray
+    n_sightings: np.ndarray
+    n_used: np.ndarray
+    rms: np.ndarray
+    sigmas: np.ndarray
+    messages: tuple[str, ...]
+    n_unmapped: int = 0
+
+    @property
+    def failed(self) -> list[tuple[int, str]]:
+        """(pose id, reason) of every pose without a usable pose."""
+        return [
+            (int(p), m) for p, m, ok in zip(self.pose_ids, self.messages, self.converged) if not ok
+        ]
+
+
+def _lookup(map_ids: np.ndarray, map_xyz: np.ndarray, led_id: np.ndarray):
+    """(positions (N, 3) with NaN rows for LEDs absent from the map, found mask (N,))."""
+    order = np.argsort(map_ids)
+    sorted_ids = map_ids[order]
+    pos = np.clip(np.searchsorted(sorted_ids, led_id), 0, len(sorted_ids) - 1)
+    found = sorted_ids[pos] == led_id
+    xyz = np.full((len(led_id), 3), np.nan)
+    xyz[found] = map_xyz[order[pos[found]]]
+    return xyz, found
+
+
+def _view_distances(model, views, leds_W, R, t) -> np.ndarray:
+    """Distance (m) from each view's lens centre to its LED, for the correction tables."""
+    p_H = (leds_W - t) @ R
+    return np.linalg.norm(p_H - model.view_centres[views], axis=1)
+
+
+def solve_poses(
+    model: head_mod.HeadModel,
+    sightings: Sightings,
+    map_ids: np.ndarray,
+    map_xyz: np.ndarray,
+    pose_ids: Iterable[int] | None = None,
+    huber_k: float | None = None,
+    reject_k: float | None = None,
+) -> SolvedPoses:
+    """Solve every pose from its own sightings on the map (map_ids (M,), map_xyz (M, 3) m, in W).
+
+    Measured (u, v) go through ``model.ideal_from_measured`` first; with correction tables at
+    several distances, the distance of each LED comes from a first solution and the pose is
+    solved again. ``pose_ids`` (default: every pose with sightings) fixes the order of the
+    result; poses without sightings fail with a message. ``huber_k``/``reject_k`` are passed to
+    ``resection.resect`` (in σ). A failed resection is reported, never raised.
+    """
+    if isinstance(sightings, Mapping) or hasattr(sightings, "table"):
+        sightings = sightings_from_dataset(sightings)
+    map_ids = np.asarray(map_ids, dtype=np.int64)
+    map_xyz = np.asarray(map_xyz, dtype=float)
+    if map_xyz.shape != (len(map_ids), 3):
+        raise ValueError(f"map: ids {map_ids.shape} and xyz {map_xyz.shape} do not match")
+    leds_all, found = _lookup(map_ids, map_xyz, sightings.led_id)
+    ids = (
+        np.unique(sightings.pose_id)
+        if pose_ids is None
+        else np.asarray(list(pose_ids), dtype=np.int64)
+    )
+    multi_distance = len({tb.distance_m for tb in model.tables}) > 1
+    P = len(ids)
+    R = np.full((P, 3, 3), np.nan)
+    t = np.full((P, 3), np.nan)
+    converged = np.zeros(P, dtype=bool)
+    n_sight = np.zeros(P, dtype=np.int64)
+    n_used = np.zeros(P, dtype=np.int64)
+    rms = np.full(P, np.nan)
+    sigmas = np.full((P, 6), np.nan)
+    messages: list[str] = []
+    keep = np.flatnonzero(found)
+    order = keep[np.argsort(sightings.pose_id[keep], kind="stable")]
+    sorted_pose = sightings.pose_id[order]
+    for i, pid in enumerate(ids):
+        lo, hi = np.searchsorted(sorted_pose, [pid, pid + 1])
+        idx = order[lo:hi]
+        n_sight[i] = len(idx)
+        if len(idx) == 0:
+            messages.append("no sightings of LEDs in the map")
+            continue
+        views = sightings.view[idx]
+        leds = leds_all[idx]
+        sig = sightings.sigma[idx]
+        uv = model.ideal_from_measured(views, sightings.uv[idx])
+        res = resect(model, views, uv, sig, leds, huber_k=huber_k, reject_k=reject_k)
+        if res.converged and multi_distance:
+            dist = _view_distances(model, views, leds, res.R, res.t)
+            uv = model.ideal_from_measured(views, sightings.uv[idx], dist)
+            res = resect(
+                model,
+                views,
+                uv,
+                sig,
+                leds,
+                initial=(res.R, res.t),
+                huber_k=huber_k,
+                reject_k=reject_k,
+            )
+        messages.append(res.message if not res.converged else "")
+        if res.converged:
+            R[i], t[i] = res.R, res.t
+            converged[i] = True
+            n_used[i] = res.n_used
+            rms[i] = res.rms
+            sigmas[i] = res.sigmas
+    return SolvedPoses(
+        ids,
+        R,
+        t,
+        converged,
+        n_sight,
+        n_used,
+        rms,
+        sigmas,
+        tuple(messages),
+        int(np.count_nonzero(~found)),
+    )
+
+
+# -- bar metric ----------------------------------------------------------------------------------
+def bar_lengths_from_table(bar_table: Mapping[str, np.ndarray]) -> dict[tuple[int, int], float]:
+    """{(station_a, station_b): length_m} from a dataset's ``bar`` table columns."""
+    return {
+        (int(a), int(b)): float(length)
+        for a, b, length in zip(
+            bar_table["station_a"], bar_table["station_b"], bar_table["length_m"]
+        )
+    }
+
+
+def _as_lengths(lengths) -> dict[tuple[int, int], float]:
+    if isinstance(lengths, Mapping) and "station_a" in lengths:
+        return bar_lengths_from_table(lengths)
+    if isinstance(lengths, Mapping):
+        items = lengths.items()
+        out = {(int(min(a, b)), int(max(a, b))): float(v) for (a, b), v in items}
+    else:
+        out = {(int(min(a, b)), int(max(a, b))): float(v) for a, b, v in lengths}
+    if not out:
+        raise ValueError("bar_metric: no known bar lengths")
+    return out
+
+
+@dataclass(frozen=True)
+class BarMetric:
+    """Bar metric of thesis §4.2.4, one entry per (bar position, orientation, station pair).
+
+    bar_position, orientation_deg, station_a, station_b (K,); pose_a, pose_b (K,) the pose ids
+    (or indices) at the two stations; known_m, estimated_m (K,) the known and estimated distances
+    between the head origins; rotation_rad (K, 3) the rotation vector of R_b R_a^T in W.
+    incomplete: (bar position, orientation, station a, station b) pairs with a known length that
+    could not be measured (a pose failed or is absent).
+    """
+
+    bar_position: np.ndarray
+    orientation_deg: np.ndarray
+    station_a: np.ndarray
+    station_b: np.ndarray
+    pose_a: np.ndarray
+    pose_b: np.ndarray
+    known_m: np.ndarray
+    estimated_m: np.ndarray
+    rotation_rad: np.ndarray
+    incomplete: tuple[tuple[int, int, int, int], ...] = ()
+
+    @property
+    def n_pairs(self) -> int:
+        return len(self.known_m)
+
+    @property
+    def signed_error_m(self) -> np.ndarray:
+        """estimated − known (K,), m."""
+        return self.estimated_m - self.known_m
+
+    @property
+    def error_m(self) -> np.ndarray:
+        """|known − estimated| (K,), m."""
+        return np.abs(self.signed_error_m)
+
+    @property
+    def translation(self) -> dict[str, float]:
+        """max (the thesis's figure), rms, median, p95 of ``error_m``, m."""
+        return _stats(self.error_m)
+
+    @property
+    def orientation_axes_max_rad(self) -> np.ndarray:
+        """Max |rotation error| per W axis x, y, z (3,), rad (the thesis's figures)."""
+        if self.n_pairs == 0:
+            return np.full(3, np.nan)
+        return np.max(np.abs(self.rotation_rad), axis=0)
+
+    @property
+    def orientation_axes_rms_rad(self) -> np.ndarray:
+        if self.n_pairs == 0:
+            return np.full(3, np.nan)
+        return np.sqrt(np.mean(self.rotation_rad**2, axis=0))
+
+    @property
+    def orientation_angle(self) -> dict[str, float]:
+        """Statistics of the relative rotation angle |rotvec| (rad)."""
+        return _stats(np.linalg.norm(self.rotation_rad, axis=1))
+
+    def summary_dict(self) -> dict:
+        """JSON-ready summary (SI units) with the per-pair table."""
+        return {
+            "n_pairs": self.n_pairs,
+            "n_incomplete": len(self.incomplete),
+            "incomplete": [list(x) for x in self.incomplete],
+            "translation_error_m": self.translation,
+            "orientation_axes_max_rad": self.orientation_axes_max_rad.tolist(),
+            "orientation_axes_rms_rad": self.orientation_axes_rms_rad.tolist(),
+            "orientation_angle_rad": self.orientation_angle,
+            "orientation_note": (
+                "relative rotation between the stations' poses vs identity, rotation vector in W; "
+                "meaningful only with a perfect bar (a real bar's stations differ by up to ~0.5°)"
+            ),
+            "pairs": [
+                {
+                    "bar_position": int(self.bar_position[k]),
+                    "orientation_deg": int(self.orientation_deg[k]),
+                    "station_a": int(self.station_a[k]),
+                    "station_b": int(self.station_b[k]),
+                    "pose_a": int(self.pose_a[k]),
+                    "pose_b": int(self.pose_b[k]),
+                    "known_m": float(self.known_m[k]),
+                    "estimated_m": float(self.estimated_m[k]),
+                    "rotation_rad": self.rotation_rad[k].tolist(),
+                }
+                for k in range(self.n_pairs)
+            ],
+        }
+
+
+def bar_metric(
+    R: np.ndarray,
+    t: np.ndarray,
+    bar_position: np.ndarray,
+    station: np.ndarray,
+    orientation_deg: np.ndarray,
+    lengths,
+    valid: np.ndarray | None = None,
+    pose_ids: np.ndarray | None = None,
+) -> BarMetric:
+    """Bar metric (thesis §4.2.4) of poses R (P, 3, 3), t (P, 3) (world_from_head, m).
+
+    bar_position, station, orientation_deg (P,) label each pose (-1: not on the bar, ignored).
+    lengths: known station spacings, {(a, b): m}, rows (a, b, m), or a ``bar`` table's columns.
+    valid (P,): poses to use (default: finite t). pose_ids (P,) name the poses in the result
+    (default: their index). Every pair (a, b) with a known length at every (bar position,
+    orientation) gives one entry; pairs whose pose is missing or invalid are listed in
+    ``incomplete``. Two poses with the same (bar position, station, orientation) raise ValueError.
+    """
+    R = np.asarray(R, dtype=float)
+    t = np.asarray(t, dtype=float)
+    bp = np.asarray(bar_position, dtype=np.int64)
+    st = np.asarray(station, dtype=np.int64)
+    ori = np.asarray(orientation_deg, dtype=np.int64)
+    P = len(t)
+    if R.shape != (P, 3, 3) or t.shape != (P, 3) or not (bp.shape == st.shape == ori.shape == (P,)):
+        raise ValueError("bar_metric: expected R (P, 3, 3), t (P, 3) and (P,) labels")
+    ok = np.all(np.isfinite(t), axis=1) & np.all(np.isfinite(R), axis=(1, 2))
+    if valid is not None:
+        ok &= np.asarray(valid, dtype=bool)
+    names = np.arange(P) if pose_ids is None else np.asarray(pose_ids, dtype=np.int64)
+    known = _as_lengths(lengths)
+    slots: dict[tuple[int, int, int], int] = {}
+    groups: set[tuple[int, int]] = set()
+    for i in np.flatnonzero(bp >= 0):
+        key = (int(bp[i]), int(ori[i]), int(st[i]))
+        if key in slots:
+            raise ValueError(
+                f"bar_metric: poses {names[slots[key]]} and {names[i]} are both bar position "
+                f"{key[0]}, orientation {key[1]}, station {key[2]}"
+            )
+        slots[key] = int(i)
+        groups.add(key[:2])
+    rows: list[tuple] = []
+    incomplete: list[tuple[int, int, int, int]] = []
+    for b, o in sorted(groups):
+        for (a, c), length in sorted(known.items()):
+            ia, ic = slots.get((b, o, a)), slots.get((b, o, c))
+            if ia is None or ic is None or not ok[ia] or not ok[ic]:
+                incomplete.append((b, o, a, c))
+                continue
+            rows.append((b, o, a, c, names[ia], names[ic], length, ia, ic))
+    if rows:
+        cols = list(zip(*rows))
+        ia = np.array(cols[7], dtype=np.int64)
+        ic = np.array(cols[8], dtype=np.int64)
+        est = np.linalg.norm(t[ic] - t[ia], axis=1)
+        rot = so3_log(R[ic] @ np.swapaxes(R[ia], 1, 2))
+    else:
+        cols = [()] * 7
+        est = np.zeros(0)
+        rot = np.zeros((0, 3))
+    return BarMetric(
+        np.array(cols[0], dtype=np.int64),
+        np.array(cols[1], dtype=np.int64),
+        np.array(cols[2], dtype=np.int64),
+        np.array(cols[3], dtype=np.int64),
+        np.array(cols[4], dtype=np.int64),
+        np.array(cols[5], dtype=np.int64),
+        np.array(cols[6], dtype=float),
+        est,
+        rot.reshape(-1, 3),
+        tuple(incomplete),
+    )
+
+
+# -- pose errors against truth --------------------------------------------------------------------
+@dataclass(frozen=True)
+class PoseErrors:
+    """Errors of estimated poses against the truth.
+
+    position_m (P, 3): t_est − t_true in W, m. rotation_rad (P, 3): log(R_true^T R_est), the
+    body-frame (H) rotation error, rad. pose_ids (P,).
+    """
+
+    pose_ids: np.ndarray
+    position_m: np.ndarray
+    rotation_rad: np.ndarray
+
+    @property
+    def position_norm_m(self) -> np.ndarray:
+        return np.linalg.norm(self.position_m, axis=1)
+
+    @property
+    def angle_rad(self) -> np.ndarray:
+        return np.linalg.norm(self.rotation_rad, axis=1)
+
+    @property
+    def position(self) -> dict[str, float]:
+        """max, rms, median, p95 of |position error|, m."""
+        return _stats(self.position_norm_m)
+
+    @property
+    def orientation(self) -> dict[str, float]:
+        """max, rms, median, p95 of the rotation error angle, rad."""
+        return _stats(self.angle_rad)
+
+    @property
+    def position_rms_axes_m(self) -> np.ndarray:
+        if len(self.pose_ids) == 0:
+            return np.full(3, np.nan)
+        return np.sqrt(np.mean(self.position_m**2, axis=0))
+
+    @property
+    def rotation_rms_axes_rad(self) -> np.ndarray:
+        if len(self.pose_ids) == 0:
+            return np.full(3, np.nan)
+        return np.sqrt(np.mean(self.rotation_rad**2, axis=0))
+
+    def summary_dict(self) -> dict:
+        return {
+            "n_poses": len(self.pose_ids),
+            "position_error_m": self.position,
+            "position_rms_axes_m": self.position_rms_axes_m.tolist(),
+            "orientation_error_rad": self.orientation,
+            "orientation_rms_axes_rad": self.rotation_rms_axes_rad.tolist(),
+        }
+
+
+def pose_errors(
+    R_est: np.ndarray,
+    t_est: np.ndarray,
+    R_true: np.ndarray,
+    t_true: np.ndarray,
+    pose_ids: np.ndarray | None = None,
+) -> PoseErrors:
+    """Position (W, m) and body-frame rotation (rad) errors of R_est, t_est against the truth.
+
+    Arrays (P, 3, 3) and (P, 3); rows with non-finite estimates raise ValueError (filter failed
+    poses first).
+    """
+    R_est = np.asarray(R_est, dtype=float).reshape(-1, 3, 3)
+    t_est = np.asarray(t_est, dtype=float).reshape(-1, 3)
+    R_true = np.asarray(R_true, dtype=float).reshape(-1, 3, 3)
+    t_true = np.asarray(t_true, dtype=float).reshape(-1, 3)
+    P = len(t_est)
+    if not (R_est.shape == R_true.shape == (P, 3, 3) and t_true.shape == (P, 3)):
+        raise ValueError("pose_errors: estimated and true poses differ in number")
+    if not (np.all(np.isfinite(R_est)) and np.all(np.isfinite(t_est))):
+        raise ValueError("pose_errors: non-finite estimated poses (drop the failed ones)")
+    ids = np.arange(P) if pose_ids is None else np.asarray(pose_ids, dtype=np.int64)
+    rot = so3_log(np.swapaxes(R_true, 1, 2) @ R_est) if P else np.zeros((0, 3))
+    return PoseErrors(ids, t_est - t_true, rot.reshape(-1, 3))
+
+
+def align_poses(
+    t_est: np.ndarray, t_true: np.ndarray, with_scale: bool = False
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """(R, t, s) of the frame change that best maps the estimated head positions onto the true
+    ones (Umeyama, ``compare.align_maps``); apply it with ``apply_alignment``."""
+    return align_maps(t_est, t_true, with_scale=with_scale)
+
+
+def apply_alignment(
+    R: np.ndarray, t: np.ndarray, alignment: tuple[np.ndarray, np.ndarray, float]
+) -> tuple[np.ndarray, np.ndarray]:
+    """Poses (R (P, 3, 3), t (P, 3)) expressed in the aligned frame: R' = A R, t' = s A t + b."""
+    A, b, s = alignment
+    return A @ R, s * np.asarray(t) @ A.T + b
+
+
+# -- text --------------------------------------------------------------------------------------
+def _verdict(ok: bool) -> str:
+    return "meets" if ok else "does NOT meet"
+
+
+def format_bar_metric(m: BarMetric) -> list[str]:
+    """Human summary lines (mm, degrees) of a bar metric, with the requirement of table 1.1."""
+    if m.n_pairs == 0:
+        return [f"bar metric: no complete station pair ({len(m.incomplete)} incomplete)"]
+    tr = m.translation
+    ax = np.degrees(m.orientation_axes_max_rad)
+    axr = np.degrees(m.orientation_axes_rms_rad)
+    n_groups = len(set(zip(m.bar_position.tolist(), m.orientation_deg.tolist())))
+    lines = [
+        f"bar metric: {m.n_pairs} station pairs over {n_groups} (bar position, orientation)"
+        + (f", {len(m.incomplete)} pairs incomplete (a pose failed)" if m.incomplete else ""),
+        f"  translation |known - estimated|: max {tr['max'] * 1e3:.4f} mm, RMS "
+        f"{tr['rms'] * 1e3:.4f} mm, median {tr['median'] * 1e3:.4f} mm, 95% "
+        f"{tr['p95'] * 1e3:.4f} mm",
+        f"  orientation between stations, max per axis x/y/z (W): {ax[0]:.4f} / {ax[1]:.4f} / "
+        f"{ax[2]:.4f} deg (RMS {axr[0]:.4f} / {axr[1]:.4f} / {axr[2]:.4f} deg)",
+        "    (meaningful only with a perfect bar: a real bar's stations are rotated by up to "
+        "~0.5 deg)",
+        f"  requirement (thesis table 1.1, max <= 0.5 mm): {_verdict(tr['max'] <= REQUIREMENT_POSITION_M)}",
+    ]
+    return lines
+
+
+def format_pose_errors(e: PoseErrors, label: str = "pose errors vs truth") -> list[str]:
+    """Human summary lines (mm, degrees) of pose errors, with the requirement of table 1.1."""
+    if len(e.pose_ids) == 0:
+        return [f"{label}: no pose"]
+    p, o = e.position, e.orientation
+    ok = p["max"] <= REQUIREMENT_POSITION_M and o["max"] <= REQUIREMENT_ORIENTATION_RAD
+    pa = e.position_rms_axes_m * 1e3
+    return [
+        f"{label} ({len(e.pose_ids)} poses):",
+        f"  position: max {p['max'] * 1e3:.4f} mm, RMS {p['rms'] * 1e3:.4f} mm, 95% "
+        f"{p['p95'] * 1e3:.4f} mm (RMS x/y/z {pa[0]:.4f} / {pa[1]:.4f} / {pa[2]:.4f} mm)",
+        f"  orientation: max {math.degrees(o['max']):.5f} deg, RMS {math.degrees(o['rms']):.5f} "
+        f"deg, 95% {math.degrees(o['p95']):.5f} deg",
+        f"  requirement (thesis table 1.1, max <= 0.5 mm and <= 0.1 deg): {_verdict(ok)}",
+    ]
