@@ -38,8 +38,10 @@ normalized residual norm, by iteratively reweighted least squares), with the ana
 residual norm exceeds ``reject_k`` (and any LED behind its lens), then refines again.
 
 Covariance: (J^T W J)^-1 at the solution over the used sightings, W = diag(1 / sigma^2) from the
-stated sigmas (Huber weights not applied), in the Pose3 tangent [omega (rad), v (m)] of the
-returned pose: the Cramer-Rao bound given the sigmas. ``scale_covariance=True`` multiplies it by
+stated sigmas, in the Pose3 tangent [omega (rad), v (m)] of the returned pose: the Cramer-Rao
+bound given the sigmas. With Huber, W also carries the final IRLS weights (1 below huber_k, so
+clean data still gives the CRB; k / |r| above, as GTSAM's robust noise model would).
+rms and chi2 are always those of the plain normalized residuals of the used sightings. ``scale_covariance=True`` multiplies it by
 the reduced chi-square rms^2 (rms of the normalized residuals, with 2N - 6 degrees of freedom).
 """
 
@@ -418,12 +420,12 @@ def _refine(model, views, uv, sig, leds_W, R, t, max_iter, huber_k, reject_k, sc
             return _failed(n, f"after outlier rejection: {problem}", total_it)
     else:
         return _failed(n, "outlier rejection did not settle in 5 rounds", total_it)
-    ev = (
-        ev
-        if np.array_equal(ev.ok, mask)
-        else _evaluate(model, views, uv, sig, leds_W, R, t, mask, None)
-    )
-    A, _ = _normal_equations(ev, np.ones(n))
+    if not np.array_equal(ev.ok, mask):
+        ev = _evaluate(model, views, uv, sig, leds_W, R, t, mask, huber_k)
+    # Information with the stated sigmas; with Huber, times the final IRLS weights (1 for
+    # residuals under huber_k, so the CRB for clean data; ~0 for gross outliers), which is what
+    # GTSAM's robust noise model gives too.
+    A, _ = _normal_equations(ev, ev.wts)
     D = np.sqrt(np.maximum(np.diag(A), 1e-300))
     As = A / np.outer(D, D)
     if np.linalg.cond(As) > _COND_LIMIT:
@@ -447,7 +449,7 @@ def refine_pose(
     leds_W: np.ndarray,
     R0: np.ndarray,
     t0: np.ndarray,
-    max_iter: int = 20,
+    max_iter: int = 50,
     huber_k: float | None = None,
     reject_k: float | None = None,
     scale_covariance: bool = False,
@@ -484,7 +486,7 @@ def resect(
     initial: tuple[np.ndarray, np.ndarray] | None = None,
     huber_k: float | None = None,
     reject_k: float | None = None,
-    max_iter: int = 20,
+    max_iter: int = 50,
     scale_covariance: bool = False,
     tol: float = 1e-5,
 ) -> ResectionResult:

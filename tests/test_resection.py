@@ -338,3 +338,24 @@ def test_sigma_shapes_and_scaled_covariance(leds):
     uv_bad[0] += 0.05
     w = resect(model, v, uv_bad, sig, p)
     assert np.linalg.norm(w.t - t) < 10 * np.sqrt(np.trace(w.covariance[3:, 3:]))
+
+
+def test_any_world_frame_and_missing_readings(leds):
+    """The method does not need the ceiling at z = 0: moving the whole scene by a rigid motion G
+    moves the answer by G (to rounding). Non-finite readings are skipped, not fatal."""
+    model = head.nominal_head()
+    rng = np.random.default_rng(21)
+    R, t = random_pose(rng, 30.0)
+    v, uv, p, _ = sightings(model, leds, R, t)
+    G_R = so3_exp(np.array([2.0, -1.0, 0.5]))  # ceiling tilted ~130 deg: 'up' is not +z
+    G_t = np.array([10.0, -4.0, 3.0])
+    res = resect(model, v, uv, SIGMA, p @ G_R.T + G_t)
+    assert res.converged, res.message
+    assert np.linalg.norm(so3_log(res.R.T @ (G_R @ R))) < 1e-9
+    assert np.linalg.norm(res.t - (G_R @ t + G_t)) < 1e-9
+    uv_gaps = uv.copy()
+    uv_gaps[[0, 5, 9]] = np.nan
+    res = resect(model, v, uv_gaps, SIGMA, p)
+    assert res.converged and res.n_used == len(v) - 3
+    assert not res.inliers[[0, 5, 9]].any()
+    assert np.linalg.norm(res.t - t) < 1e-9
