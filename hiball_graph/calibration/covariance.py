@@ -18,6 +18,8 @@ first pose fixed); see ``solve`` for the frame the result is finally expressed i
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import gtsam
 import numpy as np
 import scipy.linalg
@@ -55,17 +57,53 @@ def whitened_jacobian(
     return J, layout
 
 
-def led_covariances_schur(
-    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, led_ids: np.ndarray
-) -> np.ndarray:
-    """(m, 3, 3) marginal covariances of LEDs ``led_ids`` by the Schur complement (see module)."""
+@dataclass(frozen=True)
+class LedInformation:
+    """The information matrix at a solution, reduced on the non-LED variables (see module).
+
+    ``seen`` are the LED ids that are variables (sorted: block b is LED seen[b]).
+    """
+
+    seen: np.ndarray  # (m,)
+    C_inv: np.ndarray  # (m, 3, 3) inverse LED blocks of H
+    W: sp.csr_matrix  # (3m, n_p) C^-1 H_lp
+    Sigma_pp: np.ndarray  # (n_p, n_p) covariance of the non-LED variables
+
+    def marginals(self) -> np.ndarray:
+        """(m, 3, 3) marginal covariance of every LED of ``seen``."""
+        M = self.W @ self.Sigma_pp  # dense (3m, n_p)
+        out = self.C_inv.copy()
+        for a in range(3):
+            for b in range(3):
+                out[:, a, b] += np.asarray(self.W[b::3].multiply(M[a::3]).sum(axis=1)).ravel()
+        return 0.5 * (out + np.swapaxes(out, 1, 2))
+
+    def solve(self, rhs: np.ndarray) -> np.ndarray:
+        """H^-1 applied to right-hand sides that live on the LED variables only.
+
+        ``rhs`` (3m, k) in the order of ``seen``; returns the LED rows (3m, k) of H^-1 rhs,
+        i.e. Sigma_ll rhs (the covariance times a few vectors, without forming Sigma_ll).
+        """
+        r_l = np.asarray(rhs, dtype=float)
+        m = len(self.seen)
+        cr = np.einsum("bij,bjk->bik", self.C_inv, r_l.reshape(m, 3, -1)).reshape(3 * m, -1)
+        x_p = -self.Sigma_pp @ (self.W.T @ r_l)
+        return cr - self.W @ x_p
+
+
+def led_information(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> LedInformation:
+    """Schur-reduced information of ``graph`` at ``values`` (every LED eliminated)."""
     J, layout = whitened_jacobian(graph, values)
     H = (J.T @ J).tocsc()
     is_led = np.zeros(H.shape[0], dtype=bool)
-    for key, (off, dim) in layout.items():
-        if parse(key)[0] == "led":
+    seen = []
+    for key in sorted(layout):
+        kind, index = parse(key)
+        if kind == "led":
+            off, dim = layout[key]
             is_led[off : off + dim] = True
-    led_cols = np.flatnonzero(is_led)  # every LED is eliminated (blocks of 3, sorted keys)
+            seen.append(index)
+    led_cols = np.flatnonzero(is_led)  # sorted keys: LED blocks of 3 in ascending id order
     other_cols = np.flatnonzero(~is_led)
     n_l = len(led_cols) // 3
     coo = H[led_cols][:, led_cols].tocoo()
@@ -78,15 +116,16 @@ def led_covariances_schur(
     S = H[other_cols][:, other_cols].toarray() - (Hpl @ W).toarray()
     S = 0.5 * (S + S.T)
     Sigma_pp = scipy.linalg.cho_solve(scipy.linalg.cho_factor(S), np.eye(S.shape[0]))
-    block_of = {int(led_cols[3 * b]): b for b in range(n_l)}
-    want = np.array([block_of[layout[L(int(j))][0]] for j in led_ids], dtype=np.int64)
-    Wsub = W[(3 * want[:, None] + np.arange(3)[None, :]).reshape(-1)]
-    M = Wsub @ Sigma_pp  # dense (3m, n_p)
-    out = C_inv[want].copy()
-    for a in range(3):
-        for b in range(3):
-            out[:, a, b] += np.asarray(Wsub[b::3].multiply(M[a::3]).sum(axis=1)).reshape(-1)
-    return 0.5 * (out + np.swapaxes(out, 1, 2))
+    return LedInformation(np.array(seen, dtype=np.int64), C_inv, W, Sigma_pp)
+
+
+def led_covariances_schur(
+    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, led_ids: np.ndarray
+) -> np.ndarray:
+    """(m, 3, 3) marginal covariances of LEDs ``led_ids`` by the Schur complement (see module)."""
+    info = led_information(graph, values)
+    pos = {int(j): b for b, j in enumerate(info.seen)}
+    return info.marginals()[[pos[int(j)] for j in led_ids]]
 
 
 def led_covariances_gtsam(

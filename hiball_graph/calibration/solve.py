@@ -44,7 +44,8 @@ from factors.priors import LED_PRIOR_SIGMA_M, led_prior, pose_prior
 from factors.projection import ROBUST_KINDS, view_cameras
 from hiball_graph import keys
 from hiball_graph.calibration import graph as G
-from hiball_graph.calibration.covariance import METHODS, led_covariances
+from hiball_graph.calibration.covariance import METHODS, led_covariances_gtsam, led_information
+from hiball_graph.calibration.frame import ceiling_frame_covariance, rigid_aligned_covariance
 from hiball_graph.calibration.metrics import BarMetric, bar_metric, sighting_residuals
 from hiball_graph.calibration.problem import CampaignData
 from hiball_graph.ceiling import ceiling_frame
@@ -168,7 +169,8 @@ class CalibrationResult:
     options: CalibrationOptions
     summary: CalibrationSummary
     leds: np.ndarray  # (n, 3) m
-    led_cov: np.ndarray  # (n, 3, 3) m²
+    led_cov: np.ndarray  # (n, 3, 3) m², in the ceiling frame (its definition's uncertainty in)
+    led_cov_shape: np.ndarray  # (n, 3, 3) m², relative to the best rigid fit (NaN: not seen)
     led_seen: np.ndarray  # (n,) bool: had at least one used sighting
     led_flags: dict[int, str]  # LED id -> why it is flagged
     R: np.ndarray  # (P, 3, 3) world_from_head
@@ -392,8 +394,12 @@ def calibrate(
     # covariances in the solver's gauge
     t0 = time.perf_counter()
     cov = np.tile(np.eye(3) * options.led_prior_sigma_m**2, (data.n_leds, 1, 1))
-    if options.covariance != "none" and len(seen):
-        cov[seen] = led_covariances(graph, values, seen, options.covariance)
+    info = None
+    if options.covariance == "schur" and len(seen):
+        info = led_information(graph, values)
+        cov[info.seen] = info.marginals()
+    elif options.covariance == "gtsam" and len(seen):
+        cov[seen] = led_covariances_gtsam(graph, values, seen)
     runtime["covariance"] = time.perf_counter() - t0
 
     # flags
@@ -423,7 +429,12 @@ def calibrate(
     leds_c = (leds - o) @ Rc
     R_c = np.einsum("ji,njk->nik", Rc, R)
     t_c = (t - o) @ Rc
-    cov_c = np.einsum("ji,njk,kl->nil", Rc, cov, Rc)
+    t0 = time.perf_counter()
+    cov_c = ceiling_frame_covariance(leds, data.layout, cov, info)
+    cov_shape = np.full((data.n_leds, 3, 3), np.nan)
+    if info is not None:
+        cov_shape[info.seen] = rigid_aligned_covariance(leds, cov, info, Rc)
+    runtime["frame_covariance"] = time.perf_counter() - t0
     bar_before = bar_metric(data, t_c)
     eta = bar_before.scale_factor()
     scale = 1.0
@@ -432,6 +443,7 @@ def calibrate(
         leds_c = leds_c * scale
         t_c = t_c * scale
         cov_c = cov_c * scale**2
+        cov_shape = cov_shape * scale**2
     bar_final = bar_metric(data, t_c)
     runtime["total"] = time.perf_counter() - t_start
 
@@ -482,6 +494,7 @@ def calibrate(
         summary=summary,
         leds=leds_c,
         led_cov=cov_c,
+        led_cov_shape=cov_shape,
         led_seen=led_seen,
         led_flags=dict(sorted(flags.items())),
         R=R_c,

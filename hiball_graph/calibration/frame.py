@@ -1,0 +1,113 @@
+"""Expressing a calibrated map in its ceiling frame, covariances included (SPEC §1).
+
+The ceiling frame is defined by the map itself: origin at LED 0, x along the first row, y along
+the first column (``ceiling.ceiling_frame``). Its definition is uncertain too, so the covariance
+of a coordinate in that frame is not just the rotated marginal. To first order, with the frame
+parameters f = [δo, δφ] (origin shift, rotation Rc → Rc Exp(δφ)) a linear function f = F δp of
+the LEDs that define it (LED 0, first row, first column; F by central differences of
+``ceiling_frame``), and p_c = Rcᵀ (p - o):
+
+    δp_c,j = Rcᵀ δp_j + B_j f,    B_j = [-Rcᵀ, [p_c,j]×]
+    Σc_j = Rcᵀ Σ_jj Rc + Rcᵀ K_j B_jᵀ + B_j K_jᵀ Rc + B_j (F K) B_jᵀ,   K = Σ Fᵀ,
+
+where K needs Σ times 6 vectors only (``LedInformation.solve``), never the full Σ. LED 0 comes
+out with zero covariance (it is the origin by definition). LEDs without sightings are independent
+of the rest, with their prior covariance.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hiball_graph.calibration.covariance import LedInformation
+from hiball_graph.ceiling import CeilingLayout, ceiling_frame
+from hiball_graph.geometry import skew, so3_log
+
+
+def frame_leds(layout: CeilingLayout) -> np.ndarray:
+    """Ids of the LEDs that define the ceiling frame: the first row and the first column."""
+    ids = np.arange(layout.n_leds)
+    row, col = layout.row_col(ids)
+    return ids[(row == 0) | (col == 0)]
+
+
+def frame_jacobian(
+    leds: np.ndarray, layout: CeilingLayout, h: float = 1e-6
+) -> tuple[np.ndarray, np.ndarray]:
+    """(ids (k,), F (6, 3k)): derivative of [origin (m), rotation (rad)] of the ceiling frame
+    with respect to the frame-defining LEDs (central differences, step h in m)."""
+    R0, o0 = ceiling_frame(leds, layout)
+    ids = frame_leds(layout)
+    F = np.zeros((6, 3 * len(ids)))
+    for a, j in enumerate(ids):
+        for k in range(3):
+            out = []
+            for s in (1.0, -1.0):
+                p = leds.copy()
+                p[j, k] += s * h
+                R, o = ceiling_frame(p, layout)
+                out.append(np.concatenate([o - o0, so3_log(R0.T @ R)]))
+            F[:, 3 * a + k] = (out[0] - out[1]) / (2 * h)
+    return ids, F
+
+
+def ceiling_frame_covariance(
+    leds: np.ndarray,
+    layout: CeilingLayout,
+    cov: np.ndarray,
+    info: LedInformation | None,
+) -> np.ndarray:
+    """(n, 3, 3) covariances of the map ``leds`` (solver frame) expressed in its ceiling frame.
+
+    ``cov`` (n, 3, 3): marginals in the solver frame (prior covariance for unseen LEDs).
+    ``info`` None: only the rotation is applied (the frame's uncertainty is ignored).
+    """
+    Rc, o = ceiling_frame(leds, layout)
+    rotated = np.einsum("ji,njk,kl->nil", Rc, cov, Rc)
+    if info is None:
+        return rotated
+    n = len(leds)
+    ids, F = frame_jacobian(leds, layout)
+    col = {int(j): a for a, j in enumerate(ids)}
+    pos = {int(j): b for b, j in enumerate(info.seen)}
+    rhs = np.zeros((3 * len(info.seen), 6))
+    K = np.zeros((n, 3, 6))  # Sigma_{j, frame} F^T
+    for j in ids:
+        Fj = F[:, 3 * col[int(j)] : 3 * col[int(j)] + 3]  # (6, 3)
+        if int(j) in pos:
+            b = pos[int(j)]
+            rhs[3 * b : 3 * b + 3] += Fj.T
+        else:  # unseen: independent, prior covariance
+            K[j] += cov[j] @ Fj.T
+    if len(info.seen):
+        K[info.seen] += info.solve(rhs).reshape(len(info.seen), 3, 6)
+    FSF = sum(F[:, 3 * col[int(j)] : 3 * col[int(j)] + 3] @ K[j] for j in ids)  # (6, 6)
+    p_c = (leds - o) @ Rc
+    B = np.concatenate([np.broadcast_to(-Rc.T, (n, 3, 3)), skew(p_c)], axis=2)  # (n, 3, 6)
+    cross = np.einsum("ji,njk,nlk->nil", Rc, K, B)  # Rc^T K_j B_j^T
+    out = rotated + cross + np.swapaxes(cross, 1, 2) + np.einsum("nik,kl,njl->nij", B, FSF, B)
+    return 0.5 * (out + np.swapaxes(out, 1, 2))
+
+
+def rigid_aligned_covariance(
+    leds: np.ndarray, cov: np.ndarray, info: LedInformation, Rc: np.ndarray
+) -> np.ndarray:
+    """(m, 3, 3) covariance of the errors of the LEDs ``info.seen`` after the best rigid fit
+    (unweighted least squares over those LEDs, i.e. Umeyama without scale, to first order):
+    the uncertainty of the map's *shape*, free of any frame definition. Rotated by ``Rc`` into
+    the ceiling frame. With e the errors, B_j = [I, -[p_j]×], A = (BᵀB)⁻¹Bᵀ the fit
+    f = A e, the aligned error is e_j - B_j f, and
+        Σa_j = Σ_jj - B_j G_jᵀ - G_j B_jᵀ + B_j (A G) B_jᵀ,   G = Σ Aᵀ.
+    """
+    seen = info.seen
+    p = leds[seen] - leds[seen].mean(axis=0)
+    m = len(seen)
+    B = np.concatenate([np.broadcast_to(np.eye(3), (m, 3, 3)), -skew(p)], axis=2)  # (m, 3, 6)
+    BtB = np.einsum("nki,nkj->ij", B, B)
+    A = np.linalg.solve(BtB, B.reshape(3 * m, 6).T)  # (6, 3m)
+    G = info.solve(A.T).reshape(m, 3, 6)
+    AG = A @ G.reshape(3 * m, 6)
+    BG = np.einsum("nik,njk->nij", B, G)
+    out = cov[seen] - BG - np.swapaxes(BG, 1, 2) + np.einsum("nik,kl,njl->nij", B, AG, B)
+    out = np.einsum("ji,njk,kl->nil", Rc, out, Rc)
+    return 0.5 * (out + np.swapaxes(out, 1, 2))
