@@ -41,8 +41,15 @@ Covariance: (J^T W J)^-1 at the solution over the used sightings, W = diag(1 / s
 stated sigmas, in the Pose3 tangent [omega (rad), v (m)] of the returned pose: the Cramer-Rao
 bound given the sigmas. With Huber, W also carries the final IRLS weights (1 below huber_k, so
 clean data still gives the CRB; k / |r| above, as GTSAM's robust noise model would).
-rms and chi2 are always those of the plain normalized residuals of the used sightings. ``scale_covariance=True`` multiplies it by
-the reduced chi-square rms^2 (rms of the normalized residuals, with 2N - 6 degrees of freedom).
+``scale_covariance=True`` multiplies it by the reduced chi-square chi2 / (2N - 6). rms and chi2
+are always those of the plain normalized residuals of the used sightings.
+
+Failures never raise from ``resect`` / ``refine_pose`` (only malformed arrays raise ValueError):
+they return ``converged=False`` with a message: fewer than 4 distinct LEDs, collinear LEDs
+(a homography needs an in-plane spread of >= 5 % of the extent; a refinement from a given pose
+only needs 0.1 %), an initial pose with fewer than half of the sightings in front of their lenses,
+no convergence, or an undetermined pose. A refinement step may never push a used LED behind its
+lens. Measured (2-core machine, ~145 sightings): ``resect`` ~1.6 ms, the homography ~0.8 ms.
 """
 
 from __future__ import annotations
@@ -83,8 +90,8 @@ class ResectionResult:
     covariance (6, 6): in the Pose3 tangent [omega, v] (rad, m) at the returned pose; unscaled
     (J^T W J)^-1 unless the refinement was asked to scale it. rms: root mean square of the
     normalized residual components (1 when the sigmas are right). chi2: sum of their squares.
-    n_used: sightings kept; inliers (N,) bool marks them. iterations: LM iterations (accepted or
-    not) over all rounds. converged: the pose is usable. message: why not (empty when fine).
+    n_used: sightings kept; inliers (N,) bool marks them. iterations: LM steps over all
+    rejection rounds. converged: the pose is usable. message: why not (empty when fine).
     """
 
     R: np.ndarray
@@ -461,7 +468,8 @@ def refine_pose(
     leds_W (N, 3) in W (m). ``huber_k`` (in sigmas, e.g. 2) turns on Huber weighting of each
     sighting's normalized residual norm. ``reject_k`` (in sigmas, e.g. 5) drops sightings whose
     normalized residual norm exceeds it after convergence and refines again (up to 5 rounds).
-    Sightings behind their lens or with non-finite uv are never used. Stops when the step's
+    Sightings behind their lens or with non-finite uv are never used; the initial pose must have
+    at least half of the sightings in front of their lenses. Stops when the step's
     Mahalanobis size is below ``tol`` (in pose sigmas). Raises ValueError only for malformed
     arrays; bad data gives ``converged=False`` and a message.
     """
