@@ -1,0 +1,140 @@
+"""Shared tracking types: sightings in, pose estimates out, the LED map, a fast single projection.
+
+A *sighting* is one LED on one view at one time (SPEC §5): t (s), led_id (chain address), view
+(0..25), measured (u, v) (normalized sensor units) and sigma per axis. Trackers consume them one
+at a time from any iterator (a dataset, a simulator, later a live device) and emit
+``PoseEstimate`` records: world_from_head (R, p) at the time of the latest sighting they used,
+the origin's velocity in W, the body rate, and 1-sigma per axis of position (W, m) and
+orientation (body tangent, rad).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from hiball_graph.geometry import skew
+from hiball_graph.head import HeadModel
+
+__all__ = [
+    "CHI2_2DOF_999",
+    "LedMap",
+    "PoseEstimate",
+    "Sighting",
+    "SingleProjector",
+    "iter_sightings",
+]
+
+CHI2_2DOF_999 = -2.0 * math.log(1e-3)  # 13.8: 99.9 % quantile of chi-square with 2 dof
+
+
+class Sighting(NamedTuple):
+    """One timestamped sighting (see the module docstring)."""
+
+    t: float
+    led_id: int
+    view: int
+    u: float
+    v: float
+    sigma: float
+
+
+class PoseEstimate(NamedTuple):
+    """One tracker output. status: 'tracking', 'init' (first estimates after a (re)start)."""
+
+    t: float
+    R: np.ndarray  # (3, 3) world_from_head
+    p: np.ndarray  # (3,) m in W
+    v: np.ndarray  # (3,) m/s in W
+    omega: np.ndarray  # (3,) rad/s, body
+    sigma_p: np.ndarray  # (3,) m, W axes
+    sigma_r: np.ndarray  # (3,) rad, body axes
+    status: str
+
+
+@dataclass(frozen=True)
+class LedMap:
+    """The map the tracker uses: positions (n, 3) m in W indexed by chain address, and their
+    1-sigma (n, 3) m (None if the map file has none)."""
+
+    positions: np.ndarray
+    sigma: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        pos = np.asarray(self.positions, dtype=float)
+        if pos.ndim != 2 or pos.shape[1] != 3 or not np.all(np.isfinite(pos)):
+            raise ValueError(f"LedMap.positions: expected finite (n, 3), got {pos.shape}")
+        object.__setattr__(self, "positions", pos)
+        if self.sigma is not None:
+            sig = np.asarray(self.sigma, dtype=float)
+            if sig.shape != pos.shape or not np.all(sig > 0):
+                raise ValueError("LedMap.sigma: expected positive values shaped like positions")
+            object.__setattr__(self, "sigma", sig)
+
+    @classmethod
+    def from_ids(cls, ids: np.ndarray, xyz: np.ndarray, sigma: np.ndarray | None) -> LedMap:
+        """From a map file's rows (ids 0..n-1 in any order)."""
+        ids = np.asarray(ids, dtype=np.int64)
+        n = int(ids.max()) + 1
+        if len(ids) != n or len(np.unique(ids)) != n:
+            raise ValueError(f"ceiling map: LED ids must be 0..{n - 1} without gaps")
+        pos = np.empty((n, 3))
+        pos[ids] = xyz
+        sig = None
+        if sigma is not None:
+            sig = np.empty((n, 3))
+            sig[ids] = sigma
+        return cls(pos, sig)
+
+
+def iter_sightings(
+    t: np.ndarray, led_id: np.ndarray, view: np.ndarray, uv: np.ndarray, sigma: np.ndarray
+) -> Iterator[Sighting]:
+    """Sightings from column arrays (a dataset table or a simulated stream), in order."""
+    for row in zip(
+        np.asarray(t, float).tolist(),
+        np.asarray(led_id).tolist(),
+        np.asarray(view).tolist(),
+        np.asarray(uv, float)[:, 0].tolist(),
+        np.asarray(uv, float)[:, 1].tolist(),
+        np.asarray(sigma, float).tolist(),
+        strict=True,
+    ):
+        yield Sighting(*row)
+
+
+class SingleProjector:
+    """Projection of one LED through one view with Jacobians, for per-sighting filters.
+
+    Same model and conventions as ``head.project`` (tested equal), without its vectorization
+    overhead: ``project(view, R, t, p_W)`` returns (uv (2,), depth, J_theta (2, 3) w.r.t. the
+    body rotation increment (R' = R Exp(theta)), J_t (2, 3) w.r.t. the head position in W,
+    J_p (2, 3) w.r.t. the LED position in W). Note J_t = -J_p.
+    """
+
+    def __init__(self, model: HeadModel) -> None:
+        self.Rv = [np.array(r) for r in model.view_rotations]
+        self.c = [np.array(c) for c in model.view_centres]
+        self.fx = model.fx.tolist()
+        self.fy = model.fy.tolist()
+        self.sk = model.skew.tolist()
+        self.u0 = model.u0.tolist()
+        self.v0 = model.v0.tolist()
+
+    def project(self, view: int, R: np.ndarray, t: np.ndarray, p_W: np.ndarray):
+        p_H = R.T @ (p_W - t)
+        Rv = self.Rv[view]
+        xc = Rv @ (p_H - self.c[view])
+        z = float(xc[2])
+        fx, fy, sk = self.fx[view], self.fy[view], self.sk[view]
+        xn, yn = xc[0] / z, xc[1] / z
+        uv = np.array([fx * xn + sk * yn + self.u0[view], fy * yn + self.v0[view]])
+        J_xc = np.array([[fx / z, sk / z, -(fx * xn + sk * yn) / z], [0.0, fy / z, -fy * yn / z]])
+        J_pH = J_xc @ Rv
+        J_theta = J_pH @ skew(p_H)
+        J_p = J_pH @ R.T
+        return uv, z, J_theta, -J_p, J_p
