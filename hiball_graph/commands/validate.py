@@ -172,8 +172,12 @@ def run(args: argparse.Namespace) -> int:
         errors = val.pose_errors(solved.R[ok], solved.t[ok], R_true[ok], t_true[ok], pose_ids[ok])
         lines += val.format_pose_errors(errors, f"pose errors vs truth ({truth_dir})")
         report["pose_errors"] = errors.summary_dict()
-        if ok.sum() >= 3:
+        try:
             al = val.align_poses(solved.t[ok], t_true[ok])
+        except ValueError as exc:  # fewer than 3 poses, or all on one line (a single bar)
+            lines.append(f"  no frame alignment: {exc}")
+            al = None
+        if al is not None:
             Ra, ta = val.apply_alignment(solved.R[ok], solved.t[ok], al)
             aligned = val.pose_errors(Ra, ta, R_true[ok], t_true[ok], pose_ids[ok])
             p = aligned.position
@@ -183,17 +187,23 @@ def run(args: argparse.Namespace) -> int:
                 f"{_deg(aligned.orientation['max']):.5f} deg"
             )
             report["pose_errors_aligned"] = aligned.summary_dict()
+        d = None
         if truth.has_table("truth_ceiling"):
             tc = truth.table("truth_ceiling")
-            d = map_differences(
-                tc["led_id"],
-                np.column_stack([tc["x"], tc["y"], tc["z"]]),
-                map_ids,
-                map_xyz,
-                name_a=str(truth_dir),
-                name_b=str(args.ceiling),
-                allow_partial=True,
-            )
+            try:
+                d = map_differences(
+                    tc["led_id"],
+                    np.column_stack([tc["x"], tc["y"], tc["z"]]),
+                    map_ids,
+                    map_xyz,
+                    name_a=str(truth_dir),
+                    name_b=str(args.ceiling),
+                    allow_partial=True,
+                )
+            except ValueError as exc:
+                d = None
+                lines.append(f"  map vs truth_ceiling: not compared ({exc})")
+        if d is not None:
             lines.append(
                 f"  map vs truth_ceiling ({len(d.ids)} LEDs): raw RMS {d.raw_rms * 1e3:.4f} mm, "
                 f"after rigid alignment RMS {d.rms * 1e3:.4f} mm, max {d.max * 1e3:.4f} mm"

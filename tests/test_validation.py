@@ -1,0 +1,228 @@
+"""Validation library and ``hiball validate``: bar metric, pose errors, poses on a map (SPEC §7)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from hiball_graph import cli
+from hiball_graph import validation as val
+from hiball_graph.ceiling import CeilingLayout
+from hiball_graph.dataset import load_dataset, write_ceiling_csv
+from hiball_graph.geometry import rot_x, rot_z, so3_exp
+from hiball_graph.simulate.bar import BarPlacement
+from hiball_graph.simulate.static import StaticOptions, simulate_static, write_static_datasets
+
+LENGTHS = {(a, b): 0.25 * (b - a) for a in range(4) for b in range(a + 1, 4)}
+
+
+def _perfect_bar_poses(n_positions: int = 2):
+    """Exact head poses of a perfect bar: stations 0.25 m apart, 4 orientations per position."""
+    R, t, bp, st, ori = [], [], [], [], []
+    for k in range(n_positions):
+        yaw = 0.3 + 0.7 * k
+        centre = np.array([1.0 + k, 2.0 - 0.5 * k, -1.5])
+        along = rot_z(yaw)[:, 0]
+        for o in (0, 90, 180, 270):
+            for s in range(4):
+                R.append(rot_z(yaw + math.radians(o)) @ rot_x(0.01 * k))
+                t.append(centre + (s - 1.5) * 0.25 * along)
+                bp.append(k)
+                st.append(s)
+                ori.append(o)
+    return np.array(R), np.array(t), np.array(bp), np.array(st), np.array(ori)
+
+
+def test_bar_metric_is_zero_on_exact_poses():
+    R, t, bp, st, ori = _perfect_bar_poses()
+    m = val.bar_metric(R, t, bp, st, ori, LENGTHS)
+    assert m.n_pairs == 2 * 4 * 6
+    assert m.incomplete == ()
+    assert m.translation["max"] < 1e-12
+    assert np.max(np.abs(m.rotation_rad)) < 1e-12
+
+
+def test_bar_metric_detects_an_injected_millimetre_exactly():
+    R, t, bp, st, ori = _perfect_bar_poses()
+    i = int(np.flatnonzero((bp == 1) & (ori == 90) & (st == 3))[0])
+    along = (t[i] - t[i - 1]) / np.linalg.norm(t[i] - t[i - 1])
+    t[i] = t[i] + 1e-3 * along  # station 3 moved 1 mm outward along the bar
+    m = val.bar_metric(R, t, bp, st, ori, LENGTHS)
+    hit = (m.bar_position == 1) & (m.orientation_deg == 90) & (m.station_b == 3)
+    assert hit.sum() == 3  # pairs (0,3), (1,3), (2,3)
+    np.testing.assert_allclose(m.signed_error_m[hit], 1e-3, atol=1e-12)
+    assert np.max(m.error_m[~hit]) < 1e-12
+    assert m.translation["max"] == pytest.approx(1e-3, abs=1e-12)
+    assert m.translation["rms"] == pytest.approx(1e-3 * math.sqrt(3 / 48), abs=1e-12)
+
+
+def test_bar_metric_orientation_per_axis():
+    R, t, bp, st, ori = _perfect_bar_poses()
+    i = int(np.flatnonzero((bp == 0) & (ori == 0) & (st == 2))[0])
+    angle = math.radians(0.05)
+    R[i] = rot_z(angle) @ R[i]  # rotated 0.05 deg about W's z
+    m = val.bar_metric(R, t, bp, st, ori, LENGTHS)
+    np.testing.assert_allclose(np.degrees(m.orientation_axes_max_rad), [0, 0, 0.05], atol=1e-9)
+    assert m.translation["max"] < 1e-12
+
+
+def test_bar_metric_lists_incomplete_pairs_and_rejects_duplicates():
+    R, t, bp, st, ori = _perfect_bar_poses(1)
+    t[5] = np.nan  # orientation 90, station 1 failed
+    m = val.bar_metric(R, t, bp, st, ori, LENGTHS)
+    assert m.n_pairs == 4 * 6 - 3
+    assert set(m.incomplete) == {(0, 90, 0, 1), (0, 90, 1, 2), (0, 90, 1, 3)}
+    st[1] = 0
+    with pytest.raises(ValueError, match="station 0"):
+        val.bar_metric(R, t, bp, st, ori, LENGTHS)
+
+
+def test_pose_errors_hand_case():
+    R_true = np.stack([np.eye(3), rot_z(1.0)])
+    t_true = np.array([[0.0, 0.0, -1.5], [1.0, 2.0, -1.4]])
+    R_est = np.stack([rot_z(0.01), R_true[1] @ rot_x(-0.02)])
+    t_est = t_true + np.array([[3e-3, 4e-3, 0.0], [0.0, 0.0, -1e-3]])
+    e = val.pose_errors(R_est, t_est, R_true, t_true, pose_ids=np.array([7, 9]))
+    np.testing.assert_allclose(e.position_norm_m, [5e-3, 1e-3], atol=1e-15)
+    np.testing.assert_allclose(e.rotation_rad, [[0, 0, 0.01], [-0.02, 0, 0]], atol=1e-12)
+    assert e.position["max"] == pytest.approx(5e-3)
+    assert e.position["rms"] == pytest.approx(math.sqrt((25e-6 + 1e-6) / 2))
+    assert e.orientation["max"] == pytest.approx(0.02)
+    assert e.orientation["rms"] == pytest.approx(math.sqrt((1e-4 + 4e-4) / 2))
+    np.testing.assert_allclose(e.position_rms_axes_m, np.sqrt([9e-6 / 2, 16e-6 / 2, 1e-6 / 2]))
+    with pytest.raises(ValueError, match="non-finite"):
+        val.pose_errors(R_est, np.full((2, 3), np.nan), R_true, t_true)
+
+
+def test_align_poses_removes_a_frame_change():
+    rng = np.random.default_rng(1)
+    R_true = so3_exp(rng.normal(0, 0.3, (20, 3)))
+    t_true = rng.uniform(-2, 2, (20, 3))
+    A, b = so3_exp(np.array([0.001, -0.002, 0.003])), np.array([1e-3, -2e-3, 5e-4])
+    # estimates in a frame W' = A^T (W - b): what a map expressed in another gauge gives
+    R_est = A.T @ R_true
+    t_est = (t_true - b) @ A
+    al = val.align_poses(t_est, t_true)
+    Ra, ta = val.apply_alignment(R_est, t_est, al)
+    e = val.pose_errors(Ra, ta, R_true, t_true)
+    assert e.position["max"] < 1e-12 and e.orientation["max"] < 1e-12
+
+
+# -- poses on a map, on simulated data ---------------------------------------------------------
+LAYOUT = CeilingLayout(n_rows=16, strips_per_row=5)  # 3.0 x 3.0 m: 22-32 LEDs per random pose
+
+
+@pytest.fixture(scope="module")
+def random_set():
+    return simulate_static(
+        StaticOptions(layout=LAYOUT, kind="validation", n_random_poses=12, seed=0)
+    )
+
+
+def _sightings(sim) -> val.Sightings:
+    return val.Sightings(sim.sighting_pose, sim.sighting_led, sim.sighting_view, sim.uv, sim.sem)
+
+
+def test_solve_poses_on_the_true_map_is_noise_limited(random_set):
+    sim = random_set
+    ids = np.arange(LAYOUT.n_leds)
+    sp = val.solve_poses(sim.head_model, _sightings(sim), ids, sim.true_leds)
+    assert sp.converged.all() and sp.failed == []
+    e = val.pose_errors(sp.R, sp.t, sim.true_R, sim.true_t)
+    # Errors against each pose's own covariance (pose tangent [omega, v], v in H): within 5 sigma.
+    v_H = np.einsum("nji,nj->ni", sim.true_R, e.position_m)
+    z = np.abs(np.concatenate([e.rotation_rad, v_H], axis=1)) / sp.sigmas
+    assert np.max(z) < 5.0
+    # With sigma <= 0.04 mm per axis (averaged sightings, SPEC §3), sub-0.1 mm everywhere.
+    assert e.position["max"] < 1e-4
+    assert e.orientation["max"] < math.radians(0.01)
+    assert 0.8 < np.median(sp.rms) < 1.2  # the stated sigmas are right on the true map
+
+
+def test_solve_poses_on_the_nominal_map_gives_mm_errors(random_set):
+    sim = random_set
+    sp = val.solve_poses(
+        sim.head_model, _sightings(sim), np.arange(LAYOUT.n_leds), sim.nominal_leds
+    )
+    e = val.pose_errors(sp.R, sp.t, sim.true_R, sim.true_t)
+    assert e.position["rms"] > 1e-3  # the installed LEDs are up to ~11 mm off nominal
+    assert np.median(sp.rms) > 10.0
+
+
+def test_solve_poses_reports_failures_and_unmapped_leds(random_set):
+    sim = random_set
+    s = _sightings(sim)
+    extra = val.Sightings(
+        np.concatenate([s.pose_id, [99, 99]]),
+        np.concatenate([s.led_id, [0, 1]]),
+        np.concatenate([s.view, [0, 0]]),
+        np.concatenate([s.uv, [[0.1, 0.1], [0.2, 0.1]]]),
+        np.concatenate([s.sigma, [[1e-4, 1e-4], [1e-4, 1e-4]]]),
+    )
+    keep = np.arange(LAYOUT.n_leds) != sim.sighting_led[0]  # one LED missing from the map
+    ids = np.arange(LAYOUT.n_leds)[keep]
+    sp = val.solve_poses(sim.head_model, extra, ids, sim.true_leds[keep])
+    assert sp.n_unmapped == np.count_nonzero(sim.sighting_led == sim.sighting_led[0])
+    assert sp.pose_ids[-1] == 99 and not sp.converged[-1]
+    assert sp.failed[0][0] == 99 and "too few" in sp.failed[0][1]
+    assert sp.converged[:-1].all()
+
+
+# -- hiball validate end to end ---------------------------------------------------------------
+def _write_maps(out):
+    truth = load_dataset(out / "truth")
+    meas = load_dataset(out / "measurements")
+    tc, nc = truth.table("truth_ceiling"), meas.table("nominal_ceiling")
+    for name, c in (("true.csv", tc), ("nominal.csv", nc)):
+        write_ceiling_csv(out / name, c["led_id"], np.column_stack([c["x"], c["y"], c["z"]]))
+
+
+def _validate_json(capsys, *argv) -> dict:
+    assert cli.main(["validate", *map(str, argv), "--json"]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def test_validate_command_on_a_random_set(random_set, tmp_path, capsys):
+    out = write_static_datasets(random_set, tmp_path / "val", "test-val")
+    _write_maps(out)
+    r = _validate_json(
+        capsys, out / "measurements", "--ceiling", out / "true.csv", "-o", tmp_path / "rep"
+    )
+    assert r["n_solved"] == 12 and r["failed"] == []
+    assert r["truth"] == str(out / "truth")
+    assert r["pose_errors"]["position_error_m"]["max"] < 1e-4
+    assert "bar_metric" not in r
+    assert (tmp_path / "rep" / "validation.json").exists()
+    assert (tmp_path / "rep" / "pose_errors.png").stat().st_size > 1000
+    r = _validate_json(capsys, out, "--ceiling", out / "nominal.csv")
+    assert r["pose_errors"]["position_error_m"]["rms"] > 1e-3
+    assert cli.main(["validate", str(out), "--ceiling", str(out / "true.csv")]) == 0
+    text = capsys.readouterr().out
+    assert "position: max" in text and "meets" in text
+
+
+def test_validate_command_bar_metric_with_a_perfect_bar(tmp_path, capsys):
+    ex, ey = LAYOUT.extent_m()
+    sim = simulate_static(
+        StaticOptions(
+            layout=LAYOUT,
+            kind="campaign",
+            placements=(BarPlacement(ex / 2, ey / 2, 0.3, -1.5),),
+            bar_imperfect=False,
+            seed=4,
+        )
+    )
+    out = write_static_datasets(sim, tmp_path / "bar", "test-bar")
+    _write_maps(out)
+    r = _validate_json(capsys, out, "--ceiling", out / "true.csv", "-o", tmp_path / "rep")
+    bm = r["bar_metric"]
+    assert bm["n_pairs"] == 24 and bm["n_incomplete"] == 0
+    # pose sigma ~0.03 mm per axis: a distance error of ~0.05 mm (1 sigma), max of 24 << 0.2 mm
+    assert bm["translation_error_m"]["max"] < 2e-4
+    assert max(bm["orientation_axes_max_rad"]) < math.radians(0.01)
+    assert (tmp_path / "rep" / "bar_errors.png").stat().st_size > 1000
+    r = _validate_json(capsys, out, "--ceiling", out / "nominal.csv")
+    assert r["bar_metric"]["translation_error_m"]["max"] > 5e-4
