@@ -226,3 +226,32 @@ def test_validate_command_bar_metric_with_a_perfect_bar(tmp_path, capsys):
     assert (tmp_path / "rep" / "bar_errors.png").stat().st_size > 1000
     r = _validate_json(capsys, out, "--ceiling", out / "nominal.csv")
     assert r["bar_metric"]["translation_error_m"]["max"] > 5e-4
+
+
+def test_validate_command_rejects_a_foreign_truth(random_set, tmp_path, capsys):
+    a = write_static_datasets(random_set, tmp_path / "a", "set-a")
+    b = write_static_datasets(random_set, tmp_path / "b", "set-b")
+    _write_maps(a)
+    argv = ["validate", str(a), "--ceiling", str(a / "true.csv"), "--truth", str(b / "truth")]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert "metadata.measurement_dataset_id" in err and "set-a" in err
+
+
+@pytest.mark.slow
+def test_full_size_validation_set_true_vs_nominal_map():
+    """Thesis §4.3.1: 1000 random poses on the default 2,800-LED ceiling."""
+    sim = simulate_static(StaticOptions(kind="validation", seed=0))
+    ids = np.arange(len(sim.true_leds))
+    s = _sightings(sim)
+    true = val.solve_poses(sim.head_model, s, ids, sim.true_leds)
+    nominal = val.solve_poses(sim.head_model, s, ids, sim.nominal_leds)
+    assert true.converged.all() and nominal.converged.all()
+    e_true = val.pose_errors(true.R, true.t, sim.true_R, sim.true_t)
+    e_nom = val.pose_errors(nominal.R, nominal.t, sim.true_R, sim.true_t)
+    # noise-limited with the true map: well inside the requirement of thesis table 1.1
+    assert e_true.position["max"] < 0.2 * val.REQUIREMENT_POSITION_M
+    assert e_true.orientation["max"] < 0.1 * val.REQUIREMENT_ORIENTATION_RAD
+    # the nominal map is off by up to ~11 mm: mm-level pose errors
+    assert e_nom.position["rms"] > 2e-3
+    assert e_nom.orientation["max"] > val.REQUIREMENT_ORIENTATION_RAD
