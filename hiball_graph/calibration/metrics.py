@@ -122,3 +122,22 @@ def bar_metric(data: CampaignData, t: np.ndarray) -> BarMetric:
         arr[:, 4],
         arr[:, 5],
     )
+
+
+def residual_vectors_world(
+    data: CampaignData, R: np.ndarray, t: np.ndarray, leds: np.ndarray, mask: np.ndarray
+) -> np.ndarray:
+    """Per sighting of ``mask``: the displacement (m, W) at the LED's distance between the
+    measured ray and the ray to the estimated LED (a residual drawn where the LED is)."""
+    from hiball_graph.head import backproject
+
+    idx = np.flatnonzero(mask)
+    if idx.size == 0:
+        return np.zeros((0, 3))
+    Ri, ti = R[data.pose_index[idx]], t[data.pose_index[idx]]
+    p = leds[data.led_id[idx]]
+    o, d_meas = backproject(data.head, data.view[idx], data.uv[idx])
+    p_H = np.einsum("nji,nj->ni", Ri, p - ti)
+    rng = np.linalg.norm(p_H - o, axis=1)
+    q_H = o + d_meas * rng[:, None]
+    return np.einsum("nij,nj->ni", Ri, q_H - p_H)

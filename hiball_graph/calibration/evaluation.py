@@ -1,0 +1,135 @@
+"""Comparison of a calibration with ground truth, for reports only (SPEC §7; architecture layer 5).
+
+The estimator never calls this. A report compares against a truth dataset (kind "truth") that
+the user names or that sits beside the measurements (``DATASET/../truth``).
+
+Two comparisons, each against its matching covariance:
+- in the ceiling frame (SPEC §1, what ``ceiling.csv`` holds): error = estimate - truth, against
+  ``led_cov`` (which includes the uncertainty of the frame's definition: LED 0, first row and
+  column). The frame is set by a single LED, so these errors are strongly correlated: one draw.
+- shape: after the best rigid fit of the estimate on the truth over the seen LEDs (unweighted
+  least squares, no scale), against ``led_cov_shape`` (same fit, propagated).
+Fractions "inside 3 sigma": per axis |e| < 3 sigma (Gaussian: 99.73 %), and Mahalanobis
+eᵀΣ⁻¹e < 14.16 (chi-square 3 dof, 99.73 %).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from hiball_graph.calibration.problem import CampaignData
+from hiball_graph.calibration.solve import CalibrationResult
+from hiball_graph.geometry import angle_between_rotations, rotation_from_quat
+
+CHI2_3DOF_9973 = 14.156
+
+
+def find_truth(dataset_path: str | Path, truth: str | Path | None) -> Path | None:
+    """The truth dataset to compare with: ``truth`` if given, else DATASET/../truth if present."""
+    if truth is not None:
+        return Path(truth)
+    p = Path(dataset_path).resolve()
+    cand = p.parent / "truth"
+    return cand if (cand / "manifest.json").exists() and cand != p else None
+
+
+def load_truth(path: str | Path, measurement) -> dict:
+    """Truth arrays {'leds': (n, 3), 'pose_ids', 'R', 't'} of a truth dataset (checked against
+    the measurement dataset when ``measurement`` is a loaded Dataset)."""
+    from hiball_graph.dataset import check_truth, load_dataset
+
+    truth = load_dataset(path, expected_kind="truth")
+    if measurement is not None:
+        check_truth(truth, measurement)
+    out: dict = {}
+    if truth.has_table("truth_ceiling"):
+        tc = truth.table("truth_ceiling")
+        leds = np.full((int(tc["led_id"].max()) + 1, 3), np.nan)
+        leds[tc["led_id"]] = np.column_stack([tc["x"], tc["y"], tc["z"]])
+        out["leds"] = leds
+    if truth.has_table("truth_poses"):
+        tp = truth.table("truth_poses")
+        out["pose_ids"] = tp["pose_id"]
+        out["R"] = rotation_from_quat(np.column_stack([tp[k] for k in ("qw", "qx", "qy", "qz")]))
+        out["t"] = np.column_stack([tp["x"], tp["y"], tp["z"]])
+    return out
+
+
+def rigid_fit(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(R, t) minimizing Σ ||R a + t - b||² (Kabsch/Umeyama without scale)."""
+    ca, cb = a.mean(axis=0), b.mean(axis=0)
+    U, _, Vt = np.linalg.svd((b - cb).T @ (a - ca))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    R = U @ D @ Vt
+    return R, cb - R @ ca
+
+
+def _consistency(err: np.ndarray, cov: np.ndarray) -> dict:
+    sig = np.sqrt(np.maximum(np.einsum("nii->ni", cov), 0.0))
+    inside_axis = np.abs(err) < 3 * np.where(sig > 0, sig, np.inf)
+    inside_axis |= (sig == 0) & (np.abs(err) < 1e-12)
+    m2 = np.einsum("ni,nij,nj->n", err, np.linalg.pinv(cov, hermitian=True), err)
+    return {
+        "fraction_inside_3sigma_per_axis": float(np.mean(inside_axis)),
+        "fraction_inside_3sigma_per_axis_xyz": [float(x) for x in np.mean(inside_axis, axis=0)],
+        "fraction_inside_3sigma_mahalanobis": float(np.mean(m2 < CHI2_3DOF_9973)),
+        "mean_mahalanobis_sq": float(np.mean(m2)),  # 3 when the covariance is right
+    }
+
+
+def compare_to_truth(result: CalibrationResult, data: CampaignData, truth: dict) -> dict:
+    """Errors of the calibrated map (and poses) against truth, in mm and degrees (see module)."""
+    out: dict = {}
+    if "leds" in truth and len(truth["leds"]) == data.n_leds:
+        true = truth["leds"]
+        seen = result.led_seen & np.all(np.isfinite(true), axis=1)
+        err = result.leds - true
+        nominal_err = np.linalg.norm(data.nominal_leds - true, axis=1)
+        e = np.linalg.norm(err[seen], axis=1)
+        ceiling = {
+            "n_leds": int(seen.sum()),
+            "rms_mm": float(1e3 * np.sqrt(np.mean(e**2))),
+            "max_mm": float(1e3 * e.max()),
+            "nominal_rms_mm": float(1e3 * np.sqrt(np.mean(nominal_err[seen] ** 2))),
+            **_consistency(err[seen], result.led_cov[seen]),
+        }
+        R, t = rigid_fit(result.leds[seen], true[seen])
+        aligned = result.leds @ R.T + t - true
+        ea = np.linalg.norm(aligned[seen], axis=1)
+        shape = {
+            "n_leds": int(seen.sum()),
+            "rms_mm": float(1e3 * np.sqrt(np.mean(ea**2))),
+            "max_mm": float(1e3 * ea.max()),
+            "fit_rotation_deg": float(np.degrees(angle_between_rotations(np.eye(3), R))),
+            "fit_translation_mm": [float(x) for x in 1e3 * t],
+            **_consistency(aligned[seen], result.led_cov_shape[seen]),
+        }
+        unflagged = seen & ~np.isin(np.arange(data.n_leds), list(result.led_flags))
+        if unflagged.any():
+            shape["unflagged"] = {
+                "n_leds": int(unflagged.sum()),
+                "rms_mm": float(1e3 * np.sqrt(np.mean(np.sum(aligned[unflagged] ** 2, axis=1)))),
+                "max_mm": float(1e3 * np.max(np.linalg.norm(aligned[unflagged], axis=1))),
+                **_consistency(aligned[unflagged], result.led_cov_shape[unflagged]),
+            }
+        out["leds_ceiling_frame"] = ceiling
+        out["leds_shape"] = shape
+        out["_aligned_errors_m"] = aligned  # for plots; dropped from the JSON
+    if "pose_ids" in truth:
+        pos = {int(p): k for k, p in enumerate(truth["pose_ids"])}
+        idx = [pos.get(int(p), -1) for p in data.pose_ids]
+        ok = np.array([k >= 0 for k in idx])
+        if ok.any():
+            k = np.array(idx)[ok]
+            dt = np.linalg.norm(result.t[ok] - truth["t"][k], axis=1)
+            dr = np.degrees(angle_between_rotations(result.R[ok], truth["R"][k]))
+            out["poses"] = {
+                "n_poses": int(ok.sum()),
+                "translation_rms_mm": float(1e3 * np.sqrt(np.mean(dt**2))),
+                "translation_max_mm": float(1e3 * dt.max()),
+                "rotation_rms_deg": float(np.sqrt(np.mean(dr**2))),
+                "rotation_max_deg": float(dr.max()),
+            }
+    return out
