@@ -8,7 +8,7 @@ OUT=${1:-out/demo}
 HB=.venv/bin/hiball
 mkdir -p "$OUT"
 echo "== 1/3 calibrate the LED ceiling (bundle adjustment, Dog-Leg, free poses) =="
-$HB calibrate datasets/demo -o "$OUT/calibration" --overwrite
+$HB calibrate datasets/demo -o "$OUT/calibration"
 echo
 echo "== 2/3 validate the calibrated map on an independent validation set =="
 $HB validate datasets/demo-validation --ceiling "$OUT/calibration/ceiling.csv" -o "$OUT/validation"
