@@ -78,7 +78,9 @@ __all__ = [
 class GoniometerOptions:
     """Settings of a simulated goniometer campaign (see module docstring).
 
-    views: restrict to these views (None: all 26), for quick tests.
+    views: restrict to these views (None: all 26), for quick tests. distortion_level scales the
+    perturbed head's distortion (``head_truth.perturbed_head``); noise False gives exact readings
+    (their σ is still reported, for the weights).
     """
 
     step_deg: float = 0.1
@@ -90,6 +92,8 @@ class GoniometerOptions:
     thin_azimuth: bool = True
     seed: int = 0
     views: tuple[int, ...] | None = None
+    distortion_level: float = 1.0
+    noise: bool = True
 
     def __post_init__(self) -> None:
         if not 0 < self.step_deg <= 5:
@@ -102,6 +106,8 @@ class GoniometerOptions:
             raise ValueError(f"head must be 'perturbed' or 'nominal', got {self.head!r}")
         if self.lepd not in ("direct", "full"):
             raise ValueError(f"lepd must be 'direct' or 'full', got {self.lepd!r}")
+        if not self.noise and self.lepd != "direct":
+            raise ValueError("noise=False needs lepd='direct'")
         if not math.isfinite(self.axis_offset_m) or abs(self.axis_offset_m) > 0.01:
             raise ValueError("axis_offset_m must be finite and within 10 mm")
 
@@ -221,7 +227,11 @@ def simulate_goniometer(options: GoniometerOptions, progress=None) -> Goniometer
     """Simulate a goniometer campaign (truth, then noise)."""
     seq = np.random.SeedSequence(options.seed)
     rng_head, rng_noise = (np.random.default_rng(s) for s in seq.spawn(2))
-    true_head = perturbed_head(rng_head) if options.head == "perturbed" else nominal_true_head()
+    true_head = (
+        perturbed_head(rng_head, distortion_level=options.distortion_level)
+        if options.head == "perturbed"
+        else nominal_true_head()
+    )
     model = model_from_geometry(true_head.geometry)
     limit = true_head.geometry.usable_limit
     step = math.radians(options.step_deg)
@@ -253,7 +263,8 @@ def simulate_goniometer(options: GoniometerOptions, progress=None) -> Goniometer
     rejected = 0
     if options.lepd == "direct":
         sig = reading_sigma(dist, intensity, cfg)[:, None] * np.ones((1, 2))
-        uv = uv_true + sig / math.sqrt(n) * rng_noise.standard_normal(uv_true.shape)
+        scale = sig / math.sqrt(n) if options.noise else 0.0 * sig
+        uv = uv_true + scale * rng_noise.standard_normal(uv_true.shape)
         sample = sig * np.sqrt(rng_noise.chisquare(n - 1, size=uv_true.shape) / (n - 1))
         n_used = np.full(len(view), n)
     else:
