@@ -37,7 +37,7 @@ def test_stream_rate_views_and_noise_level():
 
 def test_motion_limits_and_depth():
     sim = _sim(duration_s=20.0, rate_hz=10.0)
-    R, p, v, w = sim.truth_samples()
+    _R, p, v, w = sim.truth_samples()
     assert np.linalg.norm(v, axis=1).max() <= 1.0
     assert np.linalg.norm(w, axis=1).max() <= math.pi
     assert sim.motion.tilt(sim.truth_t).max() <= math.radians(30.0)

@@ -56,7 +56,7 @@ def test_single_projector_equals_head_project():
     for view in (0, 7, 19):
         L = np.array([3.1, 3.3, 0.0])
         pr = project(sim.head_model, np.array([view]), R, t, L[None], jacobians=True)
-        uv, z, J_th, J_t, J_p = sp.project(view, R, t, L)
+        uv, _z, J_th, J_t, J_p = sp.project(view, R, t, L)
         assert np.allclose(uv, pr.uv[0], atol=1e-13)
         assert np.allclose(J_th, pr.J_pose[0][:, :3], atol=1e-12)
         assert np.allclose(J_p, pr.J_point[0], atol=1e-12)

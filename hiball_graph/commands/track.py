@@ -1,0 +1,181 @@
+"""``hiball track DATASET --ceiling MAP.csv [--head H.json] --method isam2|scaat -o OUT [--truth T]``.
+
+Runs an online tracker over a trajectory dataset's sightings (SPEC §5) and writes OUT/poses.csv
+(t, x, y, z, qw, qx, qy, qz, sigma_x..z (m, W), sigma_rx..rz (rad, body)), OUT/summary.json
+(throughput, latency per sighting, memory, errors vs truth when a truth dataset is found:
+OUT/truth beside OUT/measurements, or --truth), OUT/errors.png, OUT/latency.png, OUT/track.rrd.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+HELP = "track a trajectory dataset online (iSAM2 fixed-lag or SCAAT) and report (SPEC §5)"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("dataset", help="trajectory dataset (OUT or OUT/measurements)")
+    parser.add_argument(
+        "--ceiling", required=True, help="ceiling map CSV (led_id,x,y,z[,sx,sy,sz])"
+    )
+    parser.add_argument("--head", help="head model JSON (default: the dataset's head.json)")
+    parser.add_argument("--method", choices=("isam2", "scaat"), default="isam2")
+    parser.add_argument("-o", "--out", required=True, type=Path, help="output directory")
+    parser.add_argument("--truth", help="truth dataset (default: OUT/truth beside the dataset)")
+    parser.add_argument("--q-v", type=float, default=1.0, help="white acceleration (m/s)^2/s")
+    parser.add_argument("--q-omega", type=float, default=5.0, help="angular (rad/s)^2/s")
+    parser.add_argument("--sightings-per-state", type=int, default=4, help="iSAM2 decimation")
+    parser.add_argument("--lag", type=float, default=0.05, help="iSAM2 smoother lag, s")
+    parser.add_argument("--autocalibrate", action="store_true", help="SCAAT LED auto-calibration")
+    parser.add_argument("--no-rrd", action="store_true", help="skip the rerun recording")
+
+
+def _poses_csv(run) -> str:
+    q = run.quaternions
+    cols = [
+        "t",
+        "x",
+        "y",
+        "z",
+        "qw",
+        "qx",
+        "qy",
+        "qz",
+        "sigma_x_m",
+        "sigma_y_m",
+        "sigma_z_m",
+        "sigma_rx_rad",
+        "sigma_ry_rad",
+        "sigma_rz_rad",
+        "status",
+    ]
+    lines = [",".join(cols)]
+    for i in range(len(run.t)):
+        vals = [run.t[i], *run.p[i], *q[i], *run.sigma_p[i], *run.sigma_r[i]]
+        lines.append(",".join(repr(float(v)) for v in vals) + f",{run.status[i]}")
+    return "\n".join(lines) + "\n"
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, float | np.floating):
+        return float(x) if math.isfinite(x) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    return x
+
+
+def run(args: argparse.Namespace) -> int:
+    from hiball_graph.commands.validate import _load_head, resolve_dataset
+    from hiball_graph.dataset import check_truth, load_dataset, read_ceiling_csv
+    from hiball_graph.fileio import atomic_write_text
+    from hiball_graph.tracking.common import LedMap, iter_sightings
+    from hiball_graph.tracking.evaluate import TruthTrajectory
+    from hiball_graph.tracking.pipeline import make_tracker, summarize_run
+    from hiball_graph.tracking.runner import run_tracker
+    from hiball_graph.viz.tracking import plot_errors, plot_latency, write_rrd
+
+    meas_dir, truth_dir = resolve_dataset(args.dataset)
+    if args.truth:
+        truth_dir = Path(args.truth)
+    ds = load_dataset(meas_dir, expected_kind="trajectory")
+    model, head_src = _load_head(args, ds)
+    ids, xyz, sig = read_ceiling_csv(args.ceiling)
+    leds = LedMap.from_ids(ids, xyz, sig)
+    tab = ds.table("trajectory_sightings")
+    if int(tab["led_id"].max()) >= len(leds.positions):
+        raise ValueError(
+            f"{args.ceiling}: the map has {len(leds.positions)} LEDs but the dataset "
+            f"sights LED {int(tab['led_id'].max())}"
+        )
+    truth = None
+    if truth_dir is not None:
+        tds = load_dataset(truth_dir, expected_kind="truth")
+        check_truth(tds, ds)
+        if tds.has_table("truth_trajectory"):
+            truth = TruthTrajectory.from_table(tds.table("truth_trajectory"))
+    opts = {"q_v": args.q_v, "q_omega": args.q_omega}
+    if args.method == "isam2":
+        opts.update(sightings_per_state=args.sightings_per_state, lag_s=args.lag)
+    elif args.autocalibrate:
+        opts.update(autocalibrate=True)
+    tracker = make_tracker(args.method, model, leds, **opts)
+    uv = np.column_stack([tab["u"], tab["v"]])
+    result = run_tracker(
+        tracker,
+        iter_sightings(tab["t"], tab["led_id"], tab["view"], uv, tab["sigma"]),
+        progress=True,
+        total=len(uv),
+    )
+    duration = float(tab["t"][-1] - tab["t"][0]) if len(uv) else 0.0
+    summary, errors = summarize_run(result, duration, truth)
+    summary = {
+        "method": args.method,
+        "dataset": str(meas_dir),
+        "ceiling": str(args.ceiling),
+        "head": head_src,
+        "truth": str(truth_dir) if truth is not None else None,
+        "options": opts,
+        "tracker": dict(tracker.summary().__dict__),
+        **summary,
+    }
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "poses.csv", _poses_csv(result))
+    atomic_write_text(out / "summary.json", json.dumps(_jsonable(summary), indent=2) + "\n")
+    plot_latency(out / "latency.png", result.latency_s, f"{args.method}: latency per sighting")
+    if errors is not None:
+        plot_errors(
+            out / "errors.png",
+            result.t,
+            errors[0],
+            errors[1],
+            result.sigma_p,
+            f"{args.method}: error vs truth",
+        )
+    if not args.no_rrd:
+        tp = truth.at(result.t)[1] if truth is not None and len(result.t) else None
+        write_rrd(
+            out / "track.rrd",
+            leds.positions,
+            result.t,
+            result.R,
+            result.p,
+            result.t_sighting,
+            result.d2,
+            result.latency_s,
+            tp,
+            None if errors is None else np.nan_to_num(errors[0]),
+            None if errors is None else np.nan_to_num(errors[1]),
+        )
+    lat = summary["latency"]
+    print(
+        f"{args.method}: {summary['sightings']} sightings in {result.wall_s:.1f} s = "
+        f"{result.throughput:.0f} sightings/s (real-time x{summary['real_time_factor']:.2f}); "
+        f"latency p50 {lat['p50_ms']:.3f} / p99 {lat['p99_ms']:.3f} / max {lat['max_ms']:.2f} ms; "
+        f"memory {summary['memory_mb']['start']:.0f} -> {summary['memory_mb']['end']:.0f} MB"
+    )
+    ts = summary["tracker"]
+    print(
+        f"accepted {ts['accepted']}, gated {ts['gated']}, initializations {ts['initializations']}"
+    )
+    if "errors_vs_truth" in summary:
+        e = summary["errors_vs_truth"]
+        print(
+            f"vs truth: position RMS {e['rms_pos_mm']:.3f} mm (max {e['max_pos_mm']:.3f}), "
+            f"orientation RMS {e['rms_rot_deg']:.4f} deg (max {e['max_rot_deg']:.4f})"
+        )
+    print(
+        f"wrote {out}/poses.csv, summary.json, latency.png"
+        + (", errors.png" if errors is not None else "")
+        + ("" if args.no_rrd else ", track.rrd")
+    )
+    return 0 if ts["usable"] else 1
