@@ -23,7 +23,8 @@ linearized at the constant-velocity prediction, already within a few micrometres
 
 Gating and lost track: each sighting's innovation against the prediction from the latest state,
 with S = J Sigma_pred J^T + sigma^2 I (Sigma_pred from the latest state's marginal covariance,
-refreshed every ``covariance_every`` states, grown by tau^2 Sigma_V + tau^3/3 diag(q)), is
+refreshed every ``covariance_every`` states (default every state: a stale one gates
+good sightings), grown by tau^2 Sigma_V + tau^3/3 diag(q)), is
 chi-square gated (``gate_chi2``, 13.8 = 99.9 % for 2 dof); a rejected sighting is not added.
 ``max_rejects`` consecutive rejections, a gap longer than ``max_gap_s``, or a GTSAM failure
 (an indeterminate system raises ``RuntimeError``; the smoother is then rebuilt) start a
@@ -70,7 +71,7 @@ class Isam2Options:
     burst: int = 30
     relinearize_threshold: float = 0.01
     relinearize_skip: int = 10
-    covariance_every: int = 10
+    covariance_every: int = 1
     robust_k: float | None = None  # Huber on the projection factors (in sigmas), off by default
     initial_velocity_sigma: tuple[float, float] = (1.0, math.pi)  # m/s, rad/s
     max_speed_mps: float = 1.0
