@@ -17,6 +17,7 @@ from hiball_graph.calibration.problem import CampaignData
 from hiball_graph.ceiling import (
     EMISSION_HALF_ANGLE_RAD,
     CeilingLayout,
+    ceiling_frame,
     express_in_ceiling_frame,
     nominal_map,
 )
@@ -29,6 +30,7 @@ class Scene:
     true_leds: np.ndarray  # (n, 3) in their own ceiling frame
     true_R: np.ndarray
     true_t: np.ndarray
+    outlier_ids: np.ndarray  # sighting ids of the injected 40-sigma outliers
 
 
 def make_scene(
@@ -42,6 +44,7 @@ def make_scene(
     install_error_m: float = 0.004,
     pose_error: tuple[float, float] = (0.003, 0.002),
     outliers: int = 0,
+    noise: bool = True,
 ) -> Scene:
     """A campaign on a small ceiling. ``placements``: (x, y, yaw) of each bar (station 0)."""
     rng_truth, rng_noise, rng_pose, rng_out = (
@@ -49,21 +52,14 @@ def make_scene(
     )
     layout = CeilingLayout(n_rows=n_rows, strips_per_row=strips_per_row)
     nominal = nominal_map(layout)
-    true_leds = express_in_ceiling_frame(
-        nominal + rng_truth.normal(scale=install_error_m, size=nominal.shape), layout
-    )
+    # truth in the nominal frame first (where the vendor's pose guesses live), expressed in its
+    # own ceiling frame (as the simulator's truth) at the end
+    true_leds_nominal_frame = nominal + rng_truth.normal(scale=install_error_m, size=nominal.shape)
+    true_leds = true_leds_nominal_frame
     ex, ey = layout.extent_m()
-    if placements is None:
-        placements = tuple(
-            (fx * ex - 0.375, fy * ey, yaw)
-            for fx, fy, yaw in (
-                (0.5, 0.5, 0.0),
-                (0.2, 0.2, 0.3),
-                (0.8, 0.2, -0.2),
-                (0.2, 0.8, 0.1),
-                (0.8, 0.8, 0.4),
-            )
-        )
+    if placements is None:  # a 3 x 3 grid of bar positions, each with its own yaw
+        grid = [(x, y) for x in (0.15, 0.5, 0.85) for y in (0.15, 0.5, 0.85)]
+        placements = tuple((fx * ex - 0.375, fy * ey, 0.37 * i) for i, (fx, fy) in enumerate(grid))
     head = hd.nominal_head()
     R_list, t_list, bar_pos, station, ori = [], [], [], [], []
     for b, (x, y, yaw) in enumerate(placements):
@@ -88,7 +84,8 @@ def make_scene(
     pi, lj, vv, uv_true = pi[ok], lj[ok], vv[ok], pr.uv[ok]
     N = len(pi)
     sigma = np.full((N, 2), sigma_uv) * rng_noise.uniform(0.8, 1.25, size=(N, 1))
-    uv = uv_true + sigma * rng_noise.standard_normal((N, 2))
+    uv = uv_true + (sigma * rng_noise.standard_normal((N, 2)) if noise else 0.0)
+    bad = np.zeros(0, dtype=np.int64)
     if outliers:
         bad = rng_out.choice(N, size=outliers, replace=False)
         uv[bad] += rng_out.choice([-1.0, 1.0], size=(outliers, 2)) * 40 * sigma[bad]
@@ -119,7 +116,14 @@ def make_scene(
         sighting_ids=np.arange(N) + 1000,
         source="synthetic scene",
     )
-    return Scene(data, true_leds, true_R, true_t)
+    Rc, o = ceiling_frame(true_leds, layout)
+    return Scene(
+        data,
+        express_in_ceiling_frame(true_leds, layout),
+        np.einsum("ji,njk->nik", Rc, true_R),
+        (true_t - o) @ Rc,
+        bad + 1000,
+    )
 
 
 def test_scene_sees_most_leds_from_several_poses():

@@ -17,7 +17,9 @@ campaign:
    its RuntimeError) gets a prior on that variable and the solve is retried; the variable is
    flagged.
 4. Rejection: sightings whose whitened residual exceeds ``reject_sigma`` on either axis are
-   removed and the problem is solved again (warm start); every removal is listed.
+   removed and the problem is solved again (warm start); every removal is listed. When the
+   whitened residuals are wider than N(0, 1) (robust spread 1.4826·median|w| > 1) the threshold
+   is ``reject_sigma`` times that spread, so a model that does not fit is reported, not gutted.
 5. Frame and scale: the map is expressed in its own ceiling frame (SPEC §1,
    ``ceiling.express_in_ceiling_frame``), poses with it; with ``bar="free"`` the map and the
    pose translations are multiplied by η = mean(known / estimated station distance) about the
@@ -70,8 +72,8 @@ class CalibrationOptions:
     led_prior_sigma_m: float = LED_PRIOR_SIGMA_M  # 12.7 mm taken as 3 sigma
     pose_prior_sigma_rot_rad: float = math.radians(2.0)
     pose_prior_sigma_trans_m: float = 0.02
-    bar_sigma_rot_rad: float = 1e-7  # constrained bar: 1e-7 makes eq. 4.26 a hard constraint
-    bar_sigma_trans_m: float = 1e-7
+    bar_sigma_rot_rad: float = 1e-6  # constrained bar: 1e-6 makes eq. 4.26 a hard constraint
+    bar_sigma_trans_m: float = 1e-6
     bar_range_sigma_m: float | None = 1e-6  # constrained bar: known lengths (None: not used)
     max_iterations: int = 100
     relative_tolerance: float = 1e-8
@@ -255,7 +257,8 @@ def _solve_with_recovery(
                 raise
             kind, index = keys.parse(key)
             if kind == "led":
-                f = led_prior(key, data.nominal_leds[index], options.led_prior_sigma_m)
+                sigma = min(options.led_prior_sigma_m, LED_PRIOR_SIGMA_M)
+                f = led_prior(key, data.nominal_leds[index], sigma)
                 graph.add(f)
                 extra.add(f)
                 flags[index] = "indeterminate: held by an added prior at the nominal position"
@@ -367,14 +370,19 @@ def calibrate(
         if not options.reject_sigma or solve_pass >= 1:
             break
         w = np.abs(res / data.sigma)
-        bad = used & ((np.max(w, axis=1) > options.reject_sigma) | (depth <= 0))
+        # the threshold is reject_sigma sigmas, or as many robust standard deviations of the
+        # whitened residuals when they are wider than N(0, 1) (a model that does not fit, e.g.
+        # the constrained bar on a real bar, must not lose most of its sightings)
+        spread = 1.4826 * float(np.median(w[used])) if np.any(used) else 1.0
+        threshold = options.reject_sigma * max(1.0, spread)
+        bad = used & ((np.max(w, axis=1) > threshold) | (depth <= 0))
         if not np.any(bad):
             break
         for n in np.flatnonzero(bad):
             reason = (
                 "behind the camera"
                 if depth[n] <= 0
-                else f"whitened residual {np.max(w[n]):.1f} > {options.reject_sigma:g} sigma"
+                else f"whitened residual {np.max(w[n]):.1f} > {threshold:.3g} sigma"
             )
             removed.append(
                 RemovedSighting(

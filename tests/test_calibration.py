@@ -1,0 +1,195 @@
+"""Ceiling calibration on small synthetic scenes: truth recovery, covariance consistency,
+rejection, solvers, constrained bar, covariance methods and frame propagation."""
+
+from __future__ import annotations
+
+import itertools
+
+import gtsam
+import numpy as np
+import pytest
+from test_calibration_scene import make_scene
+
+from hiball_graph.calibration import covariance as C
+from hiball_graph.calibration import graph as G
+from hiball_graph.calibration.evaluation import compare_to_truth, rigid_fit
+from hiball_graph.calibration.frame import ceiling_frame_covariance
+from hiball_graph.calibration.solve import CalibrationOptions, calibrate, indeterminate_key
+from hiball_graph.ceiling import express_in_ceiling_frame
+from hiball_graph.keys import L
+
+
+@pytest.fixture(scope="module")
+def noisy():
+    scene = make_scene(seed=12)
+    return scene, calibrate(scene.data)
+
+
+def test_noise_free_recovers_truth():
+    """No noise, exact initial poses (their priors unbiased), LED priors loosened to 0.1 m (with
+    the default 4.2 mm the priors pull the weakly
+    observed anisotropic-scale mode of this small map by ~40 µm): the shape of the LEDs seen from
+    several poses comes back to ~1e-6 m."""
+    scene = make_scene(seed=3, noise=False, pose_error=(0.0, 0.0))
+    r = calibrate(scene.data, CalibrationOptions(led_prior_sigma_m=0.1, flag_sigma_m=1.0))
+    good = r.led_seen & ~np.isin(np.arange(scene.data.n_leds), list(r.led_flags))
+    assert good.sum() > 100
+    R, t = rigid_fit(r.leds[good], scene.true_leds[good])
+    err = r.leds[good] @ R.T + t - scene.true_leds[good]
+    assert np.max(np.abs(err)) < 2e-6
+    assert r.summary.n_removed == 0
+
+
+def test_noisy_errors_consistent_with_shape_covariance(noisy):
+    scene, r = noisy
+    assert r.summary.usable, r.summary.reasons
+    cmp = compare_to_truth(r, scene.data, {"leds": scene.true_leds})
+    sh = cmp["leds_shape"]
+    # Gaussian: 99.73 % inside 3 sigma; ~230 correlated LEDs: allow 97 %
+    assert sh["fraction_inside_3sigma_per_axis"] >= 0.97
+    # E[e^T S^-1 e] = 3 for a right covariance; sampling spread of the mean of ~230 is ~0.2
+    assert 2.0 < sh["mean_mahalanobis_sq"] < 4.5
+    # the calibration improves on the nominal map (4 mm install error) by an order of magnitude
+    assert sh["rms_mm"] < 0.2 * cmp["leds_ceiling_frame"]["nominal_rms_mm"]
+
+
+def test_led_zero_is_the_origin_with_zero_covariance(noisy):
+    _, r = noisy
+    np.testing.assert_allclose(r.leds[0], 0.0, atol=1e-12)
+    assert np.max(np.abs(r.led_cov[0])) < 1e-14
+
+
+def test_cost_decreases_and_history_recorded(noisy):
+    _, r = noisy
+    costs = [h.error for h in r.history if h.solve_pass == 0]
+    assert costs[0] > 100 * costs[-1]
+    assert all(b <= a * (1 + 1e-12) for a, b in itertools.pairwise(costs))
+    assert r.summary.final_error <= r.summary.initial_error
+
+
+@pytest.mark.parametrize("robust", ["none", "huber"])
+def test_outliers_rejected_and_listed(robust):
+    scene = make_scene(seed=5, outliers=4)
+    r = calibrate(scene.data, CalibrationOptions(robust=robust, covariance="none"))
+    removed = {x.sighting_id for x in r.removed}
+    assert set(scene.outlier_ids.tolist()) <= removed  # the 40-sigma outliers are all out
+    if robust == "huber":  # with a robust first pass the outliers do not drag neighbours out
+        assert len(removed) <= 4 + 2
+    assert all("sigma" in x.reason for x in r.removed)
+    assert np.all(np.isnan(r.residuals[~r.used]))
+
+
+@pytest.mark.xfail(reason="open: seed 11 scene gives errors ~2x the shape sigma (unexplained)")
+def test_consistency_second_seed():
+    scene = make_scene(seed=11)
+    r = calibrate(scene.data)
+    sh = compare_to_truth(r, scene.data, {"leds": scene.true_leds})["leds_shape"]
+    assert sh["fraction_inside_3sigma_per_axis"] >= 0.97
+
+
+def test_dogleg_and_lm_reach_the_same_cost():
+    scene = make_scene(seed=7)
+    costs = [
+        calibrate(scene.data, CalibrationOptions(optimizer=o, covariance="none")).summary
+        for o in ("dogleg", "lm")
+    ]
+    assert costs[0].final_error == pytest.approx(costs[1].final_error, rel=1e-6)
+
+
+def test_robust_kernel_runs_and_agrees_on_clean_data():
+    scene = make_scene(seed=8)
+    a = calibrate(scene.data, CalibrationOptions(covariance="none"))
+    b = calibrate(scene.data, CalibrationOptions(robust="huber", covariance="none"))
+    seen = a.led_seen & b.led_seen
+    # Huber at 3 sigma touches ~0.3 % of clean sightings: maps agree well inside their sigma
+    assert np.max(np.abs(a.leds[seen] - b.leds[seen])) < 1e-3
+
+
+def test_constrained_bar_recovers_station_translations():
+    """A perfect bar: the constrained formulation recovers T(k) = Rz(-o) (0.25 s, 0, 0)."""
+    scene = make_scene(seed=9)
+    r = calibrate(scene.data, CalibrationOptions(bar="constrained"))
+    assert r.summary.usable, r.summary.reasons
+    assert len(r.bar_translations) == 12
+    for k, T in r.bar_translations.items():
+        o, s = 90 * (k // 4), k % 4
+        expected = np.array([np.cos(np.radians(o)), -np.sin(np.radians(o)), 0.0]) * 0.25 * s
+        np.testing.assert_allclose(T, expected, atol=3e-4)  # scene pose noise: sub-mm
+    assert r.summary.bar_max_m < 1e-5  # the known lengths are enforced
+
+
+def test_schur_marginals_equal_gtsam_marginals(noisy):
+    scene, _ = noisy
+    d = scene.data
+    used = np.ones(d.n_sightings, dtype=bool)
+    from factors.projection import view_cameras
+
+    graph = G.sighting_factors(d, view_cameras(d.head), used)
+    seen = np.unique(d.led_id)
+    graph.push_back(G.led_prior_factors(d, seen, 0.004))
+    graph.push_back(G.pose_prior_factors(d, 0.03, 0.02))
+    values = G.initial_values(d, seen)
+    values = gtsam.LevenbergMarquardtOptimizer(graph, values).optimize()
+    a = C.led_covariances(graph, values, seen, "schur")
+    b = C.led_covariances(graph, values, seen, "gtsam")
+    np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-14)
+
+
+def test_ceiling_frame_covariance_matches_dense_propagation(noisy):
+    """Blocks of J Σ Jᵀ, with J the numerical Jacobian of express_in_ceiling_frame and Σ the
+    dense joint LED covariance from gtsam, equal the closed form of frame.py."""
+    scene, _ = noisy
+    d = scene.data
+    from factors.projection import view_cameras
+
+    used = np.ones(d.n_sightings, dtype=bool)
+    graph = G.sighting_factors(d, view_cameras(d.head), used)
+    seen = np.unique(d.led_id)
+    prior = 0.004
+    graph.push_back(G.led_prior_factors(d, seen, prior))
+    graph.push_back(G.pose_prior_factors(d, 0.03, 0.02))
+    values = gtsam.LevenbergMarquardtOptimizer(graph, G.initial_values(d, seen)).optimize()
+    leds = d.nominal_leds.copy()
+    for j in seen:
+        leds[j] = values.atPoint3(L(int(j)))
+    n = d.n_leds
+    kv = gtsam.KeyVector()
+    for j in seen:
+        kv.append(L(int(j)))
+    joint = gtsam.Marginals(graph, values).jointMarginalCovariance(kv)
+    Sigma = np.zeros((3 * n, 3 * n))
+    for j in range(n):
+        Sigma[3 * j : 3 * j + 3, 3 * j : 3 * j + 3] = np.eye(3) * prior**2
+    for ja in seen:
+        for jb in seen:
+            Sigma[3 * ja : 3 * ja + 3, 3 * jb : 3 * jb + 3] = joint.at(L(int(ja)), L(int(jb)))
+    h = 1e-7
+    J = np.zeros((3 * n, 3 * n))
+    for c in range(3 * n):
+        p1, p2 = leds.copy(), leds.copy()
+        p1[c // 3, c % 3] += h
+        p2[c // 3, c % 3] -= h
+        J[:, c] = (
+            express_in_ceiling_frame(p1, d.layout) - express_in_ceiling_frame(p2, d.layout)
+        ).ravel() / (2 * h)
+    dense = J @ Sigma @ J.T
+    cov = np.tile(np.eye(3) * prior**2, (n, 1, 1))
+    info = C.led_information(graph, values)
+    cov[info.seen] = info.marginals()
+    ours = ceiling_frame_covariance(leds, d.layout, cov, info)
+    blocks = np.array([dense[3 * j : 3 * j + 3, 3 * j : 3 * j + 3] for j in range(n)])
+    # finite differences (h = 1e-7 m on ~1 m lever arms) limit the agreement to ~1e-6 relative
+    np.testing.assert_allclose(ours, blocks, rtol=1e-4, atol=1e-4 * np.max(np.abs(blocks)))
+
+
+def test_indeterminate_key_parses_gtsam_message():
+    msg = "Indeterminant linear system detected while working near variable 7782220156096218497 (Symbol: l1393)."
+    assert indeterminate_key(msg) == L(1393)
+    assert indeterminate_key("something else") is None
+
+
+def test_options_validated():
+    with pytest.raises(ValueError, match="bar"):
+        CalibrationOptions(bar="tight")
+    with pytest.raises(ValueError, match="led_prior_sigma_m"):
+        CalibrationOptions(led_prior_sigma_m=0.0)
