@@ -1,0 +1,46 @@
+"""End-to-end: simulated trajectory datasets on disk -> ``hiball track`` -> outputs."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from hiball_graph.cli import main
+from hiball_graph.simulate.trajectory import (
+    TrajectoryOptions,
+    simulate_trajectory,
+    write_trajectory_datasets,
+)
+
+
+def test_track_command_writes_poses_summary_plots_and_rrd(tmp_path):
+    sim = simulate_trajectory(TrajectoryOptions(duration_s=1.0, seed=21))
+    meas, _truth = write_trajectory_datasets(sim, tmp_path / "sim")
+    assert (meas / "ceiling.csv").exists() and (meas / "head.json").exists()
+    for method in ("isam2", "scaat"):
+        out = tmp_path / f"track_{method}"
+        rc = main(
+            [
+                "track",
+                str(tmp_path / "sim"),
+                "--ceiling",
+                str(meas / "ceiling.csv"),
+                "--method",
+                method,
+                "-o",
+                str(out),
+            ]
+        )
+        assert rc == 0
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["truth"] is not None  # found beside the measurements
+        e = summary["errors_vs_truth"]
+        assert e["rms_pos_mm"] < 2.0 and e["rms_rot_deg"] < 0.08
+        assert summary["latency"]["p50_ms"] > 0 and summary["sightings"] == len(sim.stream)
+        lines = (out / "poses.csv").read_text().splitlines()
+        assert lines[0].startswith("t,x,y,z,qw,qx,qy,qz,sigma_x_m")
+        row = np.array(lines[-1].split(",")[:8], dtype=float)
+        assert abs(np.linalg.norm(row[4:8]) - 1.0) < 1e-9
+        for name in ("errors.png", "latency.png", "track.rrd"):
+            assert (out / name).stat().st_size > 1000
