@@ -26,6 +26,7 @@ import numpy as np
 from hiball_graph.calibration.problem import campaign_from_dataset
 from hiball_graph.calibration.solve import CalibrationOptions, calibrate
 from hiball_graph.ceiling import CeilingLayout, nominal_map
+from hiball_graph.compare import align_maps
 from hiball_graph.dataset import load_dataset
 from hiball_graph.fileio import atomic_write_text
 from hiball_graph.head import load_head
@@ -59,8 +60,12 @@ def _simulate(root: Path, name: str, options: StaticOptions) -> Path:
     return root / name
 
 
-def _score(map_ids, map_xyz, val_bar: Path, val_rand: Path) -> dict:
+def _score(map_ids, map_xyz, val_bar: Path, val_rand: Path, truth_xyz: np.ndarray) -> dict:
     out = {}
+    # the gauge: the map's ceiling frame is defined by a few edge LEDs (SPEC §1); to separate the
+    # frame definition's error from the map's shape error, poses are also compared after the
+    # rigid alignment of the map onto the true map
+    R_al, t_al, _ = align_maps(map_xyz, truth_xyz)
     ds = load_dataset(val_bar / "measurements")
     head = load_head(ds.file_path("head"))
     solved = solve_poses(head, sightings_from_dataset(ds), map_ids, map_xyz)
@@ -95,6 +100,12 @@ def _score(map_ids, map_xyz, val_bar: Path, val_rand: Path) -> dict:
     out["rand_pos_max_mm"] = 1e3 * float(pos.max())
     out["rand_pos_rms_mm"] = 1e3 * float(np.sqrt(np.mean(pos**2)))
     out["rand_rot_max_deg"] = float(rot.max())
+    t_al_est = solved.t[ok] @ R_al.T + t_al
+    pos_al = np.linalg.norm(t_al_est - t_true, axis=1)
+    pe_al = pose_errors(R_al @ solved.R[ok], t_al_est, rotation_from_quat(q), t_true)
+    out["rand_pos_al_max_mm"] = 1e3 * float(pos_al.max())
+    out["rand_pos_al_rms_mm"] = 1e3 * float(np.sqrt(np.mean(pos_al**2)))
+    out["rand_rot_al_max_deg"] = float(np.degrees(np.linalg.norm(pe_al.rotation_rad, axis=1)).max())
     out["rand_failed"] = int(np.count_nonzero(~ok))
     return out
 
@@ -120,8 +131,9 @@ def main() -> int:
 
     rows = {}
     ids = np.arange(layout.n_leds)
-    rows["before"] = _score(ids, nominal_map(layout), val_bar, val_rand)
     truth_leds = load_dataset(camp22 / "truth").table("truth_ceiling")
+    truth_xyz = np.column_stack([truth_leds[k] for k in "xyz"])
+    rows["before"] = _score(ids, nominal_map(layout), val_bar, val_rand, truth_xyz)
     timings = {}
     failures: dict[str, str] = {}
     for key, camp, bar in (
@@ -138,7 +150,7 @@ def main() -> int:
             failures[key] = str(exc)
             continue
         timings[key] = time.perf_counter() - t0
-        rows[key] = _score(ids, result.leds, val_bar, val_rand)
+        rows[key] = _score(ids, result.leds, val_bar, val_rand, truth_xyz)
         led_err = np.linalg.norm(
             result.leds - np.column_stack([truth_leds[k] for k in "xyz"]), axis=1
         )
@@ -158,18 +170,20 @@ def main() -> int:
         "(bar metric, SPEC §7) and 1000 random poses (errors against truth).",
         "",
         "| method | max bar translation error, mm (thesis) | max orientation error x/y/z, deg (thesis) "
-        "| random poses: max / RMS position error, mm | max orientation error, deg |",
-        "|---|---|---|---|---|",
+        "| random poses: max / RMS position error, mm | max orientation error, deg "
+        "| same after rigid map alignment: max / RMS mm, max deg |",
+        "|---|---|---|---|---|---|",
     ]
     for key, reason in failures.items():
-        lines.append(f"| {LABELS[key]} | failed: {reason} | | | |")
+        lines.append(f"| {LABELS[key]} | failed: {reason} | | | | |")
     for key, row in rows.items():
         th_t, th_o = THESIS[key]
         o = "/".join(f"{x:.6f}" for x in row["orient_max_deg"])
         tho = "/".join(f"{x:.6f}" for x in th_o) if th_o else "n/a"
         lines.append(
             f"| {LABELS[key]} | {row['bar_max_mm']:.3f} ({th_t:.3f}) | {o} ({tho}) | "
-            f"{row['rand_pos_max_mm']:.3f} / {row['rand_pos_rms_mm']:.3f} | {row['rand_rot_max_deg']:.4f} |"
+            f"{row['rand_pos_max_mm']:.3f} / {row['rand_pos_rms_mm']:.3f} | {row['rand_rot_max_deg']:.4f} | "
+            f"{row['rand_pos_al_max_mm']:.3f} / {row['rand_pos_al_rms_mm']:.3f}, {row['rand_rot_al_max_deg']:.4f} |"
         )
     lines += [
         "",

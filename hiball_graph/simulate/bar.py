@@ -168,22 +168,29 @@ def thesis_positions(extent_xy: tuple[float, float], z: float, n: int) -> list[B
 def edge_positions(
     extent_xy: tuple[float, float], z: float, n: int = 15, margin_m: float = 1.0
 ) -> list[BarPlacement]:
-    """Validation bar positions within ``margin_m`` of the edges (thesis §4.2.4, fig. 4.6)."""
+    """Validation bar positions near the edges (thesis §4.2.4, fig. 4.6): evenly spaced on the
+    rectangle ``margin_m`` inside the edges, each bar lying along that rectangle's side with all
+    its stations at least ``margin_m`` from the edges, so that every pose sees enough LEDs."""
     ex, ey = extent_xy
-    d = margin_m * 0.6
-    perimeter = 2 * (ex - 2 * d) + 2 * (ey - 2 * d)
+    half_bar = 0.375
+    d = margin_m
+    a, b = ex - 2 * d, ey - 2 * d
+    if a <= 2 * half_bar or b <= 2 * half_bar:
+        raise ValueError(f"ceiling {ex:.2f} x {ey:.2f} m too small for bars {margin_m} m inside")
+    # bar centres on the rectangle, kept half a bar away from its corners
+    ua, ub = a - 2 * half_bar, b - 2 * half_bar
+    perimeter = 2 * (ua + ub)
     out = []
     for k in range(n):
         s = (k + 0.5) * perimeter / n
-        a, b = ex - 2 * d, ey - 2 * d
-        if s < a:
-            x, y, yaw = d + s, d, 0.0
-        elif s < a + b:
-            x, y, yaw = ex - d, d + s - a, math.pi / 2
-        elif s < 2 * a + b:
-            x, y, yaw = ex - d - (s - a - b), ey - d, 0.0
+        if s < ua:
+            x, y, yaw = d + half_bar + s, d, 0.0
+        elif s < ua + ub:
+            x, y, yaw = ex - d, d + half_bar + s - ua, math.pi / 2
+        elif s < 2 * ua + ub:
+            x, y, yaw = ex - d - half_bar - (s - ua - ub), ey - d, 0.0
         else:
-            x, y, yaw = d, ey - d - (s - 2 * a - b), math.pi / 2
+            x, y, yaw = d, ey - d - half_bar - (s - 2 * ua - ub), math.pi / 2
         out.append(BarPlacement(float(x), float(y), yaw, z))
     return out
 
