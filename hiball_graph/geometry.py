@@ -97,45 +97,30 @@ def rotation_from_quat(q: np.ndarray) -> np.ndarray:
 
 
 def quat_from_rotation(R: np.ndarray) -> np.ndarray:
-    """Rotation matrices (..., 3, 3) -> unit quaternions (w, x, y, z) with w >= 0 (..., 4)."""
+    """Rotation matrices (..., 3, 3) -> unit quaternions (w, x, y, z) with w >= 0 (..., 4).
+
+    Shepperd's method, vectorized: each matrix uses the largest of the four squared components.
+    """
     R = np.asarray(R, dtype=float)
     m = R.reshape(-1, 3, 3)
-    out = np.empty((m.shape[0], 4))
-    tr = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
-    for i in range(m.shape[0]):
-        a = m[i]
-        if tr[i] > 0:
-            s = 2.0 * np.sqrt(tr[i] + 1.0)
-            out[i] = [
-                0.25 * s,
-                (a[2, 1] - a[1, 2]) / s,
-                (a[0, 2] - a[2, 0]) / s,
-                (a[1, 0] - a[0, 1]) / s,
-            ]
-        elif a[0, 0] > a[1, 1] and a[0, 0] > a[2, 2]:
-            s = 2.0 * np.sqrt(1.0 + a[0, 0] - a[1, 1] - a[2, 2])
-            out[i] = [
-                (a[2, 1] - a[1, 2]) / s,
-                0.25 * s,
-                (a[0, 1] + a[1, 0]) / s,
-                (a[0, 2] + a[2, 0]) / s,
-            ]
-        elif a[1, 1] > a[2, 2]:
-            s = 2.0 * np.sqrt(1.0 + a[1, 1] - a[0, 0] - a[2, 2])
-            out[i] = [
-                (a[0, 2] - a[2, 0]) / s,
-                (a[0, 1] + a[1, 0]) / s,
-                0.25 * s,
-                (a[1, 2] + a[2, 1]) / s,
-            ]
-        else:
-            s = 2.0 * np.sqrt(1.0 + a[2, 2] - a[0, 0] - a[1, 1])
-            out[i] = [
-                (a[1, 0] - a[0, 1]) / s,
-                (a[0, 2] + a[2, 0]) / s,
-                (a[1, 2] + a[2, 1]) / s,
-                0.25 * s,
-            ]
+    m00, m11, m22 = m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]
+    squares = np.stack(
+        [1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], axis=1
+    )
+    k = np.argmax(squares, axis=1)
+    s = 2.0 * np.sqrt(np.maximum(squares[np.arange(len(m)), k], 1e-300))
+    d21, d02, d10 = m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]
+    s01, s02, s12 = m[:, 0, 1] + m[:, 1, 0], m[:, 0, 2] + m[:, 2, 0], m[:, 1, 2] + m[:, 2, 1]
+    candidates = np.stack(
+        [
+            np.stack([0.25 * s, d21 / s, d02 / s, d10 / s], axis=1),
+            np.stack([d21 / s, 0.25 * s, s01 / s, s02 / s], axis=1),
+            np.stack([d02 / s, s01 / s, 0.25 * s, s12 / s], axis=1),
+            np.stack([d10 / s, s02 / s, s12 / s, 0.25 * s], axis=1),
+        ],
+        axis=1,
+    )
+    out = candidates[np.arange(len(m)), k]
     out /= np.linalg.norm(out, axis=1, keepdims=True)
     out[out[:, 0] < 0] *= -1.0
     return out.reshape(*R.shape[:-2], 4)
