@@ -28,11 +28,18 @@ centres N(0, 0.2 mm) per axis, sensor tilt N(0, 2 mrad) about each in-plane axis
 N(0, 5 mrad), LEPD scale N(0, 1 %) per axis, skew (v axis rotated in the plane) N(0, 2 mrad). The
 initial UNC model, which keeps the mechanical lens centres, sees these as ~1e-3 residuals
 (parallax between the three LED distances); the revised model of §5.3 absorbs them exactly.
+
+``load_goniometer_truth(dir)`` reads back the true head of a goniometer simulation (its truth
+dataset: head_truth.json, and the geometry and distortion in the metadata), so that a ceiling
+campaign can be simulated with the very head a goniometer campaign calibrated
+(``hiball simulate campaign --true-head``).
 """
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -42,12 +49,22 @@ from hiball_graph.head import (
     N_VIEWS,
     VIEW_SENSOR,
     HeadGeometry,
+    HeadModel,
+    load_head,
     model_from_geometry,
     nominal_geometry,
+    project_head,
     ray_plane_measurement,
 )
 
-__all__ = ["Distortion", "TrueHead", "nominal_true_head", "perturbed_head"]
+__all__ = [
+    "Distortion",
+    "GoniometerTruthHead",
+    "TrueHead",
+    "load_goniometer_truth",
+    "nominal_true_head",
+    "perturbed_head",
+]
 
 K1_SIGMA = 5e-3
 K2_SIGMA = 2e-3
@@ -224,3 +241,73 @@ def perturbed_head(
         v_axes[s] = R @ (hv * scale[1] * a2_skewed)
     geometry = HeadGeometry(lenses, centres, u_axes, v_axes, nom.usable_limit)
     return TrueHead(geometry, _random_distortion(rng, geometry, distortion_level))
+
+
+@dataclass(frozen=True)
+class GoniometerTruthHead:
+    """The true head of a goniometer simulation, read back from its truth dataset.
+
+    pinhole: head_truth.json (``model_from_geometry`` of the true geometry, no tables);
+    geometry: the true physical geometry (metadata ``true_geometry``); distortion: the true
+    distortion (metadata ``distortion``); source: the truth dataset directory; dataset_id: its id.
+    """
+
+    pinhole: HeadModel
+    geometry: HeadGeometry
+    distortion: Distortion
+    source: str
+    dataset_id: str
+
+    def measure(self, views: np.ndarray, p_H: np.ndarray) -> np.ndarray:
+        """Noise-free measured (u, v) (N, 2): distortion.apply(views, project_head(pinhole).uv).
+
+        ``project_head`` of ``model_from_geometry(g)`` equals ``ray_plane_measurement(g)``, so this
+        is what the goniometer simulation measured (``TrueHead.measure``), to rounding.
+        """
+        views = np.asarray(views, dtype=np.int64)
+        uv = project_head(self.pinhole, views, p_H).uv
+        if self.distortion.is_identity:
+            return uv
+        return self.distortion.apply(views, uv)
+
+
+def load_goniometer_truth(path: str | os.PathLike[str]) -> GoniometerTruthHead:
+    """Read the true head of a goniometer simulation: ``path`` is its truth dataset (``OUT/truth``)
+    or the simulation's ``OUT``. Raises ``ValueError`` when it is not one."""
+    from hiball_graph.dataset import load_dataset
+
+    root = Path(path)
+    if not (root / "manifest.json").exists() and (root / "truth" / "manifest.json").exists():
+        root = root / "truth"
+    ds = load_dataset(root, expected_kind="truth")
+    meta = ds.metadata
+    missing = [k for k in ("true_geometry", "distortion") if k not in meta]
+    if missing or not ds.has_file("head_truth"):
+        what = ", ".join(
+            [f"metadata.{k}" for k in missing]
+            + ([] if ds.has_file("head_truth") else ["head_truth.json"])
+        )
+        raise ValueError(f"{root}: not the truth of a goniometer simulation (no {what})")
+    g = meta["true_geometry"]
+    pinhole = load_head(ds.file_path("head_truth"))
+    geometry = HeadGeometry(
+        np.array(g["lens_centres_m"], float),
+        np.array(g["sensor_centres_m"], float),
+        np.array(g["sensor_u_axes_m"], float),
+        np.array(g["sensor_v_axes_m"], float),
+        pinhole.usable_limit,
+    )
+    if pinhole.tables:
+        raise ValueError(f"{root}: head_truth.json must be a pinhole model without tables")
+    geometric = model_from_geometry(geometry)
+    worst = max(
+        float(np.max(np.abs(getattr(pinhole, k) - getattr(geometric, k))))
+        for k in ("lens_centres", "view_rotations", "fx", "fy", "skew", "u0", "v0")
+    )
+    if worst > 1e-9:
+        raise ValueError(
+            f"{root}: head_truth.json disagrees with metadata.true_geometry (by {worst:.3g})"
+        )
+    return GoniometerTruthHead(
+        pinhole, geometry, Distortion.from_dict(meta["distortion"]), str(root), ds.dataset_id
+    )

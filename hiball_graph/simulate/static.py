@@ -71,6 +71,8 @@ class StaticOptions:
     head: str = "nominal"  # true head: "nominal" or "perturbed"
     seed: int = 0
     user_head_path: str | None = None  # head model the user has; None: the true pinhole model
+    # true head = that of a goniometer simulation (its truth dir); overrides `head` (SPEC §8)
+    true_head_path: str | None = None
     lepd_config: lepd.LepdConfig = field(default_factory=lepd.LepdConfig)
 
     def __post_init__(self) -> None:
@@ -82,6 +84,8 @@ class StaticOptions:
             raise ValueError("n_readings must be >= 2 (the sample sigma needs two readings)")
         if self.head not in ("nominal", "perturbed"):
             raise ValueError(f"head must be 'nominal' or 'perturbed', not {self.head!r}")
+        if self.true_head_path is not None and self.head != "nominal":
+            raise ValueError("true_head_path replaces head: leave head at 'nominal'")
 
 
 @dataclass(frozen=True)
@@ -115,6 +119,11 @@ class StaticSimulation:
 
 def _true_head(options: StaticOptions, rng: np.random.Generator):
     """(geometry, measure function) of the true head."""
+    if options.true_head_path is not None:
+        from hiball_graph.simulate.head_truth import load_goniometer_truth
+
+        gonio = load_goniometer_truth(options.true_head_path)
+        return gonio.geometry, gonio.measure
     if options.head == "perturbed":
         from hiball_graph.simulate.head_truth import perturbed_head
 
@@ -354,9 +363,11 @@ def write_static_datasets(
                 "head", json.dumps(head_to_dict(sim.head_model), indent=1).encode(), "head.json"
             )
         truth_meta = {
-            "true_head": opts.head,
+            "true_head": opts.head if opts.true_head_path is None else "goniometer truth",
             "bar_imperfect": opts.bar_imperfect,
         }
+        if opts.true_head_path is not None:
+            truth_meta["true_head_source"] = str(opts.true_head_path)
         if sim.bar is not None:
             truth_meta["bar"] = {
                 "station_x_m": sim.bar.station_x_m.tolist(),
