@@ -49,6 +49,13 @@ def _add_static_arguments(p: argparse.ArgumentParser, kind: str) -> None:
         "pose guesses), e.g. from `hiball intrinsics`; default: the true head's pinhole model",
     )
     p.add_argument(
+        "--true-head",
+        metavar="GONIO_TRUTH_DIR",
+        help="true head = that of a goniometer simulation (its OUT or OUT/truth: head_truth.json "
+        "and the true distortion); replaces --head. Pair with --head-model HEAD_JSON from "
+        "`hiball intrinsics` on that simulation to study the estimated head",
+    )
+    p.add_argument(
         "--perfect-bar",
         action="store_true",
         help="switch off the bar imperfections of thesis tables 5.3-5.4 (on by default)",
@@ -113,6 +120,7 @@ def _run_static(args: argparse.Namespace) -> int:
         "bar_spacing_m": args.bar_spacing,
         "seed": args.seed,
         "user_head_path": args.head_model,
+        "true_head_path": args.true_head,
     }
     if args.kind == "campaign":
         options = StaticOptions(n_bar_positions=args.positions, head_depth_m=args.depth, **common)

@@ -85,7 +85,9 @@ class StaticOptions:
         if self.head not in ("nominal", "perturbed"):
             raise ValueError(f"head must be 'nominal' or 'perturbed', not {self.head!r}")
         if self.true_head_path is not None and self.head != "nominal":
-            raise ValueError("true_head_path replaces head: leave head at 'nominal'")
+            raise ValueError(
+                "true_head_path (--true-head) replaces head (--head): leave it nominal"
+            )
 
 
 @dataclass(frozen=True)
