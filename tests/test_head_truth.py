@@ -1,12 +1,19 @@
 """The simulated true head: identity distortion, agreement with the pinhole model, magnitudes of
-machining errors and distortion, determinism and serialization."""
+machining errors and distortion, determinism and serialization; the true head of a goniometer
+simulation read back and reused by static campaigns (``--true-head``)."""
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from hiball_graph import head as hd
-from hiball_graph.simulate.head_truth import Distortion, nominal_true_head, perturbed_head
+from hiball_graph.simulate.head_truth import (
+    Distortion,
+    load_goniometer_truth,
+    nominal_true_head,
+    perturbed_head,
+)
 
 
 def _points(model, view, rng, n=200, d=1.0):
@@ -70,3 +77,81 @@ def test_perturbed_head_is_deterministic_and_distortion_round_trips():
     uv = np.random.default_rng(0).uniform(-1, 1, (50, 2))
     views = np.arange(50) % 26
     np.testing.assert_array_equal(back.apply(views, uv), a.distortion.apply(views, uv))
+
+
+# -- the true head of a goniometer simulation, reused by static campaigns (--true-head) ---------
+@pytest.fixture(scope="module")
+def gonio_dir(tmp_path_factory):
+    """A small noise-free goniometer simulation (3 views, 1 deg step) written to disk."""
+    from hiball_graph.simulate import goniometer as gsim
+
+    opts = gsim.GoniometerOptions(step_deg=1.0, seed=5, views=(0, 7, 20), noise=False)
+    sim = gsim.simulate_goniometer(opts)
+    out = tmp_path_factory.mktemp("gonio") / "gonio"
+    gsim.write_goniometer_datasets(sim, out, "test-gonio")
+    return out, sim
+
+
+def test_true_head_option_reproduces_goniometer_measurements_exactly(gonio_dir):
+    """Noise-free sightings through ``--true-head`` equal the goniometer's readings to rounding:
+    project_head of the true pinhole (head_truth.json) then the true distortion."""
+    from hiball_graph.simulate.goniometer import led_in_head
+    from hiball_graph.simulate.static import StaticOptions, _true_head
+
+    out, sim = gonio_dir
+    p_H = led_in_head(sim.azimuth, sim.elevation, sim.distance, sim.options.axis_offset_m)
+    for path in (out, out / "truth"):  # OUT or OUT/truth
+        geometry, measure = _true_head(
+            StaticOptions(true_head_path=str(path)), np.random.default_rng(0)
+        )
+        np.testing.assert_array_equal(geometry.lens_centres, sim.true_head.geometry.lens_centres)
+        uv = measure(sim.view, p_H)
+        assert len(uv) > 300
+        np.testing.assert_array_equal(sim.uv, sim.uv_true)  # noise-free readings
+        np.testing.assert_allclose(uv, sim.uv, rtol=0, atol=1e-13)
+    # the distortion matters (~1e-3): the undistorted pinhole alone is far from the readings
+    pinhole = load_goniometer_truth(out).pinhole
+    assert np.abs(hd.project_head(pinhole, sim.view, p_H).uv - sim.uv).max() > 1e-4
+
+
+def test_true_head_option_in_a_static_simulation(gonio_dir, tmp_path):
+    """A validation set simulated with --true-head: its truth holds the goniometer's true pinhole,
+    and its measurements agree with that head (distorted) within the noise, not with the nominal."""
+    from hiball_graph.cli import main
+    from hiball_graph.dataset import load_dataset
+
+    out, _ = gonio_dir
+    dest = tmp_path / "val"
+    argv = ["simulate", "validation", "-o", str(dest), "--rows", "14", "--strips", "5"]
+    assert main([*argv, "--poses", "20", "--seed", "2", "--true-head", str(out)]) == 0
+    assert main([*argv, "--poses", "10", "--true-head", str(out), "--head", "perturbed"]) == 2
+    truth = load_dataset(dest / "truth")
+    assert truth.metadata["true_head"] == "goniometer truth"
+    assert truth.read_file("head_truth") == (out / "truth" / "head_truth.json").read_bytes()
+    s = load_dataset(dest / "measurements").table("sightings")
+    tp, tc = truth.table("truth_poses"), truth.table("truth_ceiling")
+    from hiball_graph.geometry import rotation_from_quat
+
+    R = rotation_from_quat(np.column_stack([tp[k] for k in ("qw", "qx", "qy", "qz")]))
+    t = np.column_stack([tp[k] for k in "xyz"])
+    leds = np.column_stack([tc[k] for k in "xyz"])
+    i = np.searchsorted(tp["pose_id"], s["pose_id"])
+    p_H = np.einsum("nji,nj->ni", R[i], leds[s["led_id"]] - t[i])
+    uv = np.column_stack([s["u"], s["v"]])
+    sem = np.column_stack([s["sigma_u"], s["sigma_v"]])
+    gonio = load_goniometer_truth(out)
+    chi = (uv - gonio.measure(s["view"], p_H)) / sem
+    chi_nominal = (uv - hd.project_head(hd.nominal_head(), s["view"], p_H).uv) / sem
+    assert len(chi) > 500
+    assert 0.7 < np.sqrt(np.mean(chi**2)) < 1.5  # consistent with the goniometer's true head
+    assert np.sqrt(np.mean(chi_nominal**2)) > 10  # and not with the nominal design
+
+
+def test_load_goniometer_truth_rejects_other_truth(tmp_path):
+    from hiball_graph.ceiling import CeilingLayout
+    from hiball_graph.simulate.static import StaticOptions, simulate_static, write_static_datasets
+
+    opts = StaticOptions(layout=CeilingLayout(14, 5), kind="validation", n_random_poses=3, seed=1)
+    write_static_datasets(simulate_static(opts), tmp_path / "v", "test-v")
+    with pytest.raises(ValueError, match="not the truth of a goniometer simulation"):
+        load_goniometer_truth(tmp_path / "v")

@@ -167,3 +167,24 @@ def test_full_campaign_tables_within_ten_percent_of_floor():
     assert res.stats_tables.rms < 1.1 * res.noise_floor
     err = np.linalg.norm(res.head.lens_centres - sim.true_head.geometry.lens_centres, axis=1)
     assert np.max(err) < 20e-6 and abs(res.axis_offset_m - 5e-4) < 20e-6
+
+
+def test_tables_fitted_to_a_known_distortion_invert_it():
+    """``tables_from_function`` on a perturbed head's true distortion (up to ~1e-2): the tables
+    map measured back to ideal within 3e-5 on the usable square (bilinear 25x25 interpolation
+    error of a smooth field), RMS < 1e-5, far under the ~1.5e-4 noise of a ceiling sighting."""
+    from hiball_graph.intrinsics.tables import tables_from_function
+
+    distortion = perturbed_head(np.random.default_rng(4)).distortion
+    views = (0, 6, 13, 25)
+    tables = tables_from_function(distortion.apply, views=views)
+    assert [t.view for t in tables] == list(views)
+    head = hd.nominal_head().with_tables(tables)
+    rng = np.random.default_rng(1)
+    ideal = rng.uniform(-0.8, 0.8, (4000, 2))
+    v = np.array(views)[np.arange(4000) % 4]
+    measured = distortion.apply(v, ideal)
+    assert np.abs(measured - ideal).max() > 1e-3  # there is something to correct
+    err = head.ideal_from_measured(v, measured) - ideal
+    assert np.abs(err).max() < 3e-5
+    assert np.sqrt(np.mean(err**2)) < 1e-5

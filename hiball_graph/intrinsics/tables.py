@@ -13,17 +13,23 @@ along v and the mixed difference, the nodes g minimize
 i.e. ``smoothing`` is relative to the mean data weight per node. Nodes without data are filled by
 the curvature penalty (a smooth, nearly linear extension), so the table is defined on the whole
 sensor even though only |u|, |v| <= 0.8 carries data.
+
+``tables_from_function`` fits the tables to a known distortion function instead of residuals
+(noise-free, on a dense grid): the best correction a table can represent, e.g. for a simulated
+head whose distortion is known.
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable, Iterable
 
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from hiball_graph.head import TABLE_SIZE, CorrectionTable
+from hiball_graph.head import N_VIEWS, TABLE_SIZE, CorrectionTable
 
-__all__ = ["bilinear_basis", "fit_table", "second_difference_operator"]
+__all__ = ["bilinear_basis", "fit_table", "second_difference_operator", "tables_from_function"]
 
 
 def bilinear_basis(uv: np.ndarray, size: int = TABLE_SIZE) -> sp.csr_matrix:
@@ -85,3 +91,37 @@ def fit_table(
         g = spla.spsolve((N + lam * DtD).tocsc(), AtW @ r[:, k])
         grids.append(np.asarray(g).reshape(size, size))
     return CorrectionTable(int(view), float(distance_m), grids[0], grids[1])
+
+
+def tables_from_function(
+    measured_from_ideal: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    views: Iterable[int] = range(N_VIEWS),
+    distance_m: float = 1.0,
+    size: int = TABLE_SIZE,
+    samples: int = 161,
+    smoothing: float = 1e-4,
+) -> tuple[CorrectionTable, ...]:
+    """One table per view fitted to a known distortion, noise-free.
+
+    ``measured_from_ideal(views (N,), uv_ideal (N, 2)) -> uv_measured (N, 2)`` is sampled on a
+    ``samples`` x ``samples`` grid of ideal points over [-1, 1]^2; the points measured inside
+    [-1, 1]^2 are fitted with targets ideal - measured (``fit_table``, equal weights). The
+    distortion is taken as distance-independent: one table per view at ``distance_m``.
+    """
+    t = np.linspace(-1.0, 1.0, samples)
+    ideal = np.stack(np.meshgrid(t, t, indexing="xy"), axis=-1).reshape(-1, 2)
+    tables = []
+    for v in views:
+        measured = np.asarray(measured_from_ideal(np.full(len(ideal), int(v)), ideal), float)
+        inside = np.all(np.isfinite(measured), axis=1) & np.all(np.abs(measured) <= 1.0, axis=1)
+        tables.append(
+            fit_table(
+                int(v),
+                distance_m,
+                measured[inside],
+                ideal[inside] - measured[inside],
+                size=size,
+                smoothing=smoothing,
+            )
+        )
+    return tuple(tables)
