@@ -92,19 +92,36 @@ class LedMap:
 
 
 def iter_sightings(
-    t: np.ndarray, led_id: np.ndarray, view: np.ndarray, uv: np.ndarray, sigma: np.ndarray
+    t: np.ndarray,
+    led_id: np.ndarray,
+    view: np.ndarray,
+    uv: np.ndarray,
+    sigma: np.ndarray,
+    chunk: int = 4096,
 ) -> Iterator[Sighting]:
-    """Sightings from column arrays (a dataset table or a simulated stream), in order."""
-    for row in zip(
-        np.asarray(t, float).tolist(),
-        np.asarray(led_id).tolist(),
-        np.asarray(view).tolist(),
-        np.asarray(uv, float)[:, 0].tolist(),
-        np.asarray(uv, float)[:, 1].tolist(),
-        np.asarray(sigma, float).tolist(),
-        strict=True,
-    ):
-        yield Sighting(*row)
+    """Sightings from column arrays (a dataset table or a simulated stream), in order. Rows are
+    converted to Python values ``chunk`` at a time, so the iterator's memory stays bounded
+    whatever the stream's length."""
+    t = np.asarray(t, float)
+    led_id = np.asarray(led_id)
+    view = np.asarray(view)
+    uv = np.asarray(uv, float)
+    sigma = np.asarray(sigma, float)
+    n = len(t)
+    if not (len(led_id) == len(view) == len(uv) == len(sigma) == n):
+        raise ValueError("iter_sightings: columns of different lengths")
+    for a in range(0, n, chunk):
+        b = min(a + chunk, n)
+        for row in zip(
+            t[a:b].tolist(),
+            led_id[a:b].tolist(),
+            view[a:b].tolist(),
+            uv[a:b, 0].tolist(),
+            uv[a:b, 1].tolist(),
+            sigma[a:b].tolist(),
+            strict=True,
+        ):
+            yield Sighting(*row)
 
 
 class SingleProjector:

@@ -17,7 +17,7 @@ import numpy as np
 import psutil
 
 from hiball_graph.geometry import quat_from_rotation
-from hiball_graph.tracking.common import PoseEstimate, Sighting
+from hiball_graph.tracking.common import Sighting
 
 __all__ = ["TrackRun", "run_tracker"]
 
@@ -52,6 +52,17 @@ class TrackRun:
         return len(self.latency_s) / self.wall_s if self.wall_s > 0 else float("nan")
 
 
+_STATUS = ("init", "tracking")
+
+
+def _grow(a: np.ndarray, n: int) -> np.ndarray:
+    out = np.zeros((n, *a.shape[1:]), dtype=a.dtype)
+    if a.dtype.kind == "f":
+        out[:] = np.nan
+    out[: len(a)] = a
+    return out
+
+
 def run_tracker(
     tracker,
     sightings: Iterable[Sighting],
@@ -59,56 +70,91 @@ def run_tracker(
     progress: bool = False,
     total: int | None = None,
 ) -> TrackRun:
-    """Feed every sighting to ``tracker.process`` and collect the results (module docstring)."""
+    """Feed every sighting to ``tracker.process`` and collect the results (module docstring).
+
+    Records are preallocated numpy arrays sized to ``total`` (the stream length when known; they
+    double when a stream turns out longer), so the loop allocates nothing per sighting and the
+    resident memory measured at its start already includes them: a growth of RSS over the run
+    is the tracker's, not the bookkeeping's. An estimate is stored as it arrives (at most one per
+    sighting).
+    """
+    cap = max(int(total) if total else 4096, 1)
+    lat = np.full(cap, np.nan)
+    ts = np.full(cap, np.nan)
+    d2 = np.full(cap, np.nan)
+    inn = np.full((cap, 2), np.nan)
+    e_t = np.full(cap, np.nan)
+    e_R = np.full((cap, 3, 3), np.nan)
+    e_p = np.full((cap, 3), np.nan)
+    e_sp = np.full((cap, 3), np.nan)
+    e_sr = np.full((cap, 3), np.nan)
+    e_st = np.zeros(cap, dtype=np.int8)
+    n_mem = 2 + cap // max(memory_every, 1)
+    mem = np.full(n_mem, np.nan)
+    mem_at = np.zeros(n_mem, dtype=np.int64)
     proc = psutil.Process()
-    mem, mem_at = [proc.memory_info().rss / 2**20], [0]
-    ests: list[PoseEstimate] = []
-    lat: list[float] = []
-    ts: list[float] = []
-    d2: list[float] = []
-    inn: list[np.ndarray] = []
+    mem[0] = proc.memory_info().rss / 2**20
+    k_mem = 1
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=total, unit="sighting", desc="track", leave=False, mininterval=0.5)
     clock = time.perf_counter
+    process = tracker.process
+    nan = float("nan")
+    n = m = 0
     start = clock()
-    n = 0
     for s in sightings:
-        tracker.last_d2 = float("nan")
+        if n == cap:  # the stream is longer than announced: double every record
+            cap *= 2
+            lat, ts, d2, inn = _grow(lat, cap), _grow(ts, cap), _grow(d2, cap), _grow(inn, cap)
+            e_t, e_R, e_p = _grow(e_t, cap), _grow(e_R, cap), _grow(e_p, cap)
+            e_sp, e_sr, e_st = _grow(e_sp, cap), _grow(e_sr, cap), _grow(e_st, cap)
+            mem, mem_at = (
+                _grow(mem, 2 + cap // memory_every),
+                _grow(mem_at, 2 + cap // memory_every),
+            )
+        tracker.last_d2 = nan
         t0 = clock()
-        e = tracker.process(s)
-        lat.append(clock() - t0)
+        e = process(s)
+        lat[n] = clock() - t0
         if e is not None:
-            ests.append(e)
-        ts.append(s.t)
-        d2.append(tracker.last_d2)
-        inn.append(tracker.last_innovation)
+            e_t[m] = e.t
+            e_R[m] = e.R
+            e_p[m] = e.p
+            e_sp[m] = e.sigma_p
+            e_sr[m] = e.sigma_r
+            e_st[m] = e.status == "tracking"
+            m += 1
+        ts[n] = s.t
+        d2[n] = tracker.last_d2
+        inn[n] = tracker.last_innovation
         n += 1
         if n % memory_every == 0:
-            mem.append(proc.memory_info().rss / 2**20)
-            mem_at.append(n)
+            mem[k_mem] = proc.memory_info().rss / 2**20
+            mem_at[k_mem] = n
+            k_mem += 1
             if bar is not None:
                 bar.update(memory_every)
     wall = clock() - start
     if bar is not None:
         bar.close()
-    mem.append(proc.memory_info().rss / 2**20)
-    mem_at.append(n)
-    m = len(ests)
+    mem[k_mem] = proc.memory_info().rss / 2**20
+    mem_at[k_mem] = n
+    k_mem += 1
     return TrackRun(
-        np.array([e.t for e in ests]),
-        np.array([e.R for e in ests]).reshape(m, 3, 3),
-        np.array([e.p for e in ests]).reshape(m, 3),
-        np.array([e.sigma_p for e in ests]).reshape(m, 3),
-        np.array([e.sigma_r for e in ests]).reshape(m, 3),
-        np.array([e.status for e in ests]),
-        np.array(ts),
-        np.array(lat),
-        np.array(d2),
-        np.array(inn).reshape(n, 2),
-        np.array(mem),
-        np.array(mem_at),
+        e_t[:m].copy(),
+        e_R[:m].copy(),
+        e_p[:m].copy(),
+        e_sp[:m].copy(),
+        e_sr[:m].copy(),
+        np.array(_STATUS)[e_st[:m].astype(np.int64)],
+        ts[:n].copy(),
+        lat[:n].copy(),
+        d2[:n].copy(),
+        inn[:n].copy(),
+        mem[:k_mem].copy(),
+        mem_at[:k_mem].copy(),
         wall,
     )

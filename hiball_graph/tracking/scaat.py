@@ -42,20 +42,132 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hiball_graph.geometry import so3_exp
+from hiball_graph.geometry import quat_from_rotation
 from hiball_graph.head import HeadModel
 from hiball_graph.tracking.common import (
     CHI2_2DOF_999,
     LedMap,
     PoseEstimate,
     Sighting,
-    SingleProjector,
 )
 from hiball_graph.tracking.initialization import BurstInitializer, BurstPose
 
 __all__ = ["ScaatOptions", "ScaatSummary", "ScaatTracker", "scaat_A", "scaat_Q"]
 
-_IDX = np.array([0, 1, 2, 6, 7, 8])  # state columns that H touches: p and dtheta
+# internal state order [p, dtheta, v, omega] -> thesis order [p, v, dtheta, omega]: x_thesis =
+# x_internal[_PERM]. Internally H is non-zero on the first 6 columns only (p, dtheta) and
+# A(dt) = [[I6, dt I6], [0, I6]].
+_PERM = np.array([0, 1, 2, 6, 7, 8, 3, 4, 5, 9, 10, 11])
+_SYMMETRIZE_EVERY = 16  # steps between explicit symmetrizations of P (rounding only)
+
+
+class _ViewConstants:
+    """Per-view constants of the pinhole model as Python floats: rows of R_v (camera_from_head),
+    lens centre c (H), A0 = fx R_v[0] + s R_v[1], A1 = fy R_v[1], and (fx, fy, s, u0, v0)."""
+
+    def __init__(self, model: HeadModel) -> None:
+        self.rows = []
+        for v in range(len(model.fx)):
+            Rv = np.asarray(model.view_rotations[v], dtype=float)
+            fx, fy, sk = float(model.fx[v]), float(model.fy[v]), float(model.skew[v])
+            A0 = fx * Rv[0] + sk * Rv[1]
+            A1 = fy * Rv[1]
+            self.rows.append(
+                (
+                    *Rv.reshape(-1).tolist(),
+                    *np.asarray(model.view_centres[v], dtype=float).tolist(),
+                    *A0.tolist(),
+                    *A1.tolist(),
+                    fx,
+                    fy,
+                    sk,
+                    float(model.u0[v]),
+                    float(model.v0[v]),
+                )
+            )
+
+
+def _rot_from_quat(w: float, x: float, y: float, z: float) -> list[float]:
+    """Row-major 3 x 3 rotation of a unit quaternion (w, x, y, z), as 9 floats."""
+    return [
+        1.0 - 2.0 * (y * y + z * z),
+        2.0 * (x * y - w * z),
+        2.0 * (x * z + w * y),
+        2.0 * (x * y + w * z),
+        1.0 - 2.0 * (x * x + z * z),
+        2.0 * (y * z - w * x),
+        2.0 * (x * z - w * y),
+        2.0 * (y * z + w * x),
+        1.0 - 2.0 * (x * x + y * y),
+    ]
+
+
+def _quat_exp_mul(q: tuple, a: float, b: float, c: float) -> tuple:
+    """q (x) Exp(theta) for theta = (a, b, c) rad (body increment: R <- R Exp(theta)),
+    renormalized; scalar Python (faster than numpy for one quaternion)."""
+    th2 = a * a + b * b + c * c
+    if th2 < 1e-12:
+        s = 0.5 - th2 / 48.0
+        dw = 1.0 - th2 / 8.0
+    else:
+        th = math.sqrt(th2)
+        s = math.sin(0.5 * th) / th
+        dw = math.cos(0.5 * th)
+    dx, dy, dz = s * a, s * b, s * c
+    w, x, y, z = q
+    nw = w * dw - x * dx - y * dy - z * dz
+    nx = w * dx + x * dw + y * dz - z * dy
+    ny = w * dy - x * dz + y * dw + z * dx
+    nz = w * dz + x * dy - y * dx + z * dw
+    n = 1.0 / math.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
+    return (nw * n, nx * n, ny * n, nz * n)
+
+
+def _project(views: _ViewConstants, view: int, q: tuple, x: list, d: list):
+    """Projection of LED d (W) through ``view`` at pose (q, p = x[0:3]) and the 2 x 6 Jacobian
+    w.r.t. [p (W), dtheta (body)] as 12 row-major floats: ((u, v), depth, H). Same model as
+    ``head.project`` (tested equal); J_p (w.r.t. the LED) is -H[:, 0:3]."""
+    (v00, v01, v02, v10, v11, v12, v20, v21, v22, c0, c1, c2,
+     a00, a01, a02, a10, a11, a12, fx, fy, sk, u0, v0) = views.rows[view]  # fmt: skip
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = _rot_from_quat(*q)
+    e0 = d[0] - x[0]
+    e1 = d[1] - x[1]
+    e2 = d[2] - x[2]
+    h0 = r00 * e0 + r10 * e1 + r20 * e2  # p_H = R^T (d - p)
+    h1 = r01 * e0 + r11 * e1 + r21 * e2
+    h2 = r02 * e0 + r12 * e1 + r22 * e2
+    g0, g1, g2 = h0 - c0, h1 - c1, h2 - c2
+    z = v20 * g0 + v21 * g1 + v22 * g2
+    if not z > 0:
+        return (math.nan, math.nan), z, [0.0] * 12
+    iz = 1.0 / z
+    xn = (v00 * g0 + v01 * g1 + v02 * g2) * iz
+    yn = (v10 * g0 + v11 * g1 + v12 * g2) * iz
+    a = fx * xn + sk * yn
+    b = fy * yn
+    # d uv / d p_H rows: (A0 - a R_v[2]) / z, (A1 - b R_v[2]) / z
+    p0, p1, p2 = (a00 - a * v20) * iz, (a01 - a * v21) * iz, (a02 - a * v22) * iz
+    q0, q1, q2 = (a10 - b * v20) * iz, (a11 - b * v21) * iz, (a12 - b * v22) * iz
+    return (
+        (a + u0, b + v0),
+        z,
+        [
+            # d uv / d p = -(d uv / d p_H) R^T, i.e. -(R row): -R r
+            -(r00 * p0 + r01 * p1 + r02 * p2),
+            -(r10 * p0 + r11 * p1 + r12 * p2),
+            -(r20 * p0 + r21 * p1 + r22 * p2),
+            # d uv / d dtheta = (d uv / d p_H) [p_H]x: row r -> r x p_H
+            p1 * h2 - p2 * h1,
+            p2 * h0 - p0 * h2,
+            p0 * h1 - p1 * h0,
+            -(r00 * q0 + r01 * q1 + r02 * q2),
+            -(r10 * q0 + r11 * q1 + r12 * q2),
+            -(r20 * q0 + r21 * q1 + r22 * q2),
+            q1 * h2 - q2 * h1,
+            q2 * h0 - q0 * h2,
+            q0 * h1 - q1 * h0,
+        ],
+    )
 
 
 @dataclass(frozen=True)
@@ -119,7 +231,12 @@ def scaat_Q(dt: float, q_v: float, q_omega: float) -> np.ndarray:
 
 class ScaatTracker:
     """SCAAT filter; feed sightings with ``process`` (returns a PoseEstimate every
-    ``output_every`` processed sightings, None otherwise)."""
+    ``output_every`` processed sightings, None otherwise).
+
+    Internals, for speed (module docstring, "Implementation"): the state is held in the order
+    [p, dtheta, v, omega] (``_PERM`` maps it to the thesis's), the orientation as a unit
+    quaternion of Python floats, the position, velocities as a Python list.
+    """
 
     def __init__(
         self,
@@ -130,8 +247,9 @@ class ScaatTracker:
     ) -> None:
         self.model = model
         self.options = options or ScaatOptions()
-        self.proj = SingleProjector(model)
+        self.views = _ViewConstants(model)
         self.leds = leds.positions.copy()
+        self._leds = self.leds.tolist()  # per-LED [x, y, z]: scalar access without numpy
         o = self.options
         base = leds.sigma if leds.sigma is not None else np.full(self.leds.shape, o.led_sigma_m)
         self.led_cov = np.zeros((len(self.leds), 3, 3)) if o.autocalibrate else None
@@ -141,34 +259,51 @@ class ScaatTracker:
         self.init = BurstInitializer(
             model, leds, o.burst, max_speed_mps=o.max_speed_mps, max_rate_rad_s=o.max_rate_rad_s
         )
-        self.x = np.zeros(12)
-        self.P = np.eye(12)
-        self.R = np.eye(3)
+        self._x = [0.0] * 12  # internal order [p, dtheta (always 0 between steps), v, omega]
+        self._q = (1.0, 0.0, 0.0, 0.0)  # world_from_head, (w, x, y, z)
+        self.P = np.eye(12)  # internal order
+        self._dt = math.nan  # dt of the cached A, A^T, Q
+        self._A = self._AT = self._Q = None
+        self._since_sym = 0
         self.t = -math.inf
         self.ok = False
         self.rejects = 0
         self.n_processed = self.n_accepted = self.n_gated = self.n_init = self.n_wait = 0
         self.since_output = 0
-        self.last_innovation = np.full(2, np.nan)
+        self.last_innovation = (math.nan, math.nan)
         self.last_d2 = math.nan
         self.status = "init"
         if initial_pose is not None:
             self._start(initial_pose[0], initial_pose[1], np.diag([1e-6] * 3 + [1e-6] * 3), None)
 
+    # -- state in the thesis's order (eq. 2.6) -----------------------------------------------
+    @property
+    def x(self) -> np.ndarray:
+        """State (12,) in the thesis's order [p, v, dtheta, omega] (dtheta is 0 between steps)."""
+        return np.array(self._x)[_PERM]
+
+    @property
+    def R(self) -> np.ndarray:
+        """Orientation world_from_head (3, 3)."""
+        return np.array(_rot_from_quat(*self._q)).reshape(3, 3)
+
+    def covariance(self) -> np.ndarray:
+        """P (12, 12) in the thesis's order."""
+        return self.P[np.ix_(_PERM, _PERM)]
+
     # -- state handling --------------------------------------------------------------------
     def _start(self, R, p, cov6, t0) -> None:
         """Start at pose (R, p) with Pose3-tangent covariance cov6 ([omega, v_body])."""
         o = self.options
-        self.R = np.array(R, dtype=float)
-        self.x = np.zeros(12)
-        self.x[0:3] = p
+        Rm = np.array(R, dtype=float)
+        self._q = tuple(quat_from_rotation(Rm).tolist())
+        self._x = [float(p[0]), float(p[1]), float(p[2])] + [0.0] * 9
         P = np.zeros((12, 12))
-        Rm = self.R
         P[0:3, 0:3] = Rm @ cov6[3:, 3:] @ Rm.T  # body translation tangent -> W position
-        P[6:9, 6:9] = cov6[:3, :3]
-        P[0:3, 6:9] = Rm @ cov6[3:, :3]
-        P[6:9, 0:3] = P[0:3, 6:9].T
-        P[3:6, 3:6] = np.eye(3) * o.initial_velocity_sigma[0] ** 2
+        P[3:6, 3:6] = cov6[:3, :3]
+        P[0:3, 3:6] = Rm @ cov6[3:, :3]
+        P[3:6, 0:3] = P[0:3, 3:6].T
+        P[6:9, 6:9] = np.eye(3) * o.initial_velocity_sigma[0] ** 2
         P[9:12, 9:12] = np.eye(3) * o.initial_velocity_sigma[1] ** 2
         self.P = P
         self.t = -math.inf if t0 is None else t0
@@ -192,84 +327,110 @@ class ScaatTracker:
 
     # -- one filter step ------------------------------------------------------------------
     def _predict(self, dt: float) -> None:
-        o = self.options
-        x = self.x
-        x[0:3] += dt * x[3:6]
-        P = self.P
-        # A P A^T with A = I + dt E (E: v -> p, omega -> dtheta), written blockwise.
-        AP = P.copy()
-        AP[0:3] += dt * P[3:6]
-        AP[6:9] += dt * P[9:12]
-        APA = AP.copy()
-        APA[:, 0:3] += dt * AP[:, 3:6]
-        APA[:, 6:9] += dt * AP[:, 9:12]
-        q3, q2, q1 = dt**3 / 3, dt**2 / 2, dt
-        for a, q in ((0, o.q_v), (6, o.q_omega)):
-            for k in range(3):
-                i, j = a + k, a + 3 + k
-                APA[i, i] += q3 * q
-                APA[i, j] += q2 * q
-                APA[j, i] += q2 * q
-                APA[j, j] += q1 * q
-        self.P = APA
-        self.R = self.R @ so3_exp(dt * x[9:12])  # fold the predicted increment into R
+        # At a fixed sighting rate dt repeats (up to the rounding of the timestamps): A and Q are
+        # cached and rebuilt only when dt changes by more than 1e-9 relative.
+        if abs(dt - self._dt) > 1e-9 * dt or self._A is None:
+            o = self.options
+            A = np.eye(12)
+            A[0:6, 6:12] += dt * np.eye(6)  # internal order: [p, dtheta] += dt [v, omega]
+            qd = np.array([o.q_v] * 3 + [o.q_omega] * 3)
+            Q = np.zeros((12, 12))
+            i6 = np.arange(6)
+            Q[i6, i6] = dt**3 / 3 * qd
+            Q[i6, i6 + 6] = Q[i6 + 6, i6] = dt**2 / 2 * qd
+            Q[i6 + 6, i6 + 6] = dt * qd
+            self._dt, self._A, self._AT, self._Q = dt, A, np.ascontiguousarray(A.T), Q
+        P = self._A @ self.P @ self._AT
+        P += self._Q
+        self._since_sym += 1
+        if self._since_sym >= _SYMMETRIZE_EVERY:  # A P A^T is symmetric only up to rounding
+            P += P.T
+            P *= 0.5
+            self._since_sym = 0
+        self.P = P
+        x = self._x
+        x[0] += dt * x[6]
+        x[1] += dt * x[7]
+        x[2] += dt * x[8]
+        # fold the predicted increment dtheta = omega dt into the quaternion at once
+        self._q = _quat_exp_mul(self._q, dt * x[9], dt * x[10], dt * x[11])
 
     def _step(self, s: Sighting, gate: bool = True) -> bool:
         if self.t > -math.inf:
             dt = s.t - self.t
             if dt > 0:
                 self._predict(dt)
-        self.t = max(self.t, s.t)
+        if s.t > self.t:
+            self.t = s.t
         led = s.led_id
-        d = self.leds[led]
-        uv, depth, J_th, J_t, J_d = self.proj.project(s.view, self.R, self.x[0:3], d)
-        z = np.array([s.u, s.v])
+        view = s.view
+        x = self._x
+        uv, depth, Hl = _project(self.views, view, self._q, x, self._leds[led])
+        # H on internal columns 0..5 ([p, dtheta]): [J_t | J_theta], J_t = -J_p
+        u, v = s.u, s.v
         if self.model.tables:
-            z = self.model.ideal_from_measured(np.array([s.view]), z[None, :])[0]
-        dz = z - uv
-        Hs = np.hstack([J_t, J_th])  # (2, 6) on state columns _IDX
-        P = self.P
-        r2 = s.sigma * s.sigma
+            u, v = self.model.ideal_from_measured(np.array([view]), np.array([[u, v]]))[0]
+        du = u - uv[0]
+        dv = v - uv[1]
+        H = np.array(Hl).reshape(2, 6)
+        PHt = self.P[:, 0:6] @ H.T  # (12, 2)
         auto = self.led_cov is not None
         if auto:
+            Jd = -H[:, 0:3]
             Pd = self.led_cov[led]
-            PHt = P[:, _IDX] @ Hs.T  # (12, 2)
-            S = Hs @ PHt[_IDX] + J_d @ Pd @ J_d.T
+            S = H @ PHt[0:6] + Jd @ Pd @ Jd.T
         else:
-            PHt = P[:, _IDX] @ Hs.T
-            S = Hs @ PHt[_IDX]
-        S[0, 0] += r2
-        S[1, 1] += r2
-        det = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
-        if not (depth > 0 and det > 0 and np.all(np.isfinite(dz))):
-            self.n_gated += 1
-            self.rejects += 1
-            return False
-        Si = np.array([[S[1, 1], -S[0, 1]], [-S[1, 0], S[0, 0]]]) / det
-        d2 = float(dz @ Si @ dz)
-        self.last_innovation = dz
+            S = H @ PHt[0:6]
+        (s00, s01), (_s10, s11) = S.tolist()
+        r2 = s.sigma * s.sigma
+        s00 += r2
+        s11 += r2
+        # S = L L^T (2 x 2 Cholesky); e = L^-1 dz is the whitened innovation, d2 = |e|^2
+        if not (depth > 0 and s00 > 0 and math.isfinite(du) and math.isfinite(dv)):
+            return self._reject()
+        l00 = math.sqrt(s00)
+        l10 = s01 / l00
+        m = s11 - l10 * l10
+        if not m > 0:
+            return self._reject()
+        l11 = math.sqrt(m)
+        e0 = du / l00
+        e1 = (dv - l10 * e0) / l11
+        d2 = e0 * e0 + e1 * e1
+        self.last_innovation = (du, dv)
         self.last_d2 = d2
         if gate and d2 > self.options.gate_chi2:
-            self.n_gated += 1
-            self.rejects += 1
-            return False
+            return self._reject()
         self.rejects = 0
-        G = PHt @ Si  # (12, 2)
-        dx = G @ dz
-        self.x += dx
-        Pn = P - G @ PHt.T
-        self.P = 0.5 * (Pn + Pn.T)
+        # W = P H^T L^-T: gain G = W L^-1, x += W e, P -= W W^T (= G S G^T, symmetric)
+        i00 = 1.0 / l00
+        i11 = 1.0 / l11
+        Lit = np.array([[i00, -l10 * i00 * i11], [0.0, i11]])  # L^-T
+        W = PHt @ Lit
+        dx = (W @ (e0, e1)).tolist()
+        P = self.P
+        P -= W @ W.T
         if auto:
-            PdH = Pd @ J_d.T  # (3, 2)
+            PdH = Pd @ Jd.T  # (3, 2)
+            Si = np.linalg.inv(np.array([[s00, s01], [s01, s11]]))
             Gd = PdH @ Si
-            self.leds[led] = d + Gd @ dz
+            d_new = self.leds[led] + Gd @ np.array([du, dv])
+            self.leds[led] = d_new
+            self._leds[led] = d_new.tolist()
             self.led_cov[led] = Pd - Gd @ PdH.T
             self.led_touched[led] = True
+        for k in range(12):
+            x[k] += dx[k]
         # quaternion reset (eq. 2.22-2.24)
-        self.R = self.R @ so3_exp(self.x[6:9])
-        self.x[6:9] = 0.0
+        self._q = _quat_exp_mul(self._q, x[3], x[4], x[5])
+        x[3] = x[4] = x[5] = 0.0
         self.n_accepted += 1
         return True
+
+    def _reject(self) -> bool:
+        self.n_gated += 1
+        self.rejects += 1
+        return False
 
     # -- public ---------------------------------------------------------------------------
     def process(self, s: Sighting) -> PoseEstimate | None:
@@ -284,7 +445,7 @@ class ScaatTracker:
                 return None
         else:
             self._step(s)
-            if self.rejects >= o.max_rejects or not np.all(np.isfinite(self.x)):
+            if self.rejects >= o.max_rejects or not math.isfinite(sum(self._x)):
                 self._lost()
                 return None
         self.since_output += 1
@@ -297,15 +458,16 @@ class ScaatTracker:
 
     def estimate(self) -> PoseEstimate:
         """Current state as a PoseEstimate (at the latest sighting's time)."""
-        d = np.diag(self.P)
+        x = self._x
+        sd = np.sqrt(np.maximum(self.P.diagonal()[0:6], 0.0))
         return PoseEstimate(
             self.t,
-            self.R.copy(),
-            self.x[0:3].copy(),
-            self.x[3:6].copy(),
-            self.x[9:12].copy(),
-            np.sqrt(np.maximum(d[0:3], 0.0)),
-            np.sqrt(np.maximum(d[6:9], 0.0)),
+            self.R,
+            np.array(x[0:3]),
+            np.array(x[6:9]),
+            np.array(x[9:12]),
+            sd[0:3],
+            sd[3:6],
             self.status,
         )
 

@@ -1,0 +1,89 @@
+"""Unit tests of the trackers' fast paths: SCAAT's scalar projection and quaternion update, the
+runner's preallocated records, the chunked sighting iterator."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hiball_graph.geometry import quat_from_rotation, rotation_from_quat, so3_exp
+from hiball_graph.head import nominal_head, project
+from hiball_graph.tracking.common import Sighting, iter_sightings
+from hiball_graph.tracking.runner import run_tracker
+from hiball_graph.tracking.scaat import _project, _quat_exp_mul, _ViewConstants
+
+MODEL = nominal_head()
+
+
+def test_scaat_scalar_projection_equals_head_project():
+    rng = np.random.default_rng(3)
+    vc = _ViewConstants(MODEL)
+    for view in (0, 3, 7, 19, 25):
+        R = so3_exp(rng.normal(0, 0.3, 3))
+        t = np.array([3.0, 3.0, -1.5]) + rng.normal(0, 0.1, 3)
+        # an LED on the view's axis, 1.5 m away, slightly off-centre
+        ax = R @ MODEL.view_rotations[view].T @ np.array([0.01, -0.02, 1.0])
+        L = R @ MODEL.view_centres[view] + t + 1.5 * ax / np.linalg.norm(ax)
+        q = tuple(quat_from_rotation(R).tolist())
+        uv, depth, H = _project(vc, view, q, [*t.tolist()] + [0.0] * 9, L.tolist())
+        pr = project(MODEL, np.array([view]), R, t, L[None], jacobians=True)
+        assert depth > 0 and np.allclose(uv, pr.uv[0], rtol=0, atol=1e-12)
+        H = np.array(H).reshape(2, 6)
+        assert np.allclose(H[:, 0:3], -pr.J_point[0], rtol=0, atol=1e-10)  # d/d p (W)
+        assert np.allclose(H[:, 3:6], pr.J_pose[0][:, :3], rtol=0, atol=1e-10)  # d/d dtheta
+
+
+def test_scaat_scalar_projection_behind_the_lens_is_flagged():
+    vc = _ViewConstants(MODEL)
+    uv, depth, H = _project(vc, 0, (1.0, 0.0, 0.0, 0.0), [0.0] * 12, [0.0, 0.0, -1.0])
+    assert depth <= 0 and np.all(np.isnan(uv)) and not any(H)
+
+
+def test_quaternion_increment_matches_rotation_exp():
+    rng = np.random.default_rng(4)
+    R = so3_exp(rng.normal(0, 1.0, 3))
+    q = tuple(quat_from_rotation(R).tolist())
+    for th in (np.array([1e-9, -2e-9, 0.0]), np.array([1e-3, 2e-3, -5e-4]), np.array([0.3, -1, 2])):
+        q2 = _quat_exp_mul(q, *th.tolist())
+        assert abs(np.linalg.norm(q2) - 1) < 1e-15
+        assert np.allclose(rotation_from_quat(np.array(q2)), R @ so3_exp(th), atol=1e-14)
+
+
+def test_iter_sightings_chunks_give_the_same_rows():
+    n = 10
+    rows = list(
+        iter_sightings(
+            np.arange(n) * 0.1,
+            np.arange(n),
+            np.arange(n) % 26,
+            np.ones((n, 2)) * 0.5,
+            np.full(n, 1e-3),
+            chunk=3,
+        )
+    )
+    assert len(rows) == n and rows[7] == Sighting(0.7000000000000001, 7, 7, 0.5, 0.5, 1e-3)
+
+
+class _Echo:
+    """Tracker stub: an estimate every other sighting."""
+
+    last_innovation = (0.0, 0.0)
+    last_d2 = 0.0
+
+    def process(self, s):
+        from hiball_graph.tracking.common import PoseEstimate
+
+        if s.led_id % 2:
+            return None
+        z = np.zeros(3)
+        return PoseEstimate(s.t, np.eye(3), z + s.t, z, z, z, z, "tracking")
+
+
+def test_runner_records_grow_past_an_underestimated_total():
+    n = 9000
+    it = iter_sightings(
+        np.arange(n) * 1e-3, np.arange(n), np.zeros(n, int), np.zeros((n, 2)), np.full(n, 1e-3)
+    )
+    run = run_tracker(_Echo(), it, total=100, memory_every=1000)
+    assert len(run.latency_s) == n and len(run.t) == n // 2
+    assert np.array_equal(run.p[:, 0], run.t) and np.all(run.status == "tracking")
+    assert np.all(np.isfinite(run.latency_s)) and run.memory_at[-1] == n
