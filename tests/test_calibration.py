@@ -14,6 +14,7 @@ from hiball_graph.calibration import covariance as C
 from hiball_graph.calibration import graph as G
 from hiball_graph.calibration.evaluation import compare_to_truth, rigid_fit
 from hiball_graph.calibration.frame import ceiling_frame_covariance
+from hiball_graph.calibration.metrics import bar_metric, scale_factor_gradient
 from hiball_graph.calibration.solve import CalibrationOptions, calibrate, indeterminate_key
 from hiball_graph.ceiling import express_in_ceiling_frame
 from hiball_graph.keys import L
@@ -41,7 +42,16 @@ def test_noise_free_recovers_truth():
 
 
 def test_noisy_errors_consistent_with_shape_covariance(noisy):
-    scene, r = noisy
+    """The solver's covariance, tested with bar="off": with the free bar the map is multiplied
+    by the bar's scale eta, whose error is ONE draw common to every LED (a rank-1 mode that
+    dominates x and y at the map's edges), so the mean Mahalanobis of one scene is no longer an
+    average of ~230 nearly independent terms; the free-bar case is checked below and in
+    test_consistency_second_seed / test_bar_scale_sigma_is_consistent."""
+    scene, free = noisy
+    free_sh = compare_to_truth(free, scene.data, {"leds": scene.true_leds})["leds_shape"]
+    assert free_sh["fraction_inside_3sigma_per_axis"] >= 0.97
+    assert free_sh["mean_mahalanobis_sq"] < 4.5  # not optimistic
+    r = calibrate(scene.data, CalibrationOptions(bar="off"))
     assert r.summary.usable, r.summary.reasons
     cmp = compare_to_truth(r, scene.data, {"leds": scene.true_leds})
     sh = cmp["leds_shape"]
@@ -79,12 +89,67 @@ def test_outliers_rejected_and_listed(robust):
     assert np.all(np.isnan(r.residuals[~r.used]))
 
 
-@pytest.mark.xfail(reason="open: seed 11 scene gives errors ~2x the shape sigma (unexplained)")
 def test_consistency_second_seed():
+    """Was xfail ("seed 11 gives errors ~2x the shape sigma, unexplained"). Cause: in free-bar
+    mode the map is multiplied by the bar's scale eta, an *estimate* (from the pose distances),
+    but the covariance was only multiplied by eta², as if eta were exact. On this small scene
+    the bar's scale is uncertain at ~1e-4 (about 4e-4 as the loose default pose priors see it),
+    and seed 11 drew eta - 1 = -1.8e-4: 0.12 mm at the map's edge, in x and y only (z was
+    consistent), i.e. 2.6 sigma per axis. The covariance now propagates Var(eta) and
+    Cov(LED, eta) (frame.scaled_covariance); see test_bar_scale_sigma_is_consistent."""
     scene = make_scene(seed=11)
     r = calibrate(scene.data)
     sh = compare_to_truth(r, scene.data, {"leds": scene.true_leds})["leds_shape"]
     assert sh["fraction_inside_3sigma_per_axis"] >= 0.97
+
+
+def test_scale_factor_gradient_matches_central_differences(noisy):
+    scene, r = noisy
+    t = r.t
+    grad = scale_factor_gradient(scene.data, t)
+    h = 1e-4  # m; eta ~ 1 with gradients ~1e-6 /m: smaller steps drown in round-off
+    for i in (0, 5, 17):
+        for k in range(3):
+            tp, tm = t.copy(), t.copy()
+            tp[i, k] += h
+            tm[i, k] -= h
+            num = (
+                bar_metric(scene.data, tp).scale_factor()
+                - bar_metric(scene.data, tm).scale_factor()
+            ) / (2 * h)
+            assert grad[i, k] == pytest.approx(num, rel=1e-4, abs=1e-10)
+
+
+def test_free_bar_propagates_scale_uncertainty(noisy):
+    """eta's sigma is reported, and LED 0 (the origin, about which the map is scaled) keeps a
+    zero covariance; a far LED's x/y shape sigma grows with eta's sigma times its lever arm."""
+    scene, r = noisy
+    assert r.scale_sigma is not None and 1e-6 < r.scale_sigma < 1e-2
+    assert np.max(np.abs(r.led_cov[0])) < 1e-14
+    off = calibrate(scene.data, CalibrationOptions(bar="off", reject_sigma=0.0))
+    assert off.scale_sigma is None
+    far = np.argmax(np.where(r.led_seen, np.linalg.norm(r.leds, axis=1), 0.0))
+    assert r.led_cov_shape[far][0, 0] > off.led_cov_shape[far][0, 0]
+
+
+@pytest.mark.slow
+def test_bar_scale_sigma_is_consistent():
+    """Monte Carlo over 8 scenes, pose priors equal to the scenes' initial-guess errors
+    (3 mm, 2 mrad; with the looser defaults, 20 mm and 2 deg, sigma(eta) is ~2.3x conservative:
+    the pose priors hold the weak pose-distance mode): z = (eta - ideal eta) / sigma(eta), with
+    ideal eta the scale that maps the unscaled map onto the truth, has an RMS near 1."""
+    opts = CalibrationOptions(pose_prior_sigma_trans_m=0.003, pose_prior_sigma_rot_rad=0.002)
+    z = []
+    for seed in range(1, 9):
+        scene = make_scene(seed=seed)
+        r = calibrate(scene.data, opts)
+        s = r.led_seen
+        a, b = r.leds[s] / r.scale, scene.true_leds[s]
+        a0, b0 = a - a.mean(0), b - b.mean(0)
+        ideal = np.linalg.svd(b0.T @ a0, compute_uv=False).sum() / np.sum(a0**2)
+        z.append((r.scale - ideal) / r.scale_sigma)
+    rms = float(np.sqrt(np.mean(np.square(z))))
+    assert 0.55 < rms < 1.6, z  # chi-square 8 dof: 0.55-1.6 is a ~98 % interval
 
 
 def test_dogleg_and_lm_reach_the_same_cost():

@@ -7,7 +7,7 @@ rotation/translation priors, no rejection, same start) with ``scipy.optimize.lea
 (method 'trf', analytic sparse Jacobian), and prints both times, their ratio and both final
 costs (½ Σ r², GTSAM's convention).
 
-    .venv/bin/python tools/bench_calibration.py [--positions 27] [--seed 0] [--no-scipy]
+    .venv/bin/python tools/bench_calibration.py [--positions 27] [--depth 1.65] [--no-scipy]
 """
 
 from __future__ import annotations
@@ -36,8 +36,10 @@ def so3_right_jacobian(r: np.ndarray) -> np.ndarray:
     return np.eye(3) - a * K + b * (K @ K)
 
 
-def scipy_solve(data: CampaignData, options: CalibrationOptions) -> tuple[float, float, int]:
-    """(final cost, seconds, nfev) of the same problem with scipy's trf."""
+def scipy_solve(
+    data: CampaignData, options: CalibrationOptions, max_nfev: int, tol: float
+) -> tuple[float, float, object]:
+    """(final cost, seconds, OptimizeResult) of the same problem with scipy's trf."""
     P, n, N = data.n_poses, data.n_leds, data.n_sightings
     seen = np.unique(data.led_id)
     col_of_led = -np.ones(n, dtype=np.int64)
@@ -109,20 +111,28 @@ def scipy_solve(data: CampaignData, options: CalibrationOptions) -> tuple[float,
         method="trf",
         x_scale="jac",
         tr_solver="lsmr",
-        ftol=1e-12,
-        xtol=1e-12,
-        gtol=1e-12,
-        max_nfev=200,
+        tr_options={"atol": tol, "btol": tol},
+        ftol=tol,
+        xtol=tol,
+        gtol=tol,
+        max_nfev=max_nfev,
     )
     dt = time.perf_counter() - t0
-    return 0.5 * float(res.fun @ res.fun), dt, int(res.nfev)
+    return 0.5 * float(res.fun @ res.fun), dt, res
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--positions", type=int, default=27, choices=(14, 22, 27))
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--depth", type=float, default=1.35)
+    ap.add_argument(
+        "--depth",
+        type=float,
+        default=1.65,
+        help="head depth below the ceiling, m (1.65: ~148 LEDs per pose, the thesis §4.2.3 count)",
+    )
+    ap.add_argument("--max-nfev", type=int, default=3000, help="scipy evaluation cap")
+    ap.add_argument("--tol", type=float, default=1e-12, help="scipy ftol = xtol = gtol")
     ap.add_argument("--no-scipy", action="store_true")
     args = ap.parse_args()
     from hiball_graph.simulate.static import StaticOptions, simulate_static
@@ -149,30 +159,53 @@ def main() -> int:
         sigma=sim.sem,
         source="bench simulation",
     )  # the nominal head without tables: measured == ideal
+    n_seen = len(np.unique(data.led_id))
     print(
-        f"simulated {data.n_poses} poses, {data.n_sightings} sightings, {data.n_leds} LEDs "
+        f"simulated {data.n_poses} poses ({args.positions} bar positions x 16) at "
+        f"{args.depth:.2f} m depth: {data.n_sightings} sightings "
+        f"({data.n_sightings / data.n_poses:.0f} per pose), {n_seen}/{data.n_leds} LEDs seen, "
         f"in {time.perf_counter() - t0:.1f} s"
     )
+    if data.n_sightings < 60_000:
+        print(f"  WARNING: {data.n_sightings} < 60,000 sightings (issue 3 asks for at least that)")
     t0 = time.perf_counter()
     r = calibrate(data, CalibrationOptions())
     t_full = time.perf_counter() - t0
     s = r.summary
+    rt = s.runtime_s
+    solve_s = sum(v for k, v in rt.items() if k.startswith(("build_", "optimize_")))
+    cov_s = rt.get("covariance", 0.0) + rt.get("frame_covariance", 0.0)
     print(
-        f"GTSAM Dog-Leg + rejection + covariances: {t_full:.2f} s ({s.runtime_s}); "
-        f"bar max {1e3 * s.bar_max_m:.4f} mm; cost {s.final_error:.8g}"
+        f"GTSAM Dog-Leg + rejection + covariances: {t_full:.2f} s "
+        f"(build + solve {solve_s:.2f} s, {s.iterations} it, {s.n_removed} rejected; "
+        f"covariances {cov_s:.2f} s = marginals {rt.get('covariance', 0.0):.2f} s + frame and "
+        f"shape {rt.get('frame_covariance', 0.0):.2f} s); "
+        f"{'under' if t_full < 30 else 'OVER'} 30 s; bar max {1e3 * s.bar_max_m:.4f} mm; "
+        f"cost {s.final_error:.8g}"
     )
     if args.no_scipy:
         return 0
-    same = CalibrationOptions(reject_sigma=0.0, covariance="none")
+    # the same cost for both: no rejection, no covariance; GTSAM to a tight tolerance too
+    same = CalibrationOptions(
+        reject_sigma=0.0, covariance="none", relative_tolerance=1e-12, absolute_tolerance=1e-12
+    )
     t0 = time.perf_counter()
     g = calibrate(data, same)
     t_g = time.perf_counter() - t0
-    cost_s, t_s, nfev = scipy_solve(data, same)
+    cost_g = g.summary.final_error
+    cost_s, t_s, res = scipy_solve(data, same, args.max_nfev, args.tol)
+    print("same problem (no rejection, no covariance, same start, cost ½ Σ r²):")
     print(
-        f"same problem (no rejection, no covariance): GTSAM {t_g:.2f} s, cost "
-        f"{g.summary.final_error:.10g} ({g.summary.iterations} it); scipy trf {t_s:.2f} s, "
-        f"cost {cost_s:.10g} ({nfev} evaluations); time ratio scipy/GTSAM {t_s / t_g:.1f}; "
-        f"relative cost difference {(cost_s - g.summary.final_error) / g.summary.final_error:.2e}"
+        f"  GTSAM Dog-Leg  {t_g:8.2f} s  cost {cost_g:.12g}  ({g.summary.iterations} iterations; "
+        f"{g.summary.termination})"
+    )
+    print(
+        f"  scipy trf      {t_s:8.2f} s  cost {cost_s:.12g}  ({res.nfev} evaluations, "
+        f"{res.njev} Jacobians; status {res.status}: {res.message})"
+    )
+    print(
+        f"  time ratio scipy/GTSAM {t_s / t_g:.1f}; relative cost difference (scipy - GTSAM)/GTSAM "
+        f"{(cost_s - cost_g) / cost_g:.2e}"
     )
     return 0
 

@@ -18,7 +18,7 @@ first pose fixed); see ``solve`` for the frame the result is finally expressed i
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
@@ -68,6 +68,7 @@ class LedInformation:
     C_inv: np.ndarray  # (m, 3, 3) inverse LED blocks of H
     W: sp.csr_matrix  # (3m, n_p) C^-1 H_lp
     Sigma_pp: np.ndarray  # (n_p, n_p) covariance of the non-LED variables
+    pose_offsets: dict[int, int] = field(default_factory=dict)  # pose index -> row in Sigma_pp
 
     def marginals(self) -> np.ndarray:
         """(m, 3, 3) marginal covariance of every LED of ``seen``."""
@@ -90,6 +91,12 @@ class LedInformation:
         x_p = -self.Sigma_pp @ (self.W.T @ r_l)
         return cr - self.W @ x_p
 
+    def led_cross_pose_functional(self, g: np.ndarray) -> tuple[np.ndarray, float]:
+        """For a scalar s = gᵀ δx_p, linear in the non-LED variables (``g`` (n_p,) in the
+        order of ``Sigma_pp``): (Cov(LED_b, s) (m, 3), Var(s)). Σ_lp = -W Σ_pp."""
+        q = self.Sigma_pp @ np.asarray(g, dtype=float)
+        return -(self.W @ q).reshape(len(self.seen), 3), float(g @ q)
+
 
 def led_information(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> LedInformation:
     """Schur-reduced information of ``graph`` at ``values`` (every LED eliminated)."""
@@ -97,12 +104,17 @@ def led_information(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> 
     H = (J.T @ J).tocsc()
     is_led = np.zeros(H.shape[0], dtype=bool)
     seen = []
+    pose_offsets, other = {}, 0
     for key in sorted(layout):
         kind, index = parse(key)
+        off, dim = layout[key]
         if kind == "led":
-            off, dim = layout[key]
             is_led[off : off + dim] = True
             seen.append(index)
+        else:
+            if kind == "pose":
+                pose_offsets[index] = other
+            other += dim
     led_cols = np.flatnonzero(is_led)  # sorted keys: LED blocks of 3 in ascending id order
     other_cols = np.flatnonzero(~is_led)
     n_l = len(led_cols) // 3
@@ -116,7 +128,7 @@ def led_information(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> 
     S = H[other_cols][:, other_cols].toarray() - (Hpl @ W).toarray()
     S = 0.5 * (S + S.T)
     Sigma_pp = scipy.linalg.cho_solve(scipy.linalg.cho_factor(S), np.eye(S.shape[0]))
-    return LedInformation(np.array(seen, dtype=np.int64), C_inv, W, Sigma_pp)
+    return LedInformation(np.array(seen, dtype=np.int64), C_inv, W, Sigma_pp, pose_offsets)
 
 
 def led_covariances_schur(

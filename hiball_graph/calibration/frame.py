@@ -111,3 +111,68 @@ def rigid_aligned_covariance(
     out = cov[seen] - BG - np.swapaxes(BG, 1, 2) + np.einsum("nik,kl,njl->nij", B, AG, B)
     out = np.einsum("ji,njk,kl->nil", Rc, out, Rc)
     return 0.5 * (out + np.swapaxes(out, 1, 2))
+
+
+# --- the bar scale eta (free-pose mode): its own uncertainty, propagated --------------------
+#
+# With ``bar="free"`` the map is multiplied by eta = mean(known / estimated station distance),
+# a function of the estimated pose translations, so p' = eta p and, to first order,
+#     δp'_j = eta δp_j + p_j δeta,
+#     Σ'_j = eta² Σ_j + eta (p_j d_jᵀ + d_j p_jᵀ) + Var(eta) p_j p_jᵀ,   d_j = Cov(δp_j, δeta).
+# Multiplying the covariance by eta² alone treats eta as exact: it keeps the solver's own scale
+# uncertainty (LED priors and the head's 36 mm lens baseline) and ignores the bar's (pose noise
+# over 0.25-0.75 m distances), and misses that the two cancel in the scaled map. On small maps
+# that error is several shape sigmas at the map's edges (test_consistency_second_seed).
+
+
+def pose_translation_functional(
+    info: LedInformation, R: np.ndarray, grad_t: np.ndarray
+) -> np.ndarray:
+    """g (n_p,) in the order of ``info.Sigma_pp`` of a scalar with gradient ``grad_t`` (P, 3)
+    with respect to the pose translations in W: GTSAM's Pose3 tangent [omega, v] moves the
+    translation by R v, so the v-block of pose i is R_iᵀ grad_t[i]."""
+    g = np.zeros(info.Sigma_pp.shape[0])
+    for i, off in info.pose_offsets.items():
+        g[off + 3 : off + 6] = R[i].T @ grad_t[i]
+    return g
+
+
+def ceiling_frame_cross(leds: np.ndarray, layout: CeilingLayout, c: np.ndarray) -> np.ndarray:
+    """(n, 3) Cov(p_c,j, s) in the ceiling frame, from c (n, 3) = Cov(p_j, s) in the solver
+    frame (zero for unseen LEDs): d_j = Rcᵀ c_j + B_j F c_frame (notation of the module)."""
+    Rc, o = ceiling_frame(leds, layout)
+    ids, F = frame_jacobian(leds, layout)
+    Fc = F @ c[ids].reshape(-1)  # (6,) Cov(frame parameters, s)
+    p_c = (leds - o) @ Rc
+    B = np.concatenate([np.broadcast_to(-Rc.T, (len(leds), 3, 3)), skew(p_c)], axis=2)
+    return c @ Rc + B @ Fc
+
+
+def rigid_aligned_cross(
+    leds: np.ndarray, info: LedInformation, c: np.ndarray, Rc: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """For the LEDs ``info.seen`` after the rigid fit of ``rigid_aligned_covariance``: (d (m, 3)
+    Cov(aligned error_j, s), q (m, 3) the part of the map p_j that the fit cannot absorb,
+    p - B A p, i.e. what a scale change moves), both rotated into the ceiling frame by ``Rc``.
+    ``c`` (m, 3) = Cov(p_j, s) in the solver frame."""
+    seen = info.seen
+    p = leds[seen] - leds[seen].mean(axis=0)
+    m = len(seen)
+    B = np.concatenate([np.broadcast_to(np.eye(3), (m, 3, 3)), -skew(p)], axis=2)
+    BtB = np.einsum("nki,nkj->ij", B, B)
+    A = np.linalg.solve(BtB, B.reshape(3 * m, 6).T)  # (6, 3m)
+
+    def residual(x):
+        return x - np.einsum("nik,k->ni", B, A @ x.reshape(-1))
+
+    return residual(c) @ Rc, residual(p) @ Rc
+
+
+def scaled_covariance(
+    cov: np.ndarray, p: np.ndarray, d: np.ndarray, var_s: float, eta: float
+) -> np.ndarray:
+    """(n, 3, 3) covariance of eta·p given cov (n, 3, 3) of p, d (n, 3) = Cov(p, eta) and
+    Var(eta) (formula above)."""
+    pd = np.einsum("ni,nj->nij", p, d)
+    out = eta**2 * cov + eta * (pd + np.swapaxes(pd, 1, 2)) + var_s * np.einsum("ni,nj->nij", p, p)
+    return 0.5 * (out + np.swapaxes(out, 1, 2))

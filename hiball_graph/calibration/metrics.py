@@ -124,6 +124,28 @@ def bar_metric(data: CampaignData, t: np.ndarray) -> BarMetric:
     )
 
 
+def scale_factor_gradient(data: CampaignData, t: np.ndarray) -> np.ndarray:
+    """(P, 3) derivative of eta = mean(known / ||t_a - t_b||) (``BarMetric.scale_factor``) with
+    respect to every head translation ``t`` (P, 3) (zero off the bar; zeros without bar pairs)."""
+    grad = np.zeros_like(np.asarray(t, dtype=float))
+    pairs = []
+    groups: dict[tuple[int, int], dict[int, int]] = {}
+    for i in np.flatnonzero(data.bar_position >= 0):
+        key = (int(data.bar_position[i]), int(data.orientation_deg[i]))
+        groups.setdefault(key, {})[int(data.station[i])] = int(i)
+    for _, stations in sorted(groups.items()):
+        for (a, b), length in sorted(data.bar_lengths.items()):
+            if a in stations and b in stations:
+                pairs.append((stations[a], stations[b], length))
+    for ia, ib, length in pairs:
+        d = t[ia] - t[ib]
+        r = float(np.linalg.norm(d))
+        g = -length / r**3 * d / len(pairs)  # d(length / r) / d t_a
+        grad[ia] += g
+        grad[ib] -= g
+    return grad
+
+
 def residual_vectors_world(
     data: CampaignData, R: np.ndarray, t: np.ndarray, leds: np.ndarray, mask: np.ndarray
 ) -> np.ndarray:

@@ -47,8 +47,20 @@ from factors.projection import ROBUST_KINDS, view_cameras
 from hiball_graph import keys
 from hiball_graph.calibration import graph as G
 from hiball_graph.calibration.covariance import METHODS, led_covariances_gtsam, led_information
-from hiball_graph.calibration.frame import ceiling_frame_covariance, rigid_aligned_covariance
-from hiball_graph.calibration.metrics import BarMetric, bar_metric, sighting_residuals
+from hiball_graph.calibration.frame import (
+    ceiling_frame_covariance,
+    ceiling_frame_cross,
+    pose_translation_functional,
+    rigid_aligned_covariance,
+    rigid_aligned_cross,
+    scaled_covariance,
+)
+from hiball_graph.calibration.metrics import (
+    BarMetric,
+    bar_metric,
+    scale_factor_gradient,
+    sighting_residuals,
+)
 from hiball_graph.calibration.problem import CampaignData
 from hiball_graph.ceiling import ceiling_frame
 
@@ -187,6 +199,7 @@ class CalibrationResult:
     frame_R: np.ndarray  # ceiling frame of the solution: p_W = frame_R^T (p - frame_o), then ·eta
     frame_o: np.ndarray
     scale: float  # eta applied (1 if none)
+    scale_sigma: float | None = None  # 1-sigma of eta (free bar with covariances), propagated
 
     @property
     def led_sigma(self) -> np.ndarray:
@@ -446,12 +459,27 @@ def calibrate(
     bar_before = bar_metric(data, t_c)
     eta = bar_before.scale_factor()
     scale = 1.0
+    scale_sigma = None
     if options.bar == "free" and eta is not None:
         scale = eta
+        t0 = time.perf_counter()
+        if info is not None:  # eta is an estimate too: propagate it (frame.py)
+            g = pose_translation_functional(info, R, scale_factor_gradient(data, t))
+            c_seen, var_eta = info.led_cross_pose_functional(g)
+            scale_sigma = math.sqrt(max(var_eta, 0.0))
+            c = np.zeros((data.n_leds, 3))
+            c[info.seen] = c_seen
+            cov_c = scaled_covariance(
+                cov_c, leds_c, ceiling_frame_cross(leds, data.layout, c), var_eta, scale
+            )
+            d_s, q_s = rigid_aligned_cross(leds, info, c_seen, Rc)
+            cov_shape[info.seen] = scaled_covariance(cov_shape[info.seen], q_s, d_s, var_eta, scale)
+        else:
+            cov_c = cov_c * scale**2
+            cov_shape = cov_shape * scale**2
+        runtime["frame_covariance"] += time.perf_counter() - t0
         leds_c = leds_c * scale
         t_c = t_c * scale
-        cov_c = cov_c * scale**2
-        cov_shape = cov_shape * scale**2
     bar_final = bar_metric(data, t_c)
     runtime["total"] = time.perf_counter() - t_start
 
@@ -517,4 +545,5 @@ def calibrate(
         frame_R=Rc,
         frame_o=o,
         scale=scale,
+        scale_sigma=scale_sigma,
     )
