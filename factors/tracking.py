@@ -22,7 +22,11 @@ toward a mirror solution.
 Constant-velocity factor (``constant_velocity_factor``) between (X_i, V_i) and (X_j, V_j),
 dt = t_j - t_i > 0: e = [Log(X_i^-1 X_j) - dt V_i ; V_j - V_i] (12), the white-noise-acceleration
 model of SCAAT (thesis eq. 2.5-2.9, 2.15) on SE(3) (the GP-prior correction term
-J_r^-1(Log(.)) V_j is dropped: dt is milliseconds). Its covariance is the discretized Q(dt) of a
+J_r^-1(Log(.)) V_j is dropped: dt is milliseconds).
+
+Two motion models share these variables: the *screw* model above (``projection_factor``,
+``constant_velocity_factor``: V a body twist) and the *world* model (``*_world`` functions, section
+at the end of this file: V = [body omega, v in W], SCAAT's model), which the iSAM2 tracker uses. Its covariance is the discretized Q(dt) of a
 continuous white acceleration with spectral densities q (per component of the twist, body frame):
 [[dt^3/3 Qc, dt^2/2 Qc], [dt^2/2 Qc, dt Qc]]. Jacobians: d e1 / d X_j = J_r^-1(e1 + dt V_i)
 (``Pose3.LogmapDerivative``), d e1 / d X_i = -J_r^-1 Ad(D^-1) with D = X_i^-1 X_j,
@@ -30,6 +34,8 @@ d e1 / d V_i = -dt I, d e2 / d V_j = I, d e2 / d V_i = -I.
 """
 
 from __future__ import annotations
+
+import math
 
 import gtsam
 import numpy as np
@@ -40,9 +46,13 @@ __all__ = [
     "BEHIND_ERROR",
     "constant_velocity_covariance",
     "constant_velocity_error",
+    "constant_velocity_error_world",
     "constant_velocity_factor",
+    "constant_velocity_factor_world",
     "projection_error",
+    "projection_error_world",
     "projection_factor",
+    "projection_factor_world",
 ]
 
 BEHIND_ERROR = 2.0  # normalized units per axis for an LED behind its lens (the sensor is [-1, 1])
@@ -218,6 +228,271 @@ def constant_velocity_factor(
         if H is not None:
             for k in range(4):
                 H[k] = np.asfortranarray(J[k])
+        return err
+
+    return gtsam.CustomFactor(noise, [x1, v1, x2, v2], error)
+
+
+# -- the "world" motion model: SCAAT's process model on the manifold ------------------------------
+#
+# Same variables X(i) (Pose3) and V(i) (6-vector), but V = [omega (rad/s, body), v (m/s, W)]: the
+# pose at t_i + tau is (R Exp(tau omega), p + tau v), rotation and translation decoupled, exactly
+# the constant-velocity model of SCAAT (thesis eq. 2.9: white angular acceleration in the body,
+# white linear acceleration in W). The screw model above couples them (a body-frame v changes in
+# W as the head turns, so white noise on it is not white acceleration of the origin); at 180
+# deg/s and 1 m/s its apparent acceleration omega x v ~ 3 m/s^2 is as large as the true one.
+#
+# Projection (``projection_factor_world``): e_k = h(R_k, p_k, d_k) - uv_k with R_k = R Exp(tau_k
+# omega), p_k = p + tau_k v. With H_theta (2x3, body rotation at R_k) and H_p (2x3, W position),
+# Pose3 perturbation [dtheta, dt] (R' = R Exp(dtheta), p' = p + R dt):
+#   d e / d X = [H_theta Exp(tau omega)^T, H_p R],  d e / d V = [tau H_theta J_r(tau omega), tau H_p],
+#   d e / d d_k (optional LED variables, W) = -H_p.
+# Behind the lens: ``BEHIND_ERROR`` with zero Jacobians, as above. The per-sighting math is scalar
+# Python (``hiball_graph.tracking.common.project_one``), ~4x cheaper per call than ``head.project``.
+#
+# Motion (``constant_velocity_factor_world``): e = [Log(R_i^T R_j) - dt omega_i ; p_j - p_i -
+# dt v_i ; V_j - V_i] (12), covariance ``constant_velocity_covariance(dt, q)`` (q = [q_omega]*3 +
+# [q_v]*3; the translation block is isotropic, so W or body axes give the same Q). Jacobians:
+# d e_rot / d X_j = [J_r^-1(phi), 0], d e_rot / d X_i = [-J_r^-1(phi) Exp(phi)^T, 0] (phi =
+# Log(R_i^T R_j)), d e_pos / d X_j = [0, R_j], d e_pos / d X_i = [0, -R_i], constant V blocks.
+
+
+def _rotate_row_by(r0, r1, r2, a, b, c):
+    """Row r times Exp(phi)^T, i.e. (Exp(phi) r^T)^T, phi = (a, b, c) (Rodrigues on a vector)."""
+    th2 = a * a + b * b + c * c
+    if th2 < 1e-16:
+        s, k = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
+    else:
+        th = math.sqrt(th2)
+        s, k = math.sin(th) / th, (1.0 - math.cos(th)) / th2
+    # Exp(phi) r = r + s (phi x r) + k phi x (phi x r)
+    x0, x1, x2 = b * r2 - c * r1, c * r0 - a * r2, a * r1 - b * r0
+    y0, y1, y2 = b * x2 - c * x1, c * x0 - a * x2, a * x1 - b * x0
+    return r0 + s * x0 + k * y0, r1 + s * x1 + k * y1, r2 + s * x2 + k * y2
+
+
+def _row_times_jr(r0, r1, r2, a, b, c):
+    """Row r times J_r(phi) (SO(3) right Jacobian, J_r = I - k1 [phi]x + k2 [phi]x^2)."""
+    th2 = a * a + b * b + c * c
+    if th2 < 1e-12:
+        k1, k2 = 0.5 - th2 / 24.0, 1.0 / 6.0 - th2 / 120.0
+    else:
+        th = math.sqrt(th2)
+        k1 = (1.0 - math.cos(th)) / th2
+        k2 = (th - math.sin(th)) / (th2 * th)
+    # r [phi]x = r x phi; r [phi]x^2 = (r x phi) x phi
+    x0, x1, x2 = r1 * c - r2 * b, r2 * a - r0 * c, r0 * b - r1 * a
+    y0, y1, y2 = x1 * c - x2 * b, x2 * a - x0 * c, x0 * b - x1 * a
+    return r0 - k1 * x0 + k2 * y0, r1 - k1 * x1 + k2 * y1, r2 - k1 * x2 + k2 * y2
+
+
+def projection_error_world(
+    views_c,
+    views: np.ndarray | list,
+    leds_W: np.ndarray | list,
+    uv: np.ndarray | list,
+    pose: gtsam.Pose3,
+    twist: np.ndarray | None = None,
+    tau: np.ndarray | list | None = None,
+    jacobians: bool = False,
+):
+    """Unwhitened stacked error (2N,) of N sightings under the world model and, if asked, its
+    Jacobians (2N, 6) w.r.t. the pose, (2N, 6) w.r.t. the twist (None without a twist) and
+    (2N, 3) w.r.t. each sighting's LED (rows 2k, 2k+1 only; J_led (N, 2, 3)). ``views_c``: a
+    ``ViewConstants`` of the head model. See the section comment above."""
+    from hiball_graph.tracking.common import project_one, quat_exp_mul
+
+    n = len(views)
+    views = [int(v) for v in views]
+    leds = np.asarray(leds_W, dtype=float).reshape(n, 3).tolist()
+    uvl = np.asarray(uv, dtype=float).reshape(n, 2).tolist()
+    taus = [0.0] * n if tau is None else [float(t) for t in tau]
+    Rm = pose.rotation().matrix()
+    rq = pose.rotation().toQuaternion()
+    q0 = (rq.w(), rq.x(), rq.y(), rq.z())
+    p0 = pose.translation().tolist()
+    if twist is None:
+        w0 = w1 = w2 = v0 = v1 = v2 = 0.0
+    else:
+        w0, w1, w2, v0, v1, v2 = np.asarray(twist, dtype=float).tolist()
+    err = [0.0] * (2 * n)
+    rows_th = []  # per sighting, 2 rows of H_theta and H_p
+    for k in range(n):
+        t = taus[k]
+        q = quat_exp_mul(q0, t * w0, t * w1, t * w2) if t else q0
+        x = [p0[0] + t * v0, p0[1] + t * v1, p0[2] + t * v2]
+        (u, v), depth, H = project_one(views_c, views[k], q, x, leds[k])
+        if depth > 0:
+            err[2 * k] = u - uvl[k][0]
+            err[2 * k + 1] = v - uvl[k][1]
+            rows_th.append(H)
+        else:
+            err[2 * k] = err[2 * k + 1] = BEHIND_ERROR
+            rows_th.append(None)
+    err = np.array(err)
+    if not jacobians:
+        return err, None, None, None
+    JX = np.zeros((2 * n, 6))
+    JV = None if twist is None else np.zeros((2 * n, 6))
+    Jd = np.zeros((n, 2, 3))
+    Hp = np.zeros((2 * n, 3))
+    for k in range(n):
+        H = rows_th[k]
+        if H is None:
+            continue
+        t = taus[k]
+        for r in range(2):
+            o = 6 * r
+            hp = H[o : o + 3]  # d h / d p (W); the LED's is its negative
+            h0, h1, h2 = H[o + 3], H[o + 4], H[o + 5]
+            Hp[2 * k + r] = hp
+            Jd[k, r] = (-hp[0], -hp[1], -hp[2])
+            if t:
+                JX[2 * k + r, 0:3] = _rotate_row_by(h0, h1, h2, t * w0, t * w1, t * w2)
+                JV[2 * k + r, 0:3] = [
+                    t * c for c in _row_times_jr(h0, h1, h2, t * w0, t * w1, t * w2)
+                ]
+                JV[2 * k + r, 3:6] = (t * hp[0], t * hp[1], t * hp[2])
+            else:
+                JX[2 * k + r, 0:3] = (h0, h1, h2)
+    JX[:, 3:6] = Hp @ Rm
+    return err, JX, JV, Jd
+
+
+def projection_factor_world(
+    views_c,
+    views: np.ndarray,
+    leds_W: np.ndarray,
+    uv: np.ndarray,
+    sigma: np.ndarray,
+    pose_key: int,
+    velocity_key: int,
+    tau: np.ndarray,
+    led_keys: list[int] | None = None,
+    robust_k: float | None = None,
+) -> gtsam.CustomFactor:
+    """One factor for N sightings on (pose, twist) under the world model (section comment).
+
+    ``led_keys``: None for a fixed map (``leds_W`` are constants), else one Point3 key per
+    sighting (repeats allowed): the LEDs are variables and ``leds_W`` is ignored.
+    """
+    views = [int(v) for v in np.asarray(views).reshape(-1)]
+    n = len(views)
+    leds_W = np.asarray(leds_W, dtype=float).reshape(n, 3).copy()
+    uv = np.asarray(uv, dtype=float).reshape(n, 2).copy()
+    sig = np.broadcast_to(np.asarray(sigma, dtype=float).reshape(n, -1), (n, 2)).reshape(-1)
+    tau = [float(t) for t in np.asarray(tau, dtype=float).reshape(n)]
+    noise = gtsam.noiseModel.Diagonal.Sigmas(sig.copy())
+    if robust_k is not None:
+        noise = gtsam.noiseModel.Robust.Create(
+            gtsam.noiseModel.mEstimator.Huber.Create(robust_k), noise
+        )
+    if led_keys is None:
+
+        def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list[np.ndarray]):
+            err, JX, JV, _ = projection_error_world(
+                views_c,
+                views,
+                leds_W,
+                uv,
+                values.atPose3(pose_key),
+                values.atVector(velocity_key),
+                tau,
+                jacobians=H is not None,
+            )
+            if H is not None:
+                H[0] = np.asfortranarray(JX)
+                H[1] = np.asfortranarray(JV)
+            return err
+
+        return gtsam.CustomFactor(noise, [pose_key, velocity_key], error)
+
+    uniq = list(dict.fromkeys(int(k) for k in led_keys))
+    slot = [uniq.index(int(k)) for k in led_keys]
+
+    def error_leds(this: gtsam.CustomFactor, values: gtsam.Values, H: list[np.ndarray]):
+        pts = np.array([values.atPoint3(k) for k in uniq])[slot]
+        err, JX, JV, Jd = projection_error_world(
+            views_c,
+            views,
+            pts,
+            uv,
+            values.atPose3(pose_key),
+            values.atVector(velocity_key),
+            tau,
+            jacobians=H is not None,
+        )
+        if H is not None:
+            H[0] = np.asfortranarray(JX)
+            H[1] = np.asfortranarray(JV)
+            for u in range(len(uniq)):
+                J = np.zeros((2 * n, 3), order="F")
+                for k in range(n):
+                    if slot[k] == u:
+                        J[2 * k : 2 * k + 2] = Jd[k]
+                H[2 + u] = J
+        return err
+
+    return gtsam.CustomFactor(noise, [pose_key, velocity_key, *uniq], error_leds)
+
+
+def constant_velocity_error_world(
+    X1: gtsam.Pose3,
+    V1: np.ndarray,
+    X2: gtsam.Pose3,
+    V2: np.ndarray,
+    dt: float,
+    jacobians: bool = False,
+):
+    """Error (12,) of the world constant-velocity model and, if asked, its four Jacobians
+    (12, 6) w.r.t. X1, V1, X2, V2 (section comment above)."""
+    R1, R2 = X1.rotation(), X2.rotation()
+    D = R1.between(R2)
+    phi = gtsam.Rot3.Logmap(D)
+    V1 = np.asarray(V1, dtype=float)
+    err = np.empty(12)
+    err[0:3] = phi - dt * V1[0:3]
+    err[3:6] = X2.translation() - X1.translation() - dt * V1[3:6]
+    err[6:12] = np.asarray(V2, dtype=float) - V1
+    if not jacobians:
+        return err, None
+    Jinv = gtsam.Rot3.LogmapDerivative(phi)
+    JX1 = np.zeros((12, 6), order="F")
+    JX2 = np.zeros((12, 6), order="F")
+    JX1[0:3, 0:3] = -Jinv @ D.matrix().T
+    JX1[3:6, 3:6] = -R1.matrix()
+    JX2[0:3, 0:3] = Jinv
+    JX2[3:6, 3:6] = R2.matrix()
+    JV1, JV2 = _cv_world_velocity_jacobians(dt)
+    return err, (JX1, JV1, JX2, JV2)
+
+
+def _cv_world_velocity_jacobians(dt: float):
+    JV1 = np.zeros((12, 6), order="F")
+    JV1[0:6, 0:6] = -dt * np.eye(6)
+    JV1[6:12, 0:6] = -np.eye(6)
+    JV2 = np.zeros((12, 6), order="F")
+    JV2[6:12, 0:6] = np.eye(6)
+    return JV1, JV2
+
+
+def constant_velocity_factor_world(
+    x1: int, v1: int, x2: int, v2: int, dt: float, q: np.ndarray
+) -> gtsam.CustomFactor:
+    """World-model constant-velocity factor between (x1, v1) and (x2, v2), dt s apart, spectral
+    densities q (6,) for [omega, v] (``constant_velocity_covariance``)."""
+    if not dt > 0:
+        raise ValueError(f"constant_velocity_factor_world: dt must be > 0, got {dt}")
+    noise = gtsam.noiseModel.Gaussian.Covariance(constant_velocity_covariance(dt, q))
+    JV1, JV2 = _cv_world_velocity_jacobians(dt)
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list[np.ndarray]):
+        X1, X2 = values.atPose3(x1), values.atPose3(x2)
+        err, J = constant_velocity_error_world(
+            X1, values.atVector(v1), X2, values.atVector(v2), dt, jacobians=H is not None
+        )
+        if H is not None:
+            H[0], H[1], H[2], H[3] = J[0], JV1, J[2], JV2
         return err
 
     return gtsam.CustomFactor(noise, [x1, v1, x2, v2], error)

@@ -203,3 +203,171 @@ def test_tiny_graph_two_states_recovers_twist():
     for i, X in enumerate((X0, X1)):
         assert np.linalg.norm(result.atPose3(keys.X(i)).translation() - X.translation()) < 1e-8
         assert np.allclose(result.atVector(keys.V(i)), V, atol=1e-4)
+
+
+# -- world motion model (V = [body omega, v in W], SCAAT's) ---------------------------------------
+from factors.tracking import (  # noqa: E402
+    constant_velocity_error_world,
+    constant_velocity_factor_world,
+    projection_error_world,
+    projection_factor_world,
+)
+from hiball_graph.tracking.common import ViewConstants  # noqa: E402
+
+VC = ViewConstants(MODEL)
+
+
+def _world_pose_at(pose: gtsam.Pose3, twist: np.ndarray, tau: float) -> gtsam.Pose3:
+    R = pose.rotation().matrix() @ so3_exp(tau * twist[:3])
+    return gtsam.Pose3(gtsam.Rot3(R), pose.translation() + tau * twist[3:])
+
+
+def test_world_projection_equals_head_project_at_the_sighting_time():
+    rng = np.random.default_rng(21)
+    pose = _pose(rng)
+    twist = np.array([0.5, -1.0, 2.0, 0.3, -0.6, 0.2])
+    tau = np.array([-0.004, -0.002, 0.0])
+    views, leds, _ = _seen(pose, 3, rng)
+    uv = np.vstack(
+        [
+            project(
+                MODEL,
+                views[k : k + 1],
+                *(lambda P: (P.rotation().matrix(), P.translation()))(
+                    _world_pose_at(pose, twist, tau[k])
+                ),
+                LEDS[leds[k : k + 1]],
+            ).uv
+            for k in range(3)
+        ]
+    )
+    err, *_ = projection_error_world(VC, views, LEDS[leds], uv, pose, twist, tau)
+    assert np.max(np.abs(err)) < 1e-12
+    err2, *_ = projection_error_world(VC, views, LEDS[leds], uv + 0.01, pose, twist, tau)
+    assert np.allclose(err2, -0.01, atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", [22, 23])
+def test_world_projection_jacobians_central_differences(seed):
+    rng = np.random.default_rng(seed)
+    pose = _pose(rng)
+    twist = rng.normal(0, 1.0, 6)
+    tau = rng.uniform(-0.005, 0.0, 4)
+    tau[1] = 0.0
+    views, leds, uv = _seen(pose, 4, rng)
+    P = LEDS[leds]
+    _, JX, JV, Jd = projection_error_world(VC, views, P, uv, pose, twist, tau, jacobians=True)
+
+    def f(pose=pose, twist=twist, P=P):
+        return projection_error_world(VC, views, P, uv, pose, twist, tau)[0]
+
+    nX = _numeric(lambda d: f(pose=pose.retract(d)), np.zeros(6))
+    nV = _numeric(lambda v: f(twist=v), twist)
+    assert np.max(np.abs(JX - nX)) < JAC_RTOL * np.max(np.abs(nX))
+    assert np.max(np.abs(JV - nV)) < JAC_RTOL * np.max(np.abs(nV))
+    for k in range(4):  # each LED moves only its own two rows
+
+        def fk(d, k=k):
+            Q = P.copy()
+            Q[k] = d
+            return f(P=Q)
+
+        nd = _numeric(fk, P[k])
+        assert np.max(np.abs(nd[2 * k : 2 * k + 2] - Jd[k])) < JAC_RTOL * np.max(np.abs(nd))
+        assert np.max(np.abs(np.delete(nd, [2 * k, 2 * k + 1], axis=0))) < 1e-9
+
+
+def test_world_constant_velocity_zero_on_decoupled_motion_and_jacobians():
+    rng = np.random.default_rng(24)
+    X1 = _pose(rng)
+    V = np.array([0.3, -0.2, 1.5, 0.4, 0.1, -0.3])
+    dt = 0.005
+    err, _ = constant_velocity_error_world(X1, V, _world_pose_at(X1, V, dt), V, dt)
+    assert np.max(np.abs(err)) < 1e-12
+    # the screw model would call this motion accelerated: the two models differ
+    err_screw, _ = constant_velocity_error(X1, V, _world_pose_at(X1, V, dt), V, dt)
+    assert np.max(np.abs(err_screw)) > 1e-6
+    X2 = X1.compose(gtsam.Pose3.Expmap(rng.normal(0, 0.05, 6)))
+    V1, V2 = rng.normal(0, 1, 6), rng.normal(0, 1, 6)
+    _, J = constant_velocity_error_world(X1, V1, X2, V2, dt, jacobians=True)
+    n = [
+        _numeric(lambda d: constant_velocity_error_world(X1.retract(d), V1, X2, V2, dt)[0], np.zeros(6)),
+        _numeric(lambda v: constant_velocity_error_world(X1, v, X2, V2, dt)[0], V1),
+        _numeric(lambda d: constant_velocity_error_world(X1, V1, X2.retract(d), V2, dt)[0], np.zeros(6)),
+        _numeric(lambda v: constant_velocity_error_world(X1, V1, X2, v, dt)[0], V2),
+    ]  # fmt: skip
+    for Ja, Jn in zip(J, n):
+        assert np.max(np.abs(Ja - Jn)) < JAC_RTOL * max(1.0, np.max(np.abs(Jn)))
+
+
+def test_world_factors_tiny_graph_recovers_motion_and_a_displaced_led():
+    """Two states joined by the world motion factor, exact sightings; one LED is a variable
+    whose prior is 2 mm off (sigma 5 mm): the optimum is the truth, LED included."""
+    rng = np.random.default_rng(25)
+    X0 = _pose(rng)
+    V = np.array([0.4, -0.3, 1.2, 0.5, -0.2, 0.1])
+    dt = 0.01
+    X1 = _world_pose_at(X0, V, dt)
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(
+        constant_velocity_factor_world(keys.X(0), keys.V(0), keys.X(1), keys.V(1), dt, np.ones(6))
+    )
+    tau = np.linspace(-0.004, 0.0, 10)
+    views0, leds0, _ = _seen(X0, 10, rng)
+    free = int(leds0[0])
+    init = gtsam.Values()
+    for i, X in enumerate((X0, X1)):
+        views, leds = (views0, leds0) if i == 0 else _seen(X, 10, rng)[:2]
+        uv = np.vstack(
+            [
+                project(
+                    MODEL,
+                    views[k : k + 1],
+                    *(lambda P: (P.rotation().matrix(), P.translation()))(
+                        _world_pose_at(X, V, tau[k])
+                    ),
+                    LEDS[leds[k : k + 1]],
+                ).uv
+                for k in range(10)
+            ]
+        )
+        if i == 0:  # sightings of the free LED at several times (the same LED, repeated)
+            views, uv = views.copy(), uv.copy()
+            lk = [keys.L(free)] + [keys.L(int(j)) for j in leds[1:]]
+            for j in set(int(j) for j in leds):
+                init.insert(keys.L(j), LEDS[j] + (0.002 if j == free else 0.0))
+                sig = 5e-3 if j == free else 1e-9
+                graph.add(
+                    gtsam.PriorFactorPoint3(
+                        keys.L(j),
+                        LEDS[j] + (np.array([0.002, 0, 0]) if j == free else 0.0),
+                        gtsam.noiseModel.Isotropic.Sigma(3, sig),
+                    )
+                )
+            f = projection_factor_world(
+                VC, views, LEDS[leds], uv, np.full(10, 1e-3), keys.X(i), keys.V(i), tau, lk
+            )
+        else:
+            f = projection_factor_world(
+                VC, views, LEDS[leds], uv, np.full(10, 1e-3), keys.X(i), keys.V(i), tau
+            )
+        graph.add(f)
+    init.insert(keys.X(0), X0.retract(np.full(6, 0.002)))
+    init.insert(keys.X(1), X1.retract(np.full(6, -0.002)))
+    init.insert(keys.V(0), np.zeros(6))
+    init.insert(keys.V(1), np.zeros(6))
+    params = gtsam.LevenbergMarquardtParams()
+    params.setRelativeErrorTol(1e-15)
+    params.setAbsoluteErrorTol(1e-20)
+    result = gtsam.LevenbergMarquardtOptimizer(graph, init, params).optimize()
+    # One exact sighting fixes the LED across its ray (the prior, 2 mm off at 5 mm sigma, keeps
+    # it along the ray): the across-ray error shrinks > 10x; the poses move by the micrometres
+    # that this compromise costs.
+    ray = LEDS[free] - (X0.transformFrom(MODEL.view_centres[views0[0]]))
+    ray /= np.linalg.norm(ray)
+    e = result.atPoint3(keys.L(free)) - LEDS[free]
+    e0 = np.array([0.002, 0.0, 0.0])
+    assert np.linalg.norm(e - ray * (ray @ e)) < 0.1 * np.linalg.norm(e0 - ray * (ray @ e0))
+    assert np.linalg.norm(e) < np.linalg.norm(e0)
+    for i, X in enumerate((X0, X1)):
+        assert np.linalg.norm(result.atPose3(keys.X(i)).translation() - X.translation()) < 2e-5

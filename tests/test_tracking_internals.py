@@ -7,16 +7,21 @@ import numpy as np
 
 from hiball_graph.geometry import quat_from_rotation, rotation_from_quat, so3_exp
 from hiball_graph.head import nominal_head, project
-from hiball_graph.tracking.common import Sighting, iter_sightings
+from hiball_graph.tracking.common import (
+    Sighting,
+    ViewConstants,
+    iter_sightings,
+    project_one,
+    quat_exp_mul,
+)
 from hiball_graph.tracking.runner import run_tracker
-from hiball_graph.tracking.scaat import _project, _quat_exp_mul, _ViewConstants
 
 MODEL = nominal_head()
 
 
-def test_scaat_scalar_projection_equals_head_project():
+def test_scaat_scalar_projection_equals_headproject_one():
     rng = np.random.default_rng(3)
-    vc = _ViewConstants(MODEL)
+    vc = ViewConstants(MODEL)
     for view in (0, 3, 7, 19, 25):
         R = so3_exp(rng.normal(0, 0.3, 3))
         t = np.array([3.0, 3.0, -1.5]) + rng.normal(0, 0.1, 3)
@@ -24,7 +29,7 @@ def test_scaat_scalar_projection_equals_head_project():
         ax = R @ MODEL.view_rotations[view].T @ np.array([0.01, -0.02, 1.0])
         L = R @ MODEL.view_centres[view] + t + 1.5 * ax / np.linalg.norm(ax)
         q = tuple(quat_from_rotation(R).tolist())
-        uv, depth, H = _project(vc, view, q, [*t.tolist()] + [0.0] * 9, L.tolist())
+        uv, depth, H = project_one(vc, view, q, [*t.tolist()] + [0.0] * 9, L.tolist())
         pr = project(MODEL, np.array([view]), R, t, L[None], jacobians=True)
         assert depth > 0 and np.allclose(uv, pr.uv[0], rtol=0, atol=1e-12)
         H = np.array(H).reshape(2, 6)
@@ -33,8 +38,8 @@ def test_scaat_scalar_projection_equals_head_project():
 
 
 def test_scaat_scalar_projection_behind_the_lens_is_flagged():
-    vc = _ViewConstants(MODEL)
-    uv, depth, H = _project(vc, 0, (1.0, 0.0, 0.0, 0.0), [0.0] * 12, [0.0, 0.0, -1.0])
+    vc = ViewConstants(MODEL)
+    uv, depth, H = project_one(vc, 0, (1.0, 0.0, 0.0, 0.0), [0.0] * 12, [0.0, 0.0, -1.0])
     assert depth <= 0 and np.all(np.isnan(uv)) and not any(H)
 
 
@@ -43,7 +48,7 @@ def test_quaternion_increment_matches_rotation_exp():
     R = so3_exp(rng.normal(0, 1.0, 3))
     q = tuple(quat_from_rotation(R).tolist())
     for th in (np.array([1e-9, -2e-9, 0.0]), np.array([1e-3, 2e-3, -5e-4]), np.array([0.3, -1, 2])):
-        q2 = _quat_exp_mul(q, *th.tolist())
+        q2 = quat_exp_mul(q, *th.tolist())
         assert abs(np.linalg.norm(q2) - 1) < 1e-15
         assert np.allclose(rotation_from_quat(np.array(q2)), R @ so3_exp(th), atol=1e-14)
 
