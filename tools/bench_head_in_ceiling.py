@@ -14,9 +14,10 @@ One run, one seed S:
     the edges, plus random poses) under the same ceiling, measured through that very true head
     (``StaticOptions.true_head_path`` = ``--true-head``), the user's head.json being the estimated
     head (it only sets the vendor pose guesses, the same for every column);
-(e) calibrate the ceiling three times (``calibration.solve.calibrate`` on
+(e) calibrate the ceiling four times (``calibration.solve.calibrate`` on
     ``campaign_from_dataset(dataset, head=...)``, free poses, Dog-Leg): with the nominal head
-    (no intrinsic calibration, for context), the estimated head and the true head; each map is
+    (no intrinsic calibration) and the estimated pinhole without its tables, for context, then
+    the estimated head and the true head; each map is
     scored by the bar metric on the calibration set (``CalibrationResult.summary.bar_max_m``) and
     on the validation bar set (poses solved on the map with the same head, ``validation.solve_poses``
     then ``bar_metric``), and by the random validation poses against truth after rigid alignment
@@ -67,9 +68,10 @@ from hiball_graph.validation import (
     solve_poses,
 )
 
-HEADS = ("nominal", "estimated", "true")
+HEADS = ("nominal", "estimated-no-tables", "estimated", "true")
 LABELS = {
     "nominal": "nominal head (no intrinsics)",
+    "estimated-no-tables": "estimated pinhole, tables dropped",
     "estimated": "estimated head (`hiball intrinsics`)",
     "true": "true head (pinhole + tables fitted to the true distortion)",
 }
@@ -163,7 +165,12 @@ def main() -> int:
     true_head = gtruth.pinhole.with_tables(tables_from_function(gtruth.distortion.apply))
     save_head(true_head, root / "head_true.json")
     table_rms, table_max = _table_error(true_head, gtruth.distortion)
-    heads = {"nominal": nominal_head(), "estimated": estimated, "true": true_head}
+    heads = {
+        "nominal": nominal_head(),
+        "estimated-no-tables": estimated.with_tables(()),
+        "estimated": estimated,
+        "true": true_head,
+    }
 
     # (d) campaign and validation sets measured through the goniometer's true head
     _log(t0, f"(d) campaign + validation, {layout.n_leds} LEDs, true head of the goniometer")
@@ -192,7 +199,7 @@ def main() -> int:
     true_leds = np.column_stack([tc[k] for k in "xyz"])
     ids = np.arange(layout.n_leds)
 
-    # (e) three ceiling calibrations, each scored
+    # (e) one ceiling calibration per head, each scored
     rows = {}
     for key in HEADS:
         _log(t0, f"(e) ceiling calibration with the {key} head")
@@ -224,7 +231,8 @@ def main() -> int:
     # (f) side by side
     def line(label: str, key: str, fmt: str = "{:.4f}") -> str:
         vals = [rows[h][key] for h in HEADS]
-        ratio = vals[1] / vals[2] if vals[2] else float("nan")
+        true = rows["true"][key]
+        ratio = rows["estimated"][key] / true if true else float("nan")
         return f"| {label} | " + " | ".join(fmt.format(x) for x in vals) + f" | **{ratio:.3f}** |"
 
     ratio_cal = rows["estimated"]["cal_bar_max_mm"] / rows["true"]["cal_bar_max_mm"]
@@ -238,7 +246,7 @@ def main() -> int:
         f"{time.perf_counter() - t0:.0f} s in all.",
         "",
         "| figure | " + " | ".join(LABELS[h] for h in HEADS) + " | estimated / true |",
-        "|---|---|---|---|---|",
+        "|---|" + "---|" * (len(HEADS) + 1),
         line("bar metric, calibration set: max, mm", "cal_bar_max_mm"),
         line("bar metric, calibration set: RMS, mm", "cal_bar_rms_mm"),
         line("bar metric, validation bar set (15 edge positions): max, mm", "val_bar_max_mm"),
