@@ -132,6 +132,15 @@ def test_free_bar_propagates_scale_uncertainty(noisy):
     assert r.led_cov_shape[far][0, 0] > off.led_cov_shape[far][0, 0]
 
 
+def test_frame_origin_sigma_is_led_zero_shape_sigma(noisy):
+    """LED 0 is the origin (zero ceiling-frame error), so the frame's offset from the shape is
+    minus LED 0's shape error: the two covariances are one (free bar, eta propagated)."""
+    _, r = noisy
+    np.testing.assert_allclose(r.frame_cov[:3, :3], r.led_cov_shape[0], rtol=1e-6, atol=1e-16)
+    origin, axes = r.frame_sigma
+    assert np.all(origin > 0) and np.all((axes > 0) & (axes < 1e-3))
+
+
 @pytest.mark.slow
 def test_bar_scale_sigma_is_consistent():
     """Monte Carlo over 8 scenes, pose priors equal to the scenes' initial-guess errors

@@ -176,3 +176,63 @@ def scaled_covariance(
     pd = np.einsum("ni,nj->nij", p, d)
     out = eta**2 * cov + eta * (pd + np.swapaxes(pd, 1, 2)) + var_s * np.einsum("ni,nj->nij", p, p)
     return 0.5 * (out + np.swapaxes(out, 1, 2))
+
+
+def frame_relative_covariance(
+    leds: np.ndarray,
+    layout: CeilingLayout,
+    cov: np.ndarray,
+    info: LedInformation,
+    scale: tuple[float, np.ndarray, float] | None = None,
+) -> np.ndarray:
+    """(6, 6) covariance of the ceiling frame's own definition relative to the map's shape:
+    the rigid motion m = [τ (m), ω (rad)], on the ceiling axes and about LED 0, that separates
+    the ceiling-frame errors from the rigid-fit (shape) errors, ε_j = Rcᵀ a_j + τ + ω × p_c,j
+    (ε: ceiling frame, a: after the rigid fit of ``rigid_aligned_covariance``). τ is minus LED
+    0's shape error; ω is how well the first row and column fix the axes. This is what makes the
+    ceiling.csv sigmas exceed the shape sigmas (|ω| times the distance from LED 0).
+
+    With h = A e the fit (``rigid_aligned_covariance``) and f = [δo, δφ] = F e the frame
+    (module docstring): ω = Rcᵀ h_ω - δφ, τ = Rcᵀ h_t + [p̄_c]× Rcᵀ h_ω - Rcᵀ δo (p̄ the
+    centroid of the seen LEDs). ``scale`` (eta, Cov(LED, eta) (m, 3) on ``info.seen``,
+    Var(eta)): the map is then scaled by eta about LED 0, m' = eta m + μ δeta, where μ = M (p - o)
+    is the rigid part of that scaling as the fit and the frame see it.
+    """
+    Rc, o = ceiling_frame(leds, layout)
+    seen = info.seen
+    m = len(seen)
+    p = leds[seen] - leds[seen].mean(axis=0)
+    pbar_c = (leds[seen].mean(axis=0) - o) @ Rc
+    B = np.concatenate([np.broadcast_to(np.eye(3), (m, 3, 3)), -skew(p)], axis=2)
+    A = np.linalg.solve(np.einsum("nki,nkj->ij", B, B), B.reshape(3 * m, 6).T)  # (6, 3m)
+    Mh = np.zeros((6, 6))
+    Mh[:3, :3] = Rc.T
+    Mh[:3, 3:] = skew(pbar_c) @ Rc.T
+    Mh[3:, 3:] = Rc.T
+    Mf = np.zeros((6, 6))
+    Mf[:3, :3] = -Rc.T
+    Mf[3:, 3:] = -np.eye(3)
+    ids, F = frame_jacobian(leds, layout)
+    MF = Mf @ F  # (6, 3k)
+    M = Mh @ A  # (6, 3m) on the seen LEDs
+    pos = {int(j): b for b, j in enumerate(seen)}
+    out = np.zeros((6, 6))
+    for a, j in enumerate(ids):
+        blk = MF[:, 3 * a : 3 * a + 3]
+        if int(j) in pos:
+            b = pos[int(j)]
+            M[:, 3 * b : 3 * b + 3] += blk
+        else:  # unseen: independent of everything else, prior covariance
+            out += blk @ cov[j] @ blk.T
+    out += M @ info.solve(M.T)
+    if scale is not None:
+        eta, c_seen, var_eta = scale
+        mu = M @ (leds[seen] - o).reshape(-1)  # rigid part of a scaling about LED 0
+        for a, j in enumerate(ids):
+            if int(j) not in pos:  # unseen frame LEDs scale too (their c is zero)
+                mu += MF[:, 3 * a : 3 * a + 3] @ (leds[j] - o)
+        cm = M @ np.asarray(c_seen).reshape(-1)  # Cov(m, eta)
+        out = (
+            eta**2 * out + eta * (np.outer(mu, cm) + np.outer(cm, mu)) + var_eta * np.outer(mu, mu)
+        )
+    return 0.5 * (out + out.T)

@@ -41,6 +41,22 @@ def grade(result: CalibrationResult) -> tuple[str, str]:
     return "C", f"bar max {bar:.3f} mm, whitened RMS {w:.2f}"
 
 
+def _frame_fields(result: CalibrationResult) -> dict | None:
+    """The ceiling frame's own uncertainty (why ceiling.csv sigmas exceed the shape sigmas)."""
+    fs = result.frame_sigma
+    if fs is None:
+        return None
+    origin, axes = fs
+    reach = float(np.max(np.linalg.norm(result.leds[result.led_seen], axis=1), initial=0.0))
+    return {
+        "defined_by": "origin LED 0, x along the first row, y along the first column (SPEC §1)",
+        "origin_sigma_mm": [float(x) for x in 1e3 * origin],
+        "axes_sigma_mrad": [float(x) for x in 1e3 * axes],
+        "max_lever_arm_m": reach,
+        "rotation_sigma_at_max_lever_arm_mm": float(1e3 * reach * np.max(axes)),
+    }
+
+
 def build_report(
     data: CampaignData,
     result: CalibrationResult,
@@ -110,10 +126,15 @@ def build_report(
             ]
             if seen.any()
             else None,
+            "shape_sigma_max_mm": [float(x) for x in 1e3 * np.max(result.led_sigma_shape[seen], 0)]
+            if seen.any()
+            else None,
+            "frame": _frame_fields(result),
         },
         "bar": {
             "scale_factor": s.bar_scale,
             "scale_applied": s.bar_scale_applied,
+            "scale_sigma": result.scale_sigma,
             "n_distances": result.bar_final.n,
             "max_mm": None if s.bar_max_m is None else 1e3 * s.bar_max_m,
             "rms_mm": None if s.bar_rms_m is None else 1e3 * s.bar_rms_m,
@@ -133,6 +154,10 @@ def build_report(
     return report
 
 
+def _xyz(v) -> str:
+    return "/".join(f"{x:.3g}" for x in v)
+
+
 def human_summary(report: dict) -> str:
     """A few lines for stdout."""
     s, b, sol = report["sightings"], report["bar"], report["solver"]
@@ -150,6 +175,23 @@ def human_summary(report: dict) -> str:
             f"  bar: max {b['max_mm']:.4f} mm, RMS {b['rms_mm']:.4f} mm over {b['n_distances']} "
             f"distances (before: max {b['initial_max_mm']:.3f} mm); scale factor "
             f"{b['scale_factor']:.8f}{' (applied)' if b['scale_applied'] else ''}"
+        )
+    lf = report["leds"]
+    if lf.get("frame") and lf.get("sigma_median_mm") and lf.get("shape_sigma_median_mm"):
+        f = lf["frame"]
+        lines.append(
+            f"  LED sigma median: {_xyz(lf['shape_sigma_median_mm'])} mm for the shape "
+            f"(ceiling_shape_sigma.csv), {_xyz(lf['sigma_median_mm'])} mm in the ceiling frame "
+            "(ceiling.csv), which adds the frame's own uncertainty:"
+        )
+        lines.append(
+            f"    frame (LED 0, first row, first column): origin {_xyz(f['origin_sigma_mm'])} mm, "
+            f"axes {_xyz(f['axes_sigma_mrad'])} mrad "
+            f"(= {f['rotation_sigma_at_max_lever_arm_mm']:.2f} mm at {f['max_lever_arm_m']:.1f} m)"
+        )
+    if b.get("scale_sigma") is not None:
+        lines.append(
+            f"  bar scale factor sigma {1e6 * b['scale_sigma']:.0f} ppm (in the LED sigmas)"
         )
     t = report.get("truth", {})
     if "leds_ceiling_frame" in t:

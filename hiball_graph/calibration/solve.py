@@ -24,9 +24,12 @@ campaign:
    ``ceiling.express_in_ceiling_frame``), poses with it; with ``bar="free"`` the map and the
    pose translations are multiplied by η = mean(known / estimated station distance) about the
    frame origin (LED 0).
-6. Covariances: 3x3 marginal per LED (``covariance``), in the solver's gauge, rotated into the
-   ceiling frame and scaled by η² (the frame's own uncertainty, from LED 0 and the first row and
-   column, is not propagated). LEDs without a sighting keep the nominal position and the prior σ.
+6. Covariances: 3x3 marginal per LED (``covariance``), in the solver's gauge, then expressed in
+   the ceiling frame *with* the frame definition's own uncertainty (LED 0, first row and column;
+   ``frame``), and, with the free bar, scaled by η with η's own uncertainty propagated (η is an
+   estimate from the pose distances, correlated with the map). ``led_cov_shape``: the same after
+   the best rigid fit (the map's shape, free of the frame definition). ``frame_cov``: the frame's
+   own uncertainty. LEDs without a sighting keep the nominal position and the prior σ.
 
 The estimator reads only ``CampaignData``: never the simulator, never truth.
 """
@@ -50,6 +53,7 @@ from hiball_graph.calibration.covariance import METHODS, led_covariances_gtsam, 
 from hiball_graph.calibration.frame import (
     ceiling_frame_covariance,
     ceiling_frame_cross,
+    frame_relative_covariance,
     pose_translation_functional,
     rigid_aligned_covariance,
     rigid_aligned_cross,
@@ -200,6 +204,25 @@ class CalibrationResult:
     frame_o: np.ndarray
     scale: float  # eta applied (1 if none)
     scale_sigma: float | None = None  # 1-sigma of eta (free bar with covariances), propagated
+    frame_cov: np.ndarray | None = None  # (6, 6) frame vs shape [origin m, axes rad] (frame.py)
+
+    @property
+    def led_sigma_shape(self) -> np.ndarray:
+        """(n, 3) 1-sigma per axis relative to the best rigid fit (m): the map's shape, free of
+        the frame definition; LEDs without a sighting get their ceiling-frame sigma (prior)."""
+        d = np.einsum("nii->ni", self.led_cov_shape)
+        d = np.where(np.isfinite(d), d, np.einsum("nii->ni", self.led_cov))
+        return np.sqrt(np.maximum(d, 0.0))
+
+    @property
+    def frame_sigma(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(origin 1-sigma (3,) m, axes 1-sigma (3,) rad) of the ceiling frame's definition
+        (LED 0, first row, first column) relative to the map's shape, on the ceiling axes
+        (``frame.frame_relative_covariance``); None without covariances."""
+        if self.frame_cov is None:
+            return None
+        s = np.sqrt(np.maximum(np.diag(self.frame_cov), 0.0))
+        return s[:3], s[3:]
 
     @property
     def led_sigma(self) -> np.ndarray:
@@ -452,6 +475,7 @@ def calibrate(
     t_c = (t - o) @ Rc
     t0 = time.perf_counter()
     cov_c = ceiling_frame_covariance(leds, data.layout, cov, info)
+    frame_cov = None if info is None else frame_relative_covariance(leds, data.layout, cov, info)
     cov_shape = np.full((data.n_leds, 3, 3), np.nan)
     if info is not None:
         cov_shape[info.seen] = rigid_aligned_covariance(leds, cov, info, Rc)
@@ -474,6 +498,9 @@ def calibrate(
             )
             d_s, q_s = rigid_aligned_cross(leds, info, c_seen, Rc)
             cov_shape[info.seen] = scaled_covariance(cov_shape[info.seen], q_s, d_s, var_eta, scale)
+            frame_cov = frame_relative_covariance(
+                leds, data.layout, cov, info, (scale, c_seen, var_eta)
+            )
         else:
             cov_c = cov_c * scale**2
             cov_shape = cov_shape * scale**2
@@ -546,4 +573,5 @@ def calibrate(
         frame_o=o,
         scale=scale,
         scale_sigma=scale_sigma,
+        frame_cov=frame_cov,
     )

@@ -1,7 +1,8 @@
 """``hiball calibrate DATASET -o OUT``: ceiling calibration by bundle adjustment (SPEC §6).
 
 Reads a campaign dataset (DATASET or DATASET/measurements), calibrates, and writes into OUT:
-ceiling.csv (led_id,x,y,z,sx,sy,sz in m, ceiling frame), report.json (docs/calibration_report.md),
+ceiling.csv (led_id,x,y,z,sx,sy,sz in m, ceiling frame), ceiling_shape_sigma.csv (same map, σ of
+the shape after a rigid fit), report.json (docs/calibration_report.md),
 PNG plots, calibration.rrd (rerun) and ceiling.ply (open3d). Everything is first written into a
 temporary sibling directory, which replaces OUT only once complete. Compares with the truth in
 DATASET/../truth or --truth when present (report only; the estimator never sees it).
@@ -131,6 +132,7 @@ def run(args: argparse.Namespace) -> int:
     tmp.chmod(0o755)
     try:
         _write_ceiling_csv(tmp / "ceiling.csv", result.leds, result.led_sigma)
+        _write_ceiling_csv(tmp / "ceiling_shape_sigma.csv", result.leds, result.led_sigma_shape)
         from hiball_graph.viz.calibration import (
             plot_cost,
             plot_led_sigma_map,
@@ -190,7 +192,7 @@ def run(args: argparse.Namespace) -> int:
         raise
     print(human_summary(report))
     print(
-        f"  written to {out}/ (ceiling.csv, report.json, ceiling.ply"
+        f"  written to {out}/ (ceiling.csv, ceiling_shape_sigma.csv, report.json, ceiling.ply"
         f"{'' if args.no_plots else ', *.png'}{'' if args.no_rrd else ', calibration.rrd'})"
     )
     return 0 if result.summary.usable else 1
