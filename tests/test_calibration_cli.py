@@ -1,0 +1,129 @@
+"""End to end: ``hiball simulate campaign`` -> ``hiball calibrate`` -> every output read back;
+and a head with correction tables through ``campaign_from_dataset``."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from hiball_graph.calibration.problem import campaign_from_dataset
+from hiball_graph.calibration.solve import CalibrationOptions, calibrate
+from hiball_graph.cli import main
+from hiball_graph.dataset import load_dataset, read_ceiling_csv
+from hiball_graph.head import N_VIEWS, CorrectionTable, load_head
+
+
+@pytest.fixture(scope="module")
+def campaign(tmp_path_factory):
+    """A small simulated campaign on disk (16 rows x 4 strips = 512 LEDs, 14 bar positions)."""
+    root = tmp_path_factory.mktemp("camp")
+    args = ["-o", str(root / "camp"), "--rows", "16", "--strips", "4", "--positions", "14"]
+    rc = main(["simulate", "campaign", *args, "--seed", "3"])
+    assert rc == 0
+    return root / "camp"
+
+
+@pytest.mark.slow
+def test_calibrate_command_writes_readable_outputs(campaign, tmp_path):
+    out = tmp_path / "cal"
+    rc = main(["calibrate", str(campaign), "-o", str(out), "--quiet"])
+    assert rc == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["format"] == "hiball-calibration-report" and report["usable"]
+    assert report["grade"] in "ABC"
+    n = report["leds"]["total"]
+    assert n == 512 and report["sightings"]["used"] > 0
+    assert report["solver"]["final_cost"] < report["solver"]["initial_cost"]
+    assert report["bar"]["max_mm"] < report["bar"]["initial_max_mm"]
+    assert report["bar"]["scale_sigma"] > 0
+    frame = report["leds"]["frame"]
+    assert len(frame["origin_sigma_mm"]) == 3 and len(frame["axes_sigma_mrad"]) == 3
+    assert "leds_shape" in report["truth"]  # truth found beside the measurements
+
+    ids, xyz, sig = read_ceiling_csv(out / "ceiling.csv", require_contiguous=True)
+    _, xyz_s, sig_s = read_ceiling_csv(out / "ceiling_shape_sigma.csv", require_contiguous=True)
+    assert len(ids) == n and sig is not None and np.all(sig > 0)
+    np.testing.assert_array_equal(xyz_s, xyz)  # same map, other sigma
+    np.testing.assert_allclose(xyz[ids == 0], 0.0, atol=1e-12)  # LED 0 is the origin
+    seen = np.median(sig_s, axis=0)
+    assert np.all(seen < 1e-3)  # sub-mm shape sigma
+    for name in ("residual_histogram", "per_view_rms", "led_sigma_z", "cost", "truth_error_map"):
+        assert (out / f"{name}.png").stat().st_size > 1000, name
+
+    import open3d as o3d
+
+    pcd = o3d.io.read_point_cloud(str(out / "ceiling.ply"))
+    pts = np.asarray(pcd.points)
+    assert pts.shape == (n, 3)
+    np.testing.assert_allclose(
+        pts, xyz[np.argsort(ids)], atol=1e-6
+    )  # open3d may keep float32 in the PLY
+
+    # `rerun rrd verify` exits 0 on garbage (SPEC §11): read the chunks back instead
+    import rerun as rr
+
+    chunks = {}
+    for c in rr.chunk.RrdReader(str(out / "calibration.rrd")).stream():
+        chunks.setdefault(c.entity_path, []).append(c)
+    for ent in (
+        "/world/leds/nominal",
+        "/world/leds/calibrated",
+        "/plots/cost",
+        "/world/poses/origins",
+    ):
+        assert ent in chunks, sorted(chunks)
+    rb = chunks["/world/leds/calibrated"][0].to_record_batch()
+    positions = rb.column("Points3D:positions").to_pylist()[0]
+    assert len(positions) == n
+    np.testing.assert_allclose(np.array(positions), xyz[np.argsort(ids)], atol=1e-6)
+    costs = sum(c.num_rows for c in chunks["/plots/cost"])
+    assert costs == len(report["solver"]["cost_per_iteration"])
+
+
+class _WithMeasuredUV:
+    """A loaded dataset whose sightings table carries other (u, v): the readings of a head
+    with correction tables (duck-typed: ``campaign_from_dataset`` only reads tables)."""
+
+    def __init__(self, dataset, uv):
+        self._d, self._uv = dataset, uv
+
+    def __getattr__(self, name):
+        return getattr(self._d, name)
+
+    def table(self, name):
+        t = self._d.table(name)
+        if name != "sightings":
+            return t
+        t = dict(t)
+        t["u"], t["v"] = self._uv[:, 0].copy(), self._uv[:, 1].copy()
+        return t
+
+
+def test_head_with_correction_tables_through_campaign_from_dataset(campaign):
+    """A head with a smooth distortion table per view: readings made 'measured' with the
+    inverse tables give, through campaign_from_dataset, the ideal (u, v) back to 1e-12, and the
+    same calibration as the table-free original (to 1e-9 m); without the tables they differ."""
+    ds = load_dataset(campaign / "measurements")
+    head = load_head(ds.file_path("head"))
+    g = np.linspace(-1, 1, 25)
+    U, V = np.meshgrid(g, g)  # [iv, iu]
+    tables = tuple(
+        CorrectionTable(v, 1.35, 2e-3 * (1 + v / N_VIEWS) * U * V, -1.5e-3 * (U**2 - V**2))
+        for v in range(N_VIEWS)
+    )
+    head_t = head.with_tables(tables)
+    plain = campaign_from_dataset(ds)
+    s = ds.table("sightings")
+    measured = head_t.measured_from_ideal(s["view"], np.column_stack([s["u"], s["v"]]))
+    assert np.max(np.abs(measured - plain.uv)) > 1e-4  # the tables do something
+    shim = _WithMeasuredUV(ds, measured)
+    with_tables = campaign_from_dataset(shim, head=head_t)
+    np.testing.assert_allclose(with_tables.uv, plain.uv, atol=1e-12)
+    opts = CalibrationOptions(covariance="none")
+    a = calibrate(plain, opts)
+    b = calibrate(with_tables, opts)
+    np.testing.assert_allclose(b.leds, a.leds, atol=1e-9)
+    c = calibrate(campaign_from_dataset(shim, head=head), opts)  # tables ignored
+    assert c.summary.whitened_rms > 2 * a.summary.whitened_rms
