@@ -20,6 +20,7 @@ SUBCOMMANDS: dict[str, str] = {
     "track": "track",
     "intrinsics": "intrinsics",
     "check": "check_dataset",
+    "plan": "plan",
 }
 
 

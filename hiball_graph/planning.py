@@ -59,7 +59,9 @@ __all__ = [
     "nominal_bar_poses",
     "plan_campaign",
     "predict_design",
+    "read_plan_csv",
     "sighting_information",
+    "write_plan_csv",
 ]
 
 N_STATIONS = 4
@@ -462,3 +464,60 @@ def plan_campaign(
         runtime_s=time.perf_counter() - t0,
         n_candidates=int(np.count_nonzero(usable[n0:])),
     )
+
+
+PLAN_COLUMNS = ("bar_position", "x", "y", "yaw_rad", "z")
+
+
+def write_plan_csv(path, placements: np.ndarray) -> None:
+    """Write placements (N, 4) (x, y, yaw_rad, z; m, rad) as CSV with the header
+    ``bar_position,x,y,yaw_rad,z`` (atomic)."""
+    from hiball_graph.fileio import atomic_write_text
+
+    p = np.asarray(placements, dtype=float).reshape(-1, 4)
+    lines = [",".join(PLAN_COLUMNS)]
+    lines += [f"{k},{x:.9f},{y:.9f},{a:.12f},{z:.9f}" for k, (x, y, a, z) in enumerate(p)]
+    atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+def read_plan_csv(path) -> np.ndarray:
+    """Read a plan file written by ``write_plan_csv``: placements (N, 4) in bar_position order.
+    Raises ValueError naming the file, line and field on bad input."""
+    from pathlib import Path
+
+    text = Path(path).read_text()
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    if not lines:
+        raise ValueError(f"{path}: empty plan file")
+    header = [h.strip() for h in lines[0].split(",")]
+    missing = [c for c in PLAN_COLUMNS if c not in header]
+    if missing:
+        raise ValueError(f"{path}:1: missing column(s) {', '.join(missing)}")
+    col = {c: header.index(c) for c in PLAN_COLUMNS}
+    rows, order = [], []
+    for n, line in enumerate(lines[1:], start=2):
+        cells = line.split(",")
+        if len(cells) != len(header):
+            raise ValueError(f"{path}:{n}: expected {len(header)} fields, got {len(cells)}")
+        vals = []
+        for c in PLAN_COLUMNS:
+            try:
+                v = float(cells[col[c]])
+            except ValueError:
+                raise ValueError(
+                    f"{path}:{n}: field {c}: not a number: {cells[col[c]]!r}"
+                ) from None
+            if not math.isfinite(v):
+                raise ValueError(f"{path}:{n}: field {c}: not finite")
+            vals.append(v)
+        if vals[0] != int(vals[0]):
+            raise ValueError(f"{path}:{n}: field bar_position: not an integer")
+        if not vals[4] < 0:
+            raise ValueError(f"{path}:{n}: field z: the head must hang below the ceiling (z < 0)")
+        order.append(int(vals[0]))
+        rows.append(vals[1:])
+    if not rows:
+        raise ValueError(f"{path}: no placements")
+    if len(set(order)) != len(order):
+        raise ValueError(f"{path}: duplicate bar_position")
+    return np.array(rows)[np.argsort(order, kind="stable")]

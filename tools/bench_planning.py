@@ -1,14 +1,14 @@
 """Benchmark: the thesis's 22 bar positions vs 22 positions chosen by the planner, side by side.
 
 For one seed (ceiling, bar and noise streams shared by both designs): plan 22 positions on the
-nominal map with the nominal head (``hiball_graph.planning``, greedy from the thesis cross),
+nominal map with the nominal head (``hiball_graph.planning``, greedy from nothing (``--start cross``: from the thesis cross)),
 simulate both campaigns, calibrate each with the free-pose method (``calibrate`` defaults), and
 validate each as ``tools/reproduce_thesis_tables.py`` does: an independent validation bar set of
 15 positions >= 1 m from the edges (bar metric) and 1000 random poses (errors against truth, raw
 and after the rigid alignment of the map onto the true map). Also: flagged LEDs, LED shape error
 (after rigid alignment) against truth, the planner's predicted coverage and run time.
 
-Run: ``.venv/bin/python tools/bench_planning.py [--seed 11] [--positions 22] [--start cross]
+Run: ``.venv/bin/python tools/bench_planning.py [--seed 11] [--positions 22] [--start empty|cross]
 [--work DIR] [--json OUT.json]``. About 3-4 minutes per seed on the 2-core machine.
 """
 
@@ -92,7 +92,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seed", type=int, default=11)
     parser.add_argument("--positions", type=int, default=22)
-    parser.add_argument("--start", choices=("cross", "empty"), default="cross")
+    parser.add_argument("--start", choices=("cross", "empty"), default="empty")
     parser.add_argument("--rows", type=int, default=35)
     parser.add_argument("--strips", type=int, default=10)
     parser.add_argument("--work", help="keep the datasets here (default: a temp dir)")

@@ -65,9 +65,22 @@ def _add_static_arguments(p: argparse.ArgumentParser, kind: str) -> None:
         p.add_argument(
             "--positions",
             type=int,
-            choices=(14, 22, 27),
             default=22,
-            help="bar positions: 14 (cross), 22 (cross + diagonals, default), 27",
+            help="number of bar positions: with --design thesis 14 (cross), 22 (cross + "
+            "diagonals, default) or 27; with --design planned any number (>= 14: from the cross)",
+        )
+        p.add_argument(
+            "--design",
+            choices=("thesis", "planned"),
+            default="thesis",
+            help="bar positions: the thesis's sets (default) or chosen by the campaign planner "
+            "on the nominal map (`hiball plan`)",
+        )
+        p.add_argument(
+            "--plan",
+            metavar="PLAN_CSV",
+            help="bar positions from a plan file written by `hiball plan` (overrides "
+            "--positions and --design; the file's z is used as is)",
         )
         p.add_argument("--depth", type=float, default=1.35, help="head below the ceiling, m (1.35)")
     else:
@@ -123,7 +136,21 @@ def _run_static(args: argparse.Namespace) -> int:
         "true_head_path": args.true_head,
     }
     if args.kind == "campaign":
-        options = StaticOptions(n_bar_positions=args.positions, head_depth_m=args.depth, **common)
+        placements = ()
+        if args.plan:
+            from hiball_graph.planning import read_plan_csv
+            from hiball_graph.simulate.bar import BarPlacement
+
+            placements = tuple(BarPlacement(*map(float, r)) for r in read_plan_csv(args.plan))
+        elif args.design == "thesis" and args.positions not in (14, 22, 27):
+            raise ValueError(f"--design thesis has 14, 22 or 27 positions, not {args.positions}")
+        options = StaticOptions(
+            n_bar_positions=args.positions,
+            design=args.design,
+            placements=placements,
+            head_depth_m=args.depth,
+            **common,
+        )
     else:
         options = StaticOptions(
             validation=args.set, n_random_poses=args.poses, validation_depth_m=args.depth, **common

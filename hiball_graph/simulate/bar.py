@@ -165,6 +165,32 @@ def thesis_positions(extent_xy: tuple[float, float], z: float, n: int) -> list[B
     raise ValueError(f"no predefined set of {n} bar positions (choose 14, 22 or 27)")
 
 
+def planned_positions(
+    layout,
+    head_model,
+    z: float,
+    n: int,
+    spacing_m: float = 0.250,
+    start: str = "empty",
+) -> list[BarPlacement]:
+    """``n`` bar positions chosen by the campaign planner (``hiball_graph.planning``) on the
+    *nominal* map with ``head_model`` (the head the user has), greedily from nothing
+    (``start="empty"``, the default: it covers the edges better) or from the 14-position cross
+    (``start="cross"``, needs n >= 14). Deterministic."""
+    from hiball_graph.planning import PlanOptions, plan_campaign
+
+    if start not in ("cross", "empty"):
+        raise ValueError(f"start must be 'cross' or 'empty', not {start!r}")
+    initial = []
+    if start == "cross":
+        initial = [(p.x, p.y, p.yaw_rad, p.z) for p in cross_positions(layout.extent_m(), z)]
+        if n < len(initial):
+            raise ValueError(f"a plan from the cross needs >= {len(initial)} positions, got {n}")
+    opts = PlanOptions(n_positions=n, head_depth_m=-z, bar_spacing_m=spacing_m)
+    plan = plan_campaign(head_model, layout, opts, initial=initial)
+    return [BarPlacement(*map(float, row)) for row in plan.placements]
+
+
 def edge_positions(
     extent_xy: tuple[float, float], z: float, n: int = 15, margin_m: float = 1.0
 ) -> list[BarPlacement]:

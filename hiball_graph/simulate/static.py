@@ -42,6 +42,7 @@ from hiball_graph.simulate.bar import (
     bar_head_poses,
     edge_positions,
     make_bar,
+    planned_positions,
     random_validation_poses,
     thesis_positions,
 )
@@ -58,7 +59,8 @@ class StaticOptions:
 
     layout: CeilingLayout = field(default_factory=CeilingLayout)
     kind: str = "campaign"  # "campaign" (bar) or "validation"
-    n_bar_positions: int = 22  # campaign: 14, 22 or 27 predefined positions
+    n_bar_positions: int = 22  # campaign: 14, 22 or 27 predefined positions (design "thesis")
+    design: str = "thesis"  # "thesis" (predefined sets) or "planned" (hiball_graph.planning)
     placements: tuple[BarPlacement, ...] = ()  # explicit bar positions (override n_bar_positions)
     validation: str = "random"  # validation: "random" (1000 poses) or "bar" (15 edge positions)
     n_random_poses: int = 1000
@@ -82,6 +84,8 @@ class StaticOptions:
             raise ValueError(f"validation must be 'random' or 'bar', not {self.validation!r}")
         if self.n_readings < 2:
             raise ValueError("n_readings must be >= 2 (the sample sigma needs two readings)")
+        if self.design not in ("thesis", "planned"):
+            raise ValueError(f"design must be 'thesis' or 'planned', not {self.design!r}")
         if self.head not in ("nominal", "perturbed"):
             raise ValueError(f"head must be 'nominal' or 'perturbed', not {self.head!r}")
         if self.true_head_path is not None and self.head != "nominal":
@@ -135,7 +139,9 @@ def _true_head(options: StaticOptions, rng: np.random.Generator):
     return geometry, lambda views, p_H: ray_plane_measurement(geometry, views, p_H)
 
 
-def _true_poses(options: StaticOptions, bar: Bar | None, rngs: dict) -> tuple:
+def _true_poses(
+    options: StaticOptions, bar: Bar | None, rngs: dict, head_model: HeadModel | None = None
+) -> tuple:
     layout = options.layout
     extent = layout.extent_m()
     if options.kind == "validation" and options.validation == "random":
@@ -149,6 +155,15 @@ def _true_poses(options: StaticOptions, bar: Bar | None, rngs: dict) -> tuple:
         placements = list(options.placements)
     elif options.kind == "validation":
         placements = edge_positions(extent, -options.validation_depth_m)
+    elif options.design == "planned":
+        # planned on the nominal map with the head the user has, never on the truth
+        placements = planned_positions(
+            layout,
+            head_model,
+            -options.head_depth_m,
+            options.n_bar_positions,
+            options.bar_spacing_m,
+        )
     else:
         placements = thesis_positions(extent, -options.head_depth_m, options.n_bar_positions)
     Rs, ts, bp, st, orient = [], [], [], [], []
@@ -184,7 +199,7 @@ def simulate_static(options: StaticOptions, progress=None) -> StaticSimulation:
     if options.kind == "campaign" or options.validation == "bar" or options.placements:
         imperfections = BarImperfections() if options.bar_imperfect else BarImperfections.perfect()
         bar = make_bar(rngs["bar"], options.bar_spacing_m, imperfections)
-    true_R, true_t, bar_pos, station, orient = _true_poses(options, bar, rngs)
+    true_R, true_t, bar_pos, station, orient = _true_poses(options, bar, rngs, head_model)
 
     say(f"visibility: {len(true_t)} poses x 26 views")
     seen = visible_sightings_batch(true_pinhole, true_R, true_t, true_leds, layout)
