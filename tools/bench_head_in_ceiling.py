@@ -25,8 +25,9 @@ One run, one seed S:
 (f) print the columns side by side and the ratio estimated / true (target: <= 1.10).
 
 Run: ``.venv/bin/python tools/bench_head_in_ceiling.py [--seed 0] [--rows 24 --strips 7 | --full]
-[--work DIR] [--out FILE.md]``. The demo-size ceiling (24 x 7 = 1,344 LEDs) takes about 3 min on
-the 2-core machine, the full ceiling (35 x 10 = 2,800 LEDs) about 6 min.
+[--work DIR] [--out FILE.md]``. The demo-size ceiling (24 x 7 = 1,344 LEDs) takes 1-2 min on
+the 2-core machine, the full ceiling (35 x 10 = 2,800 LEDs) about 2 min. Exit code 0 when the
+target is met.
 """
 
 from __future__ import annotations
