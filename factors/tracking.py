@@ -49,6 +49,7 @@ __all__ = [
     "constant_velocity_error_world",
     "constant_velocity_factor",
     "constant_velocity_factor_world",
+    "intra_state_covariance",
     "projection_error",
     "projection_error_world",
     "projection_factor",
@@ -370,11 +371,14 @@ def projection_factor_world(
     tau: np.ndarray,
     led_keys: list[int] | None = None,
     robust_k: float | None = None,
+    covariance: np.ndarray | None = None,
 ) -> gtsam.CustomFactor:
     """One factor for N sightings on (pose, twist) under the world model (section comment).
 
     ``led_keys``: None for a fixed map (``leds_W`` are constants), else one Point3 key per
     sighting (repeats allowed): the LEDs are variables and ``leds_W`` is ignored.
+    ``covariance`` (2N, 2N): a full noise covariance replacing diag(sigma^2) (e.g.
+    ``intra_state_covariance``, which adds the motion between a sighting and its state).
     """
     views = [int(v) for v in np.asarray(views).reshape(-1)]
     n = len(views)
@@ -382,7 +386,10 @@ def projection_factor_world(
     uv = np.asarray(uv, dtype=float).reshape(n, 2).copy()
     sig = np.broadcast_to(np.asarray(sigma, dtype=float).reshape(n, -1), (n, 2)).reshape(-1)
     tau = [float(t) for t in np.asarray(tau, dtype=float).reshape(n)]
-    noise = gtsam.noiseModel.Diagonal.Sigmas(sig.copy())
+    if covariance is None:
+        noise = gtsam.noiseModel.Diagonal.Sigmas(sig.copy())
+    else:
+        noise = gtsam.noiseModel.Gaussian.Covariance(np.asarray(covariance, dtype=float))
     if robust_k is not None:
         noise = gtsam.noiseModel.Robust.Create(
             gtsam.noiseModel.mEstimator.Huber.Create(robust_k), noise
@@ -436,6 +443,29 @@ def projection_factor_world(
     return gtsam.CustomFactor(noise, [pose_key, velocity_key, *uniq], error_leds)
 
 
+def intra_state_covariance(
+    sigma: np.ndarray, tau: np.ndarray, H: np.ndarray, q: np.ndarray
+) -> np.ndarray:
+    """Noise covariance (2N, 2N) of N sightings at offsets tau_k <= 0 from their state, under
+    the white-acceleration model: diag(sigma_k^2) plus the motion the constant-velocity
+    extrapolation X_j (+) tau V_j misses, H_k C(tau_k, tau_l) diag(q) H_l^T, where for the
+    integrated Wiener process run backward from the state, C = m^3/3 + |tau_k - tau_l| m^2/2,
+    m = min(|tau_k|, |tau_l|) (0 for the sighting at the state time). H (N, 2, 6): d uv / d
+    [theta (body), p (W)] at the sighting (``projection_error_world``'s JX with its
+    translation columns times R^T), q (6,) [q_omega]*3 + [q_v]*3. Without it the sightings of
+    a state are taken as exact samples of a constant-velocity path, which over-trusts the
+    older ones (at q_omega = 5 (rad/s)^2/s, 1.5 ms of white angular acceleration moves a sight
+    line 1.5 m away by ~0.1 mm: as much as the measurement noise)."""
+    sig = np.broadcast_to(np.asarray(sigma, float).reshape(len(tau), -1), (len(tau), 2))
+    a = np.abs(np.asarray(tau, dtype=float))
+    m = np.minimum(a[:, None], a[None, :])
+    C = m**3 / 3 + np.abs(a[:, None] - a[None, :]) * m**2 / 2  # (N, N)
+    Hq = H * np.asarray(q, dtype=float)  # (N, 2, 6): H diag(q)
+    S = np.einsum("kai,lbi,kl->kalb", Hq, H, C).reshape(2 * len(a), 2 * len(a))
+    S[np.diag_indices_from(S)] += sig.reshape(-1) ** 2
+    return 0.5 * (S + S.T)
+
+
 def constant_velocity_error_world(
     X1: gtsam.Pose3,
     V1: np.ndarray,
@@ -443,6 +473,7 @@ def constant_velocity_error_world(
     V2: np.ndarray,
     dt: float,
     jacobians: bool = False,
+    _velocity_jacobians: tuple | None = None,
 ):
     """Error (12,) of the world constant-velocity model and, if asked, its four Jacobians
     (12, 6) w.r.t. X1, V1, X2, V2 (section comment above)."""
@@ -463,7 +494,7 @@ def constant_velocity_error_world(
     JX1[3:6, 3:6] = -R1.matrix()
     JX2[0:3, 0:3] = Jinv
     JX2[3:6, 3:6] = R2.matrix()
-    JV1, JV2 = _cv_world_velocity_jacobians(dt)
+    JV1, JV2 = _velocity_jacobians or _cv_world_velocity_jacobians(dt)
     return err, (JX1, JV1, JX2, JV2)
 
 
@@ -489,7 +520,7 @@ def constant_velocity_factor_world(
     def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list[np.ndarray]):
         X1, X2 = values.atPose3(x1), values.atPose3(x2)
         err, J = constant_velocity_error_world(
-            X1, values.atVector(v1), X2, values.atVector(v2), dt, jacobians=H is not None
+            X1, values.atVector(v1), X2, values.atVector(v2), dt, H is not None, (JV1, JV2)
         )
         if H is not None:
             H[0], H[1], H[2], H[3] = J[0], JV1, J[2], JV2

@@ -38,11 +38,19 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import gtsam
 import numpy as np
 
-from factors.tracking import constant_velocity_factor, projection_factor
+from factors.tracking import (
+    constant_velocity_factor,
+    constant_velocity_factor_world,
+    intra_state_covariance,
+    projection_error_world,
+    projection_factor,
+    projection_factor_world,
+)
 from hiball_graph import keys
 from hiball_graph.head import HeadModel
 from hiball_graph.tracking.common import (
@@ -50,11 +58,15 @@ from hiball_graph.tracking.common import (
     LedMap,
     PoseEstimate,
     Sighting,
-    SingleProjector,
+    ViewConstants,
+    project_one,
+    quat_exp_mul,
 )
 from hiball_graph.tracking.initialization import BurstInitializer, BurstPose
 
-__all__ = ["Isam2Options", "Isam2Summary", "Isam2Tracker"]
+__all__ = ["Isam2Options", "Isam2Summary", "Isam2Tracker", "MapChange"]
+
+MOTION_MODELS = ("world", "screw")
 
 
 @dataclass(frozen=True)
@@ -69,9 +81,18 @@ class Isam2Options:
     max_rejects: int = 40
     max_gap_s: float = 0.1
     burst: int = 30
+    motion: str = "world"  # 'world' (SCAAT's model, factors.tracking) or 'screw' (body twist)
+    intra_state_noise: bool = False  # world model: full sighting covariance (module docstring)
+    relinearize: bool = True
     relinearize_threshold: float = 0.01
     relinearize_skip: int = 10
-    covariance_every: int = 1
+    partial_relinearization_check: bool = False
+    find_unused_factor_slots: bool = True  # reuse the marginalized factors' slots (flat memory)
+    factorization: str = "CHOLESKY"  # or "QR"
+    covariance_every: int = 8  # gate covariance refresh (states) once settled
+    settle_states: int = 64  # after a (re)start the covariance is refreshed at every state
+    refine_map: bool = False  # LED variables with priors from the map's sigma (module docstring)
+    led_sigma_m: float = 5e-4  # LED prior sigma when the map has none
     robust_k: float | None = None  # Huber on the projection factors (in sigmas), off by default
     initial_velocity_sigma: tuple[float, float] = (1.0, math.pi)  # m/s, rad/s
     max_speed_mps: float = 1.0
@@ -84,6 +105,24 @@ class Isam2Options:
             raise ValueError("lag_s, q_v, q_omega and gate_chi2 must be > 0")
         if self.burst < 6 or self.max_rejects < 1:
             raise ValueError("burst >= 6 and max_rejects >= 1 required")
+        if self.motion not in MOTION_MODELS:
+            raise ValueError(f"motion must be one of {MOTION_MODELS}, got {self.motion!r}")
+        if self.factorization not in ("CHOLESKY", "QR"):
+            raise ValueError("factorization must be CHOLESKY or QR")
+
+
+class MapChange(NamedTuple):
+    """One logged LED update of the online map refinement: at time t (s, the stream's clock)
+    LED ``led_id`` moved by ``delta`` (3,) m from ``before`` to ``after`` (W), ``sigma`` (3,) m
+    its 1-sigma after the update, from ``n_sightings`` sightings while it was in the window."""
+
+    t: float
+    led_id: int
+    before: np.ndarray
+    after: np.ndarray
+    delta: np.ndarray
+    sigma: np.ndarray
+    n_sightings: int
 
 
 @dataclass(frozen=True)
@@ -99,6 +138,9 @@ class Isam2Summary:
     gtsam_failures: int
     usable: bool
     message: str
+    max_window_variables: int = 0  # most variables held by the smoother at once (bounded)
+    leds_refined: int = 0  # distinct LEDs moved by the map refinement
+    map_changes: int = 0
 
 
 class Isam2Tracker:
@@ -114,12 +156,22 @@ class Isam2Tracker:
     ) -> None:
         self.model = model
         self.options = o = options or Isam2Options()
-        self.leds = leds.positions
-        self.proj = SingleProjector(model)
+        self.leds = leds.positions.copy()
+        self._leds = self.leds.tolist()
+        self.views_c = ViewConstants(model)
         self.q = np.array([o.q_omega] * 3 + [o.q_v] * 3)
+        self._q_gate = np.diag([o.q_v] * 3 + [o.q_omega] * 3)  # [p_W, theta] order
         self.init = BurstInitializer(
             model, leds, o.burst, max_speed_mps=o.max_speed_mps, max_rate_rad_s=o.max_rate_rad_s
         )
+        sig = leds.sigma if leds.sigma is not None else np.full(self.leds.shape, o.led_sigma_m)
+        self.led_sigma = sig.copy()  # current 1-sigma per axis (refined when refine_map)
+        self.led_cov = None
+        if o.refine_map:
+            self.led_cov = np.zeros((len(self.leds), 3, 3))
+            self.led_cov[:, [0, 1, 2], [0, 1, 2]] = sig**2
+        self.led_window: dict[int, list] = {}  # LED -> [last time seen, sightings] (in window)
+        self.map_changes: list[MapChange] = []
         self.ok = False
         self.smoother: gtsam.IncrementalFixedLagSmoother | None = None
         self.i = 0  # index of the latest state
@@ -132,11 +184,14 @@ class Isam2Tracker:
         self.pending: list[Sighting] = []
         self.rejects = 0
         self.states_since_cov = 0
+        self.states_since_start = 0
         self.n_processed = self.n_accepted = self.n_gated = self.n_init = self.n_wait = 0
         self.n_states = self.n_failures = 0
-        self.last_innovation = np.full(2, np.nan)
+        self.max_window = 0
+        self.last_innovation = (math.nan, math.nan)
         self.last_d2 = math.nan
         self.status = "init"
+        self._gate_state()
         if initial_pose is not None:
             cov = np.diag([1e-6] * 3 + [1e-6] * 3)
             self._start(initial_pose[0], initial_pose[1], cov, None)
@@ -147,10 +202,15 @@ class Isam2Tracker:
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(o.relinearize_threshold)
         params.relinearizeSkip = o.relinearize_skip
+        params.enableRelinearization = o.relinearize
+        params.enablePartialRelinearizationCheck = o.partial_relinearization_check
+        params.findUnusedFactorSlots = o.find_unused_factor_slots
+        params.setFactorization(o.factorization)
         return gtsam.IncrementalFixedLagSmoother(o.lag_s, params)
 
     def _start(self, R, p, cov6, t0) -> None:
         o = self.options
+        self._commit_leds(math.inf)  # a restart drops the window: keep what it learnt
         self.smoother = self._new_smoother()
         i = self.next_index
         self.next_index += 1
@@ -173,42 +233,125 @@ class Isam2Tracker:
         self.i, self.X, self.V = i, X, np.zeros(6)
         self.t_state = -math.inf if t0 is None else float(t0)
         self.cov_X, self.cov_V = np.array(cov6, dtype=float), cov_V
+        self._gate_state()
         self.pending = []
         self.rejects = 0
+        self.states_since_start = 0
         self.ok = True
         self.n_init += 1
         self.status = "init"
 
     def _lost(self) -> None:
+        self._commit_leds(math.inf)
         self.ok = False
         self.smoother = None
         self.pending = []
         self.init.reset()
 
     # -- gating ---------------------------------------------------------------------------
+    def _gate_state(self) -> None:
+        """Per-state constants of the gate: the latest state as a quaternion, position, body
+        rate, W velocity, and its covariance in the [p_W, theta] order of ``project_one``'s H."""
+        R = self.X.rotation().matrix()
+        rq = self.X.rotation().toQuaternion()
+        self._g_q = (rq.w(), rq.x(), rq.y(), rq.z())
+        self._g_p = np.asarray(self.X.translation()).tolist()
+        V = np.asarray(self.V, dtype=float)
+        self._g_w = V[:3].tolist()
+        vw = V[3:] if self.options.motion == "world" else R @ V[3:]
+        self._g_v = np.asarray(vw).tolist()
+        T = np.zeros((6, 6))  # [theta, t_body] -> [p_W, theta]
+        T[0:3, 3:6] = R
+        T[3:6, 0:3] = np.eye(3)
+        C0 = T @ self.cov_X @ T.T
+        Tv = np.zeros((6, 6))  # [omega, v] -> [p_W, theta] per unit tau
+        Tv[0:3, 3:6] = np.eye(3) if self.options.motion == "world" else R
+        Tv[3:6, 0:3] = np.eye(3)
+        self._g_C0 = C0
+        self._g_C1 = Tv @ self.cov_V @ Tv.T
+
     def _gate(self, s: Sighting) -> bool:
-        """True if the sighting's innovation passes the chi-square gate."""
+        """True if the sighting's innovation passes the chi-square gate (module docstring)."""
         tau = s.t - self.t_state if self.t_state > -math.inf else 0.0
-        Xp = self.X.compose(gtsam.Pose3.Expmap(tau * self.V)) if tau else self.X
-        R = Xp.rotation().matrix()
-        uv, depth, J_th, J_t, _ = self.proj.project(
-            s.view, R, Xp.translation(), self.leds[s.led_id]
-        )
-        z = np.array([s.u, s.v])
+        w0, w1, w2 = self._g_w
+        v0, v1, v2 = self._g_v
+        p = self._g_p
+        q = quat_exp_mul(self._g_q, tau * w0, tau * w1, tau * w2) if tau else self._g_q
+        x = [p[0] + tau * v0, p[1] + tau * v1, p[2] + tau * v2]
+        (pu, pv), depth, Hl = project_one(self.views_c, s.view, q, x, self._leds[s.led_id])
+        u, v = s.u, s.v
         if self.model.tables:
-            z = self.model.ideal_from_measured(np.array([s.view]), z[None, :])[0]
-        dz = z - uv
-        if not (depth > 0 and np.all(np.isfinite(dz))):
+            u, v = self.model.ideal_from_measured(np.array([s.view]), np.array([[u, v]]))[0]
+        du, dv = u - pu, v - pv
+        if not (depth > 0 and math.isfinite(du) and math.isfinite(dv)):
             return False
-        J = np.hstack([J_th, J_t @ R])  # Pose3 tangent [omega, v_body]
-        cov = self.cov_X + tau * tau * self.cov_V + abs(tau) ** 3 / 3 * np.diag(self.q)
-        S = J @ cov @ J.T
-        S[0, 0] += s.sigma**2
-        S[1, 1] += s.sigma**2
-        d2 = float(dz @ np.linalg.solve(S, dz))
-        self.last_innovation = dz
+        H = np.array(Hl).reshape(2, 6)
+        C = self._g_C0
+        if tau:
+            C = C + (tau * tau) * self._g_C1 + (abs(tau) ** 3 / 3) * self._q_gate
+        (s00, s01), (_, s11) = (H @ C @ H.T).tolist()
+        r2 = s.sigma * s.sigma
+        s00 += r2
+        s11 += r2
+        det = s00 * s11 - s01 * s01
+        if not det > 0:
+            return False
+        d2 = (s11 * du * du - 2.0 * s01 * du * dv + s00 * dv * dv) / det
+        self.last_innovation = (du, dv)
         self.last_d2 = d2
         return d2 <= self.options.gate_chi2
+
+    # -- online map refinement -----------------------------------------------------------
+    def _commit_leds(self, cutoff: float, keep: set | None = None) -> None:
+        """Read back, log and drop from the window the LEDs last seen before ``cutoff`` (the
+        smoother marginalizes them in the next update; inf: all of them), except ``keep`` (LEDs
+        sighted again in the batch being added: their timestamps are refreshed instead)."""
+        if self.smoother is None:
+            self.led_window.clear()
+            return
+        old = [
+            j
+            for j, (t_last, _n) in self.led_window.items()
+            if t_last < cutoff and (keep is None or j not in keep)
+        ]
+        for j in old:
+            n_seen = self.led_window.pop(j)[1]
+            try:
+                after = np.asarray(self.smoother.calculateEstimatePoint3(keys.L(j)))
+                cov = np.asarray(self.smoother.marginalCovariance(keys.L(j)))
+            except RuntimeError:
+                continue
+            before = self.leds[j].copy()
+            self.leds[j] = after
+            self._leds[j] = after.tolist()
+            self.led_cov[j] = cov
+            sig = np.sqrt(np.maximum(np.diag(cov), 0.0))
+            self.led_sigma[j] = sig
+            self.map_changes.append(
+                MapChange(self.t_state, j, before, after, after - before, sig, n_seen)
+            )
+
+    def _led_terms(self, batch, t_new, g: gtsam.NonlinearFactorGraph, vals, stamps) -> list[int]:
+        """LED keys of the batch; new LED variables get the current map value and covariance
+        as their prior (``g``, ``vals``); every sighted LED's timestamp is refreshed."""
+        lk = []
+        for s in batch:
+            j = s.led_id
+            k = keys.L(j)
+            if j not in self.led_window:
+                self.led_window[j] = [t_new, 0]
+                vals.insert(k, self.leds[j])
+                g.add(
+                    gtsam.PriorFactorPoint3(
+                        k, self.leds[j], gtsam.noiseModel.Gaussian.Covariance(self.led_cov[j])
+                    )
+                )
+            w = self.led_window[j]
+            w[0] = t_new
+            w[1] += 1
+            stamps[k] = t_new
+            lk.append(k)
+        return lk
 
     # -- adding a state -------------------------------------------------------------------
     def _add_state(self) -> PoseEstimate | None:
@@ -221,44 +364,113 @@ class Isam2Tracker:
         dt = max(t_new - self.t_state, 1e-6)
         i, j = self.i, self.next_index
         self.next_index += 1
-        Xp = self.X.compose(gtsam.Pose3.Expmap(dt * self.V))
-        views = np.array([s.view for s in batch])
+        views = [s.view for s in batch]
         leds = self.leds[[s.led_id for s in batch]]
         uv = np.array([[s.u, s.v] for s in batch])
         if self.model.tables:
-            uv = self.model.ideal_from_measured(views, uv)
+            uv = self.model.ideal_from_measured(np.array(views), uv)
         sig = np.array([s.sigma for s in batch])
         tau = np.array([s.t - t_new for s in batch])
         g = gtsam.NonlinearFactorGraph()
-        g.add(constant_velocity_factor(keys.X(i), keys.V(i), keys.X(j), keys.V(j), dt, self.q))
-        g.add(
-            projection_factor(
-                self.model, views, leds, uv, sig, keys.X(j), keys.V(j), tau, robust_k=o.robust_k
-            )
-        )
         vals = gtsam.Values()
+        stamps = {keys.X(j): t_new, keys.V(j): t_new}
+        if o.motion == "world":
+            R = self.X.rotation()
+            Xp = gtsam.Pose3(
+                R.compose(gtsam.Rot3.Expmap(dt * self.V[:3])),
+                self.X.translation() + dt * self.V[3:],
+            )
+            g.add(
+                constant_velocity_factor_world(
+                    keys.X(i), keys.V(i), keys.X(j), keys.V(j), dt, self.q
+                )
+            )
+            lk = None
+            if o.refine_map:
+                self._commit_leds(t_new - o.lag_s + 1e-9, {s.led_id for s in batch})
+                lk = self._led_terms(batch, t_new, g, vals, stamps)
+            cov = None
+            if o.intra_state_noise:
+                _, JX, _, _ = projection_error_world(
+                    self.views_c, views, leds, uv, Xp, self.V, tau, jacobians=True
+                )
+                H = JX.reshape(len(batch), 2, 6).copy()
+                H[:, :, 3:6] = H[:, :, 3:6] @ Xp.rotation().matrix().T  # body t -> W p
+                cov = intra_state_covariance(sig, tau, H, self.q)
+            g.add(
+                projection_factor_world(
+                    self.views_c,
+                    views,
+                    leds,
+                    uv,
+                    sig,
+                    keys.X(j),
+                    keys.V(j),
+                    tau,
+                    lk,
+                    o.robust_k,
+                    cov,
+                )
+            )
+        else:
+            Xp = self.X.compose(gtsam.Pose3.Expmap(dt * self.V))
+            g.add(constant_velocity_factor(keys.X(i), keys.V(i), keys.X(j), keys.V(j), dt, self.q))
+            g.add(
+                projection_factor(
+                    self.model,
+                    np.array(views),
+                    leds,
+                    uv,
+                    sig,
+                    keys.X(j),
+                    keys.V(j),
+                    tau,
+                    robust_k=o.robust_k,
+                )
+            )
         vals.insert(keys.X(j), Xp)
         vals.insert(keys.V(j), self.V)
         try:
-            self.smoother.update(g, vals, {keys.X(j): t_new, keys.V(j): t_new})
+            self.smoother.update(g, vals, stamps)
             X = self.smoother.calculateEstimatePose3(keys.X(j))
             V = self.smoother.calculateEstimateVector(keys.V(j))
             self.states_since_cov += 1
-            if self.states_since_cov >= o.covariance_every or self.status == "init":
+            self.states_since_start += 1
+            if (
+                self.states_since_cov >= o.covariance_every
+                or self.states_since_start <= o.settle_states
+            ):
                 self.cov_X = self.smoother.marginalCovariance(keys.X(j))
                 self.cov_V = self.smoother.marginalCovariance(keys.V(j))
                 self.states_since_cov = 0
         except RuntimeError as exc:
             self.last_error = str(exc)
             self.n_failures += 1
+            self.led_window.clear()  # the smoother is gone: nothing to read back
             self._lost()
             return None
         if not (np.all(np.isfinite(X.translation())) and np.all(np.isfinite(V))):
             self._lost()
             return None
         self.i, self.X, self.V, self.t_state = j, X, np.asarray(V), t_new
+        self._gate_state()
         self.n_states += 1
+        if self.n_states % 64 == 0:  # the smoother's size, sampled: it must stay bounded
+            self.max_window = max(self.max_window, self.window_variables())
         return self.estimate()
+
+    def window_variables(self) -> int:
+        """Number of variables the smoother holds now (poses, twists, LEDs in the window)."""
+        return 0 if self.smoother is None else len(self.smoother.timestamps())
+
+    def finish(self) -> None:
+        """End of stream: commit the LEDs still in the window (map refinement)."""
+        if self.options.refine_map:
+            self._commit_leds(math.inf)
+
+    def refined_map(self) -> LedMap:
+        """The LED map after online refinement (the input map if it is off)."""
+        return LedMap(self.leds.copy(), self.led_sigma.copy())
 
     # -- public ---------------------------------------------------------------------------
     def process(self, s: Sighting) -> PoseEstimate | None:
@@ -306,7 +518,7 @@ class Isam2Tracker:
             self.t_state,
             R,
             np.asarray(self.X.translation()),
-            R @ self.V[3:],
+            self.V[3:].copy() if self.options.motion == "world" else R @ self.V[3:],
             self.V[:3].copy(),
             np.sqrt(np.maximum(np.diag(cov_p), 0.0)),
             np.sqrt(np.maximum(np.diag(self.cov_X)[:3], 0.0)),
@@ -330,4 +542,7 @@ class Isam2Tracker:
             self.n_failures,
             usable,
             msg,
+            max(self.max_window, self.window_variables()),
+            len({c.led_id for c in self.map_changes if np.any(c.delta != 0)}),
+            len(self.map_changes),
         )

@@ -41,6 +41,14 @@ class TrackRun:
     memory_mb: np.ndarray
     memory_at: np.ndarray
     wall_s: float
+    cpu_latency_s: np.ndarray | None = None  # per sighting, thread CPU time (when asked)
+    cpu_s: float = float("nan")  # thread CPU time of the whole loop
+
+    @property
+    def cpu_throughput(self) -> float:
+        """Sightings per second of CPU time: the rate on a core of its own (a shared core's
+        wall-clock figures include the time other processes held it)."""
+        return len(self.latency_s) / self.cpu_s if self.cpu_s > 0 else float("nan")
 
     @property
     def quaternions(self) -> np.ndarray:
@@ -69,6 +77,7 @@ def run_tracker(
     memory_every: int = 10000,
     progress: bool = False,
     total: int | None = None,
+    cpu_latency: bool = False,
 ) -> TrackRun:
     """Feed every sighting to ``tracker.process`` and collect the results (module docstring).
 
@@ -76,7 +85,8 @@ def run_tracker(
     double when a stream turns out longer), so the loop allocates nothing per sighting and the
     resident memory measured at its start already includes them: a growth of RSS over the run
     is the tracker's, not the bookkeeping's. An estimate is stored as it arrives (at most one per
-    sighting).
+    sighting). ``cpu_latency`` also records each call's thread CPU time (insensitive to other
+    processes preempting this one on a shared core; costs ~1 us per sighting).
     """
     cap = max(int(total) if total else 4096, 1)
     lat = np.full(cap, np.nan)
@@ -101,14 +111,19 @@ def run_tracker(
 
         bar = tqdm(total=total, unit="sighting", desc="track", leave=False, mininterval=0.5)
     clock = time.perf_counter
+    cpu = time.thread_time
+    cpu_lat = np.full(cap, np.nan) if cpu_latency else None
     process = tracker.process
     nan = float("nan")
     n = m = 0
+    cpu_start = cpu()
     start = clock()
     for s in sightings:
         if n == cap:  # the stream is longer than announced: double every record
             cap *= 2
             lat, ts, d2, inn = _grow(lat, cap), _grow(ts, cap), _grow(d2, cap), _grow(inn, cap)
+            if cpu_lat is not None:
+                cpu_lat = _grow(cpu_lat, cap)
             e_t, e_R, e_p = _grow(e_t, cap), _grow(e_R, cap), _grow(e_p, cap)
             e_sp, e_sr, e_st = _grow(e_sp, cap), _grow(e_sr, cap), _grow(e_st, cap)
             mem, mem_at = (
@@ -116,9 +131,16 @@ def run_tracker(
                 _grow(mem_at, 2 + cap // memory_every),
             )
         tracker.last_d2 = nan
-        t0 = clock()
-        e = process(s)
-        lat[n] = clock() - t0
+        if cpu_lat is not None:
+            c0 = cpu()
+            t0 = clock()
+            e = process(s)
+            lat[n] = clock() - t0
+            cpu_lat[n] = cpu() - c0
+        else:
+            t0 = clock()
+            e = process(s)
+            lat[n] = clock() - t0
         if e is not None:
             e_t[m] = e.t
             e_R[m] = e.R
@@ -138,6 +160,10 @@ def run_tracker(
             if bar is not None:
                 bar.update(memory_every)
     wall = clock() - start
+    cpu_total = cpu() - cpu_start
+    finish = getattr(tracker, "finish", None)
+    if finish is not None:  # end of stream (e.g. commit a refined map), not timed
+        finish()
     if bar is not None:
         bar.close()
     mem[k_mem] = proc.memory_info().rss / 2**20
@@ -157,4 +183,6 @@ def run_tracker(
         mem[:k_mem].copy(),
         mem_at[:k_mem].copy(),
         wall,
+        None if cpu_lat is None else cpu_lat[:n].copy(),
+        cpu_total,
     )
