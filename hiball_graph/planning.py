@@ -19,10 +19,12 @@ the covariance of a resection of that pose from all its sightings on a known map
 that are themselves well determined (not those at the very edge that see a handful of LEDs).
 
 Design cost (lower is better; adding a placement never increases it, since information only
-adds): Σ_j w_j [1(σ_j > σ_thr) + α·log(max(σ_j, σ_thr)/σ_thr)], σ_j the LED's largest per-axis
-1-sigma, w_j = ``frame_weight`` for LED 0 and ``axis_weight`` for the LEDs of row 0 and column 0
+adds): Σ_j w_j [1(σ_j > σ_thr) + α·log(max(σ_j, σ_thr)/σ_thr) + β·1(σ_j > k·σ_thr)], σ_j the
+LED's largest per-axis 1-sigma (β makes an LED left far above the threshold, which would corrupt
+every later pose that sights it, much dearer than a small excess on many), w_j = ``frame_weight`` for LED 0 and ``axis_weight`` for the LEDs of row 0 and column 0
 (they define the ceiling frame, SPEC §1), else 1. Greedy selection adds, one at a time, the
-candidate placement that lowers the cost most. Candidates: a grid of bar centres over the
+candidate placement that lowers the cost most; then exchange passes try to replace each chosen
+placement by the best other candidate, keeping a swap only when it lowers the cost. Candidates: a grid of bar centres over the
 ceiling x yaw ∈ {0, 45, 90, 135 deg}, every station inside the LED grid's extent (shrunk by a
 margin), every pose seeing enough LEDs for its initial resection.
 
@@ -84,6 +86,8 @@ class PlanOptions:
     margin_m: float = 0.15  # every station at least this far inside the LED grid's extent
     sigma_threshold_m: float = 0.05e-3
     log_weight: float = 0.5  # α: weight of the log term (rewards progress above the threshold)
+    cap_weight: float = 10.0  # β: extra cost of an LED far above the threshold (σ > k·thr)
+    cap_factor: float = 4.0  # k
     frame_weight: float = 20.0  # LED 0 (the ceiling frame's origin)
     axis_weight: float = 3.0  # row 0 and column 0 (the frame's axes)
     pose_uncertainty: bool = True  # inflate each sighting by its pose's resection covariance
@@ -91,6 +95,7 @@ class PlanOptions:
     intensity: float = 1.0
     prior_sigma_m: float = PRIOR_SIGMA_M
     min_leds_per_pose: int = 15  # distinct LEDs each pose must see (initial resection)
+    exchange_passes: int = 2  # after the greedy additions: passes of single swaps (0: none)
 
     def __post_init__(self) -> None:
         if self.n_positions < 0:
@@ -136,8 +141,9 @@ class Plan:
     options: PlanOptions
     placements: np.ndarray  # (N, 4) x, y, yaw_rad, z
     n_initial: int  # the first n_initial placements were given (the start design)
-    cost_history: np.ndarray  # (N - n_initial + 1,) cost before the first addition, then after each
+    cost_history: np.ndarray  # cost before the first addition, after each addition, each swap
     above_history: np.ndarray  # same length: LEDs with σ above the threshold
+    n_swaps: int  # accepted exchanges
     led_cov: np.ndarray  # (n, 3, 3) predicted covariance, m²
     runtime_s: float
     n_candidates: int
@@ -363,10 +369,15 @@ def frame_weights(layout: CeilingLayout, options: PlanOptions) -> np.ndarray:
 
 
 def led_cost_terms(sigma_max: np.ndarray, weights: np.ndarray, options: PlanOptions) -> np.ndarray:
-    """Per-LED cost w·[1(σ > thr) + α log(max(σ, thr)/thr)] for σ (..., n) or matched arrays."""
+    """Per-LED cost w·[1(σ > thr) + α log(max(σ, thr)/thr) + β 1(σ > k·thr)] for σ (..., n) or
+    matched arrays (α ``log_weight``, β ``cap_weight``, k ``cap_factor``)."""
     thr = options.sigma_threshold_m
     s = np.maximum(sigma_max, thr)
-    return weights * ((sigma_max > thr) + options.log_weight * np.log(s / thr))
+    return weights * (
+        (sigma_max > thr)
+        + options.log_weight * np.log(s / thr)
+        + options.cap_weight * (sigma_max > options.cap_factor * thr)
+    )
 
 
 def design_cost(led_cov: np.ndarray, layout: CeilingLayout, options: PlanOptions) -> float:
@@ -414,7 +425,8 @@ def plan_campaign(
 ) -> Plan:
     """Greedy design: start from ``initial`` placements (N0, 4) (x, y, yaw, z; e.g. the thesis
     cross), then add the candidate (default: ``candidate_grid``) that lowers the design cost
-    most, until ``options.n_positions`` placements in all (or nothing lowers the cost)."""
+    most, until ``options.n_positions`` placements in all (or nothing lowers the cost); then
+    ``options.exchange_passes`` passes of single swaps (initial placements are kept)."""
     opts = options or PlanOptions()
     t0 = time.perf_counter()
     initial = np.asarray(initial, dtype=float).reshape(-1, 4)
@@ -439,27 +451,72 @@ def plan_campaign(
     thr = opts.sigma_threshold_m
     costs = [float(terms.sum())]
     above = [int(np.count_nonzero(sigma > thr))]
-    while len(chosen) < opts.n_positions:
-        new_terms = led_cost_terms(_sigma_max_from_info(info[e_led] + e_info), weights[e_led], opts)
-        gain = np.bincount(e_cand, weights=terms[e_led] - new_terms, minlength=len(cands))
+
+    def best_addition(base_info, base_terms):
+        new_terms = led_cost_terms(
+            _sigma_max_from_info(base_info[e_led] + e_info), weights[e_led], opts
+        )
+        gain = np.bincount(e_cand, weights=base_terms[e_led] - new_terms, minlength=len(cands))
         gain[taken | ~usable] = -np.inf
         best = int(np.argmax(gain))
-        if not gain[best] > 0:
+        return best, float(gain[best])
+
+    bounds = np.searchsorted(e_cand, np.arange(len(cands) + 1))  # entries sorted by candidate
+
+    def add(base_info, c):
+        sl = slice(bounds[c], bounds[c + 1])
+        base_info[e_led[sl]] += e_info[sl]  # one entry per (candidate, LED): no repeats
+
+    def record(new_info):
+        sigma = _sigma_max_from_info(new_info)
+        new_terms = led_cost_terms(sigma, weights, opts)
+        costs.append(float(new_terms.sum()))
+        above.append(int(np.count_nonzero(sigma > thr)))
+        return new_terms
+
+    while len(chosen) < opts.n_positions:
+        best, gain = best_addition(info, terms)
+        if not gain > 0:
             break
-        m = e_cand == best
-        np.add.at(info, e_led[m], e_info[m])
+        add(info, best)
         chosen.append(best)
         taken[best] = True
-        sigma = _sigma_max_from_info(info)
-        terms = led_cost_terms(sigma, weights, opts)
-        costs.append(float(terms.sum()))
-        above.append(int(np.count_nonzero(sigma > thr)))
+        terms = record(info)
+    # exchange passes: replace a chosen placement by the best other one when that lowers the cost
+    base = _accumulate(cands, range(n0), _prior_information(layout.n_leds, opts))
+    n_swaps = 0
+    for _ in range(opts.exchange_passes):
+        swapped = False
+        for k in range(n0, len(chosen)):
+            r = chosen[k]
+            without = base.copy()
+            for c in chosen:
+                if c != r:
+                    add(without, c)
+            w_terms = led_cost_terms(_sigma_max_from_info(without), weights, opts)
+            taken[r] = False
+            best, _gain = best_addition(without, w_terms)
+            trial = without.copy()
+            add(trial, best)
+            trial_cost = float(led_cost_terms(_sigma_max_from_info(trial), weights, opts).sum())
+            if best != r and trial_cost < costs[-1] - 1e-9 * max(1.0, abs(costs[-1])):
+                chosen[k] = best
+                taken[best] = True
+                info = trial
+                terms = record(info)
+                n_swaps += 1
+                swapped = True
+            else:
+                taken[r] = True
+        if not swapped:
+            break
     return Plan(
         options=opts,
         placements=all_p[chosen],
         n_initial=n0,
         cost_history=np.array(costs),
         above_history=np.array(above),
+        n_swaps=n_swaps,
         led_cov=covariance_from_information(info),
         runtime_s=time.perf_counter() - t0,
         n_candidates=int(np.count_nonzero(usable[n0:])),
