@@ -86,7 +86,7 @@ class PlanOptions:
     margin_m: float = 0.15  # every station at least this far inside the LED grid's extent
     sigma_threshold_m: float = 0.05e-3
     log_weight: float = 0.5  # α: weight of the log term (rewards progress above the threshold)
-    cap_weight: float = 10.0  # β: extra cost of an LED far above the threshold (σ > k·thr)
+    cap_weight: float = 0.0  # β: extra cost of an LED far above the threshold (σ > k·thr)
     cap_factor: float = 4.0  # k
     frame_weight: float = 20.0  # LED 0 (the ceiling frame's origin)
     axis_weight: float = 3.0  # row 0 and column 0 (the frame's axes)
@@ -95,7 +95,7 @@ class PlanOptions:
     intensity: float = 1.0
     prior_sigma_m: float = PRIOR_SIGMA_M
     min_leds_per_pose: int = 15  # distinct LEDs each pose must see (initial resection)
-    exchange_passes: int = 2  # after the greedy additions: passes of single swaps (0: none)
+    exchange_passes: int = 0  # after the greedy additions: passes of single swaps (0: none)
 
     def __post_init__(self) -> None:
         if self.n_positions < 0:

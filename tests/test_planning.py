@@ -127,13 +127,14 @@ def test_candidates_aggregate_the_same_information_as_predict(model):
 
 @pytest.fixture(scope="module")
 def small_plan(model):
-    opts = PlanOptions(n_positions=10, grid_step_m=0.25, margin_m=0.1)
+    opts = PlanOptions(n_positions=10, grid_step_m=0.25, margin_m=0.1, exchange_passes=1)
     return plan_campaign(model, SMALL, opts), opts
 
 
 def test_greedy_never_makes_the_cost_worse(small_plan, model):
     plan, opts = small_plan
     assert len(plan.placements) == 10
+    assert len(plan.cost_history) == 11 + plan.n_swaps
     diffs = np.diff(plan.cost_history)
     assert np.all(diffs <= 1e-9), plan.cost_history
     assert plan.cost_history[-1] < 0.5 * plan.cost_history[0]

@@ -61,7 +61,7 @@ def _plot(path: Path, layout, leds, sigma_z, placements, spacing, threshold, tit
     _, t = nominal_bar_poses(placements, spacing)
     for k, st in enumerate(t):
         ax.plot(st[:4, 0], st[:4, 1], "-o", color="black", ms=3, lw=1.5)
-        ax.annotate(str(k), st[:4, :2].mean(axis=0), color="white", fontsize=7, ha="center")
+        ax.annotate(str(k), st[:4, :2].mean(axis=0), color="tab:red", fontsize=7, ha="center")
     ax.set_aspect("equal")
     ax.set_xlabel("x, m")
     ax.set_ylabel("y, m")
