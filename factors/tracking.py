@@ -49,10 +49,13 @@ __all__ = [
     "constant_velocity_error_world",
     "constant_velocity_factor",
     "constant_velocity_factor_world",
+    "gp_interpolation_coefficients",
     "intra_state_covariance",
     "projection_error",
+    "projection_error_interp",
     "projection_error_world",
     "projection_factor",
+    "projection_factor_interp",
     "projection_factor_world",
 ]
 
@@ -524,6 +527,149 @@ def constant_velocity_factor_world(
         )
         if H is not None:
             H[0], H[1], H[2], H[3] = J[0], JV1, J[2], JV2
+        return err
+
+    return gtsam.CustomFactor(noise, [x1, v1, x2, v2], error)
+
+
+# -- interpolated sightings (world model) ---------------------------------------------------------
+#
+# ``projection_factor_interp``: the sightings between states i and j (t_i < t <= t_j) are modelled
+# at the white-acceleration prior's interpolated pose (Gaussian-process interpolation, as in
+# Barfoot et al. 2014 "Batch continuous-time trajectory estimation as exactly sparse GP
+# regression"), not by extrapolating state j alone: per axis, [x, v](t) = Lambda [x, v]_i +
+# Psi [x, v]_j with Lambda = Phi(s) - Q(s) Phi(dt - s)^T Q(dt)^-1 Phi(dt), Psi = Q(s)
+# Phi(dt - s)^T Q(dt)^-1 (s = t - t_i; the spectral density cancels, so one set of four scalar
+# coefficients serves rotation and translation). Position p = a_x p_i + a_v v_i + b_x p_j + b_v
+# v_j; rotation R_i Exp(a_v omega_i + b_x xi + b_v omega_j), xi = Log(R_i^T R_j) (the chart's
+# J_r^-1(xi) on omega_j is dropped: |xi| ~ 1e-3 rad over a state interval). Exact for the linear
+# part of the model, it keeps the information the sightings carry about the motion inside the
+# interval consistent with the motion factor (extrapolating from j alone double-counts it).
+
+
+def gp_interpolation_coefficients(s: np.ndarray, dt: float) -> np.ndarray:
+    """(N, 4) coefficients (a_x, a_v, b_x, b_v) of the interpolated position at s in (0, dt]."""
+
+    def Phi(a):
+        return np.array([[1.0, a], [0.0, 1.0]])
+
+    def Q(a):
+        return np.array([[a**3 / 3, a**2 / 2], [a**2 / 2, a]])
+
+    Qi = np.linalg.inv(Q(dt))
+    out = np.empty((len(s), 4))
+    for k, sk in enumerate(np.asarray(s, dtype=float)):
+        Psi = Q(sk) @ Phi(dt - sk).T @ Qi
+        Lam = Phi(sk) - Psi @ Phi(dt)
+        out[k] = (Lam[0, 0], Lam[0, 1], Psi[0, 0], Psi[0, 1])
+    return out
+
+
+def projection_error_interp(
+    views_c,
+    views,
+    leds_W: np.ndarray,
+    uv: np.ndarray,
+    X1: gtsam.Pose3,
+    V1: np.ndarray,
+    X2: gtsam.Pose3,
+    V2: np.ndarray,
+    coef: np.ndarray,
+    jacobians: bool = False,
+):
+    """Unwhitened stacked error (2N,) of N sightings at interpolated poses between (X1, V1)
+    and (X2, V2) (section comment), and if asked the Jacobians (2N, 6) w.r.t. X1, V1, X2, V2."""
+    from hiball_graph.tracking.common import project_one
+
+    n = len(views)
+    R1, R2 = X1.rotation(), X2.rotation()
+    xi = gtsam.Rot3.Logmap(R1.between(R2))
+    V1 = np.asarray(V1, dtype=float)
+    V2 = np.asarray(V2, dtype=float)
+    p1, p2 = X1.translation(), X2.translation()
+    leds = np.asarray(leds_W, dtype=float).reshape(n, 3).tolist()
+    err = np.empty(2 * n)
+    J = [np.zeros((2 * n, 6)) for _ in range(4)] if jacobians else None
+    if jacobians:
+        R1m, R2m = R1.matrix(), R2.matrix()
+        Jr_inv_xi = gtsam.Rot3.LogmapDerivative(xi)
+        Exi_T = gtsam.Rot3.Expmap(xi).matrix().T
+    for k in range(n):
+        ax, av, bx, bv = coef[k]
+        phi = av * V1[:3] + bx * xi + bv * V2[:3]
+        Rk = R1.compose(gtsam.Rot3.Expmap(phi))
+        rq = Rk.toQuaternion()
+        pk = ax * p1 + av * V1[3:] + bx * p2 + bv * V2[3:]
+        (u, v), depth, H = project_one(views_c, int(views[k]), (rq.w(), rq.x(), rq.y(), rq.z()),
+                                       pk.tolist(), leds[k])  # fmt: skip
+        r = slice(2 * k, 2 * k + 2)
+        if not depth > 0:
+            err[r] = BEHIND_ERROR
+            continue
+        err[2 * k] = u - uv[k][0]
+        err[2 * k + 1] = v - uv[k][1]
+        if not jacobians:
+            continue
+        H = np.array(H).reshape(2, 6)
+        Hp, Hth = H[:, 0:3], H[:, 3:6]
+        Jr_phi = gtsam.Rot3.ExpmapDerivative(phi)
+        Ephi_T = gtsam.Rot3.Expmap(phi).matrix().T
+        G = Jr_phi @ Jr_inv_xi
+        J[0][r, 0:3] = Hth @ (Ephi_T - bx * G @ Exi_T)
+        J[0][r, 3:6] = ax * Hp @ R1m
+        J[1][r, 0:3] = av * Hth @ Jr_phi
+        J[1][r, 3:6] = av * Hp
+        J[2][r, 0:3] = bx * Hth @ G
+        J[2][r, 3:6] = bx * Hp @ R2m
+        J[3][r, 0:3] = bv * Hth @ Jr_phi
+        J[3][r, 3:6] = bv * Hp
+    return err, J
+
+
+def projection_factor_interp(
+    views_c,
+    views,
+    leds_W: np.ndarray,
+    uv: np.ndarray,
+    sigma: np.ndarray,
+    x1: int,
+    v1: int,
+    x2: int,
+    v2: int,
+    s: np.ndarray,
+    dt: float,
+    robust_k: float | None = None,
+) -> gtsam.CustomFactor:
+    """One factor for N sightings at times t_i + s_k (0 < s_k <= dt) between states (x1, v1)
+    and (x2, v2) dt apart, on a fixed map (section comment)."""
+    views = [int(v) for v in np.asarray(views).reshape(-1)]
+    n = len(views)
+    leds_W = np.asarray(leds_W, dtype=float).reshape(n, 3).copy()
+    uv = np.asarray(uv, dtype=float).reshape(n, 2).tolist()
+    sig = np.broadcast_to(np.asarray(sigma, dtype=float).reshape(n, -1), (n, 2)).reshape(-1)
+    coef = gp_interpolation_coefficients(np.asarray(s, dtype=float), dt)
+    noise = gtsam.noiseModel.Diagonal.Sigmas(sig.copy())
+    if robust_k is not None:
+        noise = gtsam.noiseModel.Robust.Create(
+            gtsam.noiseModel.mEstimator.Huber.Create(robust_k), noise
+        )
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list[np.ndarray]):
+        err, J = projection_error_interp(
+            views_c,
+            views,
+            leds_W,
+            uv,
+            values.atPose3(x1),
+            values.atVector(v1),
+            values.atPose3(x2),
+            values.atVector(v2),
+            coef,
+            jacobians=H is not None,
+        )
+        if H is not None:
+            for k in range(4):
+                H[k] = np.asfortranarray(J[k])
         return err
 
     return gtsam.CustomFactor(noise, [x1, v1, x2, v2], error)

@@ -49,6 +49,7 @@ from factors.tracking import (
     intra_state_covariance,
     projection_error_world,
     projection_factor,
+    projection_factor_interp,
     projection_factor_world,
 )
 from hiball_graph import keys
@@ -83,6 +84,7 @@ class Isam2Options:
     burst: int = 30
     motion: str = "world"  # 'world' (SCAAT's model, factors.tracking) or 'screw' (body twist)
     intra_state_noise: bool = False  # world model: full sighting covariance (module docstring)
+    interpolate: bool = True  # world model: sightings at GP-interpolated poses (module docstring)
     relinearize: bool = True
     relinearize_threshold: float = 0.01
     relinearize_skip: int = 10
@@ -181,6 +183,7 @@ class Isam2Tracker:
         self.t_state = -math.inf
         self.cov_X = np.eye(6)
         self.cov_V = np.eye(6)
+        self.cov_XV = np.zeros((6, 6))
         self.pending: list[Sighting] = []
         self.rejects = 0
         self.states_since_cov = 0
@@ -233,6 +236,7 @@ class Isam2Tracker:
         self.i, self.X, self.V = i, X, np.zeros(6)
         self.t_state = -math.inf if t0 is None else float(t0)
         self.cov_X, self.cov_V = np.array(cov6, dtype=float), cov_V
+        self.cov_XV = np.zeros((6, 6))
         self._gate_state()
         self.pending = []
         self.rejects = 0
@@ -268,7 +272,9 @@ class Isam2Tracker:
         Tv[0:3, 3:6] = np.eye(3) if self.options.motion == "world" else R
         Tv[3:6, 0:3] = np.eye(3)
         self._g_C0 = C0
-        self._g_C1 = Tv @ self.cov_V @ Tv.T
+        X_V = T @ self.cov_XV @ Tv.T
+        self._g_C1 = X_V + X_V.T  # times tau: the pose-twist cross-covariance
+        self._g_C2 = Tv @ self.cov_V @ Tv.T
 
     def _gate(self, s: Sighting) -> bool:
         """True if the sighting's innovation passes the chi-square gate (module docstring)."""
@@ -288,7 +294,7 @@ class Isam2Tracker:
         H = np.array(Hl).reshape(2, 6)
         C = self._g_C0
         if tau:
-            C = C + (tau * tau) * self._g_C1 + (abs(tau) ** 3 / 3) * self._q_gate
+            C = C + tau * self._g_C1 + (tau * tau) * self._g_C2 + (abs(tau) ** 3 / 3) * self._q_gate
         (s00, s01), (_, s11) = (H @ C @ H.T).tolist()
         r2 = s.sigma * s.sigma
         s00 += r2
@@ -390,28 +396,46 @@ class Isam2Tracker:
                 self._commit_leds(t_new - o.lag_s + 1e-9, {s.led_id for s in batch})
                 lk = self._led_terms(batch, t_new, g, vals, stamps)
             cov = None
-            if o.intra_state_noise:
+            if o.interpolate and not o.refine_map and self.t_state < t_new:
+                g.add(
+                    projection_factor_interp(
+                        self.views_c,
+                        views,
+                        leds,
+                        uv,
+                        sig,
+                        keys.X(i),
+                        keys.V(i),
+                        keys.X(j),
+                        keys.V(j),
+                        np.maximum(tau + dt, 1e-9),
+                        dt,
+                        o.robust_k,
+                    )
+                )
+            elif o.intra_state_noise:
                 _, JX, _, _ = projection_error_world(
                     self.views_c, views, leds, uv, Xp, self.V, tau, jacobians=True
                 )
                 H = JX.reshape(len(batch), 2, 6).copy()
                 H[:, :, 3:6] = H[:, :, 3:6] @ Xp.rotation().matrix().T  # body t -> W p
                 cov = intra_state_covariance(sig, tau, H, self.q)
-            g.add(
-                projection_factor_world(
-                    self.views_c,
-                    views,
-                    leds,
-                    uv,
-                    sig,
-                    keys.X(j),
-                    keys.V(j),
-                    tau,
-                    lk,
-                    o.robust_k,
-                    cov,
+            if not (o.interpolate and not o.refine_map and self.t_state < t_new):
+                g.add(
+                    projection_factor_world(
+                        self.views_c,
+                        views,
+                        leds,
+                        uv,
+                        sig,
+                        keys.X(j),
+                        keys.V(j),
+                        tau,
+                        lk,
+                        o.robust_k,
+                        cov,
+                    )
                 )
-            )
         else:
             Xp = self.X.compose(gtsam.Pose3.Expmap(dt * self.V))
             g.add(constant_velocity_factor(keys.X(i), keys.V(i), keys.X(j), keys.V(j), dt, self.q))
@@ -440,8 +464,9 @@ class Isam2Tracker:
                 self.states_since_cov >= o.covariance_every
                 or self.states_since_start <= o.settle_states
             ):
-                self.cov_X = self.smoother.marginalCovariance(keys.X(j))
-                self.cov_V = self.smoother.marginalCovariance(keys.V(j))
+                jm = self.smoother.getISAM2().jointMarginalCovariance([keys.X(j), keys.V(j)])
+                C = jm.fullMatrix()
+                self.cov_X, self.cov_V, self.cov_XV = C[:6, :6], C[6:, 6:], C[:6, 6:]
                 self.states_since_cov = 0
         except RuntimeError as exc:
             self.last_error = str(exc)
