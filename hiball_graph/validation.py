@@ -166,8 +166,15 @@ def solve_poses(
     pose_ids: Iterable[int] | None = None,
     huber_k: float | None = None,
     reject_k: float | None = None,
+    map_sigma: np.ndarray | None = None,
 ) -> SolvedPoses:
     """Solve every pose from its own sightings on the map (map_ids (M,), map_xyz (M, 3) m, in W).
+
+    ``map_sigma`` (M, 3), optional: 1-σ of each LED (m). Each sighting's σ is then widened by its
+    LED's uncertainty projected through the view at a first solution (σ² + J_L diag(σ_L²) J_Lᵀ,
+    diagonal part), and the pose solved again, so that weakly surveyed LEDs weigh little. Use the
+    map's *shape* σ (``ceiling_shape_sigma.csv``), not the ceiling-frame σ: the frame's own
+    uncertainty moves every LED together and is not independent per sighting.
 
     Measured (u, v) go through ``model.ideal_from_measured`` first; with correction tables at
     several distances, the distance of each LED comes from a first solution and the pose is
@@ -182,6 +189,12 @@ def solve_poses(
     if map_xyz.shape != (len(map_ids), 3):
         raise ValueError(f"map: ids {map_ids.shape} and xyz {map_xyz.shape} do not match")
     leds_all, found = _lookup(map_ids, map_xyz, sightings.led_id)
+    led_sigma_all = None
+    if map_sigma is not None:
+        map_sigma = np.asarray(map_sigma, dtype=float)
+        if map_sigma.shape != map_xyz.shape or not np.all(np.isfinite(map_sigma)):
+            raise ValueError(f"map sigma: expected finite {map_xyz.shape}, got {map_sigma.shape}")
+        led_sigma_all, _ = _lookup(map_ids, map_sigma, sightings.led_id)
     ids = (
         np.unique(sightings.pose_id)
         if pose_ids is None
@@ -220,6 +233,20 @@ def solve_poses(
                 views,
                 uv,
                 sig,
+                leds,
+                initial=(res.R, res.t),
+                huber_k=huber_k,
+                reject_k=reject_k,
+            )
+        if res.converged and led_sigma_all is not None:
+            J = head_mod.project(model, views, res.R, res.t, leds, jacobians=True).J_point
+            extra = np.einsum("nak,nk->na", J**2, led_sigma_all[idx] ** 2)
+            sig_eff = np.sqrt(np.broadcast_to(sig, (len(idx), 2)) ** 2 + extra)
+            res = resect(
+                model,
+                views,
+                uv,
+                sig_eff,
                 leds,
                 initial=(res.R, res.t),
                 huber_k=huber_k,

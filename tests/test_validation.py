@@ -152,6 +152,29 @@ def test_solve_poses_on_the_nominal_map_gives_mm_errors(random_set):
     assert np.median(sp.rms) > 10.0
 
 
+def test_map_sigma_downweights_a_badly_surveyed_led(random_set):
+    """A map whose worst LEDs are 3 mm off but honestly say so (sigma 3 mm) must give poses
+    about as good as the true map; without the sigma those LEDs pull the poses by ~0.1 mm+."""
+    sim = random_set
+    ids = np.arange(LAYOUT.n_leds)
+    rng = np.random.default_rng(4)
+    seen = np.unique(sim.sighting_led)
+    bad = rng.choice(seen, size=max(3, len(seen) // 30), replace=False)
+    leds = sim.true_leds.copy()
+    leds[bad] += rng.choice([-1.0, 1.0], size=(len(bad), 3)) * 3e-3
+    sigma = np.full((LAYOUT.n_leds, 3), 2e-5)  # the well-surveyed LEDs: 0.02 mm
+    sigma[bad] = 3e-3
+    plain = val.solve_poses(sim.head_model, _sightings(sim), ids, leds)
+    weighted = val.solve_poses(sim.head_model, _sightings(sim), ids, leds, map_sigma=sigma)
+    e_plain = val.pose_errors(plain.R, plain.t, sim.true_R, sim.true_t)
+    e_weighted = val.pose_errors(weighted.R, weighted.t, sim.true_R, sim.true_t)
+    assert e_weighted.position["max"] < 0.5 * e_plain.position["max"]
+    # the remaining error is the measurement noise plus 0.02 mm LEDs: sub-0.1 mm
+    assert e_weighted.position["max"] < 1e-4
+    with pytest.raises(ValueError, match="map sigma"):
+        val.solve_poses(sim.head_model, _sightings(sim), ids, leds, map_sigma=sigma[:5])
+
+
 def test_solve_poses_reports_failures_and_unmapped_leds(random_set):
     sim = random_set
     s = _sightings(sim)

@@ -32,6 +32,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-o", "--out", help="write OUTDIR/validation.json and PNG plots")
     parser.add_argument("--json", action="store_true", help="print the JSON summary to stdout")
     parser.add_argument(
+        "--led-sigma",
+        default="auto",
+        metavar="CSV|auto|none",
+        help="weight each sighting by its LED's uncertainty from this map CSV's sx, sy, sz "
+        "(the shape sigma); auto (default): ceiling_shape_sigma.csv beside --ceiling if present",
+    )
+    parser.add_argument(
         "--reject-k",
         type=float,
         default=None,
@@ -61,6 +68,31 @@ def _load_head(args, ds):
         raise ValueError(f"{ds.path}: no head.json attachment; give --head")
     data = json.loads(ds.read_file("head"))
     return head_from_dict(data, str(ds.file_path("head"))), str(ds.file_path("head"))
+
+
+def _led_sigma(args, map_ids: np.ndarray) -> tuple[np.ndarray | None, str]:
+    """(per-LED sigma (M, 3) aligned with map_ids, or None; a line saying where it came from)."""
+    from hiball_graph.dataset import read_ceiling_csv
+
+    choice = args.led_sigma
+    if choice == "none":
+        return None, "not used (--led-sigma none)"
+    if choice == "auto":
+        candidate = Path(args.ceiling).with_name("ceiling_shape_sigma.csv")
+        if not candidate.exists():
+            return None, "not used (no ceiling_shape_sigma.csv beside the map)"
+        choice = str(candidate)
+    ids, _, sigma = read_ceiling_csv(choice)
+    if sigma is None:
+        raise ValueError(f"{choice}: has no sx, sy, sz columns to weight sightings with")
+    pos = {int(i): k for k, i in enumerate(ids)}
+    missing = [int(i) for i in map_ids if int(i) not in pos]
+    if missing:
+        raise ValueError(
+            f"{choice}: {len(missing)} LEDs of the map are missing (e.g. {missing[0]})"
+        )
+    aligned = sigma[[pos[int(i)] for i in map_ids]]
+    return aligned, f"sightings weighted by the LED shape sigma of {choice}"
 
 
 def _truth_rows(truth, pose_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -102,6 +134,7 @@ def run(args: argparse.Namespace) -> int:
     ds = load_dataset(meas_dir, expected_kind=("campaign", "validation"))
     model, head_source = _load_head(args, ds)
     map_ids, map_xyz, _ = read_ceiling_csv(args.ceiling)
+    map_sigma, sigma_source = _led_sigma(args, map_ids)
     truth = None
     if truth_dir is not None:
         truth = load_dataset(truth_dir, expected_kind="truth")
@@ -111,13 +144,16 @@ def run(args: argparse.Namespace) -> int:
     pose_ids = poses["pose_id"]
     sightings = val.sightings_from_dataset(ds)
     t0 = time.perf_counter()
-    solved = val.solve_poses(model, sightings, map_ids, map_xyz, pose_ids, reject_k=args.reject_k)
+    solved = val.solve_poses(
+        model, sightings, map_ids, map_xyz, pose_ids, reject_k=args.reject_k, map_sigma=map_sigma
+    )
     t_solve = time.perf_counter() - t0
     ok = solved.converged
 
     lines = [
         f"validation of {args.ceiling} on {meas_dir} ({ds.kind}, id {ds.dataset_id!r})",
         f"  head model: {head_source}",
+        f"  LED uncertainty: {sigma_source}",
         f"  poses: {len(pose_ids)}, solved {int(ok.sum())}, failed {int((~ok).sum())} "
         f"({t_solve:.1f} s); normalized residual RMS median "
         f"{np.nanmedian(solved.rms) if ok.any() else float('nan'):.2f}",
