@@ -44,3 +44,21 @@ def test_track_command_writes_poses_summary_plots_and_rrd(tmp_path):
         assert abs(np.linalg.norm(row[4:8]) - 1.0) < 1e-9
         for name in ("errors.png", "latency.png", "track.rrd"):
             assert (out / name).stat().st_size > 1000
+
+
+def test_track_command_refine_map_writes_the_change_log(tmp_path, capsys):
+    sim = simulate_trajectory(TrajectoryOptions(duration_s=0.6, seed=22))
+    meas, _truth = write_trajectory_datasets(sim, tmp_path / "sim")
+    out = tmp_path / "track_refine"
+    args = ["track", str(tmp_path / "sim"), "--ceiling", str(meas / "ceiling.csv"), "-o", str(out)]
+    assert main([*args, "--refine-map", "--no-rrd"]) == 0
+    lines = (out / "map_changes.csv").read_text().splitlines()
+    assert lines[0].startswith("t,led_id,x_before") and len(lines) > 10
+    row = lines[1].split(",")
+    assert 0 <= int(row[1]) < len(sim.calibrated_map) and int(row[-1]) >= 1
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["map_refinement"]["changes"] == len(lines) - 1
+    assert (out / "ceiling_refined.csv").stat().st_size > 1000
+    # SCAAT has its own auto-calibration: the iSAM2 option is refused there
+    rc = main([*args[:-2], "--method", "scaat", "--refine-map", "-o", str(tmp_path / "x")])
+    assert rc != 0 and "iSAM2 option" in capsys.readouterr().err

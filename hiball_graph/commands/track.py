@@ -4,6 +4,9 @@ Runs an online tracker over a trajectory dataset's sightings (SPEC §5) and writ
 (t, x, y, z, qw, qx, qy, qz, sigma_x..z (m, W), sigma_rx..rz (rad, body)), OUT/summary.json
 (throughput, latency per sighting, memory, errors vs truth when a truth dataset is found:
 OUT/truth beside OUT/measurements, or --truth), OUT/errors.png, OUT/latency.png, OUT/track.rrd.
+With ``--refine-map`` (iSAM2, off by default) the LEDs are variables with priors from the map's
+sigma: OUT/map_changes.csv logs every change (t, LED, before, after, delta, sigma, sightings)
+and OUT/ceiling_refined.csv is the refined map. Methods and options: docs/tracking.md.
 """
 
 from __future__ import annotations
@@ -27,11 +30,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--method", choices=("isam2", "scaat"), default="isam2")
     parser.add_argument("-o", "--out", required=True, type=Path, help="output directory")
     parser.add_argument("--truth", help="truth dataset (default: OUT/truth beside the dataset)")
-    parser.add_argument("--q-v", type=float, default=1.0, help="white acceleration (m/s)^2/s")
-    parser.add_argument("--q-omega", type=float, default=5.0, help="angular (rad/s)^2/s")
+    parser.add_argument(
+        "--q-v", type=float, default=0.03, help="white acceleration (m/s)^2/s (default 0.03)"
+    )
+    parser.add_argument(
+        "--q-omega", type=float, default=0.05, help="angular (rad/s)^2/s (default 0.05)"
+    )
     parser.add_argument("--sightings-per-state", type=int, default=4, help="iSAM2 decimation")
     parser.add_argument("--lag", type=float, default=0.05, help="iSAM2 smoother lag, s")
     parser.add_argument("--autocalibrate", action="store_true", help="SCAAT LED auto-calibration")
+    parser.add_argument(
+        "--refine-map",
+        action="store_true",
+        help="iSAM2 online map refinement: LED variables with priors from the map's sigma, "
+        "every change logged to OUT/map_changes.csv (off by default)",
+    )
+    parser.add_argument(
+        "--relinearize", action="store_true", help="iSAM2: enable relinearization (off by default)"
+    )
     parser.add_argument("--no-rrd", action="store_true", help="skip the rerun recording")
 
 
@@ -61,6 +77,19 @@ def _poses_csv(run) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _map_changes_csv(changes) -> str:
+    """One row per logged LED update of the map refinement (m, s)."""
+    cols = "t,led_id,x_before,y_before,z_before,x_after,y_after,z_after,dx,dy,dz,moved_m,"
+    cols += "sigma_x,sigma_y,sigma_z,n_sightings"
+    lines = [cols]
+    for c in changes:
+        vals = [*c.before, *c.after, *c.delta, float(np.linalg.norm(c.delta)), *c.sigma]
+        lines.append(
+            f"{c.t!r},{c.led_id}," + ",".join(repr(float(v)) for v in vals) + f",{c.n_sightings}"
+        )
+    return "\n".join(lines) + "\n"
+
+
 def _jsonable(x):
     if isinstance(x, dict):
         return {k: _jsonable(v) for k, v in x.items()}
@@ -75,7 +104,12 @@ def _jsonable(x):
 
 def run(args: argparse.Namespace) -> int:
     from hiball_graph.commands.validate import _load_head, resolve_dataset
-    from hiball_graph.dataset import check_truth, load_dataset, read_ceiling_csv
+    from hiball_graph.dataset import (
+        check_truth,
+        load_dataset,
+        read_ceiling_csv,
+        write_ceiling_csv,
+    )
     from hiball_graph.fileio import atomic_write_text
     from hiball_graph.tracking.common import LedMap, iter_sightings
     from hiball_graph.tracking.evaluate import TruthTrajectory
@@ -105,8 +139,15 @@ def run(args: argparse.Namespace) -> int:
     opts = {"q_v": args.q_v, "q_omega": args.q_omega}
     if args.method == "isam2":
         opts.update(sightings_per_state=args.sightings_per_state, lag_s=args.lag)
-    elif args.autocalibrate:
-        opts.update(autocalibrate=True)
+        if args.refine_map:
+            opts.update(refine_map=True)
+        if args.relinearize:
+            opts.update(relinearize=True)
+    else:
+        if args.refine_map:
+            raise ValueError("--refine-map is an iSAM2 option (SCAAT has --autocalibrate)")
+        if args.autocalibrate:
+            opts.update(autocalibrate=True)
     tracker = make_tracker(args.method, model, leds, **opts)
     uv = np.column_stack([tab["u"], tab["v"]])
     result = run_tracker(
@@ -131,6 +172,22 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "poses.csv", _poses_csv(result))
     atomic_write_text(out / "summary.json", json.dumps(_jsonable(summary), indent=2) + "\n")
+    extra = []
+    if args.method == "isam2" and args.refine_map:
+        atomic_write_text(out / "map_changes.csv", _map_changes_csv(tracker.map_changes))
+        ref = tracker.refined_map()
+        write_ceiling_csv(
+            out / "ceiling_refined.csv", np.arange(len(ref.positions)), ref.positions, ref.sigma
+        )
+        extra = ["map_changes.csv", "ceiling_refined.csv"]
+        summary["map_refinement"] = {
+            "changes": len(tracker.map_changes),
+            "leds_moved": summary["tracker"]["leds_refined"],
+            "max_move_mm": max(
+                (float(np.linalg.norm(c.delta)) * 1e3 for c in tracker.map_changes), default=0.0
+            ),
+        }
+        atomic_write_text(out / "summary.json", json.dumps(_jsonable(summary), indent=2) + "\n")
     plot_latency(out / "latency.png", result.latency_s, f"{args.method}: latency per sighting")
     if errors is not None:
         plot_errors(
@@ -177,5 +234,6 @@ def run(args: argparse.Namespace) -> int:
         f"wrote {out}/poses.csv, summary.json, latency.png"
         + (", errors.png" if errors is not None else "")
         + ("" if args.no_rrd else ", track.rrd")
+        + "".join(f", {x}" for x in extra)
     )
     return 0 if ts["usable"] else 1

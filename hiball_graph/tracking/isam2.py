@@ -76,8 +76,8 @@ class Isam2Options:
 
     sightings_per_state: int = 4
     lag_s: float = 0.05
-    q_v: float = 1.0  # (m/s)^2/s
-    q_omega: float = 5.0  # (rad/s)^2/s
+    q_v: float = 0.03  # (m/s)^2/s (tuned on a simulated hand-held stream, docs/tracking.md)
+    q_omega: float = 0.05  # (rad/s)^2/s
     gate_chi2: float = CHI2_2DOF_999
     max_rejects: int = 40
     max_gap_s: float = 0.1
@@ -85,7 +85,7 @@ class Isam2Options:
     motion: str = "world"  # 'world' (SCAAT's model, factors.tracking) or 'screw' (body twist)
     intra_state_noise: bool = False  # world model: full sighting covariance (module docstring)
     interpolate: bool = True  # world model: sightings at GP-interpolated poses (module docstring)
-    relinearize: bool = True
+    relinearize: bool = False  # measured: no accuracy change, p99 x3 (docs/tracking.md)
     relinearize_threshold: float = 0.01
     relinearize_skip: int = 10
     partial_relinearization_check: bool = False
@@ -213,7 +213,7 @@ class Isam2Tracker:
 
     def _start(self, R, p, cov6, t0) -> None:
         o = self.options
-        self._commit_leds(math.inf)  # a restart drops the window: keep what it learnt
+        self._commit_leds()  # a restart drops the window: keep what it learnt
         self.smoother = self._new_smoother()
         i = self.next_index
         self.next_index += 1
@@ -246,7 +246,7 @@ class Isam2Tracker:
         self.status = "init"
 
     def _lost(self) -> None:
-        self._commit_leds(math.inf)
+        self._commit_leds()
         self.ok = False
         self.smoother = None
         self.pending = []
@@ -308,25 +308,23 @@ class Isam2Tracker:
         return d2 <= self.options.gate_chi2
 
     # -- online map refinement -----------------------------------------------------------
-    def _commit_leds(self, cutoff: float, keep: set | None = None) -> None:
-        """Read back, log and drop from the window the LEDs last seen before ``cutoff`` (the
-        smoother marginalizes them in the next update; inf: all of them), except ``keep`` (LEDs
-        sighted again in the batch being added: their timestamps are refreshed instead)."""
-        if self.smoother is None:
-            self.led_window.clear()
-            return
-        old = [
-            j
-            for j, (t_last, _n) in self.led_window.items()
-            if t_last < cutoff and (keep is None or j not in keep)
-        ]
-        for j in old:
-            n_seen = self.led_window.pop(j)[1]
+    def _read_leds(self, leds: list[int]) -> dict:
+        """Current estimate and marginal covariance of LED variables in the smoother."""
+        out = {}
+        for j in leds:
             try:
-                after = np.asarray(self.smoother.calculateEstimatePoint3(keys.L(j)))
-                cov = np.asarray(self.smoother.marginalCovariance(keys.L(j)))
+                out[j] = (
+                    np.asarray(self.smoother.calculateEstimatePoint3(keys.L(j))),
+                    np.asarray(self.smoother.marginalCovariance(keys.L(j))),
+                )
             except RuntimeError:
-                continue
+                pass
+        return out
+
+    def _apply_leds(self, est: dict) -> None:
+        """Write LED estimates into the map, log each change, drop them from the window."""
+        for j, (after, cov) in est.items():
+            n_seen = self.led_window.pop(j)[1]
             before = self.leds[j].copy()
             self.leds[j] = after
             self._leds[j] = after.tolist()
@@ -336,6 +334,13 @@ class Isam2Tracker:
             self.map_changes.append(
                 MapChange(self.t_state, j, before, after, after - before, sig, n_seen)
             )
+
+    def _commit_leds(self) -> None:
+        """Read back, log and drop from the window every LED variable (end of stream, restart)."""
+        if self.smoother is None:
+            self.led_window.clear()
+            return
+        self._apply_leds(self._read_leds(list(self.led_window)))
 
     def _led_terms(self, batch, t_new, g: gtsam.NonlinearFactorGraph, vals, stamps) -> list[int]:
         """LED keys of the batch; new LED variables get the current map value and covariance
@@ -392,8 +397,19 @@ class Isam2Tracker:
                 )
             )
             lk = None
+            leaving = {}
             if o.refine_map:
-                self._commit_leds(t_new - o.lag_s + 1e-9, {s.led_id for s in batch})
+                # LEDs the smoother may marginalize in this update (last seen more than the lag
+                # ago and not sighted again now): read them now, apply if they are gone after.
+                cutoff = t_new - o.lag_s + 1e-6
+                again = {s.led_id for s in batch}
+                leaving = self._read_leds(
+                    [
+                        k
+                        for k, (t_last, _) in self.led_window.items()
+                        if t_last < cutoff and k not in again
+                    ]
+                )
                 lk = self._led_terms(batch, t_new, g, vals, stamps)
             cov = None
             if o.interpolate and not o.refine_map and self.t_state < t_new:
@@ -456,6 +472,9 @@ class Isam2Tracker:
         vals.insert(keys.V(j), self.V)
         try:
             self.smoother.update(g, vals, stamps)
+            if leaving:
+                held = self.smoother.timestamps()
+                self._apply_leds({k: e for k, e in leaving.items() if keys.L(k) not in held})
             X = self.smoother.calculateEstimatePose3(keys.X(j))
             V = self.smoother.calculateEstimateVector(keys.V(j))
             self.states_since_cov += 1
@@ -491,7 +510,7 @@ class Isam2Tracker:
     def finish(self) -> None:
         """End of stream: commit the LEDs still in the window (map refinement)."""
         if self.options.refine_map:
-            self._commit_leds(math.inf)
+            self._commit_leds()
 
     def refined_map(self) -> LedMap:
         """The LED map after online refinement (the input map if it is off)."""

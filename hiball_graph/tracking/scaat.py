@@ -69,8 +69,8 @@ _SYMMETRIZE_EVERY = 16  # steps between explicit symmetrizations of P (rounding 
 class ScaatOptions:
     """Settings of the SCAAT filter (module docstring)."""
 
-    q_v: float = 20.0  # (m/s)^2/s, white acceleration spectral density per axis
-    q_omega: float = 200.0  # (rad/s)^2/s
+    q_v: float = 0.03  # (m/s)^2/s, white acceleration spectral density per axis (as iSAM2's)
+    q_omega: float = 0.05  # (rad/s)^2/s
     gate_chi2: float = CHI2_2DOF_999
     max_rejects: int = 40
     max_gap_s: float = 0.1
