@@ -92,3 +92,34 @@ def test_runner_records_grow_past_an_underestimated_total():
     assert len(run.latency_s) == n and len(run.t) == n // 2
     assert np.array_equal(run.p[:, 0], run.t) and np.all(run.status == "tracking")
     assert np.all(np.isfinite(run.latency_s)) and run.memory_at[-1] == n
+
+
+def test_isam2_second_gate_test_keeps_outliers_out():
+    """Gross outliers (0.05 = ~30 sigma on u) are gated and stay out at their second test,
+    while valid tail sightings gated at their first test may come back."""
+    from hiball_graph.simulate.trajectory import TrajectoryOptions, simulate_trajectory
+    from hiball_graph.tracking.common import LedMap
+    from hiball_graph.tracking.isam2 import Isam2Tracker
+
+    sim = simulate_trajectory(TrajectoryOptions(duration_s=1.5, seed=41))
+    s = sim.stream
+    uv = s.uv.copy()
+    rng = np.random.default_rng(5)
+    bad = rng.choice(np.arange(200, len(s)), 30, replace=False)  # after initialization
+    uv[bad, 0] += 0.05
+    tr = Isam2Tracker(sim.head_model, LedMap(sim.calibrated_map, sim.calibrated_sigma))
+    back = []
+    orig = tr._regate
+
+    def spy(*a):
+        n = len(tr.late)
+        orig(*a)
+        for late in tr.late[n:]:
+            back.extend(x.t for x in late[0])
+
+    tr._regate = spy
+    run_tracker(tr, iter_sightings(s.t, s.led_id, s.view, uv, s.sigma), total=len(s))
+    summ = tr.summary()
+    assert summ.gated >= len(bad) and summ.initializations == 1
+    assert not set(back) & set(s.t[bad].tolist())  # no outlier came back
+    assert summ.regated == len(back)

@@ -1,13 +1,22 @@
-"""Benchmark both trackers on the same simulated stream (SPEC §5 targets).
+"""Benchmark both trackers on the same simulated stream (SPEC §5 targets, issue 4).
 
-    .venv/bin/python tools/bench_tracking.py [--duration 60] [--rate 2000] [--seed 1]
+    taskset -c 0 .venv/bin/python tools/bench_tracking.py [--duration 60] [--rate 2000] [--seed 1]
 
 Simulates one stream (truth first, then noise; ``hiball_graph.simulate.trajectory``), runs SCAAT
 and iSAM2 on it in this process, one after the other, single-threaded, and prints a side-by-side
-table: throughput (sightings/s; target iSAM2 >= 2,000 and real-time factor >= 1, SCAAT >= 20,000),
-latency per sighting p50/p95/p99/max (goal p99 <= 1 ms), resident memory at start and end,
-RMS / max position (mm) and orientation (deg) errors vs truth after 0.5 s (iSAM2 must be at or
-below SCAAT). ``--json PATH`` also writes the figures.
+table:
+- throughput (sightings/s) in wall time and in thread CPU time (targets: iSAM2 >= 2,000 and
+  real-time factor >= 1, SCAAT >= 20,000). On a shared machine the wall figures include the time
+  other processes held the core; the CPU figures are what a core of its own gives;
+- latency per sighting p50/p95/p99/p99.9/max, wall and CPU (goal p99 <= 1 ms);
+- resident memory (psutil) at the start and the end of the tracking loop (records are
+  preallocated, so growth is the tracker's), and the smoother's variable count (bounded);
+- RMS / max position (mm) and orientation (deg) errors vs truth after 0.5 s (target: iSAM2 at or
+  below SCAAT). Every reported estimate for time t uses only sightings up to t.
+Extras (``--extras``, separate runs on the same stream, after the table's): iSAM2's lagged
+(smoothed) output, each state re-read just before it leaves the lag (uses sightings up to
+``lag`` later: not an online figure), and the iSAM2 with relinearization on.
+``--json PATH`` also writes the figures.
 """
 
 from __future__ import annotations
@@ -20,22 +29,28 @@ import sys
 import numpy as np
 
 
+def _lat(ms: np.ndarray) -> dict:
+    p50, p95, p99, p999 = np.percentile(ms, [50, 95, 99, 99.9])
+    return {"p50": p50, "p95": p95, "p99": p99, "p99.9": p999, "max": float(ms.max())}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--rate", type=float, default=2000.0)
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--q-v", type=float, default=1.0)
-    ap.add_argument("--q-omega", type=float, default=5.0)
+    ap.add_argument("--q-v", type=float, default=0.03, help="(m/s)^2/s, both methods")
+    ap.add_argument("--q-omega", type=float, default=0.05, help="(rad/s)^2/s, both methods")
     ap.add_argument("--sightings-per-state", type=int, default=4)
     ap.add_argument("--lag", type=float, default=0.05)
+    ap.add_argument("--extras", action="store_true", help="lagged output, relinearization on")
     ap.add_argument("--json", help="write the figures to this JSON file")
     args = ap.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
 
     from hiball_graph.simulate.trajectory import TrajectoryOptions, simulate_trajectory
     from hiball_graph.tracking.common import LedMap, iter_sightings
-    from hiball_graph.tracking.evaluate import TruthTrajectory
+    from hiball_graph.tracking.evaluate import TruthTrajectory, error_stats, pose_errors
     from hiball_graph.tracking.pipeline import make_tracker, summarize_run
     from hiball_graph.tracking.runner import run_tracker
 
@@ -52,53 +67,87 @@ def main(argv: list[str] | None = None) -> int:
     leds = LedMap(sim.calibrated_map, sim.calibrated_sigma)
     s = sim.stream
     common = {"q_v": args.q_v, "q_omega": args.q_omega}
-    configs = {
-        "scaat": common,
-        "isam2": {**common, "sightings_per_state": args.sightings_per_state, "lag_s": args.lag},
-    }
+    isam = {**common, "sightings_per_state": args.sightings_per_state, "lag_s": args.lag}
+    configs = {"scaat": ("scaat", common), "isam2": ("isam2", isam)}
+    if args.extras:
+        configs["isam2 lagged"] = ("isam2", {**isam, "smoothed_output": True})
+        configs["isam2 relin."] = ("isam2", {**isam, "relinearize": True})
     res = {}
-    for method, opts in configs.items():
-        print(f"running {method} ...", flush=True)
+    for name, (method, opts) in configs.items():
+        print(f"running {name} ...", flush=True)
         tracker = make_tracker(method, sim.head_model, leds, **opts)
         run = run_tracker(
             tracker,
             iter_sightings(s.t, s.led_id, s.view, s.uv, s.sigma),
             progress=sys.stderr.isatty(),
             total=len(s),
+            cpu_latency=True,
         )
         summ, _ = summarize_run(run, args.duration, truth)
         summ["tracker"] = dict(tracker.summary().__dict__)
-        res[method] = summ
+        summ["cpu_throughput_sightings_per_s"] = run.cpu_throughput
+        summ["wall_latency_ms"] = _lat(run.latency_s * 1e3)
+        summ["cpu_latency_ms"] = _lat(run.cpu_latency_s * 1e3)
+        summ["options"] = opts
+        if name == "isam2 lagged":
+            t, Rs, ps = tracker.smoothed()
+            keep = (t >= run.t[0] + 0.5) & (t <= truth.t[-1])
+            ep, er = pose_errors(truth, t[keep], Rs[keep], ps[keep])
+            summ["errors_vs_truth"] = {"settle_s": 0.5, **error_stats(ep, er).to_dict()}
+        res[name] = summ
+
+    def f(fmt, *path):
+        def get(r):
+            x = r
+            for k in path:
+                x = x[k]
+            return fmt.format(x)
+
+        return get
 
     rows = [
-        ("throughput (sightings/s)", lambda r: f"{r['throughput_sightings_per_s']:.0f}"),
-        ("real-time factor", lambda r: f"{r['real_time_factor']:.2f}"),
-        ("latency p50 (ms)", lambda r: f"{r['latency']['p50_ms']:.3f}"),
-        ("latency p95 (ms)", lambda r: f"{r['latency']['p95_ms']:.3f}"),
-        ("latency p99 (ms)", lambda r: f"{r['latency']['p99_ms']:.3f}"),
-        ("latency max (ms)", lambda r: f"{r['latency']['max_ms']:.2f}"),
-        ("memory start (MB)", lambda r: f"{r['memory_mb']['start']:.0f}"),
-        ("memory end (MB)", lambda r: f"{r['memory_mb']['end']:.0f}"),
-        ("RMS position (mm)", lambda r: f"{r['errors_vs_truth']['rms_pos_mm']:.3f}"),
-        ("max position (mm)", lambda r: f"{r['errors_vs_truth']['max_pos_mm']:.3f}"),
-        ("RMS orientation (deg)", lambda r: f"{r['errors_vs_truth']['rms_rot_deg']:.4f}"),
-        ("max orientation (deg)", lambda r: f"{r['errors_vs_truth']['max_rot_deg']:.4f}"),
-        ("gated sightings", lambda r: f"{r['tracker']['gated']}"),
-        ("initializations", lambda r: f"{r['tracker']['initializations']}"),
+        ("throughput wall (sightings/s)", f("{:.0f}", "throughput_sightings_per_s")),
+        ("throughput CPU (sightings/s)", f("{:.0f}", "cpu_throughput_sightings_per_s")),
+        ("real-time factor (wall)", f("{:.2f}", "real_time_factor")),
+        *[
+            (
+                f"latency {q} wall / CPU (ms)",
+                lambda r, q=q: "{:.3f} / {:.3f}".format(
+                    r["wall_latency_ms"][q], r["cpu_latency_ms"][q]
+                ),
+            )
+            for q in ("p50", "p95", "p99", "p99.9", "max")
+        ],
+        ("RSS loop start (MB)", f("{:.1f}", "memory_mb", "start")),
+        ("RSS loop end (MB)", f("{:.1f}", "memory_mb", "end")),
+        ("smoother variables (max)", lambda r: str(r["tracker"].get("max_window_variables", "-"))),
+        ("RMS position (mm)", f("{:.4f}", "errors_vs_truth", "rms_pos_mm")),
+        ("max position (mm)", f("{:.3f}", "errors_vs_truth", "max_pos_mm")),
+        ("RMS orientation (deg)", f("{:.5f}", "errors_vs_truth", "rms_rot_deg")),
+        ("max orientation (deg)", f("{:.4f}", "errors_vs_truth", "max_rot_deg")),
+        ("estimates", f("{}", "errors_vs_truth", "n")),
+        ("gated sightings", f("{}", "tracker", "gated")),
+        ("initializations", f("{}", "tracker", "initializations")),
     ]
-    print(f"\n{len(s)} sightings, {args.duration:g} s, seed {args.seed}")
-    print(f"{'':28s}{'SCAAT':>14s}{'iSAM2':>14s}")
-    for name, f in rows:
-        print(f"{name:28s}{f(res['scaat']):>14s}{f(res['isam2']):>14s}")
-    ok = (
-        res["isam2"]["errors_vs_truth"]["rms_pos_mm"]
-        <= res["scaat"]["errors_vs_truth"]["rms_pos_mm"] * 1.0 + 1e-9
+    names = list(res)
+    w = 22
+    print(
+        f"\n{len(s)} sightings, {args.duration:g} s, seed {args.seed}, q_v {args.q_v:g}, "
+        f"q_omega {args.q_omega:g}, pid {os.getpid()} on CPUs {sorted(os.sched_getaffinity(0))}"
     )
-    print(f"\niSAM2 position RMS at or below SCAAT: {'yes' if ok else 'no'}")
+    print(f"{'':32s}" + "".join(f"{n:>{w}s}" for n in names))
+    for label, get in rows:
+        print(f"{label:32s}" + "".join(f"{get(res[n]):>{w}s}" for n in names))
+    a, b = res["scaat"]["errors_vs_truth"], res["isam2"]["errors_vs_truth"]
+    print(
+        f"\niSAM2 RMS position {b['rms_pos_mm']:.4f} vs SCAAT {a['rms_pos_mm']:.4f} mm: "
+        f"{'at or below' if b['rms_pos_mm'] <= a['rms_pos_mm'] else 'ABOVE'}; orientation "
+        f"{b['rms_rot_deg']:.5f} vs {a['rms_rot_deg']:.5f} deg: "
+        f"{'at or below' if b['rms_rot_deg'] <= a['rms_rot_deg'] else 'ABOVE'}"
+    )
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(res, fh, indent=2, default=float)
-    _ = np
     return 0
 
 

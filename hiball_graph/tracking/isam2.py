@@ -37,6 +37,7 @@ later revises states inside the lag, which ``smoothed`` reports are not needed f
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -95,6 +96,8 @@ class Isam2Options:
     settle_states: int = 64  # after a (re)start the covariance is refreshed at every state
     refine_map: bool = False  # LED variables with priors from the map's sigma (module docstring)
     led_sigma_m: float = 5e-4  # LED prior sigma when the map has none
+    regate: bool = True  # a gated sighting gets one more test against the next state
+    smoothed_output: bool = False  # also keep each state's estimate just before it leaves the lag
     robust_k: float | None = None  # Huber on the projection factors (in sigmas), off by default
     initial_velocity_sigma: tuple[float, float] = (1.0, math.pi)  # m/s, rad/s
     max_speed_mps: float = 1.0
@@ -141,8 +144,30 @@ class Isam2Summary:
     usable: bool
     message: str
     max_window_variables: int = 0  # most variables held by the smoother at once (bounded)
+    regated: int = 0  # gated sightings accepted at their second test (``regate``)
     leds_refined: int = 0  # distinct LEDs moved by the map refinement
     map_changes: int = 0
+
+
+class _Growable:
+    """Column buffers that double when full (lagged output), so appending allocates rarely."""
+
+    def __init__(self, *cols) -> None:
+        self.n = 0
+        self.cols = {name: np.zeros((1024, *shape)) for name, shape in cols}
+
+    def append(self, **vals) -> None:
+        if self.n == len(next(iter(self.cols.values()))):
+            for name, a in self.cols.items():
+                b = np.zeros((2 * len(a), *a.shape[1:]))
+                b[: len(a)] = a
+                self.cols[name] = b
+        for name, v in vals.items():
+            self.cols[name][self.n] = v
+        self.n += 1
+
+    def get(self, name: str) -> np.ndarray:
+        return self.cols[name][: self.n].copy()
 
 
 class Isam2Tracker:
@@ -174,6 +199,8 @@ class Isam2Tracker:
             self.led_cov[:, [0, 1, 2], [0, 1, 2]] = sig**2
         self.led_window: dict[int, list] = {}  # LED -> [last time seen, sightings] (in window)
         self.map_changes: list[MapChange] = []
+        self._window_states: deque = deque()  # (index, t) of the states in the window
+        self._sm = _Growable(("t", ()), ("R", (3, 3)), ("p", (3,))) if o.smoothed_output else None
         self.ok = False
         self.smoother: gtsam.IncrementalFixedLagSmoother | None = None
         self.i = 0  # index of the latest state
@@ -185,6 +212,9 @@ class Isam2Tracker:
         self.cov_V = np.eye(6)
         self.cov_XV = np.zeros((6, 6))
         self.pending: list[Sighting] = []
+        self.held: list[Sighting] = []  # gated, waiting for their second test
+        self.late: list[tuple] = []  # (sightings, i, j, t_i, dt) re-accepted, for the next update
+        self.n_late = 0
         self.rejects = 0
         self.states_since_cov = 0
         self.states_since_start = 0
@@ -246,7 +276,9 @@ class Isam2Tracker:
         self.status = "init"
 
     def _lost(self) -> None:
+        self.held, self.late = [], []
         self._commit_leds()
+        self._window_states.clear()
         self.ok = False
         self.smoother = None
         self.pending = []
@@ -468,8 +500,27 @@ class Isam2Tracker:
                     robust_k=o.robust_k,
                 )
             )
+        for late, li, lj, t_i, ldt in self.late:  # re-accepted sightings of the last interval
+            g.add(
+                projection_factor_interp(
+                    self.views_c,
+                    [x.view for x in late],
+                    self.leds[[x.led_id for x in late]],
+                    np.array([[x.u, x.v] for x in late]),
+                    np.array([x.sigma for x in late]),
+                    keys.X(li),
+                    keys.V(li),
+                    keys.X(lj),
+                    keys.V(lj),
+                    np.maximum(np.array([x.t for x in late]) - t_i, 1e-9),
+                    ldt,
+                    o.robust_k,
+                )
+            )
+        self.late = []
         vals.insert(keys.X(j), Xp)
         vals.insert(keys.V(j), self.V)
+        t_i = self.t_state
         try:
             self.smoother.update(g, vals, stamps)
             if leaving:
@@ -496,12 +547,50 @@ class Isam2Tracker:
         if not (np.all(np.isfinite(X.translation())) and np.all(np.isfinite(V))):
             self._lost()
             return None
+        if self._sm is not None:
+            self._smoothed(j, t_new, dt)
         self.i, self.X, self.V, self.t_state = j, X, np.asarray(V), t_new
         self._gate_state()
         self.n_states += 1
+        if self.held:
+            self._regate(i, j, t_i, dt)
         if self.n_states % 64 == 0:  # the smoother's size, sampled: it must stay bounded
             self.max_window = max(self.max_window, self.window_variables())
         return self.estimate()
+
+    def _regate(self, i: int, j: int, t_i: float, dt: float) -> None:
+        """Second and last test of the sightings gated since the previous state, against the
+        new state (which now holds the sightings around them: a valid sighting rejected in the
+        tail of the first test's distribution usually passes, an outlier does not). Those that
+        pass join the next update as interpolated factors on the interval (i, j) they belong
+        to; their times are all before the new state's, so no estimate uses a future sighting.
+        A filter cannot do this: it has no past states left to attach the sighting to."""
+        keep_inn, keep_d2 = self.last_innovation, self.last_d2
+        ok = [s for s in self.held if t_i < s.t and self._gate(s)]
+        self.last_innovation, self.last_d2 = keep_inn, keep_d2
+        self.held = []
+        if ok and self.options.motion == "world" and not self.options.refine_map:
+            self.late.append((ok, i, j, t_i, dt))
+            self.n_late += len(ok)
+
+    def _smoothed(self, j: int, t_new: float, dt: float) -> None:
+        """Read the states the next update will marginalize (older than the lag then): their
+        estimate now uses every sighting up to ``lag_s`` after them (a lagged output)."""
+        self._window_states.append((j, t_new))
+        horizon = t_new + dt - self.options.lag_s
+        while self._window_states and self._window_states[0][1] < horizon:
+            k, t_k = self._window_states.popleft()
+            try:
+                Xk = self.smoother.calculateEstimatePose3(keys.X(k))
+            except (RuntimeError, IndexError):  # already marginalized
+                continue
+            self._sm.append(t=t_k, R=Xk.rotation().matrix(), p=Xk.translation())
+
+    def smoothed(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Lagged (smoothed) estimates (t (M,), R (M, 3, 3), p (M, 3)), ``smoothed_output``."""
+        if self._sm is None:
+            raise ValueError("smoothed_output is off")
+        return self._sm.get("t"), self._sm.get("R"), self._sm.get("p")
 
     def window_variables(self) -> int:
         """Number of variables the smoother holds now (poses, twists, LEDs in the window)."""
@@ -541,6 +630,8 @@ class Isam2Tracker:
         if not self._gate(s):
             self.n_gated += 1
             self.rejects += 1
+            if o.regate and self.t_state > -math.inf:
+                self.held.append(s)
             if self.rejects >= o.max_rejects:
                 self._lost()
             return None
@@ -587,6 +678,7 @@ class Isam2Tracker:
             usable,
             msg,
             max(self.max_window, self.window_variables()),
+            self.n_late,
             len({c.led_id for c in self.map_changes if np.any(c.delta != 0)}),
             len(self.map_changes),
         )
