@@ -1,37 +1,53 @@
 """Online tracking on a factor graph solved by iSAM2 with a fixed lag (SPEC §5) — the product.
 
-Graph (keys from ``hiball_graph.keys``):
+Graph (keys from ``hiball_graph.keys``; factors in ``factors.tracking``; docs/tracking.md):
 - states at a decimated rate: one (X(i), V(i)) per ``sightings_per_state`` accepted sightings
   (default 4, i.e. 500 states/s at 2,000 sightings/s), at the time of the last of them. X(i) is
-  ``Pose3`` world_from_head, V(i) the body twist [omega, v] (``factors.tracking``);
+  ``Pose3`` world_from_head; V(i) = [omega (body, rad/s), v (W, m/s)] with the default
+  ``motion='world'`` (SCAAT's constant-velocity model, thesis eq. 2.9), or the body twist with
+  ``motion='screw'`` (the earlier model, kept as an option);
 - between consecutive states a constant-velocity factor (white acceleration, spectral densities
-  ``q_omega``, ``q_v``; same model as SCAAT's Q(dt));
-- the sightings of a state in one stacked projection factor on (X(i), V(i)), each at its own
-  time offset tau = t_sighting - t_i <= 0 (so decimation costs no accuracy: each sighting is
-  modelled at its instant), on the FIXED calibrated map (LED positions are constants);
+  ``q_omega``, ``q_v``: the same Q(dt) as SCAAT's);
+- the sightings of a state in one stacked projection factor, each at its own instant: with
+  ``interpolate`` (default) at the pose the white-acceleration prior interpolates between the
+  two states around it (GP interpolation, ``projection_factor_interp``), else extrapolated
+  from the later state (``projection_factor_world``); on the FIXED calibrated map by default;
+- ``refine_map``: LED variables L(j) with priors N(map, map covariance) join for the sightings
+  of LEDs in the window; an LED's timestamp is refreshed at each sighting, and when the
+  smoother is about to marginalize it its estimate and marginal covariance are read back into
+  the map (the next time it is seen it re-enters with that as its prior: the LED-pose
+  correlation is dropped then, as SCAAT's auto-calibration does) and the change is logged
+  (``map_changes``: time, LED, before, after, 1-sigma, sightings);
 - the first state of a (re)start gets priors from a burst resection (``initialization``).
 
-Why decimated states: measured on this machine (2 cores, Python CustomFactor at ~10 µs per call),
-one state per sighting costs 1-4 ms per update in ``IncrementalFixedLagSmoother`` (below the
-sensor rate); one state per 4 sightings costs ~0.5 ms per update, i.e. well above 2,000
-sightings/s, and buffered sightings return in microseconds.
+Fixed lag: ``gtsam.IncrementalFixedLagSmoother`` (``lag_s``, default 0.05 s) marginalizes the
+variables older than the lag, so time per update and memory stay flat (``window_variables``:
+52 for a fixed map). ISAM2Params: ``findUnusedFactorSlots`` (reuse marginalized factors'
+slots), ``factorization`` (CHOLESKY; QR for very short state intervals with small q, where
+Cholesky reports an indeterminate system), relinearization off by default (``relinearize``):
+new factors are linearized at the constant-velocity prediction, micrometres from the optimum;
+measured, relinearization changes the errors in the 4th digit at most and triples the p99
+latency (the periodic relinearization pass re-eliminates the whole window).
 
-Fixed lag: ``gtsam.IncrementalFixedLagSmoother`` (``lag_s``, default 0.05 s) marginalizes states
-older than the lag, so time per update and memory stay flat. Relinearization: new factors are
-linearized at the constant-velocity prediction, already within a few micrometres of the optimum;
-``relinearize_threshold`` / ``relinearize_skip`` are the iSAM2 settings.
-
-Gating and lost track: each sighting's innovation against the prediction from the latest state,
-with S = J Sigma_pred J^T + sigma^2 I (Sigma_pred from the latest state's marginal covariance,
-refreshed every ``covariance_every`` states (default every state: a stale one gates
-good sightings), grown by tau^2 Sigma_V + tau^3/3 diag(q)), is
-chi-square gated (``gate_chi2``, 13.8 = 99.9 % for 2 dof); a rejected sighting is not added.
-``max_rejects`` consecutive rejections, a gap longer than ``max_gap_s``, or a GTSAM failure
-(an indeterminate system raises ``RuntimeError``; the smoother is then rebuilt) start a
+Gating and lost track: with ``sequential_gate`` (default) a SCAAT step (``scaat.ScaatTracker``,
+the same model) restarts from every new state's estimate and joint pose-twist marginal and runs
+through the sightings accepted since: each sighting is tested against the state *and* the
+sightings before it, exactly as SCAAT's own gate (gating only: the estimates come from the
+graph). Without it (or with ``motion='screw'``), the innovation is against the prediction
+from the latest state alone, with S = H C(tau) H^T + sigma^2 I, C(tau) = Sigma_XX + tau (Sigma_XV + Sigma_VX) +
+tau^2 Sigma_VV + |tau|^3/3 diag(q) from the latest state's joint pose-twist marginal
+(``jointMarginalCovariance``, refreshed at every state for ``settle_states`` after a (re)start,
+then every ``covariance_every``), is chi-square gated (``gate_chi2``, 13.8 = 99.9 % for 2 dof).
+``regate`` (default): a gated sighting is tested once more against the next state, which holds
+the sightings around it; if it passes it joins the next update as an interpolated factor on the
+interval it belongs to (a filter has no past state left to attach it to; outliers stay out,
+tested). ``max_rejects`` consecutive rejections, a gap longer than ``max_gap_s``, or a GTSAM
+failure (an indeterminate system raises ``RuntimeError``; the smoother is then rebuilt) start a
 re-initialization from a fresh burst.
 
-Output: one ``PoseEstimate`` per state (the filtered estimate at the state's time; the smoother
-later revises states inside the lag, which ``smoothed`` reports are not needed for online use).
+Output: one ``PoseEstimate`` per state, the filtered estimate at the state's time, which uses
+only sightings up to that time. ``smoothed_output`` also keeps each state's estimate just
+before it leaves the lag (``smoothed``): a lagged output, not an online one.
 """
 
 from __future__ import annotations
@@ -97,6 +113,7 @@ class Isam2Options:
     refine_map: bool = False  # LED variables with priors from the map's sigma (module docstring)
     led_sigma_m: float = 5e-4  # LED prior sigma when the map has none
     regate: bool = True  # a gated sighting gets one more test against the next state
+    sequential_gate: bool = True  # gate against the state AND the sightings since (docstring)
     smoothed_output: bool = False  # also keep each state's estimate just before it leaves the lag
     robust_k: float | None = None  # Huber on the projection factors (in sigmas), off by default
     initial_velocity_sigma: tuple[float, float] = (1.0, math.pi)  # m/s, rad/s
@@ -215,6 +232,15 @@ class Isam2Tracker:
         self.held: list[Sighting] = []  # gated, waiting for their second test
         self.late: list[tuple] = []  # (sightings, i, j, t_i, dt) re-accepted, for the next update
         self.n_late = 0
+        self._gf = None  # sequential gate: a SCAAT step restarted from every new state
+        if o.sequential_gate and o.motion == "world":
+            from hiball_graph.tracking.scaat import ScaatOptions, ScaatTracker
+
+            self._gf = ScaatTracker(
+                model, leds, ScaatOptions(q_v=o.q_v, q_omega=o.q_omega, gate_chi2=o.gate_chi2)
+            )
+            self._gf.leds, self._gf._leds = self.leds, self._leds  # shared (map refinement)
+        self._gf_ready = False
         self.rejects = 0
         self.states_since_cov = 0
         self.states_since_start = 0
@@ -304,9 +330,33 @@ class Isam2Tracker:
         Tv[0:3, 3:6] = np.eye(3) if self.options.motion == "world" else R
         Tv[3:6, 0:3] = np.eye(3)
         self._g_C0 = C0
+        if self._gf is not None:  # restart the sequential gate from this state
+            gf = self._gf
+            M = np.zeros((12, 12))  # [theta, t_body, omega, v] -> [p_W, theta, v, omega]
+            M[0:3, 3:6] = R
+            M[3:6, 0:3] = np.eye(3)
+            M[6:9, 9:12] = np.eye(3)
+            M[9:12, 6:9] = np.eye(3)
+            J = np.block([[self.cov_X, self.cov_XV], [self.cov_XV.T, self.cov_V]])
+            gf.P = M @ J @ M.T
+            gf._q = self._g_q
+            gf._x = [*self._g_p, 0.0, 0.0, 0.0, *self._g_v, *self._g_w]
+            gf.t = self.t_state
+            gf.ok = True
+            self._gf_ready = self.t_state > -math.inf
         X_V = T @ self.cov_XV @ Tv.T
         self._g_C1 = X_V + X_V.T  # times tau: the pose-twist cross-covariance
         self._g_C2 = Tv @ self.cov_V @ Tv.T
+
+    def _gate_seq(self, s: Sighting) -> bool:
+        """Sequential gate: the SCAAT step from the latest state through the sightings accepted
+        since, so each is tested against everything before it (module docstring)."""
+        if not self._gf_ready:
+            return self._gate(s)
+        gf = self._gf
+        ok = gf._step(s, gate=True)
+        self.last_innovation, self.last_d2 = gf.last_innovation, gf.last_d2
+        return ok
 
     def _gate(self, s: Sighting) -> bool:
         """True if the sighting's innovation passes the chi-square gate (module docstring)."""
@@ -532,6 +582,7 @@ class Isam2Tracker:
             self.states_since_start += 1
             if (
                 self.states_since_cov >= o.covariance_every
+                or self._gf is not None
                 or self.states_since_start <= o.settle_states
             ):
                 jm = self.smoother.getISAM2().jointMarginalCovariance([keys.X(j), keys.V(j)])
@@ -627,7 +678,7 @@ class Isam2Tracker:
                     if not self.ok:
                         return None
             return out
-        if not self._gate(s):
+        if not (self._gate_seq(s) if self._gf is not None else self._gate(s)):
             self.n_gated += 1
             self.rejects += 1
             if o.regate and self.t_state > -math.inf:

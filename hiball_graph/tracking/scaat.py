@@ -28,6 +28,16 @@ LED auto-calibration (eq. 2.25-2.28, optional): the sighted LED's position d and
 covariance P_d join the state for the step (A_d = I, Q_d ~ 0), H gains the block d h / d d, and
 d, P_d are written back afterwards. Each LED starts with P_d = diag(map sigma^2).
 
+Implementation (for speed: ~45,000 sightings/s on one core, docs/tracking.md): the state is held
+internally in the order [p, dtheta, v, omega], so that H is non-zero on the first 6 columns only
+and A(dt) = [[I6, dt I6], [0, I6]] (A and Q are cached: at a fixed sighting rate dt repeats);
+the orientation is a unit quaternion of Python floats, the 12-vector a Python list; the
+projection and its 2 x 6 Jacobian are scalar Python (``common.project_one``, tested equal to
+``head.project``). The update uses the 2 x 2 Cholesky factor L of S: W = P H^T L^-T,
+x += W (L^-1 dz), P -= W W^T (exactly symmetric); P is re-symmetrized every 16 predictions
+(A P A^T is symmetric only up to rounding). ``x``, ``R`` and ``covariance()`` give the state in
+the thesis's order.
+
 Initialization (§2.4.3): the thesis searches by brute force; here a burst of sightings is
 resected (``initialization``), the filter starts at the burst's first sighting with zero
 velocities and the resection covariance (blur included), then replays the burst. Lost track:
