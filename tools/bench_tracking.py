@@ -15,7 +15,8 @@ table:
   below SCAAT). Every reported estimate for time t uses only sightings up to t.
 Extras (``--extras``, separate runs on the same stream, after the table's): iSAM2's lagged
 (smoothed) output, each state re-read just before it leaves the lag (uses sightings up to
-``lag`` later: not an online figure), and the iSAM2 with relinearization on.
+``lag`` later: not an online figure), and iSAM2 with relinearization on, with the sequential
+gate, and without the second gate test.
 ``--json PATH`` also writes the figures.
 """
 
@@ -72,6 +73,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.extras:
         configs["isam2 lagged"] = ("isam2", {**isam, "smoothed_output": True})
         configs["isam2 relin."] = ("isam2", {**isam, "relinearize": True})
+        configs["isam2 seq. gate"] = ("isam2", {**isam, "sequential_gate": True})
+        configs["isam2 no regate"] = ("isam2", {**isam, "regate": False})
     res = {}
     for name, (method, opts) in configs.items():
         print(f"running {name} ...", flush=True)
@@ -89,6 +92,7 @@ def main(argv: list[str] | None = None) -> int:
         summ["wall_latency_ms"] = _lat(run.latency_s * 1e3)
         summ["cpu_latency_ms"] = _lat(run.cpu_latency_s * 1e3)
         summ["options"] = opts
+        summ["memory_series_mb"] = {"at": run.memory_at.tolist(), "rss": run.memory_mb.tolist()}
         if name == "isam2 lagged":
             t, Rs, ps = tracker.smoothed()
             keep = (t >= run.t[0] + 0.5) & (t <= truth.t[-1])
@@ -130,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
         ("initializations", f("{}", "tracker", "initializations")),
     ]
     names = list(res)
-    w = 22
+    w = 18
     print(
         f"\n{len(s)} sightings, {args.duration:g} s, seed {args.seed}, q_v {args.q_v:g}, "
         f"q_omega {args.q_omega:g}, pid {os.getpid()} on CPUs {sorted(os.sched_getaffinity(0))}"

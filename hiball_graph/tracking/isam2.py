@@ -29,7 +29,7 @@ new factors are linearized at the constant-velocity prediction, micrometres from
 measured, relinearization changes the errors in the 4th digit at most and triples the p99
 latency (the periodic relinearization pass re-eliminates the whole window).
 
-Gating and lost track: with ``sequential_gate`` (default) a SCAAT step (``scaat.ScaatTracker``,
+Gating and lost track: with ``sequential_gate`` (off by default: +0.5 ms p99, no measured gain) a SCAAT step (``scaat.ScaatTracker``,
 the same model) restarts from every new state's estimate and joint pose-twist marginal and runs
 through the sightings accepted since: each sighting is tested against the state *and* the
 sightings before it, exactly as SCAAT's own gate (gating only: the estimates come from the
@@ -113,7 +113,7 @@ class Isam2Options:
     refine_map: bool = False  # LED variables with priors from the map's sigma (module docstring)
     led_sigma_m: float = 5e-4  # LED prior sigma when the map has none
     regate: bool = True  # a gated sighting gets one more test against the next state
-    sequential_gate: bool = True  # gate against the state AND the sightings since (docstring)
+    sequential_gate: bool = False  # gate against the state AND the sightings since (docstring)
     smoothed_output: bool = False  # also keep each state's estimate just before it leaves the lag
     robust_k: float | None = None  # Huber on the projection factors (in sigmas), off by default
     initial_velocity_sigma: tuple[float, float] = (1.0, math.pi)  # m/s, rad/s
