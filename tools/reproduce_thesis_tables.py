@@ -45,12 +45,14 @@ THESIS = {
     "constrained-14": (0.376, (0.000183, 0.000138, 0.000077)),
     "constrained-22": (0.323, (0.000126, 0.000116, 0.000097)),
     "free-22": (0.170, None),
+    "free-planned-22": (0.170, None),
 }
 LABELS = {
     "before": "before calibration (nominal map)",
     "constrained-14": "constrained bar, 14 positions",
     "constrained-22": "constrained bar, 22 positions",
     "free-22": "free poses, 22 positions",
+    "free-planned-22": "free poses, 22 planned positions (hiball plan)",
 }
 
 
@@ -60,7 +62,9 @@ def _simulate(root: Path, name: str, options: StaticOptions) -> Path:
     return root / name
 
 
-def _score(map_ids, map_xyz, val_bar: Path, val_rand: Path, truth_xyz: np.ndarray) -> dict:
+def _score(
+    map_ids, map_xyz, val_bar: Path, val_rand: Path, truth_xyz: np.ndarray, map_sigma=None
+) -> dict:
     out = {}
     # the gauge: the map's ceiling frame is defined by a few edge LEDs (SPEC §1); to separate the
     # frame definition's error from the map's shape error, poses are also compared after the
@@ -68,7 +72,7 @@ def _score(map_ids, map_xyz, val_bar: Path, val_rand: Path, truth_xyz: np.ndarra
     R_al, t_al, _ = align_maps(map_xyz, truth_xyz)
     ds = load_dataset(val_bar / "measurements")
     head = load_head(ds.file_path("head"))
-    solved = solve_poses(head, sightings_from_dataset(ds), map_ids, map_xyz)
+    solved = solve_poses(head, sightings_from_dataset(ds), map_ids, map_xyz, map_sigma=map_sigma)
     poses = ds.table("poses")
     idx = np.searchsorted(poses["pose_id"], solved.pose_ids)
     metric = bar_metric(
@@ -87,7 +91,7 @@ def _score(map_ids, map_xyz, val_bar: Path, val_rand: Path, truth_xyz: np.ndarra
 
     ds = load_dataset(val_rand / "measurements")
     truth = load_dataset(val_rand / "truth").table("truth_poses")
-    solved = solve_poses(head, sightings_from_dataset(ds), map_ids, map_xyz)
+    solved = solve_poses(head, sightings_from_dataset(ds), map_ids, map_xyz, map_sigma=map_sigma)
     ok = np.isfinite(solved.t[:, 0])
     tidx = np.searchsorted(truth["pose_id"], solved.pose_ids[ok])
     from hiball_graph.geometry import rotation_from_quat
@@ -124,6 +128,9 @@ def main() -> int:
     print(f"simulating into {root} ...", flush=True)
     camp14 = _simulate(root, "camp14", StaticOptions(n_bar_positions=14, **common))
     camp22 = _simulate(root, "camp22", StaticOptions(n_bar_positions=22, **common))
+    planned = _simulate(
+        root, "planned22", StaticOptions(design="planned", n_bar_positions=22, **common)
+    )
     val_bar = _simulate(
         root, "valbar", StaticOptions(kind="validation", validation="bar", **common)
     )
@@ -138,6 +145,7 @@ def main() -> int:
     failures: dict[str, str] = {}
     for key, camp, bar in (
         ("free-22", camp22, "free"),
+        ("free-planned-22", planned, "free"),
         ("constrained-14", camp14, "constrained"),
         ("constrained-22", camp22, "constrained"),
     ):
@@ -150,7 +158,10 @@ def main() -> int:
             failures[key] = str(exc)
             continue
         timings[key] = time.perf_counter() - t0
-        rows[key] = _score(ids, result.leds, val_bar, val_rand, truth_xyz)
+        # validation weights each sighting by its LED's shape sigma, as `hiball validate` does
+        shape = np.sqrt(np.maximum(np.einsum("nii->ni", result.led_cov_shape), 0.0))
+        shape[~np.isfinite(shape)] = 0.0127
+        rows[key] = _score(ids, result.leds, val_bar, val_rand, truth_xyz, shape)
         led_err = np.linalg.norm(
             result.leds - np.column_stack([truth_leds[k] for k in "xyz"]), axis=1
         )
