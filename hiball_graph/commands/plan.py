@@ -11,7 +11,6 @@ the ceiling with the bar positions drawn; prints the predicted coverage beside t
 from __future__ import annotations
 
 import argparse
-import io
 import sys
 from pathlib import Path
 
@@ -41,36 +40,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--png", help="σ_z map to write (default: the plan file with .png)")
 
 
-def _plot(path: Path, layout, leds, sigma_z, placements, spacing, threshold, title) -> None:
-    import numpy as np
-    from matplotlib.figure import Figure
-
-    from hiball_graph.fileio import atomic_write_bytes
-    from hiball_graph.planning import nominal_bar_poses
-
-    fig = Figure(figsize=(8, 8))
-    ax = fig.add_subplot(1, 1, 1)
-    s = np.maximum(sigma_z * 1e3, 1e-4)
-    sc = ax.scatter(
-        leds[:, 0], leds[:, 1], c=np.log10(s), s=6, cmap="viridis", vmin=np.log10(0.005), vmax=0.5
-    )
-    bad = sigma_z > threshold
-    ax.scatter(leds[bad, 0], leds[bad, 1], s=14, facecolors="none", edgecolors="red", lw=0.5)
-    cbar = fig.colorbar(sc, ax=ax, shrink=0.8)
-    cbar.set_label("predicted σ_z, log10(mm)")
-    _, t = nominal_bar_poses(placements, spacing)
-    for k, st in enumerate(t):
-        ax.plot(st[:4, 0], st[:4, 1], "-o", color="black", ms=3, lw=1.5)
-        ax.annotate(str(k), st[:4, :2].mean(axis=0), color="tab:red", fontsize=7, ha="center")
-    ax.set_aspect("equal")
-    ax.set_xlabel("x, m")
-    ax.set_ylabel("y, m")
-    ax.set_title(title, fontsize=9)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
-    atomic_write_bytes(path, buf.getvalue())
-
-
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -78,6 +47,7 @@ def run(args: argparse.Namespace) -> int:
     from hiball_graph.head import load_head, nominal_head
     from hiball_graph.planning import PlanOptions, plan_campaign, predict_design, write_plan_csv
     from hiball_graph.simulate.bar import cross_positions, thesis_positions
+    from hiball_graph.viz.planning import plot_plan
 
     layout = CeilingLayout(n_rows=args.rows, strips_per_row=args.strips)
     model = load_head(args.head) if args.head else nominal_head()
@@ -127,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
         f"predicted σ_z, {len(plan.placements)} planned bar positions "
         f"(red: max-axis σ > {thr * 1e3:.3f} mm)"
     )
-    _plot(
+    plot_plan(
         png,
         layout,
         nominal_map(layout),
