@@ -29,19 +29,19 @@ new factors are linearized at the constant-velocity prediction, micrometres from
 measured, relinearization changes the errors in the 4th digit at most and triples the p99
 latency (the periodic relinearization pass re-eliminates the whole window).
 
-Gating and lost track: with ``sequential_gate`` (off by default: +0.5 ms p99, no measured gain) a SCAAT step (``scaat.ScaatTracker``,
-the same model) restarts from every new state's estimate and joint pose-twist marginal and runs
-through the sightings accepted since: each sighting is tested against the state *and* the
-sightings before it, exactly as SCAAT's own gate (gating only: the estimates come from the
-graph). Without it (or with ``motion='screw'``), the innovation is against the prediction
-from the latest state alone, with S = H C(tau) H^T + sigma^2 I, C(tau) = Sigma_XX + tau (Sigma_XV + Sigma_VX) +
-tau^2 Sigma_VV + |tau|^3/3 diag(q) from the latest state's joint pose-twist marginal
+Gating and lost track: each sighting's innovation against the prediction from the latest state,
+with S = H C(tau) H^T + sigma^2 I, C(tau) = Sigma_XX + tau (Sigma_XV + Sigma_VX) + tau^2 Sigma_VV
++ |tau|^3/3 diag(q) from the latest state's joint pose-twist marginal
 (``jointMarginalCovariance``, refreshed at every state for ``settle_states`` after a (re)start,
 then every ``covariance_every``), is chi-square gated (``gate_chi2``, 13.8 = 99.9 % for 2 dof).
-``regate`` (default): a gated sighting is tested once more against the next state, which holds
-the sightings around it; if it passes it joins the next update as an interpolated factor on the
-interval it belongs to (a filter has no past state left to attach it to; outliers stay out,
-tested). ``max_rejects`` consecutive rejections, a gap longer than ``max_gap_s``, or a GTSAM
+``sequential_gate`` (off by default: it adds ~0.5 ms to the p99 latency for no measured gain):
+a SCAAT step (``scaat.ScaatTracker``, the same model) restarts from every new state's estimate
+and joint marginal and runs through the sightings accepted since, so each sighting is tested
+against the state *and* the sightings before it, exactly as SCAAT's own gate (gating only: the
+estimates come from the graph). ``regate`` (default): a gated sighting is tested once more
+against the next state, which holds the sightings around it; if it passes it joins the next
+update as an interpolated factor on the interval it belongs to (a filter has no past state left
+to attach it to; outliers stay out, tested). ``max_rejects`` consecutive rejections, a gap longer than ``max_gap_s``, or a GTSAM
 failure (an indeterminate system raises ``RuntimeError``; the smoother is then rebuilt) start a
 re-initialization from a fresh burst.
 
