@@ -371,3 +371,64 @@ def test_world_factors_tiny_graph_recovers_motion_and_a_displaced_led():
     assert np.linalg.norm(e) < np.linalg.norm(e0)
     for i, X in enumerate((X0, X1)):
         assert np.linalg.norm(result.atPose3(keys.X(i)).translation() - X.translation()) < 2e-5
+
+
+# -- interpolated sightings between two states ---------------------------------------------------
+from factors.tracking import (  # noqa: E402
+    gp_interpolation_coefficients,
+    projection_error_interp,
+)
+
+
+def test_gp_interpolation_coefficients_limits_and_constant_velocity():
+    dt = 0.002
+    c = gp_interpolation_coefficients(np.array([1e-12, dt / 2, dt]), dt)
+    assert np.allclose(c[0], [1, 0, 0, 0], atol=1e-6)  # at state i
+    assert np.allclose(c[2], [0, 0, 1, 0], atol=1e-9)  # at state j
+    # a constant-velocity path is reproduced exactly: x(s) = x_i + s v for x_j = x_i + dt v
+    xi, v = 0.3, -1.7
+    x = c[:, 0] * xi + c[:, 1] * v + c[:, 2] * (xi + dt * v) + c[:, 3] * v
+    assert np.allclose(x, xi + np.array([0, dt / 2, dt]) * v, atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", [26, 27])
+def test_interpolated_projection_zero_on_constant_motion_and_jacobians(seed):
+    rng = np.random.default_rng(seed)
+    X1 = _pose(rng)
+    V = rng.normal(0, 1.0, 6)
+    dt = 0.002
+    X2 = _world_pose_at(X1, V, dt)
+    s = np.array([0.0005, 0.001, 0.0015, 0.002])
+    coef = gp_interpolation_coefficients(s, dt)
+    views, leds, _ = _seen(X1, 4, rng)
+    P = LEDS[leds]
+    uv = np.vstack(
+        [
+            project(
+                MODEL,
+                views[k : k + 1],
+                *(lambda Q: (Q.rotation().matrix(), Q.translation()))(_world_pose_at(X1, V, s[k])),
+                P[k : k + 1],
+            ).uv
+            for k in range(4)
+        ]
+    )
+    err, _ = projection_error_interp(VC, views, P, uv, X1, V, X2, V, coef)
+    assert np.max(np.abs(err)) < 1e-9  # constant motion: the interpolation is exact
+    V1, V2 = V + rng.normal(0, 0.3, 6), V + rng.normal(0, 0.3, 6)
+    X2b = X2.retract(rng.normal(0, 1e-3, 6))
+    _, J = projection_error_interp(VC, views, P, uv, X1, V1, X2b, V2, coef, jacobians=True)
+
+    def f(X1=X1, V1=V1, X2=X2b, V2=V2):
+        return projection_error_interp(VC, views, P, uv, X1, V1, X2, V2, coef)[0]
+
+    n = [
+        _numeric(lambda d: f(X1=X1.retract(d)), np.zeros(6)),
+        _numeric(lambda v: f(V1=v), V1),
+        _numeric(lambda d: f(X2=X2b.retract(d)), np.zeros(6)),
+        _numeric(lambda v: f(V2=v), V2),
+    ]
+    # The rotation chain uses first-order composition (Exp(a) Exp(b) ~ Exp(a + J_r b)) at
+    # |phi| ~ 3e-3 rad: measured errors <= 3e-7 of the scale, so 1e-5 here (1e-6 elsewhere).
+    for Ja, Jn in zip(J, n):
+        assert np.max(np.abs(Ja - Jn)) < 1e-5 * max(np.max(np.abs(Jn)), 1e-9)
