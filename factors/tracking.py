@@ -35,6 +35,7 @@ d e1 / d V_i = -dt I, d e2 / d V_j = I, d e2 / d V_i = -I.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import gtsam
@@ -548,7 +549,14 @@ def constant_velocity_factor_world(
 
 
 def gp_interpolation_coefficients(s: np.ndarray, dt: float) -> np.ndarray:
-    """(N, 4) coefficients (a_x, a_v, b_x, b_v) of the interpolated position at s in (0, dt]."""
+    """(N, 4) coefficients (a_x, a_v, b_x, b_v) of the interpolated position at s in (0, dt].
+    Cached on (s, dt) rounded to 1 ns: at a fixed sighting rate the pattern repeats."""
+    key = (round(float(dt), 9), tuple(round(float(x), 9) for x in np.asarray(s).reshape(-1)))
+    return np.array(_gp_coefficients(*key))
+
+
+@functools.lru_cache(maxsize=256)
+def _gp_coefficients(dt: float, s: tuple) -> tuple:
 
     def Phi(a):
         return np.array([[1.0, a], [0.0, 1.0]])
@@ -557,12 +565,12 @@ def gp_interpolation_coefficients(s: np.ndarray, dt: float) -> np.ndarray:
         return np.array([[a**3 / 3, a**2 / 2], [a**2 / 2, a]])
 
     Qi = np.linalg.inv(Q(dt))
-    out = np.empty((len(s), 4))
-    for k, sk in enumerate(np.asarray(s, dtype=float)):
+    out = []
+    for sk in s:
         Psi = Q(sk) @ Phi(dt - sk).T @ Qi
         Lam = Phi(sk) - Psi @ Phi(dt)
-        out[k] = (Lam[0, 0], Lam[0, 1], Psi[0, 0], Psi[0, 1])
-    return out
+        out.append((float(Lam[0, 0]), float(Lam[0, 1]), float(Psi[0, 0]), float(Psi[0, 1])))
+    return tuple(out)
 
 
 def projection_error_interp(
@@ -578,51 +586,74 @@ def projection_error_interp(
     jacobians: bool = False,
 ):
     """Unwhitened stacked error (2N,) of N sightings at interpolated poses between (X1, V1)
-    and (X2, V2) (section comment), and if asked the Jacobians (2N, 6) w.r.t. X1, V1, X2, V2."""
-    from hiball_graph.tracking.common import project_one
+    and (X2, V2) (section comment), and if asked the Jacobians (2N, 6) w.r.t. X1, V1, X2, V2.
+    Per sighting, scalar Python; with rows r of d h / d theta at the sighting's rotation
+    R_1 Exp(phi): d / d theta_1 = r Exp(phi)^T - b_x r J_r(phi) J_r^-1(xi) Exp(xi)^T,
+    d / d omega_1 = a_v r J_r(phi), d / d theta_2 = b_x r J_r(phi) J_r^-1(xi),
+    d / d omega_2 = b_v r J_r(phi); translations: a_x H_p R_1, a_v H_p, b_x H_p R_2, b_v H_p."""
+    from hiball_graph.tracking.common import project_one, quat_exp_mul
 
     n = len(views)
     R1, R2 = X1.rotation(), X2.rotation()
     xi = gtsam.Rot3.Logmap(R1.between(R2))
-    V1 = np.asarray(V1, dtype=float)
-    V2 = np.asarray(V2, dtype=float)
-    p1, p2 = X1.translation(), X2.translation()
+    x0, x1, x2 = xi.tolist()
+    w10, w11, w12, v10, v11, v12 = np.asarray(V1, dtype=float).tolist()
+    w20, w21, w22, v20, v21, v22 = np.asarray(V2, dtype=float).tolist()
+    p10, p11, p12 = X1.translation().tolist()
+    p20, p21, p22 = X2.translation().tolist()
+    rq = R1.toQuaternion()
+    q1 = (rq.w(), rq.x(), rq.y(), rq.z())
     leds = np.asarray(leds_W, dtype=float).reshape(n, 3).tolist()
     err = np.empty(2 * n)
-    J = [np.zeros((2 * n, 6)) for _ in range(4)] if jacobians else None
     if jacobians:
-        R1m, R2m = R1.matrix(), R2.matrix()
-        Jr_inv_xi = gtsam.Rot3.LogmapDerivative(xi)
-        Exi_T = gtsam.Rot3.Expmap(xi).matrix().T
+        Jxi = gtsam.Rot3.LogmapDerivative(xi)
+        G2 = (Jxi @ gtsam.Rot3.Expmap(xi).matrix().T).tolist()
+        Jxi = Jxi.tolist()
+        rot = np.zeros((4, 2 * n, 3))
+        Hp = np.zeros((2 * n, 3))
+        cw = np.zeros((4, 2 * n))  # per-row translation weights a_x, a_v, b_x, b_v
     for k in range(n):
         ax, av, bx, bv = coef[k]
-        phi = av * V1[:3] + bx * xi + bv * V2[:3]
-        Rk = R1.compose(gtsam.Rot3.Expmap(phi))
-        rq = Rk.toQuaternion()
-        pk = ax * p1 + av * V1[3:] + bx * p2 + bv * V2[3:]
-        (u, v), depth, H = project_one(views_c, int(views[k]), (rq.w(), rq.x(), rq.y(), rq.z()),
-                                       pk.tolist(), leds[k])  # fmt: skip
-        r = slice(2 * k, 2 * k + 2)
+        f0 = av * w10 + bx * x0 + bv * w20
+        f1 = av * w11 + bx * x1 + bv * w21
+        f2 = av * w12 + bx * x2 + bv * w22
+        pk = [
+            ax * p10 + av * v10 + bx * p20 + bv * v20,
+            ax * p11 + av * v11 + bx * p21 + bv * v21,
+            ax * p12 + av * v12 + bx * p22 + bv * v22,
+        ]
+        (u, v), depth, H = project_one(
+            views_c, int(views[k]), quat_exp_mul(q1, f0, f1, f2), pk, leds[k]
+        )
         if not depth > 0:
-            err[r] = BEHIND_ERROR
+            err[2 * k] = err[2 * k + 1] = BEHIND_ERROR
             continue
         err[2 * k] = u - uv[k][0]
         err[2 * k + 1] = v - uv[k][1]
         if not jacobians:
             continue
-        H = np.array(H).reshape(2, 6)
-        Hp, Hth = H[:, 0:3], H[:, 3:6]
-        Jr_phi = gtsam.Rot3.ExpmapDerivative(phi)
-        Ephi_T = gtsam.Rot3.Expmap(phi).matrix().T
-        G = Jr_phi @ Jr_inv_xi
-        J[0][r, 0:3] = Hth @ (Ephi_T - bx * G @ Exi_T)
-        J[0][r, 3:6] = ax * Hp @ R1m
-        J[1][r, 0:3] = av * Hth @ Jr_phi
-        J[1][r, 3:6] = av * Hp
-        J[2][r, 0:3] = bx * Hth @ G
-        J[2][r, 3:6] = bx * Hp @ R2m
-        J[3][r, 0:3] = bv * Hth @ Jr_phi
-        J[3][r, 3:6] = bv * Hp
+        for r in range(2):
+            o = 6 * r
+            row = 2 * k + r
+            Hp[row] = H[o : o + 3]
+            cw[:, row] = (ax, av, bx, bv)
+            h0, h1, h2 = H[o + 3], H[o + 4], H[o + 5]
+            e = _rotate_row_by(h0, h1, h2, f0, f1, f2)
+            g0, g1, g2 = _row_times_jr(h0, h1, h2, f0, f1, f2)
+            gG = [g0 * G2[0][c] + g1 * G2[1][c] + g2 * G2[2][c] for c in range(3)]
+            gJ = [g0 * Jxi[0][c] + g1 * Jxi[1][c] + g2 * Jxi[2][c] for c in range(3)]
+            rot[0, row] = (e[0] - bx * gG[0], e[1] - bx * gG[1], e[2] - bx * gG[2])
+            rot[1, row] = (av * g0, av * g1, av * g2)
+            rot[2, row] = (bx * gJ[0], bx * gJ[1], bx * gJ[2])
+            rot[3, row] = (bv * g0, bv * g1, bv * g2)
+    if not jacobians:
+        return err, None
+    J = [np.empty((2 * n, 6)) for _ in range(4)]
+    for m in range(4):
+        J[m][:, 0:3] = rot[m]
+        J[m][:, 3:6] = cw[m][:, None] * Hp
+    J[0][:, 3:6] = J[0][:, 3:6] @ R1.matrix()
+    J[2][:, 3:6] = J[2][:, 3:6] @ R2.matrix()
     return err, J
 
 
