@@ -28,7 +28,7 @@ LED auto-calibration (eq. 2.25-2.28, optional): the sighted LED's position d and
 covariance P_d join the state for the step (A_d = I, Q_d ~ 0), H gains the block d h / d d, and
 d, P_d are written back afterwards. Each LED starts with P_d = diag(map sigma^2).
 
-Implementation (for speed: ~45,000 sightings/s on one core, docs/tracking.md): the state is held
+Implementation (for speed: ~40,000 sightings/s on one core, docs/tracking.md): the state is held
 internally in the order [p, dtheta, v, omega], so that H is non-zero on the first 6 columns only
 and A(dt) = [[I6, dt I6], [0, I6]] (A and Q are cached: at a fixed sighting rate dt repeats);
 the orientation is a unit quaternion of Python floats, the 12-vector a Python list; the
