@@ -61,6 +61,7 @@ __all__ = [
     "load_dataset",
     "main",
     "read_ceiling_csv",
+    "resolve_dataset",
     "schema_markdown",
     "validate_dataset",
     "write_ceiling_csv",
@@ -1710,6 +1711,30 @@ def schema_markdown() -> str:
         for c in s.columns:
             out.append(f"| `{c.name}` | {c.dtype} | {c.unit} | {c.doc} | {c.rule()} |")
     return "\n".join(out) + "\n"
+
+
+def resolve_dataset(
+    path: str | os.PathLike[str], truth: str | os.PathLike[str] | None = None
+) -> tuple[Path, Path | None]:
+    """(measurement dataset directory, truth directory or None) for a user's DATASET argument.
+
+    DATASET may be a dataset directory or the OUT of ``hiball simulate`` (holding measurements/
+    and truth/). The truth is ``truth`` when given, else OUT/truth beside OUT/measurements when
+    it exists; reports compare with it, estimators never read it.
+    """
+    p = Path(path)
+    if not (p / MANIFEST_NAME).exists():
+        if (p / "measurements" / MANIFEST_NAME).exists():
+            p = p / "measurements"
+        else:
+            raise FileNotFoundError(
+                f"{p}: not a dataset directory (no {MANIFEST_NAME}, no measurements/)"
+            )
+    if truth is not None:
+        return p, Path(truth)
+    beside = p.resolve().parent / "truth"
+    found = (beside / MANIFEST_NAME).exists() and beside != p.resolve()
+    return p, beside if found else None
 
 
 def main(argv: Sequence[str] | None = None) -> int:

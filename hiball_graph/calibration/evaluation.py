@@ -26,15 +26,6 @@ from hiball_graph.geometry import angle_between_rotations, rotation_from_quat
 CHI2_3DOF_9973 = 14.156
 
 
-def find_truth(dataset_path: str | Path, truth: str | Path | None) -> Path | None:
-    """The truth dataset to compare with: ``truth`` if given, else DATASET/../truth if present."""
-    if truth is not None:
-        return Path(truth)
-    p = Path(dataset_path).resolve()
-    cand = p.parent / "truth"
-    return cand if (cand / "manifest.json").exists() and cand != p else None
-
-
 def load_truth(path: str | Path, measurement) -> dict:
     """Truth arrays {'leds': (n, 3), 'pose_ids', 'R', 't'} of a truth dataset (checked against
     the measurement dataset when ``measurement`` is a loaded Dataset)."""

@@ -52,14 +52,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no per-iteration progress")
 
 
-def _measurement_dir(path: Path) -> Path:
-    if (path / "manifest.json").exists():
-        return path
-    if (path / "measurements" / "manifest.json").exists():
-        return path / "measurements"
-    raise FileNotFoundError(f"{path}: not a dataset directory (no manifest.json, no measurements/)")
-
-
 def _write_ceiling_csv(path: Path, leds: np.ndarray, sigma: np.ndarray) -> None:
     try:
         from hiball_graph.dataset import write_ceiling_csv
@@ -76,17 +68,17 @@ def _write_ceiling_csv(path: Path, leds: np.ndarray, sigma: np.ndarray) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hiball_graph.calibration.evaluation import compare_to_truth, find_truth, load_truth
+    from hiball_graph.calibration.evaluation import compare_to_truth, load_truth
     from hiball_graph.calibration.metrics import per_view_rms, residual_vectors_world
     from hiball_graph.calibration.problem import campaign_from_dataset
     from hiball_graph.calibration.report import build_report, human_summary
     from hiball_graph.calibration.solve import CalibrationOptions, calibrate
-    from hiball_graph.dataset import load_dataset
+    from hiball_graph.dataset import load_dataset, resolve_dataset
     from hiball_graph.fileio import atomic_write_text
     from hiball_graph.head import load_head
 
     t_start = time.perf_counter()
-    mdir = _measurement_dir(Path(args.dataset))
+    mdir, truth_path = resolve_dataset(args.dataset, args.truth)
     dataset = load_dataset(mdir, expected_kind=("campaign", "validation"))
     head = load_head(args.head) if args.head else None
     data = campaign_from_dataset(dataset, head=head)
@@ -114,7 +106,6 @@ def run(args: argparse.Namespace) -> int:
             )
 
     result = calibrate(data, options, progress)
-    truth_path = find_truth(mdir, args.truth)
     comparison = None
     if truth_path is not None:
         comparison = compare_to_truth(result, data, load_truth(truth_path, dataset))

@@ -46,18 +46,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def _resolve(path: str) -> tuple[Path, Path | None]:
-    from hiball_graph.dataset import MANIFEST_NAME
-
-    p = Path(path)
-    if not (p / MANIFEST_NAME).exists() and (p / "measurements" / MANIFEST_NAME).exists():
-        p = p / "measurements"
-    truth = None
-    if p.name == "measurements" and (p.parent / "truth" / MANIFEST_NAME).exists():
-        truth = p.parent / "truth"
-    return p, truth
-
-
 def _truth_section(result, data, truth) -> tuple[str, dict, float]:
     """Errors against a simulation truth (reports only): lens centres, rotations, axis offset, and
     the RMS of the noise itself (measured - true distorted prediction)."""
@@ -129,9 +117,9 @@ def run(args: argparse.Namespace) -> int:
     def say(msg: str) -> None:
         print(f"[{time.perf_counter() - t0:6.1f} s] {msg}", file=sys.stderr, flush=True)
 
-    meas_dir, truth_dir = _resolve(args.dataset)
-    if args.truth:
-        truth_dir = Path(args.truth)
+    from hiball_graph.dataset import resolve_dataset
+
+    meas_dir, truth_dir = resolve_dataset(args.dataset, args.truth)
     ds = load_dataset(meas_dir, expected_kind="goniometer")
     truth = None
     if truth_dir is not None:

@@ -103,11 +103,12 @@ def _jsonable(x):
 
 
 def run(args: argparse.Namespace) -> int:
-    from hiball_graph.commands.validate import _load_head, resolve_dataset
+    from hiball_graph.commands.validate import _load_head
     from hiball_graph.dataset import (
         check_truth,
         load_dataset,
         read_ceiling_csv,
+        resolve_dataset,
         write_ceiling_csv,
     )
     from hiball_graph.fileio import atomic_write_text
@@ -117,9 +118,7 @@ def run(args: argparse.Namespace) -> int:
     from hiball_graph.tracking.runner import run_tracker
     from hiball_graph.viz.tracking import plot_errors, plot_latency, write_rrd
 
-    meas_dir, truth_dir = resolve_dataset(args.dataset)
-    if args.truth:
-        truth_dir = Path(args.truth)
+    meas_dir, truth_dir = resolve_dataset(args.dataset, args.truth)
     ds = load_dataset(meas_dir, expected_kind="trajectory")
     model, head_src = _load_head(args, ds)
     ids, xyz, sig = read_ceiling_csv(args.ceiling)

@@ -46,19 +46,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def resolve_dataset(path: str | Path) -> tuple[Path, Path | None]:
-    """(measurement dataset dir, truth dir found beside it or None) for OUT or OUT/measurements."""
-    from hiball_graph.dataset import MANIFEST_NAME
-
-    p = Path(path)
-    if not (p / MANIFEST_NAME).exists() and (p / "measurements" / MANIFEST_NAME).exists():
-        p = p / "measurements"
-    truth = None
-    if p.name == "measurements" and (p.parent / "truth" / MANIFEST_NAME).exists():
-        truth = p.parent / "truth"
-    return p, truth
-
-
 def _load_head(args, ds):
     from hiball_graph.head import head_from_dict, load_head
 
@@ -124,13 +111,11 @@ def _deg(x: float) -> float:
 def run(args: argparse.Namespace) -> int:
     from hiball_graph import validation as val
     from hiball_graph.compare import map_differences
-    from hiball_graph.dataset import check_truth, load_dataset, read_ceiling_csv
+    from hiball_graph.dataset import check_truth, load_dataset, read_ceiling_csv, resolve_dataset
     from hiball_graph.geometry import quat_from_rotation
 
     t_start = time.perf_counter()
-    meas_dir, truth_dir = resolve_dataset(args.dataset)
-    if args.truth:
-        truth_dir = Path(args.truth)
+    meas_dir, truth_dir = resolve_dataset(args.dataset, args.truth)
     ds = load_dataset(meas_dir, expected_kind=("campaign", "validation"))
     model, head_source = _load_head(args, ds)
     map_ids, map_xyz, _ = read_ceiling_csv(args.ceiling)
