@@ -34,3 +34,23 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
 def atomic_write_text(path: str | Path, text: str) -> None:
     """Text (UTF-8) version of ``atomic_write_bytes``."""
     atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def json_safe(x):
+    """A copy of a report made of dicts, lists, numbers and strings that strict JSON accepts:
+    NaN and infinities become None, numpy scalars become Python numbers."""
+    import math
+
+    import numpy as np
+
+    if isinstance(x, dict):
+        return {k: json_safe(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [json_safe(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return json_safe(x.tolist())
+    if isinstance(x, float | np.floating):
+        return float(x) if math.isfinite(x) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    return x

@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from pathlib import Path
+
+from hiball_graph.fileio import json_safe
 
 HELP = "compare two ceiling maps: id matching, rigid + scale alignment, per-LED differences (mm)"
 
@@ -27,16 +28,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="compare the LEDs present in both maps instead of failing on different id sets",
     )
-
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
 
 
 def run(args: argparse.Namespace) -> int:
@@ -91,11 +82,11 @@ def run(args: argparse.Namespace) -> int:
         }
         atomic_write_text(
             out / "compare.json",
-            json.dumps(_jsonable({**report, "per_led": per_led}), indent=1, allow_nan=False) + "\n",
+            json.dumps(json_safe({**report, "per_led": per_led}), indent=1, allow_nan=False) + "\n",
         )
         lines.append(f"written: {out / 'compare.json'}, {png}")
     if args.json:
-        print(json.dumps(_jsonable(report), indent=1, allow_nan=False))
+        print(json.dumps(json_safe(report), indent=1, allow_nan=False))
     else:
         print("\n".join(lines))
     return 0

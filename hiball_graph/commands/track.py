@@ -13,10 +13,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from pathlib import Path
 
 import numpy as np
+
+from hiball_graph.fileio import json_safe
 
 HELP = "track a trajectory dataset online (iSAM2 fixed-lag or SCAAT) and report (SPEC §5)"
 
@@ -90,18 +91,6 @@ def _map_changes_csv(changes) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, float | np.floating):
-        return float(x) if math.isfinite(x) else None
-    if isinstance(x, np.integer):
-        return int(x)
-    return x
-
-
 def run(args: argparse.Namespace) -> int:
     from hiball_graph.commands.validate import _load_head
     from hiball_graph.dataset import (
@@ -170,7 +159,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "poses.csv", _poses_csv(result))
-    atomic_write_text(out / "summary.json", json.dumps(_jsonable(summary), indent=2) + "\n")
+    atomic_write_text(out / "summary.json", json.dumps(json_safe(summary), indent=2) + "\n")
     extra = []
     if args.method == "isam2" and args.refine_map:
         atomic_write_text(out / "map_changes.csv", _map_changes_csv(tracker.map_changes))
@@ -186,7 +175,7 @@ def run(args: argparse.Namespace) -> int:
                 (float(np.linalg.norm(c.delta)) * 1e3 for c in tracker.map_changes), default=0.0
             ),
         }
-        atomic_write_text(out / "summary.json", json.dumps(_jsonable(summary), indent=2) + "\n")
+        atomic_write_text(out / "summary.json", json.dumps(json_safe(summary), indent=2) + "\n")
     plot_latency(out / "latency.png", result.latency_s, f"{args.method}: latency per sighting")
     if errors is not None:
         plot_errors(

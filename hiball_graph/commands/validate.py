@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from hiball_graph.fileio import json_safe
+
 HELP = "validate a ceiling map: poses from sightings, bar metric, errors vs truth (SPEC §7)"
 
 
@@ -91,17 +93,6 @@ def _truth_rows(truth, pose_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     q = np.column_stack([tp["qw"], tp["qx"], tp["qy"], tp["qz"]])[rows]
     t = np.column_stack([tp["x"], tp["y"], tp["z"]])[rows]
     return rotation_from_quat(q).reshape(-1, 3, 3), t.reshape(-1, 3)
-
-
-def _jsonable(x):
-    """The report with NaN / inf floats replaced by None (strict JSON)."""
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
 
 
 def _deg(x: float) -> float:
@@ -281,12 +272,12 @@ def run(args: argparse.Namespace) -> int:
                 )
             )
         atomic_write_text(
-            written[0], json.dumps(_jsonable(report), indent=1, allow_nan=False) + "\n"
+            written[0], json.dumps(json_safe(report), indent=1, allow_nan=False) + "\n"
         )
         lines.append("written: " + ", ".join(str(w) for w in written))
     lines.append(f"run time {time.perf_counter() - t_start:.1f} s")
     if args.json:
-        print(json.dumps(_jsonable(report), indent=1, allow_nan=False))
+        print(json.dumps(json_safe(report), indent=1, allow_nan=False))
     else:
         print("\n".join(lines))
     return 0
