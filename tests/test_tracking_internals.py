@@ -123,3 +123,48 @@ def test_isam2_second_gate_test_keeps_outliers_out():
     assert summ.gated >= len(bad) and summ.initializations == 1
     assert not set(back) & set(s.t[bad].tolist())  # no outlier came back
     assert summ.regated == len(back)
+
+
+def test_isam2_late_update_uses_only_past_sightings_and_sequential_sync_on_refresh():
+    """``late_update``: the sightings re-accepted at their second test join the smoother at
+    once, before the state's estimate is reported, and all of them are older than that state
+    (no future data). ``sequential_sync='covariance'``: the sequential gate restarts from the
+    graph only when the joint marginal is refreshed (every state while settling, then every
+    ``covariance_every``), and runs on its own in between."""
+    from hiball_graph.simulate.trajectory import TrajectoryOptions, simulate_trajectory
+    from hiball_graph.tracking.common import LedMap
+    from hiball_graph.tracking.isam2 import Isam2Options, Isam2Tracker
+
+    sim = simulate_trajectory(TrajectoryOptions(duration_s=1.5, seed=41))
+    s = sim.stream
+    uv = s.uv.copy()
+    rng = np.random.default_rng(7)
+    tail = rng.choice(np.arange(200, len(s)), 40, replace=False)
+    uv[tail, 0] += 4.2 * s.sigma[tail]  # valid-looking tail sightings: some gated, some back
+    opts = Isam2Options(
+        sequential_gate=True, sequential_sync="covariance", late_update=True, settle_states=16
+    )
+    tr = Isam2Tracker(sim.head_model, LedMap(sim.calibrated_map, sim.calibrated_sigma), opts)
+    used, restarts = [], []
+    orig_late, orig_gs = tr._late_now, tr._gate_state
+
+    def late_spy(j):
+        used.append((tr.t_state, [x.t for late in tr.late for x in late[0]]))
+        ok = orig_late(j)
+        assert not tr.late
+        return ok
+
+    def gs_spy():
+        restarts.append(tr._gf_sync)
+        orig_gs()
+
+    tr._late_now, tr._gate_state = late_spy, gs_spy
+    run_tracker(tr, iter_sightings(s.t, s.led_id, s.view, uv, s.sigma), total=len(s))
+    summ = tr.summary()
+    assert summ.initializations == 1 and summ.regated > 0
+    assert sum(len(ts) for _, ts in used) == summ.regated
+    assert all(max(ts) <= t_state for t_state, ts in used)
+    n_states = summ.states
+    n_restart = sum(restarts)
+    # settle_states at every state, then one in covariance_every (plus the start)
+    assert 16 <= n_restart <= 16 + (n_states - 16) / 8 + 3 < n_states

@@ -16,7 +16,13 @@ table:
 Extras (``--extras``, separate runs on the same stream, after the table's): iSAM2's lagged
 (smoothed) output, each state re-read just before it leaves the lag (uses sightings up to
 ``lag`` later: not an online figure), and iSAM2 with relinearization on, with the sequential
-gate, and without the second gate test.
+gate restarted from the graph at every state (``sequential_sync='state'``), without the second
+gate test, and with the previous defaults (``--previous`` alone: only that one; first gate
+against the latest state, re-accepted sightings deferred to the next update).
+Paired check (always): SCAAT re-run untimed with an estimate at every sighting, its errors at
+exactly iSAM2's estimate times next to iSAM2's. Each method's own RMS uses its own estimate
+times (SCAAT every 4th processed sighting, iSAM2 every 4th accepted): that sampling alone moves
+an RMS by up to ~0.2 %, more than the difference between the methods.
 ``--json PATH`` also writes the figures.
 """
 
@@ -45,6 +51,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sightings-per-state", type=int, default=4)
     ap.add_argument("--lag", type=float, default=0.05)
     ap.add_argument("--extras", action="store_true", help="lagged output, relinearization on")
+    ap.add_argument(
+        "--previous",
+        action="store_true",
+        help="also iSAM2 with the previous defaults (first gate alone, late sightings deferred)",
+    )
     ap.add_argument("--json", help="write the figures to this JSON file")
     args = ap.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -73,9 +84,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.extras:
         configs["isam2 lagged"] = ("isam2", {**isam, "smoothed_output": True})
         configs["isam2 relin."] = ("isam2", {**isam, "relinearize": True})
-        configs["isam2 seq. gate"] = ("isam2", {**isam, "sequential_gate": True})
+        configs["isam2 sync/state"] = ("isam2", {**isam, "sequential_sync": "state"})
         configs["isam2 no regate"] = ("isam2", {**isam, "regate": False})
+    if args.extras or args.previous:
+        configs["isam2 previous"] = (
+            "isam2",
+            {**isam, "sequential_gate": False, "late_update": False},
+        )
     res = {}
+    runs = {}
     for name, (method, opts) in configs.items():
         print(f"running {name} ...", flush=True)
         tracker = make_tracker(method, sim.head_model, leds, **opts)
@@ -99,6 +116,25 @@ def main(argv: list[str] | None = None) -> int:
             ep, er = pose_errors(truth, t[keep], Rs[keep], ps[keep])
             summ["errors_vs_truth"] = {"settle_s": 0.5, **error_stats(ep, er).to_dict()}
         res[name] = summ
+        runs[name] = run
+
+    # Paired check: SCAAT's estimate at exactly the times iSAM2 reports (SCAAT re-run untimed
+    # with one estimate per sighting; it is deterministic, so these are the same filter states).
+    # The table's RMS are over each method's own estimate times (SCAAT: every 4th processed
+    # sighting, iSAM2: every 4th accepted), which moves the RMS by ~0.1 % on its own.
+    sc1 = run_tracker(
+        make_tracker("scaat", sim.head_model, leds, **common, output_every=1),
+        iter_sightings(s.t, s.led_id, s.view, s.uv, s.sigma),
+    )
+    paired = {}
+    for name, run in runs.items():
+        if not name.startswith("isam2") or name == "isam2 lagged":
+            continue
+        k = np.minimum(np.searchsorted(sc1.t, run.t), len(sc1.t) - 1)
+        ok = (sc1.t[k] == run.t) & (run.t >= run.t[0] + 0.5) & (run.t <= truth.t[-1])
+        a = error_stats(*pose_errors(truth, run.t[ok], sc1.R[k[ok]], sc1.p[k[ok]]))
+        b = error_stats(*pose_errors(truth, run.t[ok], run.R[ok], run.p[ok]))
+        paired[name] = {"n": int(ok.sum()), "scaat": a.to_dict(), "isam2": b.to_dict()}
 
     def f(fmt, *path):
         def get(r):
@@ -125,9 +161,9 @@ def main(argv: list[str] | None = None) -> int:
         ("RSS loop start (MB)", f("{:.1f}", "memory_mb", "start")),
         ("RSS loop end (MB)", f("{:.1f}", "memory_mb", "end")),
         ("smoother variables (max)", lambda r: str(r["tracker"].get("max_window_variables", "-"))),
-        ("RMS position (mm)", f("{:.4f}", "errors_vs_truth", "rms_pos_mm")),
+        ("RMS position (mm)", f("{:.5f}", "errors_vs_truth", "rms_pos_mm")),
         ("max position (mm)", f("{:.3f}", "errors_vs_truth", "max_pos_mm")),
-        ("RMS orientation (deg)", f("{:.5f}", "errors_vs_truth", "rms_rot_deg")),
+        ("RMS orientation (deg)", f("{:.6f}", "errors_vs_truth", "rms_rot_deg")),
         ("max orientation (deg)", f("{:.4f}", "errors_vs_truth", "max_rot_deg")),
         ("estimates", f("{}", "errors_vs_truth", "n")),
         ("gated sightings", f("{}", "tracker", "gated")),
@@ -144,14 +180,21 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{label:32s}" + "".join(f"{get(res[n]):>{w}s}" for n in names))
     a, b = res["scaat"]["errors_vs_truth"], res["isam2"]["errors_vs_truth"]
     print(
-        f"\niSAM2 RMS position {b['rms_pos_mm']:.4f} vs SCAAT {a['rms_pos_mm']:.4f} mm: "
+        f"\niSAM2 RMS position {b['rms_pos_mm']:.5f} vs SCAAT {a['rms_pos_mm']:.5f} mm: "
         f"{'at or below' if b['rms_pos_mm'] <= a['rms_pos_mm'] else 'ABOVE'}; orientation "
-        f"{b['rms_rot_deg']:.5f} vs {a['rms_rot_deg']:.5f} deg: "
+        f"{b['rms_rot_deg']:.6f} vs {a['rms_rot_deg']:.6f} deg: "
         f"{'at or below' if b['rms_rot_deg'] <= a['rms_rot_deg'] else 'ABOVE'}"
     )
+    print("\npaired (SCAAT at the same estimate times): RMS position mm, orientation deg")
+    for name, d in paired.items():
+        a, b = d["scaat"], d["isam2"]
+        print(
+            f"  {name:18s} n {d['n']}: SCAAT {a['rms_pos_mm']:.5f} / {a['rms_rot_deg']:.6f}, "
+            f"iSAM2 {b['rms_pos_mm']:.5f} / {b['rms_rot_deg']:.6f}"
+        )
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump(res, fh, indent=2, default=float)
+            json.dump({**res, "paired": paired}, fh, indent=2, default=float)
     return 0
 
 

@@ -41,7 +41,12 @@ against the state *and* the sightings before it, exactly as SCAAT's own gate (ga
 estimates come from the graph). ``regate`` (default): a gated sighting is tested once more
 against the next state, which holds the sightings around it; if it passes it joins the next
 update as an interpolated factor on the interval it belongs to (a filter has no past state left
-to attach it to; outliers stay out, tested). ``max_rejects`` consecutive rejections, a gap longer than ``max_gap_s``, or a GTSAM
+to attach it to; outliers stay out, tested). ``late_update`` (off by default): those re-accepted
+sightings join at once, in a second smoother update before the state's estimate is read, so the
+estimate reported for t_j holds every accepted sighting up to t_j (they are all older than t_j);
+by default they join with the next state's factors. ``sequential_sync='covariance'``: the
+sequential gate restarts from the graph only when the joint marginal is refreshed and runs as
+its own filter in between (no joint marginal at every state). ``max_rejects`` consecutive rejections, a gap longer than ``max_gap_s``, or a GTSAM
 failure (an indeterminate system raises ``RuntimeError``; the smoother is then rebuilt) start a
 re-initialization from a fresh burst.
 
@@ -113,7 +118,9 @@ class Isam2Options:
     refine_map: bool = False  # LED variables with priors from the map's sigma (module docstring)
     led_sigma_m: float = 5e-4  # LED prior sigma when the map has none
     regate: bool = True  # a gated sighting gets one more test against the next state
+    late_update: bool = False  # re-accepted sightings join at once, not at the next update
     sequential_gate: bool = False  # gate against the state AND the sightings since (docstring)
+    sequential_sync: str = "state"  # restart it at every 'state' or at each 'covariance' refresh
     smoothed_output: bool = False  # also keep each state's estimate just before it leaves the lag
     robust_k: float | None = None  # Huber on the projection factors (in sigmas), off by default
     initial_velocity_sigma: tuple[float, float] = (1.0, math.pi)  # m/s, rad/s
@@ -129,6 +136,8 @@ class Isam2Options:
             raise ValueError("burst >= 6 and max_rejects >= 1 required")
         if self.motion not in MOTION_MODELS:
             raise ValueError(f"motion must be one of {MOTION_MODELS}, got {self.motion!r}")
+        if self.sequential_sync not in ("state", "covariance"):
+            raise ValueError("sequential_sync must be 'state' or 'covariance'")
         if self.factorization not in ("CHOLESKY", "QR"):
             raise ValueError("factorization must be CHOLESKY or QR")
 
@@ -241,6 +250,7 @@ class Isam2Tracker:
             )
             self._gf.leds, self._gf._leds = self.leds, self._leds  # shared (map refinement)
         self._gf_ready = False
+        self._gf_sync = True  # restart the sequential gate at the next _gate_state
         self.rejects = 0
         self.states_since_cov = 0
         self.states_since_start = 0
@@ -293,6 +303,7 @@ class Isam2Tracker:
         self.t_state = -math.inf if t0 is None else float(t0)
         self.cov_X, self.cov_V = np.array(cov6, dtype=float), cov_V
         self.cov_XV = np.zeros((6, 6))
+        self._gf_sync = True
         self._gate_state()
         self.pending = []
         self.rejects = 0
@@ -330,7 +341,10 @@ class Isam2Tracker:
         Tv[0:3, 3:6] = np.eye(3) if self.options.motion == "world" else R
         Tv[3:6, 0:3] = np.eye(3)
         self._g_C0 = C0
-        if self._gf is not None:  # restart the sequential gate from this state
+        if self._gf is not None and (self._gf_sync or not self._gf_ready):
+            # restart the sequential gate from this state (at every state, or with
+            # ``sequential_sync='covariance'`` only when the joint marginal was refreshed)
+            self._gf_sync = False
             gf = self._gf
             M = np.zeros((12, 12))  # [theta, t_body, omega, v] -> [p_W, theta, v, omega]
             M[0:3, 3:6] = R
@@ -550,24 +564,7 @@ class Isam2Tracker:
                     robust_k=o.robust_k,
                 )
             )
-        for late, li, lj, t_i, ldt in self.late:  # re-accepted sightings of the last interval
-            g.add(
-                projection_factor_interp(
-                    self.views_c,
-                    [x.view for x in late],
-                    self.leds[[x.led_id for x in late]],
-                    np.array([[x.u, x.v] for x in late]),
-                    np.array([x.sigma for x in late]),
-                    keys.X(li),
-                    keys.V(li),
-                    keys.X(lj),
-                    keys.V(lj),
-                    np.maximum(np.array([x.t for x in late]) - t_i, 1e-9),
-                    ldt,
-                    o.robust_k,
-                )
-            )
-        self.late = []
+        self._add_late(g)
         vals.insert(keys.X(j), Xp)
         vals.insert(keys.V(j), self.V)
         t_i = self.t_state
@@ -582,9 +579,10 @@ class Isam2Tracker:
             self.states_since_start += 1
             if (
                 self.states_since_cov >= o.covariance_every
-                or self._gf is not None
+                or (self._gf is not None and o.sequential_sync == "state")
                 or self.states_since_start <= o.settle_states
             ):
+                self._gf_sync = True
                 jm = self.smoother.getISAM2().jointMarginalCovariance([keys.X(j), keys.V(j)])
                 C = jm.fullMatrix()
                 self.cov_X, self.cov_V, self.cov_XV = C[:6, :6], C[6:, 6:], C[:6, 6:]
@@ -605,9 +603,56 @@ class Isam2Tracker:
         self.n_states += 1
         if self.held:
             self._regate(i, j, t_i, dt)
+            if self.late and o.late_update and not self._late_now(j):
+                return None
         if self.n_states % 64 == 0:  # the smoother's size, sampled: it must stay bounded
             self.max_window = max(self.max_window, self.window_variables())
         return self.estimate()
+
+    def _add_late(self, g: gtsam.NonlinearFactorGraph) -> None:
+        """Add the re-accepted sightings (``late``) to ``g`` as interpolated factors on the
+        intervals they belong to, and clear the list."""
+        for late, li, lj, t_i, ldt in self.late:
+            uv = np.array([[x.u, x.v] for x in late])
+            if self.model.tables:
+                uv = self.model.ideal_from_measured(np.array([x.view for x in late]), uv)
+            g.add(
+                projection_factor_interp(
+                    self.views_c,
+                    [x.view for x in late],
+                    self.leds[[x.led_id for x in late]],
+                    uv,
+                    np.array([x.sigma for x in late]),
+                    keys.X(li),
+                    keys.V(li),
+                    keys.X(lj),
+                    keys.V(lj),
+                    np.maximum(np.array([x.t for x in late]) - t_i, 1e-9),
+                    ldt,
+                    self.options.robust_k,
+                )
+            )
+        self.late = []
+
+    def _late_now(self, j: int) -> bool:
+        """``late_update``: add the sightings re-accepted by the second test at once (a second
+        smoother update with no new variables) and re-read the latest state, so the estimate
+        reported for t_j holds every accepted sighting up to t_j. False if GTSAM failed."""
+        g = gtsam.NonlinearFactorGraph()
+        self._add_late(g)
+        try:
+            self.smoother.update(g, gtsam.Values(), {})
+            self.X = self.smoother.calculateEstimatePose3(keys.X(j))
+            self.V = np.asarray(self.smoother.calculateEstimateVector(keys.V(j)))
+        except RuntimeError as exc:
+            self.last_error = str(exc)
+            self.n_failures += 1
+            self.led_window.clear()
+            self._lost()
+            return False
+        self._gf_sync = self._gf_sync or self.options.sequential_sync == "state"
+        self._gate_state()
+        return True
 
     def _regate(self, i: int, j: int, t_i: float, dt: float) -> None:
         """Second and last test of the sightings gated since the previous state, against the
