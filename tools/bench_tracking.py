@@ -16,9 +16,9 @@ table:
 Extras (``--extras``, separate runs on the same stream, after the table's): iSAM2's lagged
 (smoothed) output, each state re-read just before it leaves the lag (uses sightings up to
 ``lag`` later: not an online figure), and iSAM2 with relinearization on, with the sequential
-gate restarted from the graph at every state (``sequential_sync='state'``), without the second
-gate test, and with the previous defaults (``--previous`` alone: only that one; first gate
-against the latest state, re-accepted sightings deferred to the next update).
+gate, without the second gate test, and the candidate of ``--candidate`` (alone: only that
+one): the sequential gate restarted from the graph at covariance refreshes only, plus
+``late_update`` (re-accepted sightings join before the estimate is read).
 Paired check (always): SCAAT re-run untimed with an estimate at every sighting, its errors at
 exactly iSAM2's estimate times next to iSAM2's. Each method's own RMS uses its own estimate
 times (SCAAT every 4th processed sighting, iSAM2 every 4th accepted): that sampling alone moves
@@ -52,9 +52,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lag", type=float, default=0.05)
     ap.add_argument("--extras", action="store_true", help="lagged output, relinearization on")
     ap.add_argument(
-        "--previous",
+        "--candidate",
         action="store_true",
-        help="also iSAM2 with the previous defaults (first gate alone, late sightings deferred)",
+        help="also iSAM2 with the sequential gate (synced at covariance refreshes) + late_update",
     )
     ap.add_argument("--json", help="write the figures to this JSON file")
     args = ap.parse_args(argv)
@@ -84,12 +84,17 @@ def main(argv: list[str] | None = None) -> int:
     if args.extras:
         configs["isam2 lagged"] = ("isam2", {**isam, "smoothed_output": True})
         configs["isam2 relin."] = ("isam2", {**isam, "relinearize": True})
-        configs["isam2 sync/state"] = ("isam2", {**isam, "sequential_sync": "state"})
+        configs["isam2 seq. gate"] = ("isam2", {**isam, "sequential_gate": True})
         configs["isam2 no regate"] = ("isam2", {**isam, "regate": False})
-    if args.extras or args.previous:
-        configs["isam2 previous"] = (
+    if args.extras or args.candidate:
+        configs["isam2 seq.+late"] = (
             "isam2",
-            {**isam, "sequential_gate": False, "late_update": False},
+            {
+                **isam,
+                "sequential_gate": True,
+                "sequential_sync": "covariance",
+                "late_update": True,
+            },
         )
     res = {}
     runs = {}
