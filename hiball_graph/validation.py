@@ -464,6 +464,41 @@ def bar_metric(
 
 
 # -- pose errors against truth --------------------------------------------------------------------
+def bar_metric_of_dataset(
+    model: head_mod.HeadModel,
+    dataset,
+    map_ids: np.ndarray,
+    map_xyz: np.ndarray,
+    map_sigma: np.ndarray | None = None,
+    reject_k: float | None = None,
+) -> tuple[BarMetric, SolvedPoses]:
+    """Solve every pose of a bar ``dataset`` (campaign or validation with a ``bar`` table) on the
+    map and return its bar metric with the solved poses (see ``solve_poses``, ``bar_metric``)."""
+    if not dataset.has_table("bar"):
+        raise ValueError(f"{dataset.path}: no 'bar' table of known station lengths")
+    poses = dataset.table("poses")
+    solved = solve_poses(
+        model,
+        sightings_from_dataset(dataset),
+        map_ids,
+        map_xyz,
+        poses["pose_id"],
+        reject_k=reject_k,
+        map_sigma=map_sigma,
+    )
+    metric = bar_metric(
+        solved.R,
+        solved.t,
+        poses["bar_position"],
+        poses["station"],
+        poses["orientation_deg"],
+        bar_lengths_from_table(dataset.table("bar")),
+        valid=solved.converged,
+        pose_ids=poses["pose_id"],
+    )
+    return metric, solved
+
+
 @dataclass(frozen=True)
 class PoseErrors:
     """Errors of estimated poses against the truth.

@@ -251,6 +251,28 @@ def test_validate_command_bar_metric_with_a_perfect_bar(tmp_path, capsys):
     assert r["bar_metric"]["translation_error_m"]["max"] > 5e-4
 
 
+def test_bar_metric_of_dataset_true_vs_nominal_map(tmp_path):
+    ex, ey = LAYOUT.extent_m()
+    sim = simulate_static(
+        StaticOptions(
+            layout=LAYOUT,
+            kind="campaign",
+            placements=(BarPlacement(ex / 2, ey / 2, 0.3, -1.5),),
+            bar_imperfect=False,
+            seed=5,
+        )
+    )
+    out = write_static_datasets(sim, tmp_path / "bar", "test-bar-ds")
+    ds = load_dataset(out / "measurements")
+    ids = np.arange(LAYOUT.n_leds)
+    metric, solved = val.bar_metric_of_dataset(sim.head_model, ds, ids, sim.true_leds)
+    assert solved.converged.all() and metric.n_pairs == 24
+    err = np.abs(metric.estimated_m - metric.known_m)
+    assert err.max() < 2e-4  # pose sigma ~0.03 mm per axis (see the command test above)
+    metric_nom, _ = val.bar_metric_of_dataset(sim.head_model, ds, ids, sim.nominal_leds)
+    assert np.abs(metric_nom.estimated_m - metric_nom.known_m).max() > 5e-4
+
+
 def test_validate_command_rejects_a_foreign_truth(random_set, tmp_path, capsys):
     a = write_static_datasets(random_set, tmp_path / "a", "set-a")
     b = write_static_datasets(random_set, tmp_path / "b", "set-b")

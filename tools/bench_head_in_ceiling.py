@@ -62,8 +62,7 @@ from hiball_graph.simulate.goniometer import (
 from hiball_graph.simulate.head_truth import load_goniometer_truth
 from hiball_graph.simulate.static import StaticOptions, simulate_static, write_static_datasets
 from hiball_graph.validation import (
-    bar_lengths_from_table,
-    bar_metric,
+    bar_metric_of_dataset,
     pose_errors,
     sightings_from_dataset,
     solve_poses,
@@ -96,17 +95,7 @@ def _table_error(true_head: HeadModel, distortion) -> tuple[float, float]:
 
 def _bar_errors(head: HeadModel, ds, ids: np.ndarray, leds: np.ndarray) -> tuple[np.ndarray, int]:
     """|known - estimated| station distances (m) of a bar dataset's poses solved on the map."""
-    solved = solve_poses(head, sightings_from_dataset(ds), ids, leds)
-    poses = ds.table("poses")
-    idx = np.searchsorted(poses["pose_id"], solved.pose_ids)
-    metric = bar_metric(
-        solved.R,
-        solved.t,
-        poses["bar_position"][idx],
-        poses["station"][idx],
-        poses["orientation_deg"][idx],
-        bar_lengths_from_table(ds.table("bar")),
-    )
+    metric, solved = bar_metric_of_dataset(head, ds, ids, leds)
     return np.abs(metric.estimated_m - metric.known_m), len(solved.failed)
 
 

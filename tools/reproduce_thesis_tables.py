@@ -32,8 +32,7 @@ from hiball_graph.fileio import atomic_write_text
 from hiball_graph.head import load_head
 from hiball_graph.simulate.static import StaticOptions, simulate_static, write_static_datasets
 from hiball_graph.validation import (
-    bar_lengths_from_table,
-    bar_metric,
+    bar_metric_of_dataset,
     pose_errors,
     sightings_from_dataset,
     solve_poses,
@@ -72,17 +71,7 @@ def _score(
     R_al, t_al, _ = align_maps(map_xyz, truth_xyz)
     ds = load_dataset(val_bar / "measurements")
     head = load_head(ds.file_path("head"))
-    solved = solve_poses(head, sightings_from_dataset(ds), map_ids, map_xyz, map_sigma=map_sigma)
-    poses = ds.table("poses")
-    idx = np.searchsorted(poses["pose_id"], solved.pose_ids)
-    metric = bar_metric(
-        solved.R,
-        solved.t,
-        poses["bar_position"][idx],
-        poses["station"][idx],
-        poses["orientation_deg"][idx],
-        bar_lengths_from_table(ds.table("bar")),
-    )
+    metric, solved = bar_metric_of_dataset(head, ds, map_ids, map_xyz, map_sigma)
     err = np.abs(metric.estimated_m - metric.known_m)
     out["bar_max_mm"] = 1e3 * float(err.max())
     out["bar_rms_mm"] = 1e3 * float(np.sqrt(np.mean(err**2)))
