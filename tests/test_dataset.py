@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from hiball_graph import dataset as ds
-from hiball_graph.dataset import DatasetError, DatasetWriter, load_dataset
+from hiball_graph.dataset import DatasetError, DatasetWriter, load_dataset, tables
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -278,10 +278,10 @@ def test_text_values_with_commas_and_quotes_round_trip(tmp_path):
         "t", "test", (ds.Column("i", "int", "-", "i"), ds.Column("s", "str", "-", "s"))
     )
     values = np.array(["a,b", 'say "hi"', "#not a comment", "", "plain"])
-    data, cols = ds._format_table(schema, {"i": np.arange(5), "s": values}, "t.csv")
+    data, cols = tables._format_table(schema, {"i": np.arange(5), "s": values}, "t.csv")
     assert np.array_equal(cols["s"], values)
     assert (
-        ds._parse_table(schema, ds._split_lines(data, "t.csv"), "t.csv")["s"].tolist()
+        tables._parse_table(schema, tables._split_lines(data, "t.csv"), "t.csv")["s"].tolist()
         == values.tolist()
     )
 

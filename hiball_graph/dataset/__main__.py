@@ -1,0 +1,7 @@
+"""``python -m hiball_graph.dataset DIR [DIR...]``: validate dataset directories."""
+
+import sys
+
+from hiball_graph.dataset.maps import main
+
+sys.exit(main())
