@@ -3,7 +3,7 @@
 A dataset is a directory holding ``manifest.json`` and CSV tables (one header line, comma
 separated, no comments), plus optional attachments (``head.json``...). The manifest names the
 kind of data, the units and frames, and every file with its SHA-256 (and row count for tables);
-the loader checks all of it and every value against the schemas defined below, and raises
+the loader checks all of it and every value against the schemas of ``schemas.py``, and raises
 ``DatasetError`` naming the file, the 1-based line and the field. The full description, with a
 table per schema, is ``datasets/README.md``; the schema tables in it are generated from
 ``SCHEMAS`` (``python -m hiball_graph.dataset --schema-markdown``) and a test keeps them in sync.
