@@ -212,6 +212,26 @@ def constant_velocity_error(
     return err, (JX1, JV1, JX2, JV2)
 
 
+def _two_state_factor(noise, x1: int, v1: int, x2: int, v2: int, error_fn) -> gtsam.CustomFactor:
+    """CustomFactor on (X1, V1, X2, V2) from ``error_fn(X1, V1, X2, V2, jacobians) -> (err, J)``,
+    J the four Jacobians (filled into GTSAM's list in Fortran order only when asked)."""
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list[np.ndarray]):
+        err, J = error_fn(
+            values.atPose3(x1),
+            values.atVector(v1),
+            values.atPose3(x2),
+            values.atVector(v2),
+            H is not None,
+        )
+        if H is not None:
+            for k in range(4):
+                H[k] = np.asfortranarray(J[k])
+        return err
+
+    return gtsam.CustomFactor(noise, [x1, v1, x2, v2], error)
+
+
 def constant_velocity_factor(
     x1: int, v1: int, x2: int, v2: int, dt: float, q: np.ndarray
 ) -> gtsam.CustomFactor:
@@ -221,21 +241,14 @@ def constant_velocity_factor(
         raise ValueError(f"constant_velocity_factor: dt must be > 0, got {dt}")
     noise = gtsam.noiseModel.Gaussian.Covariance(constant_velocity_covariance(dt, q))
 
-    def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list[np.ndarray]):
-        err, J = constant_velocity_error(
-            values.atPose3(x1),
-            values.atVector(v1),
-            values.atPose3(x2),
-            values.atVector(v2),
-            dt,
-            jacobians=H is not None,
-        )
-        if H is not None:
-            for k in range(4):
-                H[k] = np.asfortranarray(J[k])
-        return err
-
-    return gtsam.CustomFactor(noise, [x1, v1, x2, v2], error)
+    return _two_state_factor(
+        noise,
+        x1,
+        v1,
+        x2,
+        v2,
+        lambda X1, V1, X2, V2, jac: constant_velocity_error(X1, V1, X2, V2, dt, jacobians=jac),
+    )
 
 
 # -- the "world" motion model: SCAAT's process model on the manifold ------------------------------
@@ -685,22 +698,13 @@ def projection_factor_interp(
             gtsam.noiseModel.mEstimator.Huber.Create(robust_k), noise
         )
 
-    def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list[np.ndarray]):
-        err, J = projection_error_interp(
-            views_c,
-            views,
-            leds_W,
-            uv,
-            values.atPose3(x1),
-            values.atVector(v1),
-            values.atPose3(x2),
-            values.atVector(v2),
-            coef,
-            jacobians=H is not None,
-        )
-        if H is not None:
-            for k in range(4):
-                H[k] = np.asfortranarray(J[k])
-        return err
-
-    return gtsam.CustomFactor(noise, [x1, v1, x2, v2], error)
+    return _two_state_factor(
+        noise,
+        x1,
+        v1,
+        x2,
+        v2,
+        lambda X1, V1, X2, V2, jac: projection_error_interp(
+            views_c, views, leds_W, uv, X1, V1, X2, V2, coef, jacobians=jac
+        ),
+    )
