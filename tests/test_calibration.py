@@ -196,7 +196,7 @@ def test_schur_marginals_equal_gtsam_marginals(noisy):
     scene, _ = noisy
     d = scene.data
     used = np.ones(d.n_sightings, dtype=bool)
-    from factors.projection import view_cameras
+    from hiball_graph.factors.projection import view_cameras
 
     graph = G.sighting_factors(d, view_cameras(d.head), used)
     seen = np.unique(d.led_id)
@@ -214,7 +214,7 @@ def test_ceiling_frame_covariance_matches_dense_propagation(noisy):
     dense joint LED covariance from gtsam, equal the closed form of frame.py."""
     scene, _ = noisy
     d = scene.data
-    from factors.projection import view_cameras
+    from hiball_graph.factors.projection import view_cameras
 
     used = np.ones(d.n_sightings, dtype=bool)
     graph = G.sighting_factors(d, view_cameras(d.head), used)

@@ -5,7 +5,11 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
-from factors.bar import bar_range_factor, station_translation_error, station_translation_factor
+from hiball_graph.factors.bar import (
+    bar_range_factor,
+    station_translation_error,
+    station_translation_factor,
+)
 from hiball_graph.geometry import so3_exp
 from hiball_graph.keys import T, X
 

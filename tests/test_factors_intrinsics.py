@@ -7,8 +7,8 @@ import gtsam
 import numpy as np
 import pytest
 
-from factors.intrinsics import SightingBatch, project_unc, revised_factor, unc_factor
 from hiball_graph import head as hd
+from hiball_graph.factors.intrinsics import SightingBatch, project_unc, revised_factor, unc_factor
 from hiball_graph.geometry import rot_z, so3_exp
 from hiball_graph.intrinsics.rig import led_in_head_affine
 

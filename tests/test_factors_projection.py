@@ -7,8 +7,8 @@ import gtsam
 import numpy as np
 import pytest
 
-from factors.projection import projection_factor, sighting_noise, view_cameras
 from hiball_graph import head as hd
+from hiball_graph.factors.projection import projection_factor, sighting_noise, view_cameras
 from hiball_graph.geometry import so3_exp
 from hiball_graph.keys import L, X
 

@@ -6,7 +6,9 @@ import gtsam
 import numpy as np
 import pytest
 
-from factors.tracking import (
+from hiball_graph import keys
+from hiball_graph.ceiling import CeilingLayout, nominal_map
+from hiball_graph.factors.tracking import (
     BEHIND_ERROR,
     constant_velocity_covariance,
     constant_velocity_error,
@@ -14,8 +16,6 @@ from factors.tracking import (
     projection_error,
     projection_factor,
 )
-from hiball_graph import keys
-from hiball_graph.ceiling import CeilingLayout, nominal_map
 from hiball_graph.geometry import so3_exp
 from hiball_graph.head import nominal_head, project
 from hiball_graph.visibility import visible_sightings
@@ -206,7 +206,7 @@ def test_tiny_graph_two_states_recovers_twist():
 
 
 # -- world motion model (V = [body omega, v in W], SCAAT's) ---------------------------------------
-from factors.tracking import (  # noqa: E402
+from hiball_graph.factors.tracking import (  # noqa: E402
     constant_velocity_error_world,
     constant_velocity_factor_world,
     projection_error_world,
@@ -374,7 +374,7 @@ def test_world_factors_tiny_graph_recovers_motion_and_a_displaced_led():
 
 
 # -- interpolated sightings between two states ---------------------------------------------------
-from factors.tracking import (  # noqa: E402
+from hiball_graph.factors.tracking import (  # noqa: E402
     gp_interpolation_coefficients,
     projection_error_interp,
 )

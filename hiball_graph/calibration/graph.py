@@ -12,10 +12,10 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
-from factors.bar import bar_range_factor, station_translation_factor
-from factors.priors import led_prior, pose_prior
-from factors.projection import ViewCameras, projection_factor, sighting_noise
 from hiball_graph.calibration.problem import CampaignData
+from hiball_graph.factors.bar import bar_range_factor, station_translation_factor
+from hiball_graph.factors.priors import led_prior, pose_prior
+from hiball_graph.factors.projection import ViewCameras, projection_factor, sighting_noise
 from hiball_graph.keys import L, T, X
 
 

@@ -45,8 +45,6 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from factors.priors import LED_PRIOR_SIGMA_M, led_prior, pose_prior
-from factors.projection import ROBUST_KINDS, view_cameras
 from hiball_graph import keys
 from hiball_graph.calibration import graph as G
 from hiball_graph.calibration.covariance import METHODS, led_covariances_gtsam, led_information
@@ -67,6 +65,8 @@ from hiball_graph.calibration.metrics import (
 )
 from hiball_graph.calibration.problem import CampaignData
 from hiball_graph.ceiling import ceiling_frame
+from hiball_graph.factors.priors import LED_PRIOR_SIGMA_M, led_prior, pose_prior
+from hiball_graph.factors.projection import ROBUST_KINDS, view_cameras
 
 BAR_MODES = ("free", "constrained", "off")
 OPTIMIZERS = ("dogleg", "lm")

@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from factors.intrinsics import SightingBatch, revised_factor, unc_factor
+from hiball_graph.factors.intrinsics import SightingBatch, revised_factor, unc_factor
 from hiball_graph.geometry import rot_z
 from hiball_graph.head import (
     N_LENSES,

@@ -65,7 +65,8 @@ from typing import NamedTuple
 import gtsam
 import numpy as np
 
-from factors.tracking import (
+from hiball_graph import keys
+from hiball_graph.factors.tracking import (
     constant_velocity_factor,
     constant_velocity_factor_world,
     intra_state_covariance,
@@ -74,7 +75,6 @@ from factors.tracking import (
     projection_factor_interp,
     projection_factor_world,
 )
-from hiball_graph import keys
 from hiball_graph.head import HeadModel
 from hiball_graph.tracking.common import (
     CHI2_2DOF_999,
