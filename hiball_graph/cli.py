@@ -21,6 +21,7 @@ SUBCOMMANDS: dict[str, str] = {
     "intrinsics": "intrinsics",
     "check": "check_dataset",
     "plan": "plan",
+    "capture": "capture",
 }
 
 

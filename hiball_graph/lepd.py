@@ -53,6 +53,12 @@ referred to the full-time scale their background variance doubles); rounding add
 phase. Hence Var m = σ_light² + σ_dark²/2 + 1/8 = 1.5 r² + 2k + 1/8 = σ_c², which fixes k ≥ 0.
 The rounding term assumes noise ≫ 1 count (≈ 40 counts with the defaults).
 
+Integration time (thesis §2.3: the controller adjusts LED current and integration time): at
+τ times the nominal integration time the signal and the ambient light grow by τ, the bias does
+not, and the background shot-noise variance k grows by τ while the read noise stays; the LED
+current enters as the relative ``intensity``. ``sigma_from_signal`` gives a reading's σ from its
+measured signal sum, which is how a live system weights a reading whatever the exposure.
+
 Rejection (SPEC §3): a reading with any clipped phase (≥ full scale) or with a corrected signal
 sum x+ + x− or y+ + y− below ``min_signal`` is flagged invalid and never used; a sighting with
 fewer than ``min_valid_readings`` valid readings is flagged invalid.
@@ -79,6 +85,7 @@ __all__ = [
     "measure_sightings",
     "reading_sigma",
     "reading_valid",
+    "sigma_from_signal",
     "signal_level",
     "simulate_dld_readings",
 ]
@@ -328,12 +335,44 @@ def current_noise_sigma(u: np.ndarray, config: LepdConfig | None = None) -> np.n
     return np.full(u.shape, sc0)
 
 
-def _phase_sigmas(u: np.ndarray, cfg: LepdConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Per-phase noise σ (light, dark) in counts, so that Var m = σ_c(u)² incl. rounding."""
+def _phase_sigmas(
+    u: np.ndarray, cfg: LepdConfig, integration_scale: float = 1.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-phase noise σ (light, dark) in counts, so that Var m = σ_c(u)² incl. rounding.
+
+    The background shot-noise variance k grows with the integration time (k·τ); the read noise
+    does not (module docstring, "Integration time")."""
     sc = current_noise_sigma(u, cfg)
     r2 = cfg.read_noise**2
     k = np.maximum((sc**2 - 1.5 * r2 - _QUANT_VAR_DLD) / 2.0, 0.0)
+    if integration_scale != 1.0:
+        k = k * integration_scale
     return np.sqrt(r2 + k), np.sqrt(r2 + 2.0 * k)
+
+
+def sigma_from_signal(
+    signal_sum: np.ndarray, config: LepdConfig | None = None, integration_scale: float = 1.0
+) -> np.ndarray:
+    """σ of one DLD reading per axis (normalized units) from its *measured* signal sum per axis
+    (counts, e.g. the smaller of x+ + x− and y+ + y− after DLD): √2 · σ_c(τ) / S.
+
+    σ_c(τ)² = 1.5 r² + 1/8 + 2 k τ is the corrected-current noise at integration scale τ (at the
+    centre of the sensor). At τ = 1 this is σ0 · S0 / S, i.e. ``reading_sigma`` expressed through
+    the signal instead of the distance and intensity, so a live system needs neither. NaN where
+    S <= 0 (or where ``config.noise`` is off: no noise, no σ to give).
+    """
+    cfg = config or LepdConfig()
+    s = np.asarray(signal_sum, dtype=float)
+    sc0 = cfg.sigma_nominal * cfg.signal_nominal / np.sqrt(2.0)
+    if integration_scale == 1.0:
+        sc = sc0
+    else:
+        r2 = cfg.read_noise**2
+        k = max((sc0**2 - 1.5 * r2 - _QUANT_VAR_DLD) / 2.0, 0.0)
+        sc = np.sqrt(1.5 * r2 + _QUANT_VAR_DLD + 2.0 * k * integration_scale)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = np.sqrt(2.0) * sc / s
+    return np.where(s > 0, out, np.nan)
 
 
 # --------------------------------------------------------------------------------------------
@@ -394,6 +433,7 @@ def simulate_dld_readings(
     n_readings: int,
     rng: np.random.Generator,
     config: LepdConfig | None = None,
+    integration_scale: float = 1.0,
 ) -> DldReadings:
     """Simulate R = n_readings raw DLD readings for each of N sightings.
 
@@ -401,21 +441,32 @@ def simulate_dld_readings(
     Phases (counts, before noise): dark1 = bias + ambient − drift/2, light = bias + ambient +
     ideal current, dark2 = bias + ambient + drift/2; each gets Gaussian noise (module docstring),
     is rounded and clipped to [0, full scale]. Returns uint16 arrays of shape (4, N, R).
+    ``integration_scale`` τ (> 0) scales the integration time from its nominal value: the signal,
+    the ambient light and its drift grow by τ, the bias does not (module docstring).
     """
     cfg = config or LepdConfig()
     n_readings = int(n_readings)
     if n_readings < 1:
         raise ValueError(f"n_readings must be >= 1, got {n_readings}")
+    tau = float(integration_scale)
+    if not (np.isfinite(tau) and tau > 0):
+        raise ValueError(f"integration_scale must be finite and > 0, got {integration_scale!r}")
     u, v, d, i = _broadcast_sightings(u, v, distance_m, intensity)
     shape = (4, u.shape[0], n_readings)
     fs = cfg.full_scale
 
-    ideal = np.stack(currents_from_centroid(u, v, signal_level(d, i, cfg)))  # (4, N)
-    light_mean = (cfg.background + ideal).astype(np.float32)[:, :, None]
-    dark1_mean = np.float32(cfg.background - cfg.ambient_drift / 2)
-    dark2_mean = np.float32(cfg.background + cfg.ambient_drift / 2)
+    if tau == 1.0:
+        signal = signal_level(d, i, cfg)
+        background, drift = cfg.background, cfg.ambient_drift
+    else:
+        signal = signal_level(d, i * tau, cfg)
+        background, drift = cfg.dark_bias + cfg.ambient * tau, cfg.ambient_drift * tau
+    ideal = np.stack(currents_from_centroid(u, v, signal))  # (4, N)
+    light_mean = (background + ideal).astype(np.float32)[:, :, None]
+    dark1_mean = np.float32(background - drift / 2)
+    dark2_mean = np.float32(background + drift / 2)
     if cfg.noise:
-        s_light, s_dark = _phase_sigmas(np.stack([u, u, v, v]), cfg)  # (4, N)
+        s_light, s_dark = _phase_sigmas(np.stack([u, u, v, v]), cfg, tau)  # (4, N)
         s_light = s_light.astype(np.float32)[:, :, None]
         s_dark = s_dark.astype(np.float32)[:, :, None]
     else:

@@ -46,6 +46,7 @@ __all__ = [
     "Sightings",
     "brute_force_sightings",
     "build_index",
+    "seen_among",
     "view_footprint",
     "visible_sightings",
     "visible_sightings_batch",
@@ -169,6 +170,7 @@ def _exact(
     led_ids: np.ndarray,
     limit: float,
     max_range_m: float | None,
+    emission_half_angle_rad: float = EMISSION_HALF_ANGLE_RAD,
 ) -> Sightings:
     """Tests (a)-(d) on explicit (pose, view, LED) candidates; keeps the input order."""
     p = leds_W[led_ids]
@@ -181,10 +183,43 @@ def _exact(
     to_lens = lens_W - p
     dist = np.linalg.norm(to_lens, axis=1)
     # angle(-z, lens - LED) <= half angle  <=>  (-z) . (lens - LED) >= cos(half angle) |lens - LED|
-    ok &= -to_lens[:, 2] >= math.cos(EMISSION_HALF_ANGLE_RAD) * dist
+    ok &= -to_lens[:, 2] >= math.cos(emission_half_angle_rad) * dist
     if max_range_m is not None:
         ok &= dist <= max_range_m
     return Sightings(pose_idx[ok], led_ids[ok], views[ok], uv[ok], depth[ok])
+
+
+def seen_among(
+    model: HeadModel,
+    R_wh: np.ndarray,
+    t_wh: np.ndarray,
+    leds_W: np.ndarray,
+    led_ids: np.ndarray,
+    views: np.ndarray,
+    limit: float | None = None,
+    max_range_m: float | None = None,
+) -> Sightings:
+    """The exact tests (a)-(d) on explicit candidates: candidate i is LED ``led_ids[i]`` through
+    view ``views[i]`` from pose i (R (N, 3, 3), t (N, 3)). Returns the ones seen, in input
+    order, with ``pose_index`` = the candidate's row (e.g. for a simulated sensor that is asked
+    about one LED at a time)."""
+    R, t = _as_poses(R_wh, t_wh)
+    led_ids = np.asarray(led_ids, dtype=np.int64)
+    views = np.asarray(views, dtype=np.int64)
+    if not (len(R) == len(led_ids) == len(views)):
+        raise ValueError("seen_among: one pose, LED and view per candidate")
+    rows = np.arange(len(led_ids))
+    return _exact(
+        model,
+        R,
+        t,
+        np.asarray(leds_W, dtype=float),
+        rows,
+        views,
+        led_ids,
+        _limit(model, limit),
+        max_range_m,
+    )
 
 
 def brute_force_sightings(
@@ -311,6 +346,7 @@ def _candidates(
     views: np.ndarray,
     d_H: np.ndarray,
     max_range_m: float | None,
+    emission_half_angle_rad: float = EMISSION_HALF_ANGLE_RAD,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(pose, view, LED) candidates of the footprint search for poses R (P,3,3), t (P,3).
 
@@ -328,7 +364,7 @@ def _candidates(
         s_hi = np.minimum(s_hi, max_range_m)  # an LED within range is at most that far above
     s_lo = np.clip(index.z_min_m - a[..., 2], 0.0, None)
     n, c = _section_lines(d)
-    w_lo, w_hi = _section_boxes(n, c, math.tan(EMISSION_HALF_ANGLE_RAD))
+    w_lo, w_hi = _section_boxes(n, c, math.tan(emission_half_angle_rad))
     empty = (s_hi <= 0) | np.isnan(w_lo[..., 0])
     s_hi = np.where(empty, 0.0, s_hi)
     w_lo, w_hi = np.nan_to_num(w_lo), np.nan_to_num(w_hi)
@@ -392,12 +428,14 @@ def visible_sightings_batch(
     max_range_m: float | None = None,
     index: LedGridIndex | None = None,
     views: np.ndarray | None = None,
+    emission_half_angle_rad: float = EMISSION_HALF_ANGLE_RAD,
 ) -> Sightings:
     """Every (pose, LED, view) seen from poses world_from_head R (P,3,3), t (P,3), by the
     footprint search; the same set as ``brute_force_sightings``. ``leds_W`` (n_leds, 3) in W is
     indexed by chain address; ``index`` (from ``build_index(leds_W, layout)``) saves rebuilding
-    it on every call; ``views`` restricts the search to a subset of the 26 views (default all).
-    Sorted by pose, view, LED."""
+    it on every call; ``views`` restricts the search to a subset of the 26 views (default all);
+    ``emission_half_angle_rad`` replaces the LEDs' 65 deg cone (test c; < 90 deg), e.g. to
+    predict generously on a map whose LED positions are uncertain. Sorted by pose, view, LED."""
     R, t = _as_poses(R_wh, t_wh)
     index = _check_index(index, leds_W, layout)
     lim = _limit(model, limit)
@@ -406,8 +444,12 @@ def visible_sightings_batch(
     parts = []
     for start in range(0, len(R), _CHUNK_POSES):
         Rc, tc = R[start : start + _CHUNK_POSES], t[start : start + _CHUNK_POSES]
-        pose, view, led = _candidates(model, Rc, tc, index, sel, d_H, max_range_m)
-        s = _exact(model, Rc, tc, index.leds_W, pose, view, led, lim, max_range_m)
+        pose, view, led = _candidates(
+            model, Rc, tc, index, sel, d_H, max_range_m, emission_half_angle_rad
+        )
+        s = _exact(
+            model, Rc, tc, index.leds_W, pose, view, led, lim, max_range_m, emission_half_angle_rad
+        )
         order = np.lexsort((s.led_ids, s.views, s.pose_index))
         parts.append(
             Sightings(
@@ -431,10 +473,13 @@ def visible_sightings(
     max_range_m: float | None = None,
     index: LedGridIndex | None = None,
     views: np.ndarray | None = None,
+    emission_half_angle_rad: float = EMISSION_HALF_ANGLE_RAD,
 ) -> Sightings:
     """Every (LED, view) seen from one pose world_from_head R (3,3), t (3,) (pose_index all 0);
     see ``visible_sightings_batch``. Sorted by view, then LED."""
     R = np.asarray(R_wh, dtype=float)
     if R.shape != (3, 3):
         raise ValueError(f"visible_sightings takes one pose; R has shape {R.shape}")
-    return visible_sightings_batch(model, R, t_wh, leds_W, layout, limit, max_range_m, index, views)
+    return visible_sightings_batch(
+        model, R, t_wh, leds_W, layout, limit, max_range_m, index, views, emission_half_angle_rad
+    )

@@ -183,8 +183,33 @@ def _true_poses(
     )
 
 
-def simulate_static(options: StaticOptions, progress=None) -> StaticSimulation:
-    """Simulate a campaign or validation set; ``progress(step: str)`` is called between stages."""
+@dataclass(frozen=True)
+class StaticTruth:
+    """Steps 1-2 of a static simulation (module docstring): the truth, the visible set and the
+    ideal measurements, plus the still unused 'lepd' random stream. ``simulate_static`` turns it
+    into measurements; the simulated controller (``simulate.controller``) serves the same raw
+    readings through the device protocol."""
+
+    options: StaticOptions
+    rngs: dict
+    true_leds: np.ndarray
+    geometry: HeadGeometry
+    measure: object  # (views, p_H) -> measured (u, v) through the true head
+    true_pinhole: HeadModel
+    head_model: HeadModel
+    bar: Bar | None
+    true_R: np.ndarray
+    true_t: np.ndarray
+    bar_position: np.ndarray
+    station: np.ndarray
+    orientation_deg: np.ndarray
+    seen: object  # visibility.Sightings on the true ceiling, sorted by pose, view, LED
+    uv_true: np.ndarray  # (N, 2) what the LEPD would measure without noise
+    distance: np.ndarray  # (N,) LED to lens centre, m
+
+
+def static_truth(options: StaticOptions, progress=None) -> StaticTruth:
+    """Truth, visibility and noise-free measurements (steps 1-2), ``progress(step)`` between."""
     say = progress or (lambda step: None)
     seeds = np.random.SeedSequence(options.seed).spawn(len(STREAMS))
     rngs = {name: np.random.default_rng(s) for name, s in zip(STREAMS, seeds, strict=True)}
@@ -203,13 +228,42 @@ def simulate_static(options: StaticOptions, progress=None) -> StaticSimulation:
 
     say(f"visibility: {len(true_t)} poses x 26 views")
     seen = visible_sightings_batch(true_pinhole, true_R, true_t, true_leds, layout)
-
-    say(f"measurements: {len(seen.led_ids)} sightings x {options.n_readings} DLD readings")
     p_W = true_leds[seen.led_ids]
     R = true_R[seen.pose_index]
     p_H = np.einsum("nji,nj->ni", R, p_W - true_t[seen.pose_index])
     uv_true = measure(seen.views, p_H)
     distance = np.linalg.norm(p_H - geometry.lens_centres[VIEW_LENS[seen.views]], axis=1)
+    return StaticTruth(
+        options,
+        rngs,
+        true_leds,
+        geometry,
+        measure,
+        true_pinhole,
+        head_model,
+        bar,
+        true_R,
+        true_t,
+        bar_pos,
+        station,
+        orient,
+        seen,
+        uv_true,
+        distance,
+    )
+
+
+def simulate_static(options: StaticOptions, progress=None) -> StaticSimulation:
+    """Simulate a campaign or validation set; ``progress(step: str)`` is called between stages."""
+    say = progress or (lambda step: None)
+    truth = static_truth(options, progress)
+    rngs, layout, seen = truth.rngs, options.layout, truth.seen
+    uv_true, distance = truth.uv_true, truth.distance
+    true_R, true_t, bar = truth.true_R, truth.true_t, truth.bar
+    head_model, true_leds, geometry = truth.head_model, truth.true_leds, truth.geometry
+    bar_pos, station, orient = truth.bar_position, truth.station, truth.orientation_deg
+
+    say(f"measurements: {len(seen.led_ids)} sightings x {options.n_readings} DLD readings")
     avg = lepd.measure_sightings(
         uv_true[:, 0],
         uv_true[:, 1],
@@ -379,45 +433,76 @@ def write_static_datasets(
             w.add_file(
                 "head", json.dumps(head_to_dict(sim.head_model), indent=1).encode(), "head.json"
             )
-        truth_meta = {
-            "true_head": opts.head if opts.true_head_path is None else "goniometer truth",
-            "bar_imperfect": opts.bar_imperfect,
-        }
-        if opts.true_head_path is not None:
-            truth_meta["true_head_source"] = str(opts.true_head_path)
-        if sim.bar is not None:
-            truth_meta["bar"] = {
-                "station_x_m": sim.bar.station_x_m.tolist(),
-                "station_yaw_rad": sim.bar.station_yaw_rad.tolist(),
-                "station_tilt_rad": sim.bar.station_tilt_rad.tolist(),
-                "imperfections": sim.bar.imperfections.to_dict(),
-            }
-        with DatasetWriter(
+        write_static_truth(
             tmp / TRUTH,
-            "truth",
-            f"{dataset_id}-truth",
+            opts,
+            dataset_id,
             created_by,
-            measurement_dataset_id=dataset_id,
-        ) as w:
-            w.set_metadata(truth_meta)
-            w.add_table(
-                "truth_poses", {"pose_id": pose_ids, **_pose_columns(sim.true_R, sim.true_t)}
-            )
-            w.add_table(
-                "truth_ceiling",
-                {
-                    "led_id": np.arange(n),
-                    "x": sim.true_leds[:, 0],
-                    "y": sim.true_leds[:, 1],
-                    "z": sim.true_leds[:, 2],
-                },
-            )
-            true_model = model_from_geometry(
-                sim.true_geometry, description="true head (simulation)"
-            )
-            w.add_file(
-                "head_truth",
-                json.dumps(head_to_dict(true_model), indent=1).encode(),
-                "head_truth.json",
-            )
+            sim.true_R,
+            sim.true_t,
+            sim.true_leds,
+            sim.true_geometry,
+            sim.bar,
+        )
     return Path(out)
+
+
+def write_static_truth(
+    path: str | Path,
+    opts: StaticOptions,
+    dataset_id: str,
+    created_by: str,
+    true_R: np.ndarray,
+    true_t: np.ndarray,
+    true_leds: np.ndarray,
+    true_geometry: HeadGeometry,
+    bar: Bar | None,
+    pose_ids: np.ndarray | None = None,
+    overwrite: bool = False,
+) -> None:
+    """The truth dataset of a static campaign (poses ``pose_ids``, default all) at ``path``."""
+    from hiball_graph.dataset import DatasetWriter
+
+    pose_ids = np.arange(len(true_t)) if pose_ids is None else np.asarray(pose_ids)
+    n = opts.layout.n_leds
+    truth_meta = {
+        "true_head": opts.head if opts.true_head_path is None else "goniometer truth",
+        "bar_imperfect": opts.bar_imperfect,
+    }
+    if opts.true_head_path is not None:
+        truth_meta["true_head_source"] = str(opts.true_head_path)
+    if bar is not None:
+        truth_meta["bar"] = {
+            "station_x_m": bar.station_x_m.tolist(),
+            "station_yaw_rad": bar.station_yaw_rad.tolist(),
+            "station_tilt_rad": bar.station_tilt_rad.tolist(),
+            "imperfections": bar.imperfections.to_dict(),
+        }
+    with DatasetWriter(
+        path,
+        "truth",
+        f"{dataset_id}-truth",
+        created_by,
+        measurement_dataset_id=dataset_id,
+        overwrite=overwrite,
+    ) as w:
+        w.set_metadata(truth_meta)
+        w.add_table(
+            "truth_poses",
+            {"pose_id": pose_ids, **_pose_columns(true_R[pose_ids], true_t[pose_ids])},
+        )
+        w.add_table(
+            "truth_ceiling",
+            {
+                "led_id": np.arange(n),
+                "x": true_leds[:, 0],
+                "y": true_leds[:, 1],
+                "z": true_leds[:, 2],
+            },
+        )
+        true_model = model_from_geometry(true_geometry, description="true head (simulation)")
+        w.add_file(
+            "head_truth",
+            json.dumps(head_to_dict(true_model), indent=1).encode(),
+            "head_truth.json",
+        )

@@ -1,0 +1,68 @@
+"""Shared ``--device`` options of the commands that talk to a controller (not a subcommand).
+
+``--device usb[:VID:PID[:SERIAL]]`` opens real hardware through pyusb's libusb backend;
+``--device sim[:SEED]`` builds a simulated rig (``hiball_graph.simulate.rig``) and opens its
+controller through the very same ``UsbTransport`` and pyusb code, with the rig's backend passed
+explicitly.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from hiball_graph.device.controller import Controller
+from hiball_graph.device.spec import DeviceSpec, parse_device_spec
+from hiball_graph.device.usb import UsbTransport
+
+__all__ = ["add_device_arguments", "connect", "device_spec"]
+
+
+def add_device_arguments(parser: argparse.ArgumentParser, required: bool = True) -> None:
+    g = parser.add_argument_group("device")
+    g.add_argument(
+        "--device",
+        required=required,
+        metavar="SPEC",
+        help="controller: usb[:VID:PID[:SERIAL]] (hex ids; default 1209:0001) or sim[:SEED], "
+        "a simulated rig reached through the same pyusb code",
+    )
+    g.add_argument(
+        "--timeout", type=float, default=0.5, help="seconds without data before a timeout (0.5)"
+    )
+    g.add_argument(
+        "--reconnect",
+        type=float,
+        default=10.0,
+        help="seconds to wait for an unplugged controller to come back (10)",
+    )
+    g.add_argument(
+        "--sim-faults",
+        metavar="LIST",
+        help="simulated rig only: faults to inject, kind@packet[:seconds],... with kinds "
+        "corrupt, truncate, drop, duplicate, reorder, stall, unplug, saturate",
+    )
+
+
+def device_spec(args: argparse.Namespace) -> DeviceSpec:
+    return parse_device_spec(args.device)
+
+
+def sim_faults(args: argparse.Namespace):
+    if not getattr(args, "sim_faults", None):
+        return None
+    from hiball_graph.simulate.faults import FaultPlan
+
+    return FaultPlan.parse(args.sim_faults)
+
+
+def connect(args: argparse.Namespace, spec: DeviceSpec, rig=None) -> Controller:
+    """Open the transport (the rig's backend for sim) and do the handshake."""
+    if spec.kind == "sim":
+        transport = UsbTransport(rig.vid, rig.pid, backend=rig.backend)
+    else:
+        if getattr(args, "sim_faults", None):
+            raise ValueError("--sim-faults applies to --device sim only")
+        transport = UsbTransport(spec.vid, spec.pid, spec.serial)
+    controller = Controller(transport, timeout_s=args.timeout, reconnect_s=args.reconnect)
+    controller.connect()
+    return controller

@@ -1,0 +1,393 @@
+"""The simulated controller's firmware: HBCP/1 commands in, timed DLD readings and replies out.
+
+It speaks the protocol of ``hiball_graph.device.protocol`` (the same encoder and decoder as the
+host) and takes its readings from a world (``simulate.device_world``). One DLD cycle takes
+2 t_on + overhead of device time (dark1 t_on/2, light t_on, dark2 t_on/2; thesis eq. 2.2); a
+cycle reads every sensor of its mask at once and yields one FRAME per sensor, time-stamped at
+the middle of the light phase.
+
+Clocks: with ``realtime`` the device time is the host's ``perf_counter`` since power-on and a
+frame becomes readable only once its cycle has ended (a live device at 2,000 readings/s);
+otherwise the time is virtual and advances by each cycle as the host reads (tests and captures
+run as fast as the CPU allows). The world's own clock never restarts; the device clock restarts
+at every power-on (after an unplug), as a real controller's would.
+
+The output FIFO holds ``fifo_frames`` frames; a realtime device whose host does not read fast
+enough drops frames (their sequence numbers are used up) and flags the next one OVERRUN.
+Faults (``simulate.faults``) are applied to the outgoing packets.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+
+import numpy as np
+
+from hiball_graph.device import protocol as P
+from hiball_graph.simulate.device_world import Readout
+from hiball_graph.simulate.faults import FaultPlan
+
+__all__ = ["SimController", "default_info"]
+
+
+def default_info(n_leds: int, serial: str) -> P.DeviceInfo:
+    """The simulated controller's fixed properties (device time filled in at HELLO)."""
+    return P.DeviceInfo(
+        major=P.PROTOCOL_MAJOR,
+        minor=P.PROTOCOL_MINOR,
+        n_sensors=6,
+        adc_bits=16,
+        n_leds=n_leds,
+        max_burst=255,
+        nominal_current_ma=100.0,
+        max_current_ma=400.0,
+        min_current_ma=5.0,
+        nominal_integration_s=200e-6,
+        min_integration_s=50e-6,
+        max_integration_s=1600e-6,
+        cycle_overhead_s=100e-6,
+        device_time_s=0.0,
+        serial=serial,
+        firmware="hiball-sim 1.0",
+    )
+
+
+class SimController:
+    """Firmware state machine (module docstring)."""
+
+    def __init__(
+        self,
+        world,
+        serial: str = "SIM-0",
+        realtime: bool = False,
+        faults: FaultPlan | None = None,
+        fifo_frames: int = 4096,
+        queue_limit: int = 1 << 20,
+        fault_seed: int = 0,
+        clock=time.perf_counter,
+    ) -> None:
+        self.world = world
+        self.realtime = realtime
+        self.clock = clock
+        self.info = default_info(world.layout.n_leds, serial)
+        self.faults = list((faults or FaultPlan()).faults)
+        self._fault_rng = np.random.default_rng(fault_seed)
+        self.fifo_bytes = fifo_frames * P.FRAME_PACKET_SIZE
+        self.queue_limit = queue_limit
+        self.dark_threshold = 1000.0
+        self._t0 = clock()
+        self._phys_virtual_us = 0.0  # world time in virtual mode (never restarts)
+        self.stall_until = 0.0
+        self.unplug_request: float | None = None
+        self.stats = {"frames": 0, "overruns": 0, "power_ons": 0, "faults": []}
+        self.power_on()
+
+    # -- power / clocks ----------------------------------------------------------------------
+    def power_on(self) -> None:
+        """Fresh power-up: empty queue and FIFO, sequence 0, device clock 0."""
+        self._decoder = P.StreamDecoder()
+        self._seq = 0
+        self._queue: deque[list] = deque()  # [entry, uid, repeats done]
+        self._queued = 0
+        self._fifo = bytearray()
+        self._held: bytes | None = None
+        self._overrun = False
+        self._mask = 1
+        self._ready = False
+        self._uid = 0
+        if self.realtime:
+            self._epoch_host = self.clock()
+        self._epoch_phys_us = self._phys_now_us()
+        self._vnow_us = 0.0
+        self._busy_until_us = 0.0
+        self.stats["power_ons"] += 1
+
+    def _phys_now_us(self) -> float:
+        if self.realtime:
+            return (self.clock() - self._t0) * 1e6
+        return self._phys_virtual_us
+
+    def device_now_us(self) -> float:
+        if self.realtime:
+            return (self.clock() - self._epoch_host) * 1e6
+        return self._vnow_us
+
+    # -- host -> device ------------------------------------------------------------------------
+    def receive(self, data: bytes) -> None:
+        """Bytes written by the host to the OUT endpoint."""
+        for pkt in self._decoder.feed(bytes(data)):
+            self._command(pkt)
+
+    def _reply(self, packet_fn, *args) -> None:
+        self._emit_packet(packet_fn(self._seq, *args))
+        self._seq = (self._seq + 1) & 0xFFFFFFFF
+
+    def _ack(self, pkt: P.DecodedPacket, result: int, value: int = 0) -> None:
+        self._reply(P.encode_ack, pkt.seq, pkt.ptype, result, value)
+
+    def _command(self, pkt: P.DecodedPacket) -> None:
+        T = P.PacketType
+        if pkt.ptype == T.HELLO:
+            major = pkt.payload[0] if pkt.payload else 0
+            if major != P.PROTOCOL_MAJOR:
+                self._ack(pkt, P.Result.VERSION)
+                return
+            self._ready = True
+            info = P.DeviceInfo(
+                **{**self.info.__dict__, "device_time_s": self.device_now_us() * 1e-6}
+            )
+            self._reply(P.encode_hello_reply, pkt.seq, info)
+            return
+        if pkt.ptype == T.ABORT:
+            cancelled = self._queued
+            self._queue.clear()
+            self._queued = 0
+            self._ack(pkt, P.Result.OK, cancelled)
+            return
+        if not self._ready:
+            self._ack(pkt, P.Result.NOT_READY)
+            return
+        if pkt.ptype == T.STATUS:
+            self._reply(
+                P.encode_status_reply,
+                pkt.seq,
+                self._queued,
+                self.stats["frames"],
+                self.stats["overruns"],
+                int(self.device_now_us()),
+            )
+        elif pkt.ptype == T.LIGHT:
+            led = int.from_bytes(pkt.payload[:2], "little")
+            self._ack(pkt, P.Result.OK if led < self.info.n_leds else P.Result.BAD_ARGUMENT)
+        elif pkt.ptype == T.SELECT:
+            mask = pkt.payload[0] if pkt.payload else 0
+            if not 0 < mask < 64:
+                self._ack(pkt, P.Result.BAD_ARGUMENT)
+                return
+            self._mask = mask
+            self._ack(pkt, P.Result.OK)
+        elif pkt.ptype == T.READ:
+            led, integ, cur, tag = np.frombuffer(pkt.payload, dtype="<u2,<u2,<u2,<u4")[0]
+            e = np.zeros(1, dtype=P.BURST_ENTRY_DTYPE)
+            e["led"], e["sensor_mask"], e["repeat"] = led, self._mask, 1
+            e["integration_us"], e["current_ma10"], e["tag"] = integ, cur, tag
+            self._enqueue(pkt, e)
+        elif pkt.ptype == T.BURST:
+            try:
+                entries = P.decode_burst(pkt.payload)
+            except ValueError:
+                self._ack(pkt, P.Result.BAD_ARGUMENT)
+                return
+            bad = (entries["sensor_mask"] == 0) | (entries["sensor_mask"] >= 64)
+            bad |= entries["repeat"] == 0
+            if bad.any():
+                self._ack(pkt, P.Result.BAD_ARGUMENT)
+                return
+            self._enqueue(pkt, entries)
+        else:
+            self._ack(pkt, P.Result.UNKNOWN_TYPE)
+
+    def _enqueue(self, pkt: P.DecodedPacket, entries: np.ndarray) -> None:
+        n = int(entries["repeat"].astype(np.int64).sum())
+        if self._queued + n > self.queue_limit:
+            self._ack(pkt, P.Result.QUEUE_FULL)
+            return
+        now = self.device_now_us()
+        if not self._queue:
+            self._busy_until_us = max(self._busy_until_us, now)
+        for e in entries:
+            self._uid += 1
+            self._queue.append([e, self._uid, 0])
+        self._queued += n
+        self._ack(pkt, P.Result.OK, len(entries))
+
+    # -- cycles ----------------------------------------------------------------------------------
+    def _cycle_us(self, integration_us: float) -> float:
+        return 2.0 * integration_us + self.info.cycle_overhead_s * 1e6
+
+    def _limits(self, e) -> tuple[float, float, bool]:
+        info = self.info
+        integ = float(e["integration_us"])
+        cur = float(e["current_ma10"]) / 10
+        lo_i, hi_i = info.min_integration_s * 1e6, info.max_integration_s * 1e6
+        ci = min(max(integ, lo_i), hi_i)
+        cc = min(max(cur, info.min_current_ma), info.max_current_ma) if cur > 0 else 0.0
+        return ci, cc, (ci != integ) or (cc != cur)
+
+    def _advance(self, until_us: float, max_frames: int) -> None:
+        """Run the queued cycles that end by ``until_us`` (at most ``max_frames`` frames)."""
+        rows = []
+        n_frames = 0
+        while self._queue and n_frames < max_frames:
+            item = self._queue[0]
+            e, uid, done = item
+            integ, cur, clamped = self._limits(e)
+            end = self._busy_until_us + self._cycle_us(integ)
+            if end > until_us:
+                break
+            mask = int(e["sensor_mask"])
+            for s in range(6):
+                if mask >> s & 1:
+                    rows.append((e, uid, done, s, integ, cur, clamped, self._busy_until_us + integ))
+                    n_frames += 1
+            self._busy_until_us = end
+            item[2] = done + 1
+            self._queued -= 1
+            if item[2] >= int(e["repeat"]):
+                self._queue.popleft()
+        if not self._queue and self.realtime:
+            self._busy_until_us = max(self._busy_until_us, min(until_us, self.device_now_us()))
+        if not self.realtime:
+            self._vnow_us = max(self._vnow_us, self._busy_until_us)
+            self._phys_virtual_us = self._epoch_phys_us + self._vnow_us
+        if rows:
+            self._emit_frames(rows)
+
+    def _emit_frames(self, rows: list) -> None:
+        n = len(rows)
+        info = self.info
+        led = np.array([int(r[0]["led"]) for r in rows])
+        sensor = np.array([r[3] for r in rows])
+        integ = np.array([r[4] for r in rows])
+        cur = np.array([r[5] for r in rows])
+        t_dev_us = np.array([r[7] for r in rows])
+        nominal = (np.abs(cur - info.nominal_current_ma) < 1e-9) & (
+            np.abs(integ - info.nominal_integration_s * 1e6) < 1e-6
+        )
+        on_chain = led < info.n_leds
+        readout = Readout(
+            led=np.where(on_chain, led, 0),
+            sensor=sensor,
+            intensity=np.where(on_chain, cur / info.nominal_current_ma, 0.0),
+            integration_scale=integ / (info.nominal_integration_s * 1e6),
+            time_s=(t_dev_us + self._epoch_phys_us) * 1e-6,
+            burst=np.array([r[1] for r in rows]),
+            repeat=np.array([r[2] for r in rows]),
+            length=np.array([int(r[0]["repeat"]) for r in rows]),
+            nominal=nominal,
+        )
+        raw = self.world.readings(readout)  # (n, 3, 4)
+        frames = np.zeros(n, dtype=P.FRAME_DTYPE)
+        frames["tag"] = [int(r[0]["tag"]) for r in rows]
+        frames["repeat"] = readout.repeat
+        frames["led"] = led
+        frames["sensor"] = sensor
+        frames["integration_us"] = np.round(integ)
+        frames["current_ma10"] = np.round(cur * 10)
+        frames["time_us"] = np.round(t_dev_us)
+        frames["dark1"], frames["light"], frames["dark2"] = raw[:, 0], raw[:, 1], raw[:, 2]
+        self._apply_saturation_faults(frames)
+        m = raw[:, 1].astype(float) - (raw[:, 0].astype(float) + raw[:, 2]) / 2
+        dark = (m[:, 0] + m[:, 1] < self.dark_threshold) | (m[:, 2] + m[:, 3] < self.dark_threshold)
+        sat = (frames["light"].max(axis=1) >= 65535) | (frames["dark1"].max(axis=1) >= 65535)
+        sat |= frames["dark2"].max(axis=1) >= 65535
+        status = np.where(sat, P.Status.SATURATED, 0) | np.where(dark, P.Status.TOO_DARK, 0)
+        status |= np.where(~on_chain, P.Status.NO_LED, 0)
+        status |= np.where([r[6] for r in rows], P.Status.CLAMPED, 0)
+        frames["status"] = status
+        self._emit_frame_packets(frames)
+
+    def _apply_saturation_faults(self, frames: np.ndarray) -> None:
+        lo, hi = self._seq, self._seq + len(frames)
+        for f in list(self.faults):
+            if f.kind == "saturate" and f.at_packet < hi:
+                k = max(f.at_packet - lo, 0)
+                frames["light"][k, 1] = 65535
+                self.faults.remove(f)
+                self.stats["faults"].append(("saturate", lo + k))
+
+    def _emit_frame_packets(self, frames: np.ndarray) -> None:
+        n = len(frames)
+        size = P.FRAME_PACKET_SIZE
+        if self.realtime and len(self._fifo) + n * size > self.fifo_bytes:
+            room = max(0, (self.fifo_bytes - len(self._fifo)) // size)
+            dropped = n - room
+            self.stats["overruns"] += dropped
+            self._seq = (self._seq + dropped) & 0xFFFFFFFF  # dropped frames used their numbers
+            frames = frames[dropped:]
+            self._overrun = True
+            n = len(frames)
+            if n == 0:
+                return
+        if self._overrun:
+            frames["status"][0] |= P.Status.OVERRUN
+            self._overrun = False
+        data = P.encode_frames(self._seq, frames)
+        first = self._seq
+        self._seq = (self._seq + n) & 0xFFFFFFFF
+        self.stats["frames"] += n
+        hit = [f for f in self.faults if f.kind != "saturate" and f.at_packet < first + n]
+        if not hit and self._held is None:
+            self._fifo += data
+            return
+        for k in range(n):
+            self._emit_packet(data[k * size : (k + 1) * size], first + k)
+
+    def _emit_packet(self, packet: bytes, seq: int | None = None) -> None:
+        """Queue one outgoing packet, applying the transport faults due at it."""
+        seq = self._seq if seq is None else seq
+        for f in list(self.faults):
+            if f.kind == "saturate" or f.at_packet > seq:
+                continue
+            self.faults.remove(f)
+            self.stats["faults"].append((f.kind, seq))
+            if f.kind == "corrupt":
+                b = bytearray(packet)
+                i = int(self._fault_rng.integers(len(b)))
+                b[i] ^= 1 << int(self._fault_rng.integers(8))
+                packet = bytes(b)
+            elif f.kind == "truncate":
+                packet = packet[: int(self._fault_rng.integers(1, len(packet)))]
+            elif f.kind == "drop":
+                return
+            elif f.kind == "duplicate":
+                self._fifo += packet
+            elif f.kind == "reorder":
+                self._held = packet
+                return
+            elif f.kind == "stall":
+                self.stall_until = self.clock() + f.duration_s
+            elif f.kind == "unplug":
+                self.unplug_request = f.duration_s
+        self._fifo += packet
+        if self._held is not None and packet is not self._held:
+            self._fifo += self._held
+            self._held = None
+
+    # -- device -> host ----------------------------------------------------------------------------
+    def transmit(self, max_bytes: int, timeout_s: float) -> bytes | None:
+        """Up to ``max_bytes`` for the IN endpoint, waiting up to ``timeout_s``; None: timeout."""
+        deadline = self.clock() + timeout_s
+        frames_wanted = max(1, max_bytes // P.FRAME_PACKET_SIZE)
+        while True:
+            now = self.clock()
+            if self.unplug_request is not None:
+                return None  # the backend handles the unplug
+            if now < self.stall_until:
+                time.sleep(max(0.0, min(self.stall_until, deadline) - now))
+                if self.clock() >= deadline:
+                    return None
+                continue
+            if self.realtime:
+                self._advance(self.device_now_us(), frames_wanted)
+            elif len(self._fifo) < max_bytes:
+                self._advance(float("inf"), frames_wanted)
+            if self._fifo:
+                out = bytes(self._fifo[:max_bytes])
+                del self._fifo[:max_bytes]
+                return out
+            if self.unplug_request is not None:
+                return None
+            if now >= deadline:
+                return None
+            if self.realtime and self._queue:
+                e = self._queue[0][0]
+                integ = self._limits(e)[0]
+                due = (self._busy_until_us + self._cycle_us(integ)) * 1e-6 + self._epoch_host
+                time.sleep(max(0.0, min(due, deadline) - self.clock()))
+            else:
+                # nothing queued: a short wait (virtual mode does not spin for the whole timeout)
+                time.sleep(min(max(deadline - now, 0.0), 0.002 if not self.realtime else 0.005))
+                if not self.realtime:
+                    return None
