@@ -22,6 +22,7 @@ SUBCOMMANDS: dict[str, str] = {
     "check": "check_dataset",
     "plan": "plan",
     "capture": "capture",
+    "record": "record",
 }
 
 

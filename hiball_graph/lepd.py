@@ -66,6 +66,7 @@ fewer than ``min_valid_readings`` valid readings is flagged invalid.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -79,6 +80,7 @@ __all__ = [
     "average_readings",
     "centroid_from_currents",
     "centroid_sigma",
+    "corrected_current_sigma",
     "current_noise_sigma",
     "currents_from_centroid",
     "dld_combine",
@@ -363,16 +365,22 @@ def sigma_from_signal(
     """
     cfg = config or LepdConfig()
     s = np.asarray(signal_sum, dtype=float)
-    sc0 = cfg.sigma_nominal * cfg.signal_nominal / np.sqrt(2.0)
-    if integration_scale == 1.0:
-        sc = sc0
-    else:
-        r2 = cfg.read_noise**2
-        k = max((sc0**2 - 1.5 * r2 - _QUANT_VAR_DLD) / 2.0, 0.0)
-        sc = np.sqrt(1.5 * r2 + _QUANT_VAR_DLD + 2.0 * k * integration_scale)
+    sc = corrected_current_sigma(cfg, integration_scale)
     with np.errstate(divide="ignore", invalid="ignore"):
-        out = np.sqrt(2.0) * sc / s
+        out = math.sqrt(2.0) * sc / s
     return np.where(s > 0, out, np.nan)
+
+
+def corrected_current_sigma(config: LepdConfig, integration_scale: float = 1.0) -> float:
+    """σ_c(τ) (counts) of a DLD-corrected current at the sensor centre, at integration scale τ
+    (``sigma_from_signal``); a Python float, so that scalar code can use it unchanged."""
+    cfg = config
+    sc0 = cfg.sigma_nominal * cfg.signal_nominal / math.sqrt(2.0)
+    if integration_scale == 1.0:
+        return sc0
+    r2 = cfg.read_noise**2
+    k = max((sc0**2 - 1.5 * r2 - _QUANT_VAR_DLD) / 2.0, 0.0)
+    return math.sqrt(1.5 * r2 + _QUANT_VAR_DLD + 2.0 * k * integration_scale)
 
 
 # --------------------------------------------------------------------------------------------

@@ -63,9 +63,11 @@ def _placements(args, layout):
     if args.positions not in (14, 22, 27):
         raise ValueError(f"--positions: the thesis's sets have 14, 22 or 27, not {args.positions}")
     return np.array(
-        [(p.x, p.y, p.yaw_rad, p.z) for p in thesis_positions(layout.extent_m(), -args.depth,
-                                                              args.positions)]
-    )  # fmt: skip
+        [
+            (p.x, p.y, p.yaw_rad, p.z)
+            for p in thesis_positions(layout.extent_m(), -args.depth, args.positions)
+        ]
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -152,22 +154,28 @@ def run(args: argparse.Namespace) -> int:
         out.mkdir(parents=True, exist_ok=True)
         journal = Journal.create(journal_path, header)
         done, attempts = set(), {}
-    capture = StaticCapture(controller, operator, head, layout, stations, journal, options,
-                            progress=say)  # fmt: skip
+    capture = StaticCapture(
+        controller, operator, head, layout, stations, journal, options, progress=say
+    )
     start = time.perf_counter()
     try:
         counts = capture.run(done, attempts)
     except (CaptureError, DeviceLost) as exc:
         journal.close()
         controller.close()
-        print(f"hiball capture: {exc}; everything measured so far is in {journal_path}: "
-              "fix the cause and rerun with --resume", file=sys.stderr)  # fmt: skip
+        print(
+            f"hiball capture: {exc}; everything measured so far is in {journal_path}: "
+            "fix the cause and rerun with --resume",
+            file=sys.stderr,
+        )
         return 1
     except KeyboardInterrupt:
         journal.close()
         controller.close()
-        print(f"hiball capture: interrupted; rerun with --resume to continue ({journal_path})",
-              file=sys.stderr)  # fmt: skip
+        print(
+            f"hiball capture: interrupted; rerun with --resume to continue ({journal_path})",
+            file=sys.stderr,
+        )
         return 130
     journal.close()
     controller.close()

@@ -19,17 +19,21 @@ import numpy as np
 
 from hiball_graph.fileio import json_safe
 
-HELP = "track a trajectory dataset online (iSAM2 fixed-lag or SCAAT) and report (SPEC §5)"
+HELP = (
+    "track a trajectory dataset online (iSAM2 fixed-lag or SCAAT) and report (SPEC §5); "
+    "or live: --device SPEC, --replay DATASET [--realtime]"
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("dataset", help="trajectory dataset (OUT or OUT/measurements)")
+    parser.add_argument("dataset", nargs="?", help="trajectory dataset (OUT or OUT/measurements)")
     parser.add_argument(
-        "--ceiling", required=True, help="ceiling map CSV (led_id,x,y,z[,sx,sy,sz])"
+        "--ceiling",
+        help="ceiling map CSV (led_id,x,y,z[,sx,sy,sz]); required for a DATASET",
     )
     parser.add_argument("--head", help="head model JSON (default: the dataset's head.json)")
     parser.add_argument("--method", choices=("isam2", "scaat"), default="isam2")
-    parser.add_argument("-o", "--out", required=True, type=Path, help="output directory")
+    parser.add_argument("-o", "--out", type=Path, help="output directory (required for a DATASET)")
     parser.add_argument("--truth", help="truth dataset (default: OUT/truth beside the dataset)")
     parser.add_argument(
         "--q-v", type=float, default=0.03, help="white acceleration (m/s)^2/s (default 0.03)"
@@ -50,6 +54,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--relinearize", action="store_true", help="iSAM2: enable relinearization (off by default)"
     )
     parser.add_argument("--no-rrd", action="store_true", help="skip the rerun recording")
+    from hiball_graph.commands.track_live import add_live_arguments
+
+    add_live_arguments(parser)
 
 
 def _poses_csv(run) -> str:
@@ -92,6 +99,14 @@ def _map_changes_csv(changes) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.device or args.replay:  # live: hiball_graph/commands/track_live.py
+        from hiball_graph.commands.track_live import run_session
+
+        if args.dataset:
+            raise ValueError("give a DATASET, --device or --replay, not several")
+        return run_session(args, args.record)
+    if not (args.dataset and args.ceiling and args.out):
+        raise ValueError("a DATASET needs --ceiling and -o (or use --device / --replay)")
     from hiball_graph.commands.validate import _load_head
     from hiball_graph.dataset import (
         check_truth,

@@ -287,10 +287,19 @@ class StaticCapture:
             todo = failed
         for led, view in todo:
             self.journal.append(
-                {"type": "gap", "pose": self._pose, "attempt": self._attempt,
-                 "cause": "abandoned", "t0": None, "t1": None, "lost": repeat, "led": led,
-                 "view": view, "detail": f"no complete reading after {self.options.retries} retries"}
-            )  # fmt: skip
+                {
+                    "type": "gap",
+                    "pose": self._pose,
+                    "attempt": self._attempt,
+                    "cause": "abandoned",
+                    "t0": None,
+                    "t1": None,
+                    "lost": repeat,
+                    "led": led,
+                    "view": view,
+                    "detail": f"no complete reading after {self.options.retries} retries",
+                }
+            )
             self.counts["gaps"] += 1
         return out
 
@@ -384,17 +393,27 @@ class StaticCapture:
             n_bad = o.n_readings - int(avg.n_used[0])
             t_first = float(frames.time_s[order][0])
             if n_bad:
-                sat = int(np.count_nonzero(
-                    np.max(np.stack([data["dark1"], data["light"], data["dark2"]]), axis=(0, 2))
-                    >= self.cfg.full_scale
-                ))  # fmt: skip
+                sat = int(
+                    np.count_nonzero(
+                        np.max(np.stack([data["dark1"], data["light"], data["dark2"]]), axis=(0, 2))
+                        >= self.cfg.full_scale
+                    )
+                )
                 cause = "saturated" if sat else "rejected"
                 self.journal.append(
-                    {"type": "gap", "pose": st.pose_id, "attempt": self._attempt, "cause": cause,
-                     "t0": t_first, "t1": float(frames.time_s[order][-1]), "lost": n_bad,
-                     "led": led, "view": view,
-                     "detail": f"{n_bad} of {o.n_readings} readings rejected ({sat} saturated)"}
-                )  # fmt: skip
+                    {
+                        "type": "gap",
+                        "pose": st.pose_id,
+                        "attempt": self._attempt,
+                        "cause": cause,
+                        "t0": t_first,
+                        "t1": float(frames.time_s[order][-1]),
+                        "lost": n_bad,
+                        "led": led,
+                        "view": view,
+                        "detail": f"{n_bad} of {o.n_readings} readings rejected ({sat} saturated)",
+                    }
+                )
                 self.counts["gaps"] += 1
             ok = bool(avg.valid[0]) and abs(avg.u[0]) <= 1.0 and abs(avg.v[0]) <= 1.0
             if not ok:
@@ -431,10 +450,15 @@ class StaticCapture:
         if not np.all(np.isfinite(res.t)):
             raise CaptureError(f"pose {st.pose_id}: pose from the sightings failed ({res.message})")
         self.journal.append(
-            {"type": "pose_end", "pose": st.pose_id, "attempt": self._attempt,
-             "R": np.asarray(res.R).reshape(-1).tolist(), "t": np.asarray(res.t).tolist(),
-             "n_sightings": len(rows)}
-        )  # fmt: skip
+            {
+                "type": "pose_end",
+                "pose": st.pose_id,
+                "attempt": self._attempt,
+                "R": np.asarray(res.R).reshape(-1).tolist(),
+                "t": np.asarray(res.t).tolist(),
+                "n_sightings": len(rows),
+            }
+        )
         self.journal.sync()
         return np.asarray(res.R), np.asarray(res.t)
 
@@ -447,9 +471,13 @@ class StaticCapture:
             self._pose = st.pose_id
             self._attempt = attempts.get(st.pose_id, -1) + 1
             self.journal.append(
-                {"type": "pose_start", "pose": st.pose_id, "attempt": self._attempt,
-                 "station": st.to_dict()}
-            )  # fmt: skip
+                {
+                    "type": "pose_start",
+                    "pose": st.pose_id,
+                    "attempt": self._attempt,
+                    "station": st.to_dict(),
+                }
+            )
             # prior: the station's pose on a nominal bar at the plan's placement
             self._station(st, (st.prior_R, st.prior_t))
             self.progress(
@@ -604,8 +632,9 @@ def finalize_capture(journal_path: Path, out: Path, overwrite: bool = False) -> 
             "stations_remeasured": sum(1 for p in final.values() if p > 0),
         },
     }
-    with DatasetWriter(out, "campaign", header["dataset_id"], header["created_by"],
-                       overwrite=overwrite) as w:  # fmt: skip
+    with DatasetWriter(
+        out, "campaign", header["dataset_id"], header["created_by"], overwrite=overwrite
+    ) as w:
         w.set_metadata(metadata)
         w.add_table(
             "sightings",
@@ -643,9 +672,13 @@ def finalize_capture(journal_path: Path, out: Path, overwrite: bool = False) -> 
         )
         w.add_table(
             "nominal_ceiling",
-            {"led_id": np.arange(layout.n_leds), "x": nominal[:, 0], "y": nominal[:, 1],
-             "z": nominal[:, 2]},
-        )  # fmt: skip
+            {
+                "led_id": np.arange(layout.n_leds),
+                "x": nominal[:, 0],
+                "y": nominal[:, 1],
+                "z": nominal[:, 2],
+            },
+        )
         w.add_file("head", header["head_json"].encode(), "head.json")
         log = ["sighting_id,pose_id,led_id,view,t,current_ma,integration_s"]
         for i, r in enumerate(sightings):

@@ -28,10 +28,9 @@ Device times (``Frames.time_s``) are in seconds on this continuous device timeli
 
 from __future__ import annotations
 
-import itertools
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -89,7 +88,8 @@ class Gap:
 
     t_start_s / t_end_s: device times (s) of the last good frame before and the first good
     frame after, NaN when unknown; host_time_s when it was detected; lost: frames missing;
-    tags: the requests affected (when known); detail: free text.
+    tags: the requests affected (when known); detail: free text; led, view: the reading's, when
+    the gap is one reading (-1 otherwise).
     """
 
     cause: str
@@ -99,6 +99,8 @@ class Gap:
     lost: int
     tags: tuple[int, ...] = ()
     detail: str = ""
+    led: int = -1
+    view: int = -1
 
 
 @dataclass(frozen=True)
@@ -541,13 +543,20 @@ class Controller:
         frames = Frames(data, seq, time_s, arrival)
         self.counters["frames"] += len(data)
         # credit to requests; a frame of a later request closes the earlier ones
-        tags = data["tag"].astype(np.int64)
-        keep = np.ones(len(data), dtype=bool)
-        bounds = np.flatnonzero(np.r_[True, tags[1:] != tags[:-1], True])
-        for a, b in itertools.pairwise(bounds):
-            tag = int(tags[a])
+        tags = data["tag"].tolist()
+        keep = None
+        n = len(tags)
+        b = 0
+        while b < n:
+            a = b
+            tag = tags[a]
+            b = a + 1
+            while b < n and tags[b] == tag:
+                b += 1
             p = self._pending.get(tag)
             if p is None:  # its request already finished (aborted, timed out): not passed on
+                if keep is None:
+                    keep = np.ones(n, dtype=bool)
                 keep[a:b] = False
                 self.counters["unknown_tag"] += b - a
                 self._gap("late", 0, (tag,), f"{b - a} frames of a finished request discarded")
@@ -567,13 +576,11 @@ class Controller:
             still_open = []
             for gi, fi in self._open_gaps:
                 if fi < len(time_s):
-                    g = self._gaps[gi]
-                    self._gaps[gi] = Gap(g.cause, g.t_start_s, float(time_s[fi]), g.host_time_s,
-                                         g.lost, g.tags, g.detail)  # fmt: skip
+                    self._gaps[gi] = replace(self._gaps[gi], t_end_s=float(time_s[fi]))
                 else:
                     still_open.append((gi, 0))
             self._open_gaps = still_open
-        if not keep.all():
+        if keep is not None:
             frames = Frames(data[keep], seq[keep], time_s[keep], arrival[keep])
         return frames
 

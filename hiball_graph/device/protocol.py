@@ -321,8 +321,9 @@ def encode_frames(first_seq: int, frames: np.ndarray) -> bytes:
     header and payload; one CRC per packet)."""
     n = len(frames)
     rec = np.empty(n, dtype=[("head", "V10"), ("payload", FRAME_DTYPE), ("crc", "<u4")])
-    head = np.empty(n, dtype=[("magic", "S2"), ("ver", "u1"), ("type", "u1"), ("seq", "<u4"),
-                              ("len", "<u2")])  # fmt: skip
+    head = np.empty(
+        n, dtype=[("magic", "S2"), ("ver", "u1"), ("type", "u1"), ("seq", "<u4"), ("len", "<u2")]
+    )
     head["magic"] = MAGIC
     head["ver"] = PROTOCOL_MAJOR
     head["type"] = PacketType.FRAME

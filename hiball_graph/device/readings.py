@@ -10,13 +10,21 @@ same raw readings to the last bit). The σ of a single reading comes from its me
 
 from __future__ import annotations
 
+import math
+import struct
 from dataclasses import dataclass
 
 import numpy as np
 
 from hiball_graph import lepd
 
-__all__ = ["FrameReadings", "average_burst", "dld_of_frames", "frame_readings"]
+__all__ = [
+    "FrameReadings",
+    "average_burst",
+    "dld_of_frames",
+    "frame_reading_one",
+    "frame_readings",
+]
 
 
 def dld_of_frames(data: np.ndarray, as_burst: bool = False) -> lepd.DldReadings:
@@ -89,3 +97,39 @@ def average_burst(data: np.ndarray, config: lepd.LepdConfig | None = None) -> le
     ok = lepd.reading_valid(raw, cfg, cur)
     u, v = cur.centroid()
     return lepd.average_readings(u, v, ok, cfg.min_valid_readings)
+
+
+def frame_reading_one(
+    frame, config: lepd.LepdConfig | None = None, nominal_integration_s: float | None = None
+) -> tuple[float, float, float, bool, bool, float, float]:
+    """``frame_readings`` of one FRAME record in scalar Python, bit for bit the same values:
+    (u, v, signal, valid, saturated, peak, sigma). The DLD sums are exact in float32 and float64
+    alike (halves of 16-bit counts), and a float64 quotient of float32 operands rounded to
+    float32 is the float32 quotient (53 >= 2 x 24 + 2 bits), so rounding the float64 result
+    reproduces numpy's float32 arithmetic."""
+    cfg = config or lepd.LepdConfig()
+    d1 = frame["dark1"].tolist()
+    li = frame["light"].tolist()
+    d2 = frame["dark2"].tolist()
+    fs = cfg.full_scale
+    peak = max(li)
+    sat = peak >= fs or max(d1) >= fs or max(d2) >= fs
+    m = [li[k] - (d1[k] + d2[k]) * 0.5 for k in range(4)]
+    sx, sy = m[0] + m[1], m[2] + m[3]
+    f32 = _f32
+    u = f32((m[1] - m[0]) / sx) if sx != 0 else math.nan
+    v = f32((m[3] - m[2]) / sy) if sy != 0 else math.nan
+    ok = not sat and sx >= cfg.min_signal and sy >= cfg.min_signal
+    signal = float(min(sx, sy))
+    sigma = math.nan
+    if ok:
+        tau = 1.0
+        if nominal_integration_s:
+            tau = float(frame["integration_us"]) * 1e-6 / nominal_integration_s
+        if signal > 0:
+            sigma = math.sqrt(2.0) * lepd.corrected_current_sigma(cfg, tau) / signal
+    return u, v, signal, ok, bool(sat), float(peak), sigma
+
+
+def _f32(x: float) -> float:
+    return struct.unpack("f", struct.pack("f", x))[0]

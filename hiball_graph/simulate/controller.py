@@ -63,7 +63,7 @@ class SimController:
         realtime: bool = False,
         faults: FaultPlan | None = None,
         fifo_frames: int = 4096,
-        queue_limit: int = 1 << 20,
+        queue_limit: int = 1 << 22,  # frames
         fault_seed: int = 0,
         clock=time.perf_counter,
     ) -> None:
@@ -88,7 +88,7 @@ class SimController:
         """Fresh power-up: empty queue and FIFO, sequence 0, device clock 0."""
         self._decoder = P.StreamDecoder()
         self._seq = 0
-        self._queue: deque[list] = deque()  # [entry, uid, repeats done]
+        self._sched: deque[list] = deque()  # [due us (n,), frames (n,), next index]
         self._queued = 0
         self._fifo = bytearray()
         self._held: bytes | None = None
@@ -141,8 +141,9 @@ class SimController:
             return
         if pkt.ptype == T.ABORT:
             cancelled = self._queued
-            self._queue.clear()
+            self._sched.clear()
             self._queued = 0
+            self._busy_until_us = self.device_now_us()
             self._ack(pkt, P.Result.OK, cancelled)
             return
         if not self._ready:
@@ -189,104 +190,114 @@ class SimController:
             self._ack(pkt, P.Result.UNKNOWN_TYPE)
 
     def _enqueue(self, pkt: P.DecodedPacket, entries: np.ndarray) -> None:
-        n = int(entries["repeat"].astype(np.int64).sum())
-        if self._queued + n > self.queue_limit:
+        """Schedule the entries' cycles after the ones already queued and compute their readings
+        now (the world is deterministic, so a reading can be computed before its time); they
+        are released as their cycles end."""
+        bits = (entries["sensor_mask"].astype(np.int64)[:, None] >> np.arange(6)) & 1
+        n_frames = int((entries["repeat"].astype(np.int64) * bits.sum(axis=1)).sum())
+        if self._queued + n_frames > self.queue_limit:
             self._ack(pkt, P.Result.QUEUE_FULL)
             return
-        now = self.device_now_us()
-        if not self._queue:
-            self._busy_until_us = max(self._busy_until_us, now)
-        for e in entries:
-            self._uid += 1
-            self._queue.append([e, self._uid, 0])
-        self._queued += n
+        start = max(self._busy_until_us, self.device_now_us())
+        due, frames = self._compute(entries, start)
+        self._busy_until_us = float(due[-1]) if len(due) else start
+        self._sched.append([due, frames, 0])
+        self._queued += n_frames
         self._ack(pkt, P.Result.OK, len(entries))
 
     # -- cycles ----------------------------------------------------------------------------------
-    def _cycle_us(self, integration_us: float) -> float:
-        return 2.0 * integration_us + self.info.cycle_overhead_s * 1e6
-
-    def _limits(self, e) -> tuple[float, float, bool]:
+    def _compute(self, entries: np.ndarray, start_us: float) -> tuple[np.ndarray, np.ndarray]:
+        """Frames (FRAME_DTYPE) of every cycle of ``entries`` run back to back from ``start_us``
+        and the device time (us) each becomes available (the end of its cycle)."""
         info = self.info
-        integ = float(e["integration_us"])
-        cur = float(e["current_ma10"]) / 10
-        lo_i, hi_i = info.min_integration_s * 1e6, info.max_integration_s * 1e6
-        ci = min(max(integ, lo_i), hi_i)
-        cc = min(max(cur, info.min_current_ma), info.max_current_ma) if cur > 0 else 0.0
-        return ci, cc, (ci != integ) or (cc != cur)
-
-    def _advance(self, until_us: float, max_frames: int) -> None:
-        """Run the queued cycles that end by ``until_us`` (at most ``max_frames`` frames)."""
-        rows = []
-        n_frames = 0
-        while self._queue and n_frames < max_frames:
-            item = self._queue[0]
-            e, uid, done = item
-            integ, cur, clamped = self._limits(e)
-            end = self._busy_until_us + self._cycle_us(integ)
-            if end > until_us:
-                break
-            mask = int(e["sensor_mask"])
-            for s in range(6):
-                if mask >> s & 1:
-                    rows.append((e, uid, done, s, integ, cur, clamped, self._busy_until_us + integ))
-                    n_frames += 1
-            self._busy_until_us = end
-            item[2] = done + 1
-            self._queued -= 1
-            if item[2] >= int(e["repeat"]):
-                self._queue.popleft()
-        if not self._queue and self.realtime:
-            self._busy_until_us = max(self._busy_until_us, min(until_us, self.device_now_us()))
-        if not self.realtime:
-            self._vnow_us = max(self._vnow_us, self._busy_until_us)
-            self._phys_virtual_us = self._epoch_phys_us + self._vnow_us
-        if rows:
-            self._emit_frames(rows)
-
-    def _emit_frames(self, rows: list) -> None:
-        n = len(rows)
-        info = self.info
-        led = np.array([int(r[0]["led"]) for r in rows])
-        sensor = np.array([r[3] for r in rows])
-        integ = np.array([r[4] for r in rows])
-        cur = np.array([r[5] for r in rows])
-        t_dev_us = np.array([r[7] for r in rows])
-        nominal = (np.abs(cur - info.nominal_current_ma) < 1e-9) & (
-            np.abs(integ - info.nominal_integration_s * 1e6) < 1e-6
-        )
+        integ_req = entries["integration_us"].astype(float)
+        cur_req = entries["current_ma10"].astype(float) / 10
+        integ = np.clip(integ_req, info.min_integration_s * 1e6, info.max_integration_s * 1e6)
+        cur = np.where(cur_req > 0, np.clip(cur_req, info.min_current_ma, info.max_current_ma), 0.0)
+        clamped = (integ != integ_req) | (cur != cur_req)
+        rep = entries["repeat"].astype(np.int64)
+        ent = np.repeat(np.arange(len(entries)), rep)  # entry of each cycle
+        first = np.cumsum(rep) - rep
+        rep_idx = np.arange(len(ent)) - first[ent]
+        cycle = 2.0 * integ[ent] + info.cycle_overhead_s * 1e6
+        end = start_us + np.cumsum(cycle)
+        begin = end - cycle
+        masks = entries["sensor_mask"].astype(np.int64)[ent]
+        bits = (masks[:, None] >> np.arange(6)) & 1  # (cycles, 6)
+        cyc, sensor = np.nonzero(bits)  # one frame per (cycle, sensor), in cycle order
+        e = ent[cyc]
+        uids = self._uid + 1 + np.arange(len(entries))
+        self._uid += len(entries)
+        led = entries["led"].astype(np.int64)[e]
         on_chain = led < info.n_leds
+        t_dev = begin[cyc] + integ[e]  # middle of the light phase
+        nominal = (np.abs(cur[e] - info.nominal_current_ma) < 1e-9) & (
+            np.abs(integ[e] - info.nominal_integration_s * 1e6) < 1e-6
+        )
         readout = Readout(
             led=np.where(on_chain, led, 0),
             sensor=sensor,
-            intensity=np.where(on_chain, cur / info.nominal_current_ma, 0.0),
-            integration_scale=integ / (info.nominal_integration_s * 1e6),
-            time_s=(t_dev_us + self._epoch_phys_us) * 1e-6,
-            burst=np.array([r[1] for r in rows]),
-            repeat=np.array([r[2] for r in rows]),
-            length=np.array([int(r[0]["repeat"]) for r in rows]),
+            intensity=np.where(on_chain, cur[e] / info.nominal_current_ma, 0.0),
+            integration_scale=integ[e] / (info.nominal_integration_s * 1e6),
+            time_s=(t_dev + self._epoch_phys_us) * 1e-6,
+            burst=uids[e],
+            repeat=rep_idx[cyc],
+            length=rep[e],
             nominal=nominal,
         )
         raw = self.world.readings(readout)  # (n, 3, 4)
+        n = len(led)
         frames = np.zeros(n, dtype=P.FRAME_DTYPE)
-        frames["tag"] = [int(r[0]["tag"]) for r in rows]
-        frames["repeat"] = readout.repeat
+        frames["tag"] = entries["tag"][e]
+        frames["repeat"] = rep_idx[cyc]
         frames["led"] = led
         frames["sensor"] = sensor
-        frames["integration_us"] = np.round(integ)
-        frames["current_ma10"] = np.round(cur * 10)
-        frames["time_us"] = np.round(t_dev_us)
+        frames["integration_us"] = np.round(integ[e])
+        frames["current_ma10"] = np.round(cur[e] * 10)
+        frames["time_us"] = np.round(t_dev)
         frames["dark1"], frames["light"], frames["dark2"] = raw[:, 0], raw[:, 1], raw[:, 2]
-        self._apply_saturation_faults(frames)
         m = raw[:, 1].astype(float) - (raw[:, 0].astype(float) + raw[:, 2]) / 2
         dark = (m[:, 0] + m[:, 1] < self.dark_threshold) | (m[:, 2] + m[:, 3] < self.dark_threshold)
-        sat = (frames["light"].max(axis=1) >= 65535) | (frames["dark1"].max(axis=1) >= 65535)
-        sat |= frames["dark2"].max(axis=1) >= 65535
+        sat = raw.reshape(n, 12).max(axis=1) >= 65535
         status = np.where(sat, P.Status.SATURATED, 0) | np.where(dark, P.Status.TOO_DARK, 0)
         status |= np.where(~on_chain, P.Status.NO_LED, 0)
-        status |= np.where([r[6] for r in rows], P.Status.CLAMPED, 0)
+        status |= np.where(clamped[e], P.Status.CLAMPED, 0)
         frames["status"] = status
+        return end[cyc], frames
+
+    def _release(self, until_us: float, max_frames: int) -> None:
+        """Send the computed frames whose cycles have ended by ``until_us`` (at most
+        ``max_frames``), in order."""
+        out = []
+        n = 0
+        while self._sched and n < max_frames:
+            item = self._sched[0]
+            due, frames, pos = item
+            k = int(np.searchsorted(due, until_us, side="right"))
+            k = min(k, pos + max_frames - n)
+            if k <= pos:
+                break
+            out.append(frames[pos:k])
+            n += k - pos
+            if not self.realtime:
+                self._vnow_us = max(self._vnow_us, float(due[k - 1]))
+            item[2] = k
+            if k == len(due):
+                self._sched.popleft()
+        if not out:
+            return
+        frames = np.concatenate(out) if len(out) > 1 else out[0].copy()
+        self._queued -= len(frames)
+        if not self.realtime:
+            self._phys_virtual_us = self._epoch_phys_us + self._vnow_us
+        self._apply_saturation_faults(frames)
         self._emit_frame_packets(frames)
+
+    def _next_due_us(self) -> float | None:
+        if not self._sched:
+            return None
+        due, _frames, pos = self._sched[0]
+        return float(due[pos])
 
     def _apply_saturation_faults(self, frames: np.ndarray) -> None:
         lo, hi = self._seq, self._seq + len(frames)
@@ -369,25 +380,21 @@ class SimController:
                 if self.clock() >= deadline:
                     return None
                 continue
-            if self.realtime:
-                self._advance(self.device_now_us(), frames_wanted)
-            elif len(self._fifo) < max_bytes:
-                self._advance(float("inf"), frames_wanted)
+            if len(self._fifo) < max_bytes:
+                until = self.device_now_us() if self.realtime else float("inf")
+                self._release(until, frames_wanted)
             if self._fifo:
                 out = bytes(self._fifo[:max_bytes])
                 del self._fifo[:max_bytes]
                 return out
-            if self.unplug_request is not None:
+            if self.unplug_request is not None or now >= deadline:
                 return None
-            if now >= deadline:
-                return None
-            if self.realtime and self._queue:
-                e = self._queue[0][0]
-                integ = self._limits(e)[0]
-                due = (self._busy_until_us + self._cycle_us(integ)) * 1e-6 + self._epoch_host
-                time.sleep(max(0.0, min(due, deadline) - self.clock()))
+            due = self._next_due_us()
+            if self.realtime and due is not None:
+                wake = due * 1e-6 + self._epoch_host
+                time.sleep(max(0.0, min(wake, deadline) - self.clock()))
             else:
                 # nothing queued: a short wait (virtual mode does not spin for the whole timeout)
-                time.sleep(min(max(deadline - now, 0.0), 0.002 if not self.realtime else 0.005))
+                time.sleep(min(max(deadline - now, 0.0), 0.005 if self.realtime else 0.002))
                 if not self.realtime:
                     return None

@@ -12,8 +12,8 @@ Two worlds, both built from the simulator's own truth (truth first, seeded strea
   reproduces the simulator's dataset to the last bit. Any other reading (another exposure, a
   repeat, a probe) draws fresh noise from the world's own 'device' stream.
 - ``MotionWorld``: the hand-held motion of ``simulate.trajectory`` (same seed, same ceiling and
-  motion), held still for ``hold_s`` seconds at power-on so that the tracker can acquire; a
-  reading at device time t is taken from the pose at t.
+  motion), held still for ``hold_s`` seconds at power-on so that the tracker can acquire, then
+  started smoothly (``motion_time``); a reading is taken from the pose at its time.
 
 A sensor sees an LED only through a view whose visibility test passes (in front, inside the
 usable square, inside the LED's emission cone, as in ``hiball_graph.visibility``); otherwise the
@@ -49,8 +49,9 @@ class Readout:
     integration_scale, time_s (device), burst (entry id), repeat index, burst length,
     nominal (exposure is the nominal one)."""
 
-    def __init__(self, led, sensor, intensity, integration_scale, time_s, burst, repeat, length,
-                 nominal) -> None:  # fmt: skip
+    def __init__(
+        self, led, sensor, intensity, integration_scale, time_s, burst, repeat, length, nominal
+    ) -> None:
         self.led = np.asarray(led, dtype=np.int64)
         self.sensor = np.asarray(sensor, dtype=np.int64)
         self.intensity = np.asarray(intensity, dtype=float)
@@ -212,13 +213,24 @@ class MotionWorld:
         self.layout = layout
         self.rng = device_rng
         self.hold_s = float(hold_s)
+        self.ramp_s = 1.0
         self.model = model or nominal_head()
         self.cfg = cfg or lepd.LepdConfig()
         self._views = views_of_sensor()
 
     def motion_time(self, t: np.ndarray) -> np.ndarray:
-        """Time in the motion for device time t (the head is held still before ``hold_s``)."""
-        return np.maximum(np.asarray(t, dtype=float) - self.hold_s, 0.0)
+        """Time in the motion for world time t: still before ``hold_s``, then a smooth start
+        over ``ramp_s`` (the motion's clock accelerates with a smoothstep rate, so velocity and
+        acceleration stay continuous), then the motion at its own pace."""
+        u = np.clip((np.asarray(t, dtype=float) - self.hold_s) / self.ramp_s, 0.0, None)
+        early = self.ramp_s * (u**3 - u**4 / 2)
+        late = self.ramp_s * (u - 0.5)
+        return np.where(u < 1.0, early, late)
+
+    def motion_rate(self, t: np.ndarray) -> np.ndarray:
+        """d(motion time)/dt at world time t (0 while held, 1 after the ramp)."""
+        u = np.clip((np.asarray(t, dtype=float) - self.hold_s) / self.ramp_s, 0.0, 1.0)
+        return 3 * u**2 - 2 * u**3
 
     def pose(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """True world_from_head (R (N,3,3), p (N,3)) at device times t."""

@@ -138,8 +138,9 @@ def static_rig(
     )
     truth = static_truth(opts, progress)
     world = StaticWorld(truth, _device_rng(seed, len(STREAMS)))
-    firmware = SimController(world, serial=f"SIM-{seed}", realtime=realtime, faults=faults,
-                             fault_seed=seed)  # fmt: skip
+    firmware = SimController(
+        world, serial=f"SIM-{seed}", realtime=realtime, faults=faults, fault_seed=seed
+    )
     backend = SimUsbBackend(firmware, DEFAULT_VID, DEFAULT_PID)
     return SimRig(seed, "static", world, firmware, backend, layout, truth.head_model, None)
 
@@ -166,10 +167,12 @@ def motion_rig(
     cal = leds_true + opts.map_sigma_m * rngs["map"].standard_normal(leds_true.shape)
     cal_sigma = np.full(leds_true.shape, max(opts.map_sigma_m, 1e-9))
     model = nominal_head()
-    world = MotionWorld(motion, leds_true, layout, _device_rng(seed, len(STREAMS)), hold_s, model,
-                        opts.lepd_config)  # fmt: skip
-    firmware = SimController(world, serial=f"SIM-{seed}", realtime=realtime, faults=faults,
-                             fault_seed=seed)  # fmt: skip
+    world = MotionWorld(
+        motion, leds_true, layout, _device_rng(seed, len(STREAMS)), hold_s, model, opts.lepd_config
+    )
+    firmware = SimController(
+        world, serial=f"SIM-{seed}", realtime=realtime, faults=faults, fault_seed=seed
+    )
     backend = SimUsbBackend(firmware, DEFAULT_VID, DEFAULT_PID)
     return SimRig(seed, "motion", world, firmware, backend, layout, model, (cal, cal_sigma))
 
@@ -184,10 +187,9 @@ def _write_motion_truth(rig: SimRig, path, dataset_id: str, t_span) -> None:
     tm = world.motion_time(t)
     R = world.motion.rotation(tm)
     p, v = world.motion.position(tm)
-    w = world.motion.body_rate(tm)
-    still = t < world.hold_s
-    v[still] = 0.0
-    w[still] = 0.0
+    rate = world.motion_rate(t)[:, None]
+    v = v * rate
+    w = world.motion.body_rate(tm) * rate
     q = quat_from_rotation(R)
     leds = world.leds_true
     with DatasetWriter(

@@ -1,0 +1,256 @@
+"""Live tracking for ``hiball track --device SPEC`` / ``--replay DATASET`` and ``hiball record``
+(a helper of those commands, not a subcommand).
+
+One session: a source (a controller through pyusb, or a recording), a tracker, the pose stream
+(OSC over UDP, on by default to 127.0.0.1:9000), optionally the rerun viewer (``--spawn``,
+``--connect URL``, ``--rrd FILE``), a poses.csv and summary (``-o OUT``) and a recording
+(``--record DIR``). Ctrl-C ends a session cleanly. Library code: ``hiball_graph.tracking.live``,
+``.sources``, ``.publish``, ``.recording``; ``hiball_graph.viz.live``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["add_live_arguments", "run_session"]
+
+
+def add_live_arguments(parser: argparse.ArgumentParser, record: bool = False) -> None:
+    from hiball_graph.commands.device_options import add_device_arguments
+
+    if not record:
+        g = parser.add_argument_group("live tracking (instead of a DATASET)")
+        g.add_argument("--replay", metavar="DATASET", help="play a trajectory dataset live")
+        g.add_argument(
+            "--realtime", action="store_true", help="--replay at the recording's own pace"
+        )
+        g.add_argument("--record", metavar="DIR", type=Path, help="also record the live stream")
+    add_device_arguments(parser, required=False)
+    g = parser.add_argument_group("live output")
+    g.add_argument(
+        "--osc",
+        default="127.0.0.1:9000",
+        metavar="HOST:PORT",
+        help="send every pose as OSC over UDP here (default 127.0.0.1:9000; 'off' to disable)",
+    )
+    g.add_argument("--spawn", action="store_true", help="watch live in a new rerun viewer")
+    g.add_argument("--connect", metavar="URL", help="watch live in a running rerun viewer")
+    g.add_argument("--rrd", metavar="FILE", help="record the live view to a rerun file")
+    g.add_argument("--duration", type=float, help="stop after this many seconds of device time")
+    g.add_argument("--rows", type=int, default=35, help="LED rows of the ceiling (35)")
+    g.add_argument("--strips", type=int, default=10, help="strips of 8 LEDs per row (10)")
+    g.add_argument(
+        "--sim-clock",
+        choices=("realtime", "virtual"),
+        default="realtime",
+        help="simulated rig only: device time runs with the wall clock (default) or as fast as "
+        "the host reads (tests)",
+    )
+    g.add_argument(
+        "--sim-hold",
+        type=float,
+        default=2.0,
+        help="simulated rig only: the head is held still this long at start (acquisition)",
+    )
+
+
+def _map_from_dataset(ds):
+    import tempfile
+
+    from hiball_graph.dataset import read_ceiling_csv
+
+    if not ds.has_file("ceiling"):
+        return None
+    with tempfile.TemporaryDirectory() as tmp:
+        p = Path(tmp) / "ceiling.csv"
+        p.write_bytes(ds.read_file("ceiling"))
+        return read_ceiling_csv(p)
+
+
+def _ceiling_text(ids, xyz, sigma) -> str:
+    cols = "led_id,x,y,z" + (",sx,sy,sz" if sigma is not None else "")
+    lines = [cols]
+    for i in range(len(ids)):
+        vals = [*xyz[i]] + ([*sigma[i]] if sigma is not None else [])
+        lines.append(f"{int(ids[i])}," + ",".join(repr(float(v)) for v in vals))
+    return "\n".join(lines) + "\n"
+
+
+def run_session(args: argparse.Namespace, record_dir: Path | None = None) -> int:
+    """Run one live session (module docstring); returns the exit code."""
+    from hiball_graph import __version__
+    from hiball_graph.ceiling import CeilingLayout
+    from hiball_graph.dataset import load_dataset, read_ceiling_csv, resolve_dataset
+    from hiball_graph.fileio import atomic_write_text, json_safe
+    from hiball_graph.head import head_from_dict, head_to_dict, load_head
+    from hiball_graph.tracking.common import LedMap
+    from hiball_graph.tracking.live import run_live
+    from hiball_graph.tracking.pipeline import make_tracker
+    from hiball_graph.tracking.publish import OscPoseStream, PoseCsv, parse_endpoint
+
+    say = lambda msg: print(f"hiball: {msg}", file=sys.stderr, flush=True)  # noqa: E731
+    replay = getattr(args, "replay", None)
+    if replay and args.device:
+        raise ValueError("give --device or --replay, not both")
+    if record_dir is not None and replay:
+        raise ValueError("--record records a device, not a replay")
+    if record_dir is not None and (record_dir / "measurements").exists():
+        raise FileExistsError(f"{record_dir}/measurements exists")
+    layout = CeilingLayout(n_rows=args.rows, strips_per_row=args.strips)
+    rig = controller = None
+    map_data = None
+    head_src = args.head
+    if args.ceiling:
+        map_data = read_ceiling_csv(args.ceiling)
+    if replay:
+        from hiball_graph.tracking.sources import ReplaySource
+
+        meas, _truth = resolve_dataset(replay, None)
+        ds = load_dataset(meas, expected_kind="trajectory")
+        if args.head:
+            model = load_head(args.head)
+        elif ds.has_file("head"):
+            model = head_from_dict(json.loads(ds.read_file("head")), str(ds.file_path("head")))
+            head_src = str(ds.file_path("head"))
+        else:
+            raise ValueError(f"{meas}: no head.json; give --head")
+        if map_data is None:
+            map_data = _map_from_dataset(ds)
+            if map_data is None:
+                raise ValueError(f"{meas}: no ceiling.csv attachment; give --ceiling")
+        if "layout" in ds.metadata:
+            layout = CeilingLayout.from_dict(ds.metadata["layout"])
+        source = ReplaySource(ds, realtime=args.realtime)
+        origin = f"replay of {meas}" + (" (realtime)" if args.realtime else "")
+    else:
+        from hiball_graph.commands.device_options import connect, device_spec, sim_faults
+        from hiball_graph.tracking.sources import DeviceSource, DeviceSourceOptions
+
+        spec = device_spec(args)
+        if spec.kind == "sim":
+            from hiball_graph.simulate.rig import motion_rig
+
+            rig = motion_rig(
+                spec.seed,
+                layout,
+                hold_s=args.sim_hold,
+                realtime=args.sim_clock == "realtime",
+                faults=sim_faults(args),
+            )
+            model = load_head(args.head) if args.head else rig.user_head
+            if map_data is None:
+                pos, sig = rig.user_map
+                map_data = (np.arange(len(pos)), pos, sig)
+                head_src = head_src or "the simulated rig's head"
+        else:
+            if not (args.head and args.ceiling):
+                raise ValueError("--head and --ceiling are required with a real controller")
+            model = load_head(args.head)
+        controller = connect(args, spec, rig)
+        origin = f"{controller.transport.description} ({spec})"
+    ids, xyz, sig = map_data
+    leds = LedMap.from_ids(ids, xyz, sig)
+    if len(leds.positions) != layout.n_leds:
+        raise ValueError(
+            f"the map has {len(leds.positions)} LEDs but the layout {layout.n_leds} "
+            "(--rows/--strips)"
+        )
+    opts = {"q_v": args.q_v, "q_omega": args.q_omega}
+    if args.method == "isam2":
+        opts.update(sightings_per_state=args.sightings_per_state, lag_s=args.lag)
+    tracker = make_tracker(args.method, model, leds, **opts)
+    if controller is not None:
+        source = DeviceSource(controller, model, leds, layout, DeviceSourceOptions())
+    pose_sinks = []
+    if args.osc and args.osc != "off":
+        host, port = parse_endpoint(args.osc)
+        pose_sinks.append(OscPoseStream(host, port))
+    out = Path(args.out) if args.out else None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        pose_sinks.append(PoseCsv(out / "poses.csv"))
+    if args.spawn or args.connect or args.rrd:
+        from hiball_graph.viz.live import LiveViewer
+
+        pose_sinks.append(
+            LiveViewer(leds.positions, spawn=args.spawn, connect=args.connect, save=args.rrd)
+        )
+    sighting_sinks = []
+    dataset_id = None
+    if record_dir is not None:
+        from hiball_graph.tracking.recording import Recorder, make_header
+
+        dataset_id = f"record-{time.strftime('%Y%m%dT%H%M%S', time.gmtime())}"
+        if rig is not None:
+            dataset_id = f"record-sim{rig.seed}-{time.strftime('%Y%m%dT%H%M%S', time.gmtime())}"
+        header = make_header(
+            dataset_id,
+            f"hiball record (hiball-graph {__version__})",
+            json.dumps(head_to_dict(model), indent=1) + "\n",
+            layout,
+            _ceiling_text(ids, xyz, sig),
+            {"spec": str(args.device), **controller.info.to_dict()},
+            {"method": args.method, "options": opts},
+        )
+        sighting_sinks.append(Recorder.create(record_dir, header))
+    say(
+        f"tracking live from {origin} with {args.method}; poses to "
+        + ", ".join(type(s).__name__ for s in pose_sinks)
+        + "; Ctrl-C to stop"
+    )
+    try:
+        summary = run_live(tracker, source, pose_sinks, sighting_sinks, args.duration)
+    finally:
+        for s in pose_sinks + sighting_sinks:
+            s.close()
+        if controller is not None:
+            controller.close()
+    result = summary.to_dict()
+    result.update(
+        source=origin,
+        method=args.method,
+        head=head_src,
+        ceiling=str(args.ceiling) if args.ceiling else "from the source",
+        tracker=dict(tracker.summary().__dict__),
+        osc={"sent": pose_sinks[0].sent, "errors": pose_sinks[0].errors}
+        if pose_sinks and isinstance(pose_sinks[0], OscPoseStream)
+        else None,
+    )
+    if controller is not None:
+        result["controller"] = dict(controller.counters)
+        result["device_source"] = dict(source.counters)
+    if record_dir is not None:
+        from hiball_graph.tracking.recording import JOURNAL_NAME, finalize_recording
+
+        rec = finalize_recording(record_dir / JOURNAL_NAME, record_dir / "measurements")
+        if rig is not None:
+            rig.write_truth(
+                record_dir / "truth",
+                dataset_id,
+                t_span=(summary.t_first - 0.01, summary.t_last + 0.01),
+            )
+        (record_dir / JOURNAL_NAME).unlink()
+        result["recording"] = {"path": str(record_dir / "measurements"), **rec}
+    if out is not None:
+        atomic_write_text(out / "summary.json", json.dumps(json_safe(result), indent=2) + "\n")
+    lat = summary.latency
+    print(
+        f"live {args.method}: {summary.sightings} sightings, {summary.poses} poses over "
+        f"{summary.device_span_s:.1f} s of device time in {summary.wall_s:.1f} s "
+        f"(real-time x{summary.real_time_factor:.2f}); frame-to-pose latency p50 "
+        f"{lat['p50_ms']:.3f} / p99 {lat['p99_ms']:.3f} ms; {summary.gaps} gaps "
+        f"{summary.gaps_by_cause}; memory {result['memory_mb']['start']:.0f} -> "
+        f"{result['memory_mb']['end']:.0f} MB"
+    )
+    if record_dir is not None:
+        print(
+            f"recorded {result['recording']['sightings']} sightings to {record_dir}/measurements"
+            + (f" (truth in {record_dir}/truth)" if rig is not None else "")
+        )
+    return 0
