@@ -28,6 +28,7 @@ Device times (``Frames.time_s``) are in seconds on this continuous device timeli
 
 from __future__ import annotations
 
+import struct
 import time
 from collections import deque
 from dataclasses import dataclass, field, replace
@@ -54,6 +55,7 @@ __all__ = [
 ]
 
 _READ_SIZE = 1 << 14
+_frame_time_us = struct.Struct("<Q").unpack_from  # FRAME payload offset 14: time_us
 _HALF = 1 << 31
 
 
@@ -180,6 +182,7 @@ class Controller:
         self.counters = {
             "frames": 0,
             "duplicates": 0,
+            "reordered": 0,
             "late": 0,
             "lost": 0,
             "damaged": 0,
@@ -387,6 +390,9 @@ class Controller:
         if d == 0:
             self._accept(pkt, arrival)
             nxt = self._expected
+            if nxt in self._held:
+                self.counters["reordered"] += 1
+                self._gap("reordered", 0, detail=f"packet {pkt.seq} arrived after later ones")
             while nxt in self._held:
                 held, t = self._held.pop(nxt)
                 self._accept(held, t)
@@ -438,6 +444,8 @@ class Controller:
         t = pkt.ptype
         if t == P.PacketType.FRAME:
             self._out_frames.append((pkt, arrival))
+            if len(pkt.payload) == P.FRAME_DTYPE.itemsize:
+                self._last_time_s = _frame_time_us(pkt.payload, 14)[0] * 1e-6 + self._time_offset_s
         elif t == P.PacketType.ACK:
             cmd, _ctype, result, _value = P.decode_ack(pkt.payload)
             sent = self._unacked.pop(cmd, None)
@@ -453,29 +461,36 @@ class Controller:
             if sent is None:
                 self._gap("refused", 0, detail=f"controller error {code} for command {cmd}")
 
-    def _finish(self, tag: int, cause: str, detail: str = "") -> None:
+    def _finish(self, tag: int, cause: str, detail: str = "", report: bool = True) -> int:
+        """Close a request; returns its missing frames."""
         p = self._pending.pop(tag, None)
         if p is None:
-            return
+            return 0
         missing = p.expected - p.received
         frames = self._frames_of(p.parts) if p.keep else Frames.empty()
         self._done.append(RequestResult(tag, p.entry, frames, missing, cause if missing else ""))
         # Losses seen in the packet sequence were reported there; the others are reported here.
-        if missing and cause not in ("lost", "corrupt"):
+        if report and missing and cause not in ("lost", "corrupt"):
             self._gap(cause, missing, (tag,), detail)
+        return missing
 
-    def _fail_pending(self, cause: str, detail: str) -> None:
+    def _fail_pending(self, cause: str, detail: str, report: bool = True) -> tuple[list, int]:
+        """Close every pending request, with one gap record for all of them (unless
+        ``report`` is False); returns (their tags, frames missing)."""
         self._flush_frames()
-        for tag in list(self._order):
-            self._finish(tag, cause, detail)
+        tags = list(self._order)
+        missing = sum(self._finish(tag, cause, detail, report=False) for tag in tags)
         self._order.clear()
+        if missing and report:
+            self._gap(cause, missing, tuple(tags), f"{detail}; {len(tags)} requests cut short")
+        return tags, missing
 
     def _on_disconnect(self) -> None:
         """Transport gone: report, reopen, handshake again, keep the timeline continuous."""
         self.counters["disconnects"] += 1
         t_lost = self.clock()
         self._flush_frames()
-        self._fail_pending("disconnected", "device disconnected")
+        tags, missing = self._fail_pending("disconnected", "device disconnected", report=False)
         last_s = self._last_time_s
         try:
             self.transport.reopen(self.reconnect_s)
@@ -489,8 +504,10 @@ class Controller:
         self._last_dev_s = info.device_time_s
         self._gap(
             "disconnected",
-            0,
-            detail=f"device away for {outage:.3f} s; reconnected ({self.transport.description})",
+            missing,
+            tuple(tags),
+            f"device away for {outage:.3f} s, reconnected ({self.transport.description}); "
+            f"{len(tags)} requests cut short",
             t_start=last_s,
             t_end=base + outage,
         )

@@ -79,6 +79,7 @@ class SimController:
         self._t0 = clock()
         self._phys_virtual_us = 0.0  # world time in virtual mode (never restarts)
         self.stall_until = 0.0
+        self.emitted = 0  # packets sent since the simulation began (fault positions)
         self.unplug_request: float | None = None
         self.stats = {"frames": 0, "overruns": 0, "power_ons": 0, "faults": []}
         self.power_on()
@@ -300,7 +301,7 @@ class SimController:
         return float(due[pos])
 
     def _apply_saturation_faults(self, frames: np.ndarray) -> None:
-        lo, hi = self._seq, self._seq + len(frames)
+        lo, hi = self.emitted, self.emitted + len(frames)
         for f in list(self.faults):
             if f.kind == "saturate" and f.at_packet < hi:
                 k = max(f.at_packet - lo, 0)
@@ -325,24 +326,27 @@ class SimController:
             frames["status"][0] |= P.Status.OVERRUN
             self._overrun = False
         data = P.encode_frames(self._seq, frames)
-        first = self._seq
         self._seq = (self._seq + n) & 0xFFFFFFFF
         self.stats["frames"] += n
-        hit = [f for f in self.faults if f.kind != "saturate" and f.at_packet < first + n]
+        hit = [f for f in self.faults if f.kind != "saturate" and f.at_packet < self.emitted + n]
         if not hit and self._held is None:
             self._fifo += data
+            self.emitted += n
             return
         for k in range(n):
-            self._emit_packet(data[k * size : (k + 1) * size], first + k)
+            self._emit_packet(data[k * size : (k + 1) * size])
 
-    def _emit_packet(self, packet: bytes, seq: int | None = None) -> None:
-        """Queue one outgoing packet, applying the transport faults due at it."""
-        seq = self._seq if seq is None else seq
+    def _emit_packet(self, packet: bytes) -> None:
+        """Queue one outgoing packet, applying the transport faults due at it. Faults count
+        the packets emitted since the simulation began (``emitted``; not reset by a power
+        cycle, unlike the sequence numbers)."""
+        at = self.emitted
+        self.emitted += 1
         for f in list(self.faults):
-            if f.kind == "saturate" or f.at_packet > seq:
+            if f.kind == "saturate" or f.at_packet > at:
                 continue
             self.faults.remove(f)
-            self.stats["faults"].append((f.kind, seq))
+            self.stats["faults"].append((f.kind, at))
             if f.kind == "corrupt":
                 b = bytearray(packet)
                 i = int(self._fault_rng.integers(len(b)))
@@ -355,6 +359,8 @@ class SimController:
             elif f.kind == "duplicate":
                 self._fifo += packet
             elif f.kind == "reorder":
+                if self._held is not None:
+                    self._fifo += self._held
                 self._held = packet
                 return
             elif f.kind == "stall":

@@ -1,6 +1,7 @@
 """Faults the simulated controller can inject, at chosen or random points of its output.
 
-Kinds (``KINDS``), each striking the first device packet whose number is >= ``at_packet``:
+Kinds (``KINDS``), each striking the first packet the controller sends once it has sent
+``at_packet`` packets since the simulation began (a count that a power cycle does not reset):
 
 - ``corrupt``: one byte of the packet flipped (its CRC fails);
 - ``truncate``: the packet cut short (a short frame);
