@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import csv
 import io
-
 import signal
 import subprocess
 import sys

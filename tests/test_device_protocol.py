@@ -111,7 +111,7 @@ def test_frame_readings_match_lepd_and_the_scalar_path():
     f["integration_us"] = rng.choice([100, 200, 400], n)
     fr = frame_readings(f, None, 200e-6)
     cur = lepd.dld_combine(raw)
-    uu, vv = cur.centroid()
+    uu, _vv = cur.centroid()
     ok = lepd.reading_valid(raw)
     assert np.array_equal(fr.valid, ok[:, 0])
     assert np.array_equal(fr.u[ok[:, 0]], uu[ok].astype(float))
