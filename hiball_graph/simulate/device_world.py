@@ -70,13 +70,15 @@ def _fresh(
     u: np.ndarray,
     v: np.ndarray,
     distance: np.ndarray,
+    intensity: np.ndarray,
     readout: Readout,
     rows: np.ndarray,
     rng: np.random.Generator,
     cfg: lepd.LepdConfig,
     out: np.ndarray,
 ) -> None:
-    """Fill out[rows] (N, 3, 4) with single readings, grouped by integration scale."""
+    """Fill out[rows] (N, 3, 4) with single readings (u, v, distance, intensity given for
+    ``rows``), grouped by integration scale."""
     tau = readout.integration_scale[rows]
     for t in np.unique(tau):
         sel = rows[tau == t]
@@ -85,7 +87,7 @@ def _fresh(
             np.clip(u[m], -1, 1),
             np.clip(v[m], -1, 1),
             distance[m],
-            readout.intensity[sel],
+            intensity[m],
             1,
             rng,
             cfg,
@@ -188,10 +190,8 @@ class StaticWorld:
             u[lit] = self.truth.uv_true[kr[lit], 0]
             v[lit] = self.truth.uv_true[kr[lit], 1]
             d[lit] = self.truth.distance[kr[lit]]
-            saved = r.intensity.copy()
-            r.intensity[rest[~lit]] = 0.0  # nothing reaches this sensor
-            _fresh(u, v, d, r, rest, self.rng, self.cfg, out)
-            r.intensity[:] = saved
+            intensity = np.where(lit, r.intensity[rest], 0.0)  # nothing reaches a dark sensor
+            _fresh(u, v, d, intensity, r, rest, self.rng, self.cfg, out)
         return out
 
 
@@ -268,8 +268,6 @@ class MotionWorld:
         u[rows], v[rows] = uv[:, 0], uv[:, 1]
         d[rows] = np.linalg.norm(self.leds_true[r.led[rows]] - lens_W, axis=1)
         lit[rows] = True
-        saved = r.intensity.copy()
-        r.intensity[~lit] = 0.0
-        _fresh(u, v, d, r, np.arange(n), self.rng, self.cfg, out)
-        r.intensity[:] = saved
+        intensity = np.where(lit, r.intensity, 0.0)
+        _fresh(u, v, d, intensity, r, np.arange(n), self.rng, self.cfg, out)
         return out
