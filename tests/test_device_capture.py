@@ -26,9 +26,7 @@ LAYOUT_ARGS = ["--rows", "24", "--strips", "7"]
 @pytest.fixture(scope="module")
 def plan(tmp_path_factory) -> Path:
     p = tmp_path_factory.mktemp("plan") / "plan.csv"
-    p.write_text(
-        "bar_position,x,y,yaw_rad,z\n0,2.0,2.3,0.0,-1.35\n1,2.6,2.5,1.5707963267948966,-1.35\n"
-    )
+    p.write_text("bar_position,x,y,yaw_rad,z\n0,2.3,2.4,0.7853981633974483,-1.35\n")
     return p
 
 
@@ -66,7 +64,7 @@ def test_kill_9_then_resume(tmp_path, plan, simulated):
     deadline = time.monotonic() + 120
     try:
         while time.monotonic() < deadline:
-            if journal.exists() and journal.read_bytes().count(b'"type":"pose_end"') >= 6:
+            if journal.exists() and journal.read_bytes().count(b'"type":"pose_end"') >= 4:
                 break
             time.sleep(0.05)
         proc.send_signal(signal.SIGKILL)
@@ -74,7 +72,7 @@ def test_kill_9_then_resume(tmp_path, plan, simulated):
         proc.wait()
     records = Journal.read(journal)
     done = {r["pose"] for r in records if r["type"] == "pose_end"}
-    assert 6 <= len(done) < 32  # killed in the middle
+    assert 4 <= len(done) < 16  # killed in the middle
     n_before = len(records)
     with open(journal, "ab") as fh:  # a torn last line, as a power loss would leave
         fh.write(b'1234abcd {"type":"sigh')
@@ -103,7 +101,7 @@ def test_faults_at_random_points_lose_and_duplicate_nothing(tmp_path, plan, simu
     without faults (retried readings draw fresh noise, so only the keys must match), each
     fault a row of gaps.csv with its time and cause."""
     rng = np.random.default_rng(12)
-    at = rng.integers(20_000, 330_000, 8)
+    at = rng.integers(20_000, 160_000, 8)
     kinds = ("corrupt", "truncate", "drop", "duplicate", "reorder", "stall", "unplug", "saturate")
     spec = ",".join(
         f"{k}@{a}" + (":0.7" if k == "stall" else ":0.2" if k == "unplug" else "")

@@ -106,7 +106,7 @@ def test_live_track_to_a_subscriber_process(tmp_path):
     assert np.all(np.diff(t) > 0)
     # the streamed poses against the rig's truth (float32 positions: 0.5 um at 6 m)
     rig = motion_rig(2, realtime=False)
-    R, p = rig.world.pose(t)
+    _R, p = rig.world.pose(t)
     xyz = np.array([q[2:5] for q in poses])
     settled = t > t[0] + 0.5
     err = np.linalg.norm(xyz - p, axis=1)[settled]

@@ -320,6 +320,24 @@ class StaticCapture:
                 changed = self.exposure.update(
                     led, sensor, float(fr.peak[0]), float(fr.signal[0]), bool(fr.saturated[0]), bg
                 )
+                if fr.saturated[0]:
+                    t = float(frames.time_s[0])
+                    self.journal.append(
+                        {
+                            "type": "gap",
+                            "pose": self._pose,
+                            "attempt": self._attempt,
+                            "cause": "saturated",
+                            "t0": t,
+                            "t1": t,
+                            "lost": 1,
+                            "led": led,
+                            "view": view,
+                            "detail": "probe reading saturated"
+                            + ("; exposure lowered, read again" if changed else ""),
+                        }
+                    )
+                    self.counts["gaps"] += 1
                 if fr.valid[0] and abs(fr.u[0]) <= 1 and abs(fr.v[0]) <= 1 and not changed:
                     seen[(led, view)] = (float(fr.u[0]), float(fr.v[0]), float(fr.sigma[0]))
                 elif changed:
