@@ -43,6 +43,7 @@ def add_live_arguments(parser: argparse.ArgumentParser, record: bool = False) ->
     g.add_argument("--connect", metavar="URL", help="watch live in a running rerun viewer")
     g.add_argument("--rrd", metavar="FILE", help="record the live view to a rerun file")
     g.add_argument("--duration", type=float, help="stop after this many seconds of device time")
+    g.add_argument("-q", "--quiet", action="store_true", help="no status line on stderr")
     g.add_argument("--rows", type=int, default=35, help="LED rows of the ceiling (35)")
     g.add_argument("--strips", type=int, default=10, help="strips of 8 LEDs per row (10)")
     g.add_argument(
@@ -181,6 +182,10 @@ def run_session(args: argparse.Namespace, record_dir: Path | None = None) -> int
         pose_sinks.append(
             LiveViewer(leds.positions, spawn=args.spawn, connect=args.connect, save=args.rrd)
         )
+    if not getattr(args, "quiet", False):
+        from hiball_graph.tracking.publish import StatusLine
+
+        pose_sinks.append(StatusLine(sys.stderr))
     sighting_sinks = []
     dataset_id = None
     if record_dir is not None:
@@ -242,8 +247,9 @@ def run_session(args: argparse.Namespace, record_dir: Path | None = None) -> int
     lat = summary.latency
     print(
         f"live {args.method}: {summary.sightings} sightings, {summary.poses} poses over "
-        f"{summary.device_span_s:.1f} s of device time in {summary.wall_s:.1f} s "
-        f"(real-time x{summary.real_time_factor:.2f}); frame-to-pose latency p50 "
+        f"{summary.device_span_s:.1f} s of device time in {summary.tracking_wall_s:.1f} s "
+        f"(real-time x{summary.real_time_factor:.2f}; {summary.wall_s:.1f} s with the start); "
+        f"frame-to-pose latency p50 "
         f"{lat['p50_ms']:.3f} / p99 {lat['p99_ms']:.3f} ms; {summary.gaps} gaps "
         f"{summary.gaps_by_cause}; memory {result['memory_mb']['start']:.0f} -> "
         f"{result['memory_mb']['end']:.0f} MB"

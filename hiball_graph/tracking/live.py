@@ -116,6 +116,7 @@ class LiveSummary:
     lost: int = 0
     gaps_by_cause: dict = field(default_factory=dict)
     wall_s: float = 0.0
+    tracking_wall_s: float = 0.0  # from the first sighting's arrival to the end
     cpu_s: float = 0.0
     t_first: float = float("nan")
     t_last: float = float("nan")
@@ -129,8 +130,10 @@ class LiveSummary:
 
     @property
     def real_time_factor(self) -> float:
-        """Device time covered per second of wall time (>= 1: keeps up)."""
-        return self.device_span_s / self.wall_s if self.wall_s > 0 else float("nan")
+        """Device time covered per second of wall time while tracking (from the first
+        sighting's arrival; the acquisition before it is excluded). >= 1: keeps up."""
+        w = self.tracking_wall_s
+        return self.device_span_s / w if w > 0 else float("nan")
 
     def to_dict(self) -> dict:
         mem = np.array(self.memory_mb) if self.memory_mb else np.zeros(1)
@@ -141,9 +144,12 @@ class LiveSummary:
             "frames_lost": self.lost,
             "gaps_by_cause": self.gaps_by_cause,
             "wall_s": self.wall_s,
+            "tracking_wall_s": self.tracking_wall_s,
             "cpu_s": self.cpu_s,
             "device_span_s": self.device_span_s,
-            "sightings_per_s": self.sightings / self.wall_s if self.wall_s > 0 else None,
+            "sightings_per_s": self.sightings / self.tracking_wall_s
+            if self.tracking_wall_s > 0
+            else None,
             "real_time_factor": self.real_time_factor,
             "latency_frame_to_pose": self.latency,
             "tracker_process": self.process,
@@ -177,6 +183,7 @@ def run_live(
     process = tracker.process
     cpu0 = time.process_time()
     start = clock()
+    first_arrival = None
     try:
         for ev in source.events():
             if isinstance(ev, Gap):
@@ -208,6 +215,7 @@ def run_live(
                 sink.sighting(ev)
             if out.sightings == 0:
                 out.t_first = s.t
+                first_arrival = ev.arrival_s
             out.t_last = s.t
             out.sightings += 1
             if t1 >= next_mem:
@@ -219,7 +227,9 @@ def run_live(
         pass
     finally:
         source.stop()
-        out.wall_s = clock() - start
+        end = clock()
+        out.wall_s = end - start
+        out.tracking_wall_s = end - first_arrival if first_arrival is not None else 0.0
         out.cpu_s = time.process_time() - cpu0
         out.memory_mb.append(rss().rss / 2**20)
         out.latency = lat.stats_ms()

@@ -23,11 +23,21 @@ import math
 import socket
 from pathlib import Path
 
+import numpy as np
+
 from hiball_graph.device.controller import Gap
 from hiball_graph.osc import encode_message
 from hiball_graph.tracking.common import PoseEstimate
 
-__all__ = ["GAP_ADDRESS", "POSE_ADDRESS", "OscPoseStream", "PoseCsv", "parse_endpoint"]
+__all__ = [
+    "GAP_ADDRESS",
+    "POSE_ADDRESS",
+    "OscPoseStream",
+    "PoseCsv",
+    "StatusLine",
+    "parse_endpoint",
+    "quaternion",
+]
 
 POSE_ADDRESS = "/hiball/pose"
 POSE_TYPES = "id" + "f" * 13 + "i"
@@ -145,3 +155,42 @@ class PoseCsv:
 
     def close(self) -> None:
         self.fh.close()
+
+
+class StatusLine:
+    """One line a second on a text stream (stderr): device time, position, 1-sigma, poses/s and
+    gaps, so a live run can be watched in a terminal."""
+
+    def __init__(self, stream, period_s: float = 1.0) -> None:
+        import time
+
+        self.stream = stream
+        self.period = period_s
+        self._clock = time.perf_counter
+        self._next = self._clock() + period_s
+        self._poses = 0
+        self._gaps = 0
+        self._last: PoseEstimate | None = None
+
+    def pose(self, seq: int, e: PoseEstimate, flags: int) -> None:
+        self._poses += 1
+        self._last = e
+        now = self._clock()
+        if now >= self._next:
+            p = e.p
+            print(
+                f"t {e.t:8.2f} s  head at ({p[0]:+.4f}, {p[1]:+.4f}, {p[2]:+.4f}) m  "
+                f"sigma {1e3 * float(np.linalg.norm(e.sigma_p)):.2f} mm  "
+                f"{self._poses / (now - self._next + self.period):5.0f} poses/s  "
+                f"{self._gaps} gaps  [{e.status}]",
+                file=self.stream,
+                flush=True,
+            )
+            self._next = now + self.period
+            self._poses = 0
+
+    def gap(self, gap: Gap) -> None:
+        self._gaps += 1
+
+    def close(self) -> None:
+        pass

@@ -52,7 +52,7 @@ __all__ = ["DeviceSource", "DeviceSourceOptions", "ReplaySource"]
 
 @dataclass(frozen=True)
 class DeviceSourceOptions:
-    inflight: int = 24  # readings queued on the device (12 ms at 2,000/s)
+    inflight: int = 48  # readings queued on the device (24 ms at 2,000/s)
     group: int = 16  # readings chosen and sent together (one BURST command)
     track_limit: float = 0.75
     search_limit: float = 1.6
