@@ -648,12 +648,17 @@ def head_from_dict(data: dict, source: str = "<head>") -> HeadModel:
         for key in params:
             params[key].append(_number(item, key, where))
     tables = []
-    for i, item in enumerate(data.get("correction_tables", [])):
+    items = data.get("correction_tables", [])
+    if not isinstance(items, list):
+        raise HeadModelError(f"{source}: field 'correction_tables' must be a list")
+    for i, item in enumerate(items):
         where = f"{source}: correction_tables[{i}]"
         view = _field(item, "view", where)
         if not isinstance(view, int) or not 0 <= view < N_VIEWS:
             raise HeadModelError(f"{where}, field 'view': {view!r} is not a view 0..25")
         size = _field(item, "size", where)
+        if not isinstance(size, int) or isinstance(size, bool) or not 2 <= size <= 1000:
+            raise HeadModelError(f"{where}, field 'size': {size!r} is not a grid size 2..1000")
         grids = []
         for key in ("du", "dv"):
             rows = _field(item, key, where)
@@ -675,7 +680,9 @@ def head_from_dict(data: dict, source: str = "<head>") -> HeadModel:
             np.array(params["v0"]),
             np.array(params["roll_rad"]),
             model=str(_field(data, "model", source)),
-            usable_limit=float(data.get("usable_limit", USABLE_LIMIT)),
+            usable_limit=_number(data, "usable_limit", source)
+            if "usable_limit" in data
+            else USABLE_LIMIT,
             tables=tuple(tables),
             description=str(data.get("description", "")),
         )
@@ -688,13 +695,30 @@ def save_head(model: HeadModel, path: str | Path) -> None:
     atomic_write_text(Path(path), json.dumps(head_to_dict(model), indent=1) + "\n")
 
 
+def head_from_bytes(data: bytes, source: str = "<head>") -> HeadModel:
+    """Parse and validate head-model JSON bytes; errors name ``source``, the line or the field."""
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise HeadModelError(f"{source}: not UTF-8 text ({exc.reason})") from None
+    try:
+        obj = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise HeadModelError(f"{source}, line {exc.lineno}: not valid JSON ({exc.msg})") from None
+    except RecursionError:
+        raise HeadModelError(f"{source}: JSON nested too deeply") from None
+    if not isinstance(obj, dict):
+        raise HeadModelError(f"{source}: a head model is a JSON object, not {type(obj).__name__}")
+    return head_from_dict(obj, source)
+
+
 def load_head(path: str | Path) -> HeadModel:
-    """Read and validate a head-model JSON file."""
+    """Read and validate a head-model JSON file (a regular file; errors name it)."""
+    from hiball_graph.fileio import InputFileError, read_regular_file
+
     path = Path(path)
     try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise HeadModelError(f"{path}: no such head-model file") from None
-    except json.JSONDecodeError as exc:
-        raise HeadModelError(f"{path}, line {exc.lineno}: not valid JSON ({exc.msg})") from None
-    return head_from_dict(data, str(path))
+        data = read_regular_file(path, "head model")
+    except InputFileError as exc:
+        raise HeadModelError(str(exc)) from None
+    return head_from_bytes(data, str(path))

@@ -38,7 +38,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -422,21 +422,32 @@ def plan_campaign(
     options: PlanOptions | None = None,
     initial: np.ndarray | Sequence[Sequence[float]] = (),
     candidates: np.ndarray | None = None,
+    progress: Callable[[str], None] | None = None,
 ) -> Plan:
     """Greedy design: start from ``initial`` placements (N0, 4) (x, y, yaw, z; e.g. the thesis
     cross), then add the candidate (default: ``candidate_grid``) that lowers the design cost
     most, until ``options.n_positions`` placements in all (or nothing lowers the cost); then
-    ``options.exchange_passes`` passes of single swaps (initial placements are kept)."""
+    ``options.exchange_passes`` passes of single swaps (initial placements are kept).
+    ``progress(message)`` is called at each stage. Raises ``ValueError`` when no candidate
+    sees enough LEDs (a ceiling too small for the head at that depth)."""
     opts = options or PlanOptions()
+    say = progress or (lambda msg: None)
     t0 = time.perf_counter()
     initial = np.asarray(initial, dtype=float).reshape(-1, 4)
     grid = candidate_grid(layout, opts) if candidates is None else np.asarray(candidates, float)
     grid = grid.reshape(-1, 4)
     all_p = np.concatenate([initial, grid])
+    say(f"predicting the information of {len(all_p)} candidate bar positions")
     cands = build_candidates(model, layout, all_p, opts)
     n0 = len(initial)
     usable = cands.leds_per_pose_min >= opts.min_leds_per_pose
     usable[:n0] = True
+    if len(all_p) == n0 or not usable[n0:].any():
+        raise ValueError(
+            f"no candidate bar position sees at least {opts.min_leds_per_pose} LEDs from every "
+            f"pose on a {layout.n_rows} x {layout.strips_per_row}-strip ceiling at "
+            f"{opts.head_depth_m:g} m: the ceiling is too small to plan on"
+        )
     weights = frame_weights(layout, opts)
     info = _accumulate(cands, range(n0), _prior_information(layout.n_leds, opts))
     # entries of usable grid candidates only
@@ -457,6 +468,7 @@ def plan_campaign(
             _sigma_max_from_info(base_info[e_led] + e_info), weights[e_led], opts
         )
         gain = np.bincount(e_cand, weights=base_terms[e_led] - new_terms, minlength=len(cands))
+        gain = gain.astype(float)  # bincount of an empty selection is integer
         gain[taken | ~usable] = -np.inf
         best = int(np.argmax(gain))
         return best, float(gain[best])
@@ -482,10 +494,12 @@ def plan_campaign(
         chosen.append(best)
         taken[best] = True
         terms = record(info)
+        say(f"position {len(chosen)} of {opts.n_positions}: design cost {costs[-1]:.6g}")
     # exchange passes: replace a chosen placement by the best other one when that lowers the cost
     base = _accumulate(cands, range(n0), _prior_information(layout.n_leds, opts))
     n_swaps = 0
-    for _ in range(opts.exchange_passes):
+    for k_pass in range(opts.exchange_passes):
+        say(f"exchange pass {k_pass + 1} of at most {opts.exchange_passes}")
         swapped = False
         for k in range(n0, len(chosen)):
             r = chosen[k]
@@ -540,9 +554,12 @@ def write_plan_csv(path, placements: np.ndarray) -> None:
 def read_plan_csv(path) -> np.ndarray:
     """Read a plan file written by ``write_plan_csv``: placements (N, 4) in bar_position order.
     Raises ValueError naming the file, line and field on bad input."""
-    from pathlib import Path
+    from hiball_graph.fileio import read_regular_file
 
-    text = Path(path).read_text()
+    try:
+        text = read_regular_file(path, "plan file").decode("utf-8")
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: not UTF-8 text (a plan file)") from None
     lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
     if not lines:
         raise ValueError(f"{path}: empty plan file")

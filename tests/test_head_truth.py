@@ -1,6 +1,6 @@
 """The simulated true head: identity distortion, agreement with the pinhole model, magnitudes of
 machining errors and distortion, determinism and serialization; the true head of a goniometer
-simulation read back and reused by static campaigns (``--true-head``)."""
+simulation read back and reused by static campaigns (``--head-truth-from``)."""
 
 from __future__ import annotations
 
@@ -79,7 +79,7 @@ def test_perturbed_head_is_deterministic_and_distortion_round_trips():
     np.testing.assert_array_equal(back.apply(views, uv), a.distortion.apply(views, uv))
 
 
-# -- the true head of a goniometer simulation, reused by static campaigns (--true-head) ---------
+# -- the true head of a goniometer simulation, reused by static campaigns (--head-truth-from) ----
 @pytest.fixture(scope="module")
 def gonio_dir(tmp_path_factory):
     """A small noise-free goniometer simulation (3 views, 1 deg step) written to disk."""
@@ -93,7 +93,7 @@ def gonio_dir(tmp_path_factory):
 
 
 def test_true_head_option_reproduces_goniometer_measurements_exactly(gonio_dir):
-    """Noise-free sightings through ``--true-head`` equal the goniometer's readings to rounding:
+    """Noise-free sightings through ``--head-truth-from`` equal the goniometer's readings to rounding:
     project_head of the true pinhole (head_truth.json) then the true distortion."""
     from hiball_graph.simulate.goniometer import led_in_head
     from hiball_graph.simulate.static import StaticOptions, _true_head
@@ -115,7 +115,7 @@ def test_true_head_option_reproduces_goniometer_measurements_exactly(gonio_dir):
 
 
 def test_true_head_option_in_a_static_simulation(gonio_dir, tmp_path):
-    """A validation set simulated with --true-head: its truth holds the goniometer's true pinhole,
+    """A validation set simulated with --head-truth-from: its truth holds the goniometer's true pinhole,
     and its measurements agree with that head (distorted) within the noise, not with the nominal."""
     from hiball_graph.cli import main
     from hiball_graph.dataset import load_dataset
@@ -123,8 +123,17 @@ def test_true_head_option_in_a_static_simulation(gonio_dir, tmp_path):
     out, _ = gonio_dir
     dest = tmp_path / "val"
     argv = ["simulate", "validation", "-o", str(dest), "--rows", "14", "--strips", "5"]
-    assert main([*argv, "--poses", "20", "--seed", "2", "--true-head", str(out)]) == 0
-    assert main([*argv, "--poses", "10", "--true-head", str(out), "--head", "perturbed"]) == 2
+    assert main([*argv, "--poses", "20", "--seed", "2", "--head-truth-from", str(out)]) == 0
+    bad = [
+        "--poses",
+        "10",
+        "--overwrite",
+        "--head-truth-from",
+        str(out),
+        "--head-truth",
+        "perturbed",
+    ]
+    assert main([*argv, *bad]) == 2
     truth = load_dataset(dest / "truth")
     assert truth.metadata["true_head"] == "goniometer truth"
     assert truth.read_file("head_truth") == (out / "truth" / "head_truth.json").read_bytes()

@@ -21,25 +21,14 @@ def test_simulate_and_calibrate_end_to_end(tmp_path, capsys):
     g = meas.table("goniometer")
     assert set(np.unique(g["led_distance_m"])) == {0.6, 1.0, 1.4}
     assert np.all(np.bincount(g["view"], minlength=26) > 100)
-    head_path = tmp_path / "head.json"
-    code = main(
-        [
-            "intrinsics",
-            str(out),
-            "-o",
-            str(head_path),
-            "--no-compare",
-            "--report-dir",
-            str(tmp_path / "rep"),
-        ]
-    )
-    assert code == 0
-    head = hd.load_head(head_path)
+    rep = tmp_path / "rep"
+    assert main(["intrinsics", str(out), "-o", str(rep), "--no-compare"]) == 0
+    head = hd.load_head(rep / "head.json")
     assert head.model == "revised" and len(head.tables) == 78
-    summary = json.loads((tmp_path / "rep" / "summary.json").read_text())
+    summary = json.loads((rep / "summary.json").read_text())
     assert abs(summary["truth"]["axis_offset_error_m"]) < 20e-6
     assert summary["truth"]["lens_centre_error_max_m"] < 20e-6
     for name in ("report.md", "residuals_no_tables.png", "residuals_tables.png", "intrinsics.rrd"):
-        assert (tmp_path / "rep" / name).stat().st_size > 1000
-    assert "with tables" in (tmp_path / "rep" / "report.md").read_text()
+        assert (rep / name).stat().st_size > 1000
+    assert "with tables" in (rep / "report.md").read_text()
     assert "intrinsics (revised+axis)" in capsys.readouterr().out

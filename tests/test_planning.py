@@ -181,15 +181,17 @@ def test_plan_csv_round_trip_and_errors(tmp_path):
 
 
 def test_cli_writes_a_valid_plan_and_the_simulator_reads_it(tmp_path, capsys):
-    out = tmp_path / "plan.csv"
-    rc = main(["plan", "-o", str(out), "--positions", "4", *("--rows", "16", "--strips", "5")])
+    plan_dir = tmp_path / "plan"
+    rc = main(["plan", "-o", str(plan_dir), "--positions", "4", *("--rows", "16", "--strips", "5")])
     assert rc == 0
-    text = capsys.readouterr().out
-    assert "LEDs above 0.050 mm" in text
+    captured = capsys.readouterr()
+    assert "LEDs above 0.050 mm" in captured.out
+    assert "position 4 of 4" in captured.err  # progress on stderr
+    out = plan_dir / "plan.csv"
     plan = read_plan_csv(out)
     assert plan.shape == (4, 4)
     assert np.all(plan[:, 3] == pytest.approx(-1.35))
-    png = out.with_suffix(".png")
+    png = plan_dir / "plan.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     camp = tmp_path / "camp"
     args = ["simulate", "campaign", "-o", str(camp), "--plan", str(out), "--readings", "20"]

@@ -12,7 +12,7 @@ One run, one seed S:
     analytic distortion) is not representable, and the remaining table error is printed;
 (d) simulate a 22-position bar campaign and an independent validation set (15 bar positions near
     the edges, plus random poses) under the same ceiling, measured through that very true head
-    (``StaticOptions.true_head_path`` = ``--true-head``), the user's head.json being the estimated
+    (``StaticOptions.true_head_path`` = ``--head-truth-from``), the user's head.json being the estimated
     head (it only sets the vendor pose guesses, the same for every column);
 (e) calibrate the ceiling four times (``calibration.solve.calibrate`` on
     ``campaign_from_dataset(dataset, head=...)``, free poses, Dog-Leg): with the nominal head

@@ -58,6 +58,13 @@ def rigid_fit(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _consistency(err: np.ndarray, cov: np.ndarray) -> dict:
+    if not np.all(np.isfinite(cov)):  # no covariances (--covariance none)
+        return {
+            "fraction_inside_3sigma_per_axis": None,
+            "fraction_inside_3sigma_per_axis_xyz": None,
+            "fraction_inside_3sigma_mahalanobis": None,
+            "mean_mahalanobis_sq": None,
+        }
     sig = np.sqrt(np.maximum(np.einsum("nii->ni", cov), 0.0))
     inside_axis = np.abs(err) < 3 * np.where(sig > 0, sig, np.inf)
     inside_axis |= (sig == 0) & (np.abs(err) < 1e-12)

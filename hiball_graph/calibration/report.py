@@ -196,14 +196,18 @@ def human_summary(report: dict) -> str:
     t = report.get("truth", {})
     if "leds_ceiling_frame" in t:
         c, sh = t["leds_ceiling_frame"], t["leds_shape"]
+
+        def pct(x, what):
+            return "" if x is None else f", {100 * x:.2f} % {what}"
+
         lines.append(
-            f"  vs truth, ceiling frame: RMS {c['rms_mm']:.3f} mm, max {c['max_mm']:.3f} mm, "
-            f"{100 * c['fraction_inside_3sigma_per_axis']:.2f} % inside 3 sigma per axis"
+            f"  vs truth, ceiling frame: RMS {c['rms_mm']:.3f} mm, max {c['max_mm']:.3f} mm"
+            + pct(c["fraction_inside_3sigma_per_axis"], "inside 3 sigma per axis")
         )
         lines.append(
-            f"  vs truth, shape (rigid fit): RMS {sh['rms_mm']:.3f} mm, max {sh['max_mm']:.3f} mm, "
-            f"{100 * sh['fraction_inside_3sigma_per_axis']:.2f} % inside 3 sigma per axis, "
-            f"{100 * sh['fraction_inside_3sigma_mahalanobis']:.2f} % Mahalanobis"
+            f"  vs truth, shape (rigid fit): RMS {sh['rms_mm']:.3f} mm, max {sh['max_mm']:.3f} mm"
+            + pct(sh["fraction_inside_3sigma_per_axis"], "inside 3 sigma per axis")
+            + pct(sh["fraction_inside_3sigma_mahalanobis"], "Mahalanobis")
         )
     lines.append(f"  runtime {report['runtime_s'].get('total', float('nan')):.1f} s")
     return "\n".join(lines)

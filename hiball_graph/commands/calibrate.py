@@ -1,10 +1,12 @@
-"""``hiball calibrate DATASET -o OUT``: ceiling calibration by bundle adjustment (SPEC §6).
+"""``hiball calibrate DATASET -o DIR``: ceiling calibration by bundle adjustment.
 
-Reads a campaign dataset (DATASET or DATASET/measurements), calibrates, and writes into OUT:
-ceiling.csv (led_id,x,y,z,sx,sy,sz in m, ceiling frame), ceiling_shape_sigma.csv (same map, σ of
-the shape after a rigid fit), report.json (docs/calibration_report.md),
-PNG plots, calibration.rrd (rerun) and ceiling.ply (open3d). Everything is first written into a
-temporary sibling directory, which replaces OUT only once complete. Compares with the truth in
+Reads a campaign dataset (DATASET or DATASET/measurements), checks it for plausibility
+(``hiball_graph.plausibility``: pose guesses in the room and consistent with their sightings,
+bar lengths, sigmas, enough bar positions; refused before solving, exit 2), calibrates, and
+writes into DIR: ceiling.csv (led_id,x,y,z,sx,sy,sz in m, ceiling frame),
+ceiling_shape_sigma.csv (same map, sigma of the shape after a rigid fit), report.json
+(docs/calibration_report.md), PNG plots, calibration.rrd (rerun) and ceiling.ply (open3d).
+DIR is written whole at the end (``hiball_graph.output``). Compares with the truth in
 DATASET/../truth or --truth when present (report only; the estimator never sees it).
 """
 
@@ -12,58 +14,77 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-HELP = "calibrate the ceiling LEDs of a static bar campaign (bundle adjustment, SPEC §6)"
+from hiball_graph.commands.common import add_output_arguments, print_warnings, progress_printer
+
+HELP = "calibrate the ceiling LEDs of a static bar campaign (bundle adjustment)"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("dataset", help="campaign dataset directory (or its parent with measurements/)")
-    p.add_argument("-o", "--out", required=True, help="output directory")
+    add_output_arguments(
+        p, "ceiling.csv, ceiling_shape_sigma.csv, report.json, plots, calibration.rrd, ceiling.ply"
+    )
     p.add_argument(
         "--bar",
         choices=("free", "constrained", "off"),
         default="free",
-        help="free: poses free, bar sets the scale (default); constrained: thesis "
-        "eq. 4.26; off: bar unused",
+        help="free: poses free, the bar sets the scale; constrained: station transforms shared "
+        "by all bar positions (thesis eq. 4.26); off: bar unused",
     )
-    p.add_argument("--optimizer", choices=("dogleg", "lm"), default="dogleg")
-    p.add_argument("--robust", choices=("none", "huber", "cauchy"), default="none")
-    p.add_argument("--robust-threshold", type=float, default=3.0, help="kernel k in sigma (3)")
+    p.add_argument(
+        "--optimizer", choices=("dogleg", "lm"), default="dogleg", help="non-linear solver"
+    )
+    p.add_argument(
+        "--robust",
+        choices=("none", "huber", "cauchy"),
+        default="none",
+        help="robust kernel on the sightings",
+    )
+    p.add_argument(
+        "--robust-threshold", type=float, default=3.0, help="robust kernel threshold k, in sigma"
+    )
     p.add_argument(
         "--reject-sigma",
         type=float,
         default=4.0,
-        help="reject sightings beyond this whitened residual, then re-solve (4; 0: off)",
+        help="reject sightings beyond this whitened residual, then solve again (0: off)",
     )
-    p.add_argument("--gauge", choices=("led-priors", "first-pose"), default="led-priors")
-    p.add_argument("--covariance", choices=("schur", "gtsam", "none"), default="schur")
-    p.add_argument("--max-iterations", type=int, default=100)
-    p.add_argument("--head", help="head-model JSON to use instead of the dataset's head.json")
-    p.add_argument("--truth", help="truth dataset to compare with (default DATASET/../truth)")
+    p.add_argument(
+        "--gauge",
+        choices=("led-priors", "first-pose"),
+        default="led-priors",
+        help="how the gauge is fixed: priors on the nominal LEDs, or the first pose held",
+    )
+    p.add_argument(
+        "--covariance",
+        choices=("schur", "gtsam", "none"),
+        default="schur",
+        help="LED marginal covariances: Schur complement, gtsam.Marginals, or none",
+    )
+    p.add_argument(
+        "--max-iterations", type=int, default=100, help="iterations per solve pass at most"
+    )
+    p.add_argument(
+        "--head",
+        metavar="FILE",
+        help="head-model JSON to use (default: the dataset's head.json)",
+    )
+    p.add_argument(
+        "--truth", help="truth dataset to compare with (default: DATASET/../truth if present)"
+    )
     p.add_argument("--no-plots", action="store_true", help="do not write PNG plots")
     p.add_argument("--no-rrd", action="store_true", help="do not write calibration.rrd")
-    p.add_argument("--quiet", action="store_true", help="no per-iteration progress")
 
 
 def _write_ceiling_csv(path: Path, leds: np.ndarray, sigma: np.ndarray) -> None:
-    try:
-        from hiball_graph.dataset import write_ceiling_csv
-    except ImportError:  # pragma: no cover - the dataset module provides it
-        from hiball_graph.fileio import atomic_write_text
+    from hiball_graph.dataset import write_ceiling_csv
 
-        rows = ["led_id,x,y,z,sx,sy,sz"] + [
-            ",".join([str(j), *(repr(float(v)) for v in (*leds[j], *sigma[j]))])
-            for j in range(len(leds))
-        ]
-        atomic_write_text(path, "\n".join(rows) + "\n")
-        return
     write_ceiling_csv(path, np.arange(len(leds)), leds, np.maximum(sigma, 1e-15))
 
 
@@ -75,13 +96,21 @@ def run(args: argparse.Namespace) -> int:
     from hiball_graph.calibration.solve import CalibrationOptions, calibrate
     from hiball_graph.dataset import load_dataset, resolve_dataset
     from hiball_graph.fileio import atomic_write_text
-    from hiball_graph.head import load_head
+    from hiball_graph.inputs import head_for
+    from hiball_graph.output import prepare_output, writing
+    from hiball_graph.plausibility import campaign_findings, refuse_or_warnings
 
     t_start = time.perf_counter()
+    say = progress_printer(args)
     mdir, truth_path = resolve_dataset(args.dataset, args.truth)
+    inputs = [mdir, truth_path, args.head]
+    target = prepare_output(args.out, "calibrate", overwrite=args.overwrite, inputs=inputs)
     dataset = load_dataset(mdir, expected_kind=("campaign", "validation"))
-    head = load_head(args.head) if args.head else None
+    head, head_source = head_for(args.head, dataset)
     data = campaign_from_dataset(dataset, head=head)
+    warnings = print_warnings(
+        "calibrate", refuse_or_warnings(campaign_findings(data, bar=args.bar != "off"))
+    )
     options = CalibrationOptions(
         bar=args.bar,
         optimizer=args.optimizer,
@@ -92,36 +121,36 @@ def run(args: argparse.Namespace) -> int:
         covariance=args.covariance,
         max_iterations=args.max_iterations,
     )
-    print(
+    say(
         f"calibrate: {mdir}: {data.n_poses} poses, {data.n_sightings} sightings, "
-        f"{data.n_leds} LEDs; bar {args.bar}, {args.optimizer}",
-        flush=True,
+        f"{data.n_leds} LEDs; bar {args.bar}, {args.optimizer}"
     )
+    detail = progress_printer(args, detail=True)
+    last = {"stage": None}
 
     def progress(stage: str, it: int, cost: float) -> None:
-        if not args.quiet:
-            print(
-                f"  [{time.perf_counter() - t_start:6.1f} s] {stage} iteration {it}: cost {cost:.8g}",
-                flush=True,
-            )
+        line = f"{stage} iteration {it}: cost {cost:.8g}"
+        if stage != last["stage"]:
+            last["stage"] = stage
+            say(line)
+        else:
+            detail(line)
 
     result = calibrate(data, options, progress)
     comparison = None
     if truth_path is not None:
         comparison = compare_to_truth(result, data, load_truth(truth_path, dataset))
-    inputs = {
+    report_inputs = {
         "dataset": str(mdir),
         "dataset_id": dataset.dataset_id,
-        "head": args.head or "dataset head.json",
+        "head": head_source,
         "truth": None if truth_path is None else str(truth_path),
     }
-    report = build_report(data, result, comparison, inputs)
+    report = build_report(data, result, comparison, report_inputs)
+    report["input_warnings"] = warnings
 
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    tmp.chmod(0o755)
-    try:
+    say(f"writing {target.path}")
+    with writing(target, inputs) as tmp:
         _write_ceiling_csv(tmp / "ceiling.csv", result.leds, result.led_sigma)
         _write_ceiling_csv(tmp / "ceiling_shape_sigma.csv", result.leds, result.led_sigma_shape)
         from hiball_graph.viz.calibration import (
@@ -171,23 +200,13 @@ def run(args: argparse.Namespace) -> int:
             )
         report["runtime_s"]["command_total"] = time.perf_counter() - t_start
         atomic_write_text(tmp / "report.json", json.dumps(report, indent=1, default=float) + "\n")
-        if out.exists():
-            old = out.with_name(f".{out.name}.old-{int(time.time())}")
-            out.replace(old)
-            tmp.replace(out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            tmp.replace(out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     print(human_summary(report))
     print(
-        f"  written to {out}/ (ceiling.csv, ceiling_shape_sigma.csv, report.json, ceiling.ply"
-        f"{'' if args.no_plots else ', *.png'}{'' if args.no_rrd else ', calibration.rrd'})"
+        f"  written to {target.path}/ (ceiling.csv, ceiling_shape_sigma.csv, report.json, "
+        f"ceiling.ply{'' if args.no_plots else ', *.png'}"
+        f"{'' if args.no_rrd else ', calibration.rrd'})"
     )
+    if not result.summary.usable:
+        why = "; ".join(result.summary.reasons) or "see report.json"
+        print(f"hiball calibrate: not usable: {why}", file=sys.stderr)
     return 0 if result.summary.usable else 1
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(run(argparse.ArgumentParser().parse_args()))

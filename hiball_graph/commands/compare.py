@@ -1,18 +1,18 @@
-"""``hiball compare A.csv B.csv [-o OUTDIR] [--json] [--partial]``: compare two ceiling maps.
+"""``hiball compare A.csv B.csv [-o DIR] [--json] [--partial]``: compare two ceiling maps.
 
-LEDs are matched by id (SPEC §4), A is aligned onto B rigidly (Umeyama/Kabsch on the matched
-points, never ICP), the best similarity scale is reported as (s − 1) in ppm, and the per-LED
-differences are summarized in mm, raw and after the rigid alignment; with σ columns in both
-maps, the fraction of LEDs within 3 combined σ. ``-o`` writes ``compare.json`` and
-``map_differences.png``.
+LEDs are matched by id, A is aligned onto B rigidly (Umeyama/Kabsch on the matched points, never
+ICP), the best similarity scale is reported as (s - 1) in ppm, and the per-LED differences are
+summarized in mm, raw and after the rigid alignment; with sigma columns in both maps, the
+fraction of LEDs within 3 combined sigma. ``-o DIR`` writes DIR/compare.json and
+DIR/map_differences.png, whole at the end.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-from pathlib import Path
 
+from hiball_graph.commands.common import add_output_arguments
 from hiball_graph.fileio import json_safe
 
 HELP = "compare two ceiling maps: id matching, rigid + scale alignment, per-LED differences (mm)"
@@ -21,8 +21,10 @@ HELP = "compare two ceiling maps: id matching, rigid + scale alignment, per-LED 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("a", metavar="A.csv", help="first ceiling map (aligned onto B)")
     parser.add_argument("b", metavar="B.csv", help="second ceiling map (reference frame)")
-    parser.add_argument("-o", "--out", help="write OUTDIR/compare.json and map_differences.png")
-    parser.add_argument("--json", action="store_true", help="print the JSON summary to stdout")
+    add_output_arguments(parser, "compare.json and map_differences.png", required=False)
+    parser.add_argument(
+        "--json", action="store_true", help="print the JSON summary to stdout instead of text"
+    )
     parser.add_argument(
         "--partial",
         action="store_true",
@@ -34,10 +36,15 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from hiball_graph.compare import CHI3_WITHIN_3SIGMA, map_differences
-    from hiball_graph.dataset import read_ceiling_csv
+    from hiball_graph.inputs import read_map
+    from hiball_graph.output import prepare_output, writing
 
-    ids_a, xyz_a, sig_a = read_ceiling_csv(args.a)
-    ids_b, xyz_b, sig_b = read_ceiling_csv(args.b)
+    inputs = [args.a, args.b]
+    target = None
+    if args.out:
+        target = prepare_output(args.out, "compare", overwrite=args.overwrite, inputs=inputs)
+    ids_a, xyz_a, sig_a = read_map(args.a)
+    ids_b, xyz_b, sig_b = read_map(args.b)
     d = map_differences(
         ids_a, xyz_a, ids_b, xyz_b, sig_a, sig_b, str(args.a), str(args.b), args.partial
     )
@@ -65,26 +72,24 @@ def run(args: argparse.Namespace) -> int:
         )
     else:
         lines.append("  sigma check: skipped (both maps need sx, sy, sz columns)")
-    if args.out:
-        from hiball_graph.fileio import atomic_write_text
+    if target is not None:
         from hiball_graph.viz.validation import plot_map_differences
 
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
-        # intersect1d returns the common ids sorted, as d.ids: ib follows d.ids' order.
-        _, ib, _ = np.intersect1d(ids_b, d.ids, assume_unique=True, return_indices=True)
-        xy = xyz_b[ib][:, :2]
-        png = plot_map_differences(d, xy, out / "map_differences.png")
-        per_led = {
-            "led_id": d.ids.tolist(),
-            "aligned_m": d.aligned.tolist(),
-            "raw_m": d.raw.tolist(),
-        }
-        atomic_write_text(
-            out / "compare.json",
-            json.dumps(json_safe({**report, "per_led": per_led}), indent=1, allow_nan=False) + "\n",
-        )
-        lines.append(f"written: {out / 'compare.json'}, {png}")
+        with writing(target, inputs) as out:
+            # intersect1d returns the common ids sorted, as d.ids: ib follows d.ids' order.
+            _, ib, _ = np.intersect1d(ids_b, d.ids, assume_unique=True, return_indices=True)
+            xy = xyz_b[ib][:, :2]
+            plot_map_differences(d, xy, out / "map_differences.png")
+            per_led = {
+                "led_id": d.ids.tolist(),
+                "aligned_m": d.aligned.tolist(),
+                "raw_m": d.raw.tolist(),
+            }
+            (out / "compare.json").write_text(
+                json.dumps(json_safe({**report, "per_led": per_led}), indent=1, allow_nan=False)
+                + "\n"
+            )
+        lines.append(f"written to {target.path}/: compare.json, map_differences.png")
     if args.json:
         print(json.dumps(json_safe(report), indent=1, allow_nan=False))
     else:

@@ -1,11 +1,12 @@
-"""``hiball intrinsics DATASET -o head.json [--model unc|revised|revised+axis] [--tables/--no-tables]
-[--report-dir DIR] [--truth T] [--no-compare] [--no-rerun]``.
+"""``hiball intrinsics DATASET -o DIR [--model unc|revised|revised+axis] [--tables/--no-tables]
+[--truth T] [--no-compare] [--no-rrd]``.
 
-Calibrates the head from a goniometer dataset (SPEC §8; ``hiball_graph.intrinsics.calibrate``),
-writes the head model, and a report into --report-dir (default: ``<head stem>_report`` beside
-head.json): ``report.md`` (table like thesis table 5.7, per-view RMS, truth comparison when a truth
-dataset is found beside the measurements or named by --truth), ``summary.json``, the residual
-quiver plots ``residuals_no_tables.png`` / ``residuals_tables.png`` and ``intrinsics.rrd``.
+Calibrates the head from a goniometer dataset (``hiball_graph.intrinsics.calibrate``) and
+writes into DIR, whole at the end: ``head.json`` (the head model, for ``--head FILE`` of the
+other commands), ``report.md`` (table like thesis table 5.7, per-view RMS, truth comparison when
+a truth dataset is found beside the measurements or named by --truth), ``summary.json``, the
+residual quiver plots ``residuals_no_tables.png`` / ``residuals_tables.png`` and
+``intrinsics.rrd``.
 """
 
 from __future__ import annotations
@@ -14,35 +15,46 @@ import argparse
 import json
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-HELP = "intrinsic calibration of the head from goniometer readings (SPEC §8, thesis §3.3, §5.3)"
+from hiball_graph.commands.common import add_output_arguments, print_warnings, progress_printer
+
+HELP = "intrinsic calibration of the head from goniometer readings (thesis §3.3, §5.3)"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("dataset", help="goniometer dataset: OUT or OUT/measurements")
-    parser.add_argument("-o", "--out", required=True, help="head model to write (head.json)")
-    parser.add_argument(
-        "--model", choices=("unc", "revised", "revised+axis"), default="revised+axis"
+    add_output_arguments(
+        parser, "head.json, report.md, summary.json, residual plots, intrinsics.rrd"
     )
     parser.add_argument(
-        "--tables", action=argparse.BooleanOptionalAction, default=True, help="correction tables"
+        "--model",
+        choices=("unc", "revised", "revised+axis"),
+        default="revised+axis",
+        help="head model to fit: the UNC model, the revised model, or revised with the "
+        "goniometer's axis offset",
     )
-    parser.add_argument("--report-dir", help="report directory (default: beside the head model)")
-    parser.add_argument("--truth", help="truth dataset (default: OUT/truth if present)")
+    parser.add_argument(
+        "--tables",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="fit correction tables",
+    )
+    parser.add_argument(
+        "--truth", help="truth dataset (default: OUT/truth beside the dataset, if present)"
+    )
     parser.add_argument(
         "--no-compare",
         action="store_true",
         help="report only the chosen model (skip the table-5.7 comparison and distance hold-out)",
     )
-    parser.add_argument("--no-rerun", action="store_true", help="do not write intrinsics.rrd")
+    parser.add_argument("--no-rrd", action="store_true", help="do not write intrinsics.rrd")
     parser.add_argument(
         "--distortion-iterations",
         type=int,
         default=2,
-        help="rounds of distance-independent table + refit (0: single fit as the thesis)",
+        help="rounds of distance-independent table + refit (0: a single fit as the thesis)",
     )
 
 
@@ -50,10 +62,11 @@ def _truth_section(result, data, truth) -> tuple[str, dict, float]:
     """Errors against a simulation truth (reports only): lens centres, rotations, axis offset, and
     the RMS of the noise itself (measured - true distorted prediction)."""
     from hiball_graph.geometry import angle_between_rotations
-    from hiball_graph.head import head_from_dict, project_head
+    from hiball_graph.head import project_head
+    from hiball_graph.inputs import dataset_head
     from hiball_graph.simulate.head_truth import Distortion
 
-    true_model = head_from_dict(json.loads(truth.read_file("head_truth")), "head_truth.json")
+    true_model = dataset_head(truth, "head_truth")
     meta = truth.metadata
     delta_true = float(meta.get("goniometer_truth", {}).get("axis_offset_m", 0.0))
     dist = Distortion.from_dict(meta["distortion"]) if "distortion" in meta else Distortion.none()
@@ -97,8 +110,10 @@ def _truth_section(result, data, truth) -> tuple[str, dict, float]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hiball_graph.dataset import check_truth, load_dataset
-    from hiball_graph.head import head_from_dict, save_head
+    from hiball_graph import plausibility as pl
+    from hiball_graph.dataset import check_truth, load_dataset, resolve_dataset
+    from hiball_graph.head import save_head
+    from hiball_graph.inputs import dataset_head
     from hiball_graph.intrinsics.calibrate import (
         GoniometerData,
         IntrinsicsOptions,
@@ -111,31 +126,33 @@ def run(args: argparse.Namespace) -> int:
         per_view_markdown,
         table57_markdown,
     )
+    from hiball_graph.output import prepare_output, writing
 
     t0 = time.perf_counter()
-
-    def say(msg: str) -> None:
-        print(f"[{time.perf_counter() - t0:6.1f} s] {msg}", file=sys.stderr, flush=True)
-
-    from hiball_graph.dataset import resolve_dataset
-
+    say = progress_printer(args)
     meas_dir, truth_dir = resolve_dataset(args.dataset, args.truth)
+    inputs = [meas_dir, truth_dir]
+    target = prepare_output(args.out, "intrinsics", overwrite=args.overwrite, inputs=inputs)
     ds = load_dataset(meas_dir, expected_kind="goniometer")
     truth = None
     if truth_dir is not None:
         truth = load_dataset(truth_dir, expected_kind="truth")
         check_truth(truth, ds)
-    start = head_from_dict(json.loads(ds.read_file("head")), f"{meas_dir}/head.json")
-    data = GoniometerData.from_table(ds.table("goniometer"))
+    start = dataset_head(ds)
+    g = ds.table("goniometer")
+    g_file = str(meas_dir / ds.manifest["tables"]["goniometer"]["file"])
+    findings = pl.check_sigmas(
+        np.column_stack([g["sigma_u"], g["sigma_v"]]), g_file, ("sigma_u", "sigma_v")
+    )
+    findings += pl.check_led_distances(g["led_distance_m"], g_file, "led_distance_m")
+    findings += pl.check_view_counts(g["view"], g_file)
+    warnings = print_warnings("intrinsics", pl.refuse_or_warnings(findings))
+    data = GoniometerData.from_table(g)
     options = IntrinsicsOptions(
         model=args.model, tables=args.tables, distortion_iterations=args.distortion_iterations
     )
     say(f"{len(data)} readings, model {args.model}")
     result = calibrate_intrinsics(data, start, options, say)
-    out = Path(args.out)
-    save_head(result.head, out)
-    report_dir = Path(args.report_dir) if args.report_dir else out.parent / f"{out.stem}_report"
-    report_dir.mkdir(parents=True, exist_ok=True)
 
     if args.no_compare:
         results = {args.model: result}
@@ -163,7 +180,7 @@ def run(args: argparse.Namespace) -> int:
     md = [
         f"# Intrinsic calibration report: {meas_dir}",
         "",
-        f"Model written: {args.model} ({out}); {len(data)} readings; "
+        f"Model written: {args.model} (head.json); {len(data)} readings; "
         f"usable: {result.usable} ({result.reason}); LM iterations {result.iterations}, "
         f"graph error {result.initial_error:.4g} → {result.final_error:.4g}.",
         "",
@@ -177,10 +194,9 @@ def run(args: argparse.Namespace) -> int:
     ]
     if result.axis_offset_m is not None and truth is None:
         md.append(f"Axis offset: {result.axis_offset_m * 1e6:.2f} µm.\n")
-    (report_dir / "report.md").write_text("\n".join(md))
     summary = {
         "model": args.model,
-        "head": str(out),
+        "head": str(target.path / "head.json"),
         "n_readings": len(data),
         "usable": result.usable,
         "reason": result.reason,
@@ -199,26 +215,31 @@ def run(args: argparse.Namespace) -> int:
             for m, r in results.items()
         },
         "truth": truth_json or None,
+        "input_warnings": warnings,
     }
-    (report_dir / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
-
+    from hiball_graph.fileio import json_safe
     from hiball_graph.viz.intrinsics import plot_residual_fields, write_rerun
 
-    plot_residual_fields(
-        data.view, data.uv, res0, report_dir / "residuals_no_tables.png", f"{args.model}: no tables"
-    )
-    if result.head.tables:
+    say(f"writing {target.path}")
+    with writing(target, inputs) as out:
+        save_head(result.head, out / "head.json")
+        (out / "report.md").write_text("\n".join(md))
+        (out / "summary.json").write_text(json.dumps(json_safe(summary), indent=1) + "\n")
         plot_residual_fields(
-            data.view, data.uv, res1, report_dir / "residuals_tables.png", f"{args.model}: tables"
+            data.view, data.uv, res0, out / "residuals_no_tables.png", f"{args.model}: no tables"
         )
-    if not args.no_rerun:
-        write_rerun(
-            result.head,
-            data.led_positions(delta),
-            res0,
-            {m: r.stats_no_tables.per_view for m, r in results.items()},
-            report_dir / "intrinsics.rrd",
-        )
+        if result.head.tables:
+            plot_residual_fields(
+                data.view, data.uv, res1, out / "residuals_tables.png", f"{args.model}: tables"
+            )
+        if not args.no_rrd:
+            write_rerun(
+                result.head,
+                data.led_positions(delta),
+                res0,
+                {m: r.stats_no_tables.per_view for m, r in results.items()},
+                out / "intrinsics.rrd",
+            )
     s1 = result.stats_tables.rms if result.stats_tables else float("nan")
     print(
         f"intrinsics ({args.model}): RMS {result.stats_no_tables.rms * 1e4:.3f}e-4 without tables, "
@@ -228,6 +249,8 @@ def run(args: argparse.Namespace) -> int:
             if result.axis_offset_m is not None
             else ""
         )
-        + f"; wrote {out} and {report_dir}/ in {time.perf_counter() - t0:.1f} s"
+        + f"; wrote {target.path}/ (head.json, report.md, ...) in {time.perf_counter() - t0:.1f} s"
     )
+    if not result.usable:
+        print(f"hiball intrinsics: not usable: {result.reason}", file=sys.stderr)
     return 0 if result.usable else 1

@@ -1,117 +1,179 @@
-"""``hiball simulate {campaign,validation,trajectory,goniometer} ... -o OUT``.
+"""``hiball simulate {campaign,validation,trajectory,goniometer} -o DIR``.
 
-Writes ``OUT/measurements`` (what a real system records) and ``OUT/truth`` (kept apart; only
-reports read it). Every random stream is seeded from ``--seed``.
+Writes ``DIR/measurements`` (what a real system records) and ``DIR/truth`` (kept apart; only
+reports read it), both or neither: they are written into a temporary sibling and moved into place
+together (``hiball_graph.output``); the measurements' dataset id carries a random run nonce that
+the truth names, so ``hiball check`` can tell runs apart. Every random stream is seeded from
+``--seed``. The true head is chosen with ``--head-truth``; ``--head FILE`` is, as everywhere, a
+head-model file (here the model the user has, written with the measurements).
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
-import sys
+import math
 import time
 
 import numpy as np
 
-HELP = "simulate a dataset (bar campaign, validation set, tracking stream, goniometer campaign)"
+from hiball_graph.commands.common import (
+    HelpFormatter,
+    add_output_arguments,
+    common_options,
+    progress_printer,
+    show_bars,
+)
 
-_EXTERNAL = {
-    "trajectory": ("hiball_graph.simulate.trajectory", "tracking stream at 2,000 sightings/s"),
-    "goniometer": ("hiball_graph.simulate.goniometer", "goniometer campaign for the intrinsics"),
+HELP = "simulate a dataset (bar campaign, validation set, tracking stream, goniometer campaign)"
+NESTED = True
+
+_KINDS = {
+    "campaign": "static bar campaign: 4 stations x 4 orientations per bar position",
+    "validation": "validation set: random poses or bar positions near the edges",
+    "trajectory": "tracking stream at 2,000 sightings/s",
+    "goniometer": "goniometer campaign for the intrinsics",
 }
 
 
+def _add_common(p: argparse.ArgumentParser, seed: int) -> None:
+    add_output_arguments(p, "DIR/measurements and DIR/truth")
+    p.add_argument("--seed", type=int, default=seed, help="seed of every random stream")
+
+
 def _add_layout_arguments(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("ceiling layout (SPEC §4)")
-    g.add_argument("--rows", type=int, default=35, help="LED rows (default 35)")
-    g.add_argument("--strips", type=int, default=10, help="strips of 8 LEDs per row (default 10)")
+    g = p.add_argument_group("ceiling layout")
+    g.add_argument("--rows", type=int, default=35, help="LED rows")
+    g.add_argument("--strips", type=int, default=10, help="strips of 8 LEDs per row")
 
 
 def _add_static_arguments(p: argparse.ArgumentParser, kind: str) -> None:
+    _add_common(p, 0)
+    p.add_argument("--readings", type=int, default=100, help="DLD readings averaged per sighting")
     p.add_argument(
-        "-o", "--out", required=True, help="output directory (gets measurements/ and truth/)"
-    )
-    p.add_argument("--seed", type=int, default=0, help="seed of every random stream (default 0)")
-    p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
-    p.add_argument(
-        "--readings", type=int, default=100, help="DLD readings averaged per sighting (100)"
-    )
-    p.add_argument(
-        "--head",
+        "--head-truth",
         choices=("nominal", "perturbed"),
         default="nominal",
         help="true head: the nominal design, or one with machining errors and distortion",
     )
     p.add_argument(
-        "--head-model",
-        metavar="HEAD_JSON",
-        help="head model the user has (written with the measurements and used for the vendor "
-        "pose guesses), e.g. from `hiball intrinsics`; default: the true head's pinhole model",
+        "--head-truth-from",
+        metavar="GONIO_DIR",
+        help="true head = that of a goniometer simulation (its DIR or DIR/truth: head_truth.json "
+        "and the true distortion), instead of --head-truth; pair with --head FILE from "
+        "`hiball intrinsics` on that simulation to study the estimated head (default: unused)",
     )
     p.add_argument(
-        "--true-head",
-        metavar="GONIO_TRUTH_DIR",
-        help="true head = that of a goniometer simulation (its OUT or OUT/truth: head_truth.json "
-        "and the true distortion); replaces --head. Pair with --head-model HEAD_JSON from "
-        "`hiball intrinsics` on that simulation to study the estimated head",
+        "--head",
+        metavar="FILE",
+        help="head model the user has (written with the measurements and used for the vendor "
+        "pose guesses), e.g. DIR/head.json of `hiball intrinsics` (default: the true head's "
+        "pinhole model)",
     )
     p.add_argument(
         "--perfect-bar",
         action="store_true",
         help="switch off the bar imperfections of thesis tables 5.3-5.4 (on by default)",
     )
-    p.add_argument("--bar-spacing", type=float, default=0.25, help="station spacing, m (0.25)")
+    p.add_argument("--bar-spacing", type=float, default=0.25, help="bar station spacing, m")
     if kind == "campaign":
         p.add_argument(
             "--positions",
             type=int,
             default=22,
             help="number of bar positions: with --design thesis 14 (cross), 22 (cross + "
-            "diagonals, default) or 27; with --design planned any number (>= 14: from the cross)",
+            "diagonals) or 27; with --design planned any number (>= 14: from the cross)",
         )
         p.add_argument(
             "--design",
             choices=("thesis", "planned"),
             default="thesis",
-            help="bar positions: the thesis's sets (default) or chosen by the campaign planner "
-            "on the nominal map (`hiball plan`)",
+            help="bar positions: the thesis's sets, or chosen by the campaign planner on the "
+            "nominal map (`hiball plan`)",
         )
         p.add_argument(
             "--plan",
             metavar="PLAN_CSV",
-            help="bar positions from a plan file written by `hiball plan` (overrides "
-            "--positions and --design; the file's z is used as is)",
+            help="bar positions from DIR/plan.csv of `hiball plan` (overrides --positions and "
+            "--design; the file's z is used as is) (default: unused)",
         )
-        p.add_argument("--depth", type=float, default=1.35, help="head below the ceiling, m (1.35)")
+        p.add_argument("--depth", type=float, default=1.35, help="head below the ceiling, m")
     else:
         p.add_argument(
             "--set",
             choices=("random", "bar"),
             default="random",
-            help="1000 random poses (default) or 15 bar positions near the edges",
+            help="random poses, or 15 bar positions near the edges",
         )
-        p.add_argument("--poses", type=int, default=1000, help="number of random poses (1000)")
-        p.add_argument("--depth", type=float, default=1.5, help="head below the ceiling, m (1.5)")
+        p.add_argument("--poses", type=int, default=1000, help="number of random poses")
+        p.add_argument("--depth", type=float, default=1.5, help="head below the ceiling, m")
     _add_layout_arguments(p)
+
+
+def _add_trajectory_arguments(p: argparse.ArgumentParser) -> None:
+    _add_common(p, 1)
+    p.add_argument("--duration", type=float, default=60.0, help="stream duration, s")
+    p.add_argument("--rate", type=float, default=2000.0, help="sightings per second")
+    p.add_argument(
+        "--depth", type=float, default=1.5, help="mean depth of the head below the ceiling, m"
+    )
+    p.add_argument(
+        "--occlusion",
+        type=float,
+        nargs=2,
+        metavar=("START", "DUR"),
+        help="no sightings from START for DUR seconds (default: none)",
+    )
+    p.add_argument(
+        "--raw-dld", action="store_true", help="simulate and store the raw DLD phases of readings"
+    )
+    p.add_argument("--stationary", action="store_true", help="the head does not move")
+
+
+def _add_goniometer_arguments(p: argparse.ArgumentParser) -> None:
+    _add_common(p, 0)
+    p.add_argument("--step-deg", type=float, default=0.1, help="angle step of the motors, deg")
+    p.add_argument(
+        "--axis-offset-m", type=float, default=5e-4, help="distance between the motor axes, m"
+    )
+    p.add_argument(
+        "--distances", type=float, nargs="+", default=[0.6, 1.0, 1.4], help="LED distances, m"
+    )
+    p.add_argument("--readings", type=int, default=100, help="readings averaged per sighting")
+    p.add_argument(
+        "--head-truth",
+        choices=("nominal", "perturbed"),
+        default="perturbed",
+        help="true head: the nominal design, or one with machining errors and distortion",
+    )
+    p.add_argument("--full-lepd", action="store_true", help="simulate every DLD reading (slow)")
+    p.add_argument(
+        "--no-thin-azimuth",
+        action="store_true",
+        help="literal step x step grid (many more readings near the pole)",
+    )
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="kind", metavar="KIND", required=True)
-    for kind, text in (
-        ("campaign", "static bar campaign: 4 stations x 4 orientations per bar position"),
-        ("validation", "validation set: random poses or bar positions near the edges"),
-    ):
-        p = sub.add_parser(kind, help=text, description=text)
-        _add_static_arguments(p, kind)
-    for kind, (module_name, text) in _EXTERNAL.items():
-        try:
-            module = importlib.import_module(module_name)
-        except ModuleNotFoundError as exc:
-            if exc.name != module_name:
-                raise
-            continue
-        p = sub.add_parser(kind, help=text, description=text)
-        module.add_arguments(p)
+    common = common_options()
+    adders = {
+        "campaign": lambda p: _add_static_arguments(p, "campaign"),
+        "validation": lambda p: _add_static_arguments(p, "validation"),
+        "trajectory": _add_trajectory_arguments,
+        "goniometer": _add_goniometer_arguments,
+    }
+    for kind, text in _KINDS.items():
+        p = sub.add_parser(
+            kind, help=text, description=text, formatter_class=HelpFormatter, parents=[common]
+        )
+        adders[kind](p)
+
+
+def _prepare(args: argparse.Namespace, inputs=()):
+    """Check -o before any work (``hiball_graph.output``)."""
+    from hiball_graph.output import prepare_output
+
+    return prepare_output(args.out, "simulate", overwrite=args.overwrite, inputs=inputs)
 
 
 def _run_static(args: argparse.Namespace) -> int:
@@ -123,18 +185,23 @@ def _run_static(args: argparse.Namespace) -> int:
         write_static_datasets,
     )
 
+    _prepare(args, (args.head, args.head_truth_from, getattr(args, "plan", None)))
     layout = CeilingLayout(n_rows=args.rows, strips_per_row=args.strips)
     common = {
         "layout": layout,
         "kind": args.kind,
         "n_readings": args.readings,
-        "head": args.head,
+        "head": args.head_truth,
         "bar_imperfect": not args.perfect_bar,
         "bar_spacing_m": args.bar_spacing,
         "seed": args.seed,
-        "user_head_path": args.head_model,
-        "true_head_path": args.true_head,
+        "user_head_path": args.head,
+        "true_head_path": args.head_truth_from,
     }
+    if args.head:
+        from hiball_graph.inputs import read_head
+
+        read_head(args.head)  # refuse a bad head file before any work
     if args.kind == "campaign":
         placements = ()
         if args.plan:
@@ -155,15 +222,11 @@ def _run_static(args: argparse.Namespace) -> int:
         options = StaticOptions(
             validation=args.set, n_random_poses=args.poses, validation_depth_m=args.depth, **common
         )
+    say = progress_printer(args)
     start = time.perf_counter()
-
-    def progress(step: str) -> None:
-        print(f"[{time.perf_counter() - start:6.1f} s] {step}", file=sys.stderr, flush=True)
-
-    sim = simulate_static(options, progress)
-    dataset_id = f"sim-{args.kind}-seed{args.seed}"
-    progress(f"writing {args.out}")
-    write_static_datasets(sim, args.out, dataset_id, overwrite=args.overwrite)
+    sim = simulate_static(options, say)
+    say(f"writing {args.out}")
+    write_static_datasets(sim, args.out, f"sim-{args.kind}-seed{args.seed}", args.overwrite)
     per_pose = expected_leds_per_pose(sim)
     print(
         f"{args.kind}: {len(sim.true_t)} poses, {len(sim.uv)} sightings "
@@ -175,8 +238,79 @@ def _run_static(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_trajectory(args: argparse.Namespace) -> int:
+    from hiball_graph.simulate.trajectory import (
+        TrajectoryOptions,
+        simulate_trajectory,
+        write_trajectory_datasets,
+    )
+
+    _prepare(args)
+    options = TrajectoryOptions(
+        duration_s=args.duration,
+        rate_hz=args.rate,
+        seed=args.seed,
+        depth_m=args.depth,
+        occlusion=tuple(args.occlusion) if args.occlusion else None,
+        raw_dld=args.raw_dld,
+        stationary=args.stationary,
+    )
+    say = progress_printer(args)
+    say(f"simulating {options.duration_s:g} s at {options.rate_hz:g} sightings/s")
+    sim = simulate_trajectory(options, progress=show_bars(args))
+    say(f"writing {args.out}")
+    meas, truth = write_trajectory_datasets(sim, args.out, overwrite=args.overwrite)
+    _R, _p, v, w = sim.truth_samples()
+    print(
+        f"trajectory: {len(sim.stream)} sightings over {options.duration_s:g} s "
+        f"({len(sim.stream) / options.duration_s:.0f}/s); peak speed "
+        f"{np.linalg.norm(v, axis=1).max():.2f} m/s, peak rate "
+        f"{math.degrees(np.linalg.norm(w, axis=1).max()):.0f} deg/s, max tilt "
+        f"{math.degrees(sim.motion.tilt(sim.truth_t).max()):.1f} deg"
+    )
+    print(f"wrote {meas} and {truth}")
+    return 0
+
+
+def _run_goniometer(args: argparse.Namespace) -> int:
+    from hiball_graph.head import N_VIEWS
+    from hiball_graph.simulate.goniometer import (
+        GoniometerOptions,
+        simulate_goniometer,
+        write_goniometer_datasets,
+    )
+
+    _prepare(args)
+    opts = GoniometerOptions(
+        step_deg=args.step_deg,
+        distances_m=tuple(args.distances),
+        axis_offset_m=args.axis_offset_m,
+        n_readings=args.readings,
+        head=args.head_truth,
+        lepd="full" if args.full_lepd else "direct",
+        thin_azimuth=not args.no_thin_azimuth,
+        seed=args.seed,
+    )
+    say = progress_printer(args)
+    start = time.perf_counter()
+    say(f"simulating the goniometer campaign ({opts.head} head, step {opts.step_deg:g} deg)")
+    sim = simulate_goniometer(opts, progress=True if show_bars(args) else None)
+    say(f"writing {args.out}")
+    write_goniometer_datasets(sim, args.out, f"sim-goniometer-seed{args.seed}", args.overwrite)
+    counts = np.bincount(sim.view, minlength=N_VIEWS)
+    print(
+        f"goniometer: {len(sim.view)} readings ({opts.head} head, axis offset "
+        f"{opts.axis_offset_m * 1e3:.3f} mm), per view min/median/max "
+        f"{counts.min()}/{int(np.median(counts))}/{counts.max()}; "
+        f"written to {args.out}/measurements and {args.out}/truth in "
+        f"{time.perf_counter() - start:.1f} s"
+    )
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     if args.kind in ("campaign", "validation"):
         return _run_static(args)
-    module = importlib.import_module(_EXTERNAL[args.kind][0])
-    return int(module.run(args) or 0)
+    if args.kind == "trajectory":
+        return _run_trajectory(args)
+    return _run_goniometer(args)

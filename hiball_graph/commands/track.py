@@ -1,25 +1,34 @@
-"""``hiball track DATASET --ceiling MAP.csv [--head H.json] --method isam2|scaat -o OUT [--truth T]``.
+"""``hiball track DATASET --ceiling MAP.csv [--head FILE] --method isam2|scaat -o DIR [--truth T]``.
 
-Runs an online tracker over a trajectory dataset's sightings (SPEC §5) and writes OUT/poses.csv
-(t, x, y, z, qw, qx, qy, qz, sigma_x..z (m, W), sigma_rx..rz (rad, body)), OUT/summary.json
+Runs an online tracker over a trajectory dataset's sightings and writes DIR/poses.csv
+(t, x, y, z, qw, qx, qy, qz, sigma_x..z (m, W), sigma_rx..rz (rad, body)), DIR/summary.json
 (throughput, latency per sighting, memory, errors vs truth when a truth dataset is found:
-OUT/truth beside OUT/measurements, or --truth), OUT/errors.png, OUT/latency.png, OUT/track.rrd.
+OUT/truth beside OUT/measurements, or --truth), DIR/errors.png, DIR/latency.png, DIR/track.rrd.
 With ``--refine-map`` (iSAM2, off by default) the LEDs are variables with priors from the map's
-sigma: OUT/map_changes.csv logs every change (t, LED, before, after, delta, sigma, sightings)
-and OUT/ceiling_refined.csv is the refined map. Methods and options: docs/tracking.md.
+sigma: DIR/map_changes.csv logs every change (t, LED, before, after, delta, sigma, sightings)
+and DIR/ceiling_refined.csv is the refined map. DIR is written whole at the end; the stream is
+checked first (enough sightings, increasing time stamps, sigmas; ``hiball_graph.plausibility``).
+Methods and options: docs/tracking.md.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-from pathlib import Path
+import math
+import sys
 
 import numpy as np
 
+from hiball_graph.commands.common import (
+    add_output_arguments,
+    print_warnings,
+    progress_printer,
+    show_bars,
+)
 from hiball_graph.fileio import json_safe
 
-HELP = "track a trajectory dataset online (iSAM2 fixed-lag or SCAAT) and report (SPEC §5)"
+HELP = "track a trajectory dataset online (iSAM2 fixed-lag or SCAAT) and report"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -27,29 +36,35 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--ceiling", required=True, help="ceiling map CSV (led_id,x,y,z[,sx,sy,sz])"
     )
-    parser.add_argument("--head", help="head model JSON (default: the dataset's head.json)")
-    parser.add_argument("--method", choices=("isam2", "scaat"), default="isam2")
-    parser.add_argument("-o", "--out", required=True, type=Path, help="output directory")
-    parser.add_argument("--truth", help="truth dataset (default: OUT/truth beside the dataset)")
     parser.add_argument(
-        "--q-v", type=float, default=0.03, help="white acceleration (m/s)^2/s (default 0.03)"
+        "--head", metavar="FILE", help="head model JSON (default: the dataset's head.json)"
     )
     parser.add_argument(
-        "--q-omega", type=float, default=0.05, help="angular (rad/s)^2/s (default 0.05)"
+        "--method", choices=("isam2", "scaat"), default="isam2", help="tracker (docs/tracking.md)"
     )
-    parser.add_argument("--sightings-per-state", type=int, default=4, help="iSAM2 decimation")
+    add_output_arguments(
+        parser, "poses.csv, summary.json, latency.png, errors.png, track.rrd (+ map refinement)"
+    )
+    parser.add_argument(
+        "--truth", help="truth dataset (default: OUT/truth beside the dataset, if present)"
+    )
+    parser.add_argument("--q-v", type=float, default=0.03, help="white acceleration, (m/s)^2/s")
+    parser.add_argument(
+        "--q-omega", type=float, default=0.05, help="white angular acceleration, (rad/s)^2/s"
+    )
+    parser.add_argument(
+        "--sightings-per-state", type=int, default=4, help="iSAM2: sightings per pose state"
+    )
     parser.add_argument("--lag", type=float, default=0.05, help="iSAM2 smoother lag, s")
     parser.add_argument("--autocalibrate", action="store_true", help="SCAAT LED auto-calibration")
     parser.add_argument(
         "--refine-map",
         action="store_true",
         help="iSAM2 online map refinement: LED variables with priors from the map's sigma, "
-        "every change logged to OUT/map_changes.csv (off by default)",
+        "every change logged to DIR/map_changes.csv",
     )
-    parser.add_argument(
-        "--relinearize", action="store_true", help="iSAM2: enable relinearization (off by default)"
-    )
-    parser.add_argument("--no-rrd", action="store_true", help="skip the rerun recording")
+    parser.add_argument("--relinearize", action="store_true", help="iSAM2: enable relinearization")
+    parser.add_argument("--no-rrd", action="store_true", help="do not write track.rrd")
 
 
 def _poses_csv(run) -> str:
@@ -92,32 +107,38 @@ def _map_changes_csv(changes) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hiball_graph.commands.validate import _load_head
-    from hiball_graph.dataset import (
-        check_truth,
-        load_dataset,
-        read_ceiling_csv,
-        resolve_dataset,
-        write_ceiling_csv,
-    )
+    from hiball_graph import plausibility as pl
+    from hiball_graph.dataset import check_truth, load_dataset, resolve_dataset, write_ceiling_csv
     from hiball_graph.fileio import atomic_write_text
+    from hiball_graph.inputs import head_for, read_map
+    from hiball_graph.output import prepare_output, writing
     from hiball_graph.tracking.common import LedMap, iter_sightings
     from hiball_graph.tracking.evaluate import TruthTrajectory
     from hiball_graph.tracking.pipeline import make_tracker, summarize_run
     from hiball_graph.tracking.runner import run_tracker
     from hiball_graph.viz.tracking import plot_errors, plot_latency, write_rrd
 
+    say = progress_printer(args)
     meas_dir, truth_dir = resolve_dataset(args.dataset, args.truth)
+    inputs = [meas_dir, truth_dir, args.ceiling, args.head]
+    target = prepare_output(args.out, "track", overwrite=args.overwrite, inputs=inputs)
+    if args.method == "scaat" and args.refine_map:
+        raise ValueError("--refine-map is an iSAM2 option (SCAAT has --autocalibrate)")
     ds = load_dataset(meas_dir, expected_kind="trajectory")
-    model, head_src = _load_head(args, ds)
-    ids, xyz, sig = read_ceiling_csv(args.ceiling)
+    model, head_src = head_for(args.head, ds)
+    ids, xyz, sig = read_map(args.ceiling)
     leds = LedMap.from_ids(ids, xyz, sig)
     tab = ds.table("trajectory_sightings")
+    stream_file = str(meas_dir / ds.manifest["tables"]["trajectory_sightings"]["file"])
     if int(tab["led_id"].max()) >= len(leds.positions):
         raise ValueError(
             f"{args.ceiling}: the map has {len(leds.positions)} LEDs but the dataset "
             f"sights LED {int(tab['led_id'].max())}"
         )
+    findings = pl.check_count(len(tab["t"]), pl.MIN_TRACKING_SIGHTINGS, stream_file, "sightings")
+    findings += pl.check_timestamps(tab["t"], stream_file)
+    findings += pl.check_sigmas(tab["sigma"], stream_file, ("sigma",))
+    warnings = print_warnings("track", pl.refuse_or_warnings(findings))
     truth = None
     if truth_dir is not None:
         tds = load_dataset(truth_dir, expected_kind="truth")
@@ -131,17 +152,15 @@ def run(args: argparse.Namespace) -> int:
             opts.update(refine_map=True)
         if args.relinearize:
             opts.update(relinearize=True)
-    else:
-        if args.refine_map:
-            raise ValueError("--refine-map is an iSAM2 option (SCAAT has --autocalibrate)")
-        if args.autocalibrate:
-            opts.update(autocalibrate=True)
+    elif args.autocalibrate:
+        opts.update(autocalibrate=True)
     tracker = make_tracker(args.method, model, leds, **opts)
     uv = np.column_stack([tab["u"], tab["v"]])
+    say(f"track: {meas_dir}: {len(uv)} sightings, method {args.method}")
     result = run_tracker(
         tracker,
         iter_sightings(tab["t"], tab["led_id"], tab["view"], uv, tab["sigma"]),
-        progress=True,
+        progress=show_bars(args),
         total=len(uv),
     )
     duration = float(tab["t"][-1] - tab["t"][0]) if len(uv) else 0.0
@@ -154,19 +173,11 @@ def run(args: argparse.Namespace) -> int:
         "truth": str(truth_dir) if truth is not None else None,
         "options": opts,
         "tracker": dict(tracker.summary().__dict__),
+        "input_warnings": warnings,
         **summary,
     }
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "poses.csv", _poses_csv(result))
-    atomic_write_text(out / "summary.json", json.dumps(json_safe(summary), indent=2) + "\n")
     extra = []
     if args.method == "isam2" and args.refine_map:
-        atomic_write_text(out / "map_changes.csv", _map_changes_csv(tracker.map_changes))
-        ref = tracker.refined_map()
-        write_ceiling_csv(
-            out / "ceiling_refined.csv", np.arange(len(ref.positions)), ref.positions, ref.sigma
-        )
         extra = ["map_changes.csv", "ceiling_refined.csv"]
         summary["map_refinement"] = {
             "changes": len(tracker.map_changes),
@@ -175,32 +186,44 @@ def run(args: argparse.Namespace) -> int:
                 (float(np.linalg.norm(c.delta)) * 1e3 for c in tracker.map_changes), default=0.0
             ),
         }
+    say(f"writing {target.path}")
+    with writing(target, inputs) as out:
+        atomic_write_text(out / "poses.csv", _poses_csv(result))
         atomic_write_text(out / "summary.json", json.dumps(json_safe(summary), indent=2) + "\n")
-    plot_latency(out / "latency.png", result.latency_s, f"{args.method}: latency per sighting")
-    if errors is not None:
-        plot_errors(
-            out / "errors.png",
-            result.t,
-            errors[0],
-            errors[1],
-            result.sigma_p,
-            f"{args.method}: error vs truth",
-        )
-    if not args.no_rrd:
-        tp = truth.at(result.t)[1] if truth is not None and len(result.t) else None
-        write_rrd(
-            out / "track.rrd",
-            leds.positions,
-            result.t,
-            result.R,
-            result.p,
-            result.t_sighting,
-            result.d2,
-            result.latency_s,
-            tp,
-            None if errors is None else np.nan_to_num(errors[0]),
-            None if errors is None else np.nan_to_num(errors[1]),
-        )
+        if extra:
+            atomic_write_text(out / "map_changes.csv", _map_changes_csv(tracker.map_changes))
+            ref = tracker.refined_map()
+            write_ceiling_csv(
+                out / "ceiling_refined.csv",
+                np.arange(len(ref.positions)),
+                ref.positions,
+                ref.sigma,
+            )
+        plot_latency(out / "latency.png", result.latency_s, f"{args.method}: latency per sighting")
+        if errors is not None:
+            plot_errors(
+                out / "errors.png",
+                result.t,
+                errors[0],
+                errors[1],
+                result.sigma_p,
+                f"{args.method}: error vs truth",
+            )
+        if not args.no_rrd:
+            tp = truth.at(result.t)[1] if truth is not None and len(result.t) else None
+            write_rrd(
+                out / "track.rrd",
+                leds.positions,
+                result.t,
+                result.R,
+                result.p,
+                result.t_sighting,
+                result.d2,
+                result.latency_s,
+                tp,
+                None if errors is None else np.nan_to_num(errors[0]),
+                None if errors is None else np.nan_to_num(errors[1]),
+            )
     lat = summary["latency"]
     print(
         f"{args.method}: {summary['sightings']} sightings in {result.wall_s:.1f} s = "
@@ -212,16 +235,23 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"accepted {ts['accepted']}, gated {ts['gated']}, initializations {ts['initializations']}"
     )
-    if "errors_vs_truth" in summary:
-        e = summary["errors_vs_truth"]
+    e = summary.get("errors_vs_truth")
+    if e and math.isfinite(e["rms_pos_mm"]):
         print(
             f"vs truth: position RMS {e['rms_pos_mm']:.3f} mm (max {e['max_pos_mm']:.3f}), "
             f"orientation RMS {e['rms_rot_deg']:.4f} deg (max {e['max_rot_deg']:.4f})"
         )
+    elif truth is not None:
+        print("vs truth: no estimate after the settling time to compare")
     print(
-        f"wrote {out}/poses.csv, summary.json, latency.png"
+        f"wrote {target.path}/poses.csv, summary.json, latency.png"
         + (", errors.png" if errors is not None else "")
         + ("" if args.no_rrd else ", track.rrd")
         + "".join(f", {x}" for x in extra)
     )
+    if not ts["usable"]:
+        print(
+            f"hiball track: not usable: {ts.get('message') or 'see summary.json'}",
+            file=sys.stderr,
+        )
     return 0 if ts["usable"] else 1

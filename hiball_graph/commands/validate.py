@@ -1,10 +1,11 @@
-"""``hiball validate DATASET --ceiling MAP.csv [--head H.json] [--truth T] [-o OUTDIR] [--json]``.
+"""``hiball validate DATASET --ceiling MAP.csv [--head FILE] [--truth T] [-o DIR] [--json]``.
 
-Validation of a ceiling map (SPEC §7, thesis §4.2.4, §4.3.1): every pose of a campaign or
-validation dataset is solved from its own sightings on the given map (homography, then
-refinement); then the bar metric (when the dataset has bar poses) and, when a truth dataset is
-found (``OUT/truth`` beside ``OUT/measurements``, or ``--truth``), the pose errors against the
-true poses. Prints mm / degrees; ``-o`` writes ``validation.json`` and PNG plots.
+Validation of a ceiling map (thesis §4.2.4, §4.3.1): every pose of a campaign or validation
+dataset is solved from its own sightings on the given map (homography, then refinement); then
+the bar metric (when the dataset has bar poses) and, when a truth dataset is found
+(``OUT/truth`` beside ``OUT/measurements``, or ``--truth``), the pose errors against the true
+poses. Prints mm / degrees; ``-o DIR`` writes DIR/validation.json and PNG plots, whole at the
+end.
 """
 
 from __future__ import annotations
@@ -17,9 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
+from hiball_graph.commands.common import add_output_arguments, print_warnings, progress_printer
 from hiball_graph.fileio import json_safe
 
-HELP = "validate a ceiling map: poses from sightings, bar metric, errors vs truth (SPEC §7)"
+HELP = "validate a ceiling map: poses from sightings, bar metric, errors vs truth"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -27,41 +29,35 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--ceiling", required=True, help="ceiling map CSV (led_id,x,y,z[,sx,sy,sz])"
     )
-    parser.add_argument("--head", help="head model JSON (default: the dataset's head.json)")
+    parser.add_argument(
+        "--head", metavar="FILE", help="head model JSON (default: the dataset's head.json)"
+    )
     parser.add_argument(
         "--truth", help="truth dataset (default: OUT/truth beside OUT/measurements, if present)"
     )
-    parser.add_argument("-o", "--out", help="write OUTDIR/validation.json and PNG plots")
-    parser.add_argument("--json", action="store_true", help="print the JSON summary to stdout")
+    add_output_arguments(parser, "validation.json and PNG plots", required=False)
+    parser.add_argument(
+        "--json", action="store_true", help="print the JSON summary to stdout instead of text"
+    )
     parser.add_argument(
         "--led-sigma",
         default="auto",
         metavar="CSV|auto|none",
         help="weight each sighting by its LED's uncertainty from this map CSV's sx, sy, sz "
-        "(the shape sigma); auto (default): ceiling_shape_sigma.csv beside --ceiling if present",
+        "(the shape sigma); auto: ceiling_shape_sigma.csv beside --ceiling if present",
     )
     parser.add_argument(
         "--reject-k",
         type=float,
         default=None,
-        help="drop sightings whose normalized residual exceeds K sigma and refine again",
+        help="drop sightings whose normalized residual exceeds K sigma and refine again "
+        "(default: keep all)",
     )
-
-
-def _load_head(args, ds):
-    from hiball_graph.head import head_from_dict, load_head
-
-    if args.head:
-        return load_head(args.head), str(args.head)
-    if not ds.has_file("head"):
-        raise ValueError(f"{ds.path}: no head.json attachment; give --head")
-    data = json.loads(ds.read_file("head"))
-    return head_from_dict(data, str(ds.file_path("head"))), str(ds.file_path("head"))
 
 
 def _led_sigma(args, map_ids: np.ndarray) -> tuple[np.ndarray | None, str]:
     """(per-LED sigma (M, 3) aligned with map_ids, or None; a line saying where it came from)."""
-    from hiball_graph.dataset import read_ceiling_csv
+    from hiball_graph.inputs import read_map
 
     choice = args.led_sigma
     if choice == "none":
@@ -71,7 +67,7 @@ def _led_sigma(args, map_ids: np.ndarray) -> tuple[np.ndarray | None, str]:
         if not candidate.exists():
             return None, "not used (no ceiling_shape_sigma.csv beside the map)"
         choice = str(candidate)
-    ids, _, sigma = read_ceiling_csv(choice)
+    ids, _, sigma = read_map(choice)
     if sigma is None:
         raise ValueError(f"{choice}: has no sx, sy, sz columns to weight sightings with")
     pos = {int(i): k for k, i in enumerate(ids)}
@@ -100,17 +96,38 @@ def _deg(x: float) -> float:
 
 
 def run(args: argparse.Namespace) -> int:
+    from hiball_graph import plausibility as pl
     from hiball_graph import validation as val
     from hiball_graph.compare import map_differences
-    from hiball_graph.dataset import check_truth, load_dataset, read_ceiling_csv, resolve_dataset
+    from hiball_graph.dataset import check_truth, load_dataset, resolve_dataset
     from hiball_graph.geometry import quat_from_rotation
+    from hiball_graph.inputs import head_for, read_map
+    from hiball_graph.output import prepare_output, writing
 
     t_start = time.perf_counter()
+    say = progress_printer(args)
     meas_dir, truth_dir = resolve_dataset(args.dataset, args.truth)
+    sigma_csv = {"auto": Path(args.ceiling).with_name("ceiling_shape_sigma.csv"), "none": None}
+    inputs = [
+        meas_dir,
+        truth_dir,
+        args.ceiling,
+        args.head,
+        sigma_csv.get(args.led_sigma, args.led_sigma),
+    ]
+    target = None
+    if args.out:
+        target = prepare_output(args.out, "validate", overwrite=args.overwrite, inputs=inputs)
     ds = load_dataset(meas_dir, expected_kind=("campaign", "validation"))
-    model, head_source = _load_head(args, ds)
-    map_ids, map_xyz, _ = read_ceiling_csv(args.ceiling)
+    model, head_source = head_for(args.head, ds)
+    map_ids, map_xyz, _ = read_map(args.ceiling)
     map_sigma, sigma_source = _led_sigma(args, map_ids)
+    s_file = str(meas_dir / ds.manifest["tables"]["sightings"]["file"])
+    s_tab = ds.table("sightings")
+    sig = np.column_stack([s_tab["sigma_u"], s_tab["sigma_v"]])
+    warnings = print_warnings(
+        "validate", pl.refuse_or_warnings(pl.check_sigmas(sig, s_file, ("sigma_u", "sigma_v")))
+    )
     truth = None
     if truth_dir is not None:
         truth = load_dataset(truth_dir, expected_kind="truth")
@@ -120,6 +137,7 @@ def run(args: argparse.Namespace) -> int:
     pose_ids = poses["pose_id"]
     sightings = val.sightings_from_dataset(ds)
     t0 = time.perf_counter()
+    say(f"validate: solving {len(pose_ids)} poses of {meas_dir} on {args.ceiling}")
     solved = val.solve_poses(
         model, sightings, map_ids, map_xyz, pose_ids, reject_k=args.reject_k, map_sigma=map_sigma
     )
@@ -152,6 +170,7 @@ def run(args: argparse.Namespace) -> int:
         "n_solved": int(ok.sum()),
         "failed": [{"pose_id": p, "message": m} for p, m in solved.failed],
         "n_unmapped_sightings": solved.n_unmapped,
+        "input_warnings": warnings,
         "requirement": {
             "max_position_m": val.REQUIREMENT_POSITION_M,
             "max_orientation_rad": val.REQUIREMENT_ORIENTATION_RAD,
@@ -250,31 +269,30 @@ def run(args: argparse.Namespace) -> int:
     report["poses"] = per_pose
     report["runtime_s"] = time.perf_counter() - t_start
 
-    if args.out:
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
-        from hiball_graph.fileio import atomic_write_text
+    if target is not None:
         from hiball_graph.viz.validation import plot_bar_errors, plot_pose_error_map
 
-        written = [out / "validation.json"]
-        if metric is not None and metric.n_pairs:
-            written.append(plot_bar_errors(metric, out / "bar_errors.png"))
-        t_init = np.column_stack([poses["x"], poses["y"], poses["z"]])
-        leds_xy = map_xyz[:, :2]
-        if errors is not None and len(errors.pose_ids):
-            written.append(
-                plot_pose_error_map(
-                    solved.t[ok][:, :2],
-                    errors.position_norm_m,
-                    leds_xy,
-                    out / "pose_errors.png",
-                    failed_xy=t_init[~ok][:, :2],
+        say(f"writing {target.path}")
+        written = ["validation.json"]
+        with writing(target, inputs) as out:
+            if metric is not None and metric.n_pairs:
+                written.append(plot_bar_errors(metric, out / "bar_errors.png").name)
+            t_init = np.column_stack([poses["x"], poses["y"], poses["z"]])
+            leds_xy = map_xyz[:, :2]
+            if errors is not None and len(errors.pose_ids):
+                written.append(
+                    plot_pose_error_map(
+                        solved.t[ok][:, :2],
+                        errors.position_norm_m,
+                        leds_xy,
+                        out / "pose_errors.png",
+                        failed_xy=t_init[~ok][:, :2],
+                    ).name
                 )
+            (out / "validation.json").write_text(
+                json.dumps(json_safe(report), indent=1, allow_nan=False) + "\n"
             )
-        atomic_write_text(
-            written[0], json.dumps(json_safe(report), indent=1, allow_nan=False) + "\n"
-        )
-        lines.append("written: " + ", ".join(str(w) for w in written))
+        lines.append(f"written to {target.path}/: " + ", ".join(written))
     lines.append(f"run time {time.perf_counter() - t_start:.1f} s")
     if args.json:
         print(json.dumps(json_safe(report), indent=1, allow_nan=False))

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 from hiball_graph.dataset.maps import (
     main,
+    parse_ceiling_csv,
     read_ceiling_csv,
     resolve_dataset,
     schema_markdown,
@@ -71,6 +72,7 @@ __all__ = [
     "check_truth",
     "load_dataset",
     "main",
+    "parse_ceiling_csv",
     "read_ceiling_csv",
     "resolve_dataset",
     "schema_markdown",

@@ -44,10 +44,14 @@ def read_ceiling_csv(
     Ids must be unique and non-negative (``require_contiguous``: exactly 0..N-1 in any order).
     """
     p = Path(path)
-    display = str(p)
-    cols = _parse_table(
-        SCHEMAS["ceiling_map"], _split_lines(_read(p, "ceiling map"), display), display
-    )
+    return parse_ceiling_csv(_read(p, "ceiling map"), str(p), require_contiguous=require_contiguous)
+
+
+def parse_ceiling_csv(
+    data: bytes, display: str, *, require_contiguous: bool = False
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """``read_ceiling_csv`` on the bytes of a map file; errors name ``display``."""
+    cols = _parse_table(SCHEMAS["ceiling_map"], _split_lines(data, display), display)
     ids = cols["led_id"].copy()
     if require_contiguous:
         missing = np.setdiff1d(np.arange(len(ids)), ids)

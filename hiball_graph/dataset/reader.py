@@ -25,6 +25,7 @@ from hiball_graph.dataset.schemas import (
     KINDS,
     MANIFEST_NAME,
     SCHEMAS,
+    DatasetError,
     _fail,
     _num,
 )
@@ -33,6 +34,7 @@ from hiball_graph.dataset.tables import (
     _parse_table,
     _split_lines,
 )
+from hiball_graph.fileio import InputFileError, read_regular_file
 
 
 @dataclass(frozen=True, eq=False)
@@ -91,7 +93,7 @@ class Dataset:
     def read_file(self, name: str) -> bytes:
         """Bytes of attachment ``name``, checked again against the manifest's SHA-256."""
         p = self.file_path(name)
-        data = p.read_bytes()
+        data = _read(p, f"attachment {name!r}", within=self.path)
         if hashlib.sha256(data).hexdigest() != self.manifest["files"][name]["sha256"]:
             _fail(p, f"SHA-256 does not match manifest field 'files.{name}.sha256' (file modified)")
         return data
@@ -115,13 +117,13 @@ class Dataset:
         return "\n".join(lines)
 
 
-def _read(path: Path, what: str) -> bytes:
+def _read(path: Path, what: str, within: Path | None = None) -> bytes:
+    """Bytes of a regular file (no FIFO, device or directory; size-capped); with ``within``,
+    only a file whose real path lies inside that directory. Raises ``DatasetError``."""
     try:
-        return path.read_bytes()
-    except FileNotFoundError:
-        _fail(path, f"missing ({what})")
-    except IsADirectoryError:
-        _fail(path, f"is a directory, not a file ({what})")
+        return read_regular_file(path, what, within=within)
+    except InputFileError as exc:
+        raise DatasetError(str(exc)) from None
 
 
 def load_dataset(
@@ -137,7 +139,7 @@ def load_dataset(
     mpath = root / MANIFEST_NAME
     if not root.is_dir():
         _fail(root, "no such dataset directory" if not root.exists() else "not a directory")
-    raw = _read(mpath, "not a hiball dataset directory")
+    raw = _read(mpath, "not a hiball dataset directory", within=root)
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:
@@ -171,7 +173,7 @@ def load_dataset(
     tables: dict[str, dict[str, np.ndarray]] = {}
     for name, (fn, rows, sha) in info.tables.items():
         display = str(root / fn)
-        data = _read(root / fn, f"listed in {MANIFEST_NAME} field 'tables.{name}.file'")
+        data = _read(root / fn, f"listed in {MANIFEST_NAME} field 'tables.{name}.file'", root)
         lines = _split_lines(data, display)
         if len(lines) - 1 != rows:
             _fail(
@@ -189,7 +191,7 @@ def load_dataset(
             )
         tables[name] = _parse_table(SCHEMAS[name], lines, display)
     for name, (fn, sha) in info.files.items():
-        data = _read(root / fn, f"listed in {MANIFEST_NAME} field 'files.{name}.file'")
+        data = _read(root / fn, f"listed in {MANIFEST_NAME} field 'files.{name}.file'", root)
         digest = hashlib.sha256(data).hexdigest()
         if digest != sha:
             _fail(

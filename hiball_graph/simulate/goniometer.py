@@ -37,11 +37,9 @@ true geometry, distortion parameters, seeds).
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import sys
-import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -59,16 +57,15 @@ from hiball_graph.head import (
     nominal_head,
 )
 from hiball_graph.lepd import LepdConfig, measure_sightings, reading_sigma, signal_level
+from hiball_graph.output import new_run_id
 from hiball_graph.simulate.head_truth import TrueHead, nominal_true_head, perturbed_head
 from hiball_graph.simulate.output import MEASUREMENTS, TRUTH, simulation_output
 
 __all__ = [
     "GoniometerOptions",
     "GoniometerSimulation",
-    "add_arguments",
     "head_from_lab",
     "led_in_head",
-    "run",
     "simulate_goniometer",
     "write_goniometer_datasets",
 ]
@@ -294,10 +291,12 @@ def _geometry_dict(g: HeadGeometry) -> dict:
 def write_goniometer_datasets(
     sim: GoniometerSimulation, out: str | Path, dataset_id: str, overwrite: bool = False
 ) -> Path:
-    """Write OUT/measurements and OUT/truth (see module docstring)."""
+    """Write OUT/measurements and OUT/truth, both or neither (see module docstring); the
+    measurements' id is ``dataset_id`` plus a run nonce."""
     opts = sim.options
     created_by = f"hiball simulate goniometer (hiball-graph {__version__})"
     public = {k: v for k, v in asdict(opts).items() if k not in ("axis_offset_m", "head", "seed")}
+    dataset_id = new_run_id(dataset_id)
     with simulation_output(out, overwrite=overwrite) as tmp:
         with DatasetWriter(tmp / MEASUREMENTS, "goniometer", dataset_id, created_by) as w:
             w.add_table(
@@ -360,62 +359,3 @@ def write_goniometer_datasets(
                 rejected_sightings=sim.rejected,
             )
     return Path(out)
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Arguments of ``hiball simulate goniometer``."""
-    parser.add_argument(
-        "-o", "--out", required=True, help="output directory (measurements/, truth/)"
-    )
-    parser.add_argument("--seed", type=int, default=0, help="seed of every random stream (0)")
-    parser.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
-    parser.add_argument("--step-deg", type=float, default=0.1, help="angle step, deg (0.1)")
-    parser.add_argument(
-        "--axis-offset-m",
-        type=float,
-        default=5e-4,
-        help="distance between the motor axes, m (5e-4)",
-    )
-    parser.add_argument(
-        "--distances", type=float, nargs="+", default=[0.6, 1.0, 1.4], help="LED distances, m"
-    )
-    parser.add_argument("--readings", type=int, default=100, help="readings averaged (100)")
-    g = parser.add_mutually_exclusive_group()
-    g.add_argument("--perturbed", dest="head", action="store_const", const="perturbed")
-    g.add_argument("--nominal", dest="head", action="store_const", const="nominal")
-    parser.set_defaults(head="perturbed")
-    parser.add_argument(
-        "--full-lepd", action="store_true", help="simulate every DLD reading (slow)"
-    )
-    parser.add_argument(
-        "--no-thin-azimuth",
-        action="store_true",
-        help="literal step x step grid (many more readings near the pole)",
-    )
-
-
-def run(args: argparse.Namespace) -> int:
-    """``hiball simulate goniometer``."""
-    opts = GoniometerOptions(
-        step_deg=args.step_deg,
-        distances_m=tuple(args.distances),
-        axis_offset_m=args.axis_offset_m,
-        n_readings=args.readings,
-        head=args.head,
-        lepd="full" if args.full_lepd else "direct",
-        thin_azimuth=not args.no_thin_azimuth,
-        seed=args.seed,
-    )
-    start = time.perf_counter()
-    sim = simulate_goniometer(opts, progress=True)
-    dataset_id = f"sim-goniometer-seed{args.seed}"
-    write_goniometer_datasets(sim, args.out, dataset_id, overwrite=args.overwrite)
-    counts = np.bincount(sim.view, minlength=N_VIEWS)
-    print(
-        f"goniometer: {len(sim.view)} readings ({opts.head} head, axis offset "
-        f"{opts.axis_offset_m * 1e3:.3f} mm), per view min/median/max "
-        f"{counts.min()}/{int(np.median(counts))}/{counts.max()}; "
-        f"written to {args.out}/measurements and {args.out}/truth in "
-        f"{time.perf_counter() - start:.1f} s"
-    )
-    return 0

@@ -32,7 +32,7 @@ initial UNC model, which keeps the mechanical lens centres, sees these as ~1e-3 
 ``load_goniometer_truth(dir)`` reads back the true head of a goniometer simulation (its truth
 dataset: head_truth.json, and the geometry and distortion in the metadata), so that a ceiling
 campaign can be simulated with the very head a goniometer campaign calibrated
-(``hiball simulate campaign --true-head``).
+(``hiball simulate campaign --head-truth-from``).
 """
 
 from __future__ import annotations

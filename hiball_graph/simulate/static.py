@@ -34,6 +34,7 @@ from hiball_graph.head import (
     nominal_geometry,
     ray_plane_measurement,
 )
+from hiball_graph.output import new_run_id
 from hiball_graph.resection import resect
 from hiball_graph.simulate.bar import (
     Bar,
@@ -90,7 +91,7 @@ class StaticOptions:
             raise ValueError(f"head must be 'nominal' or 'perturbed', not {self.head!r}")
         if self.true_head_path is not None and self.head != "nominal":
             raise ValueError(
-                "true_head_path (--true-head) replaces head (--head): leave it nominal"
+                "true_head_path (--head-truth-from) replaces head (--head-truth): leave it nominal"
             )
 
 
@@ -308,7 +309,8 @@ def _pose_columns(R: np.ndarray, t: np.ndarray) -> dict[str, np.ndarray]:
 def write_static_datasets(
     sim: StaticSimulation, out: str | Path, dataset_id: str, overwrite: bool = False
 ) -> Path:
-    """Write ``out/measurements`` (what a real campaign records) and ``out/truth`` atomically."""
+    """Write ``out/measurements`` (what a real campaign records) and ``out/truth``, both or
+    neither (``simulation_output``); the measurements' id is ``dataset_id`` plus a run nonce."""
     from hiball_graph import __version__
     from hiball_graph.dataset import DatasetWriter
 
@@ -329,7 +331,10 @@ def write_static_datasets(
         "initial_poses": "resection of each pose on the nominal map (vendor-tracker stand-in)",
     }
     created_by = f"hiball simulate {opts.kind} (hiball-graph {__version__})"
-    with simulation_output(out, overwrite) as tmp:
+    dataset_id = new_run_id(dataset_id)
+    with simulation_output(
+        out, overwrite, inputs=(opts.user_head_path, opts.true_head_path)
+    ) as tmp:
         with DatasetWriter(tmp / MEASUREMENTS, opts.kind, dataset_id, created_by) as w:
             w.set_metadata(metadata)
             w.add_table(

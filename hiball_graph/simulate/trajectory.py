@@ -30,7 +30,6 @@ velocities: v of the head origin in W (m/s), omega the body rate in H (rad/s, R'
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import tempfile
@@ -52,9 +51,7 @@ __all__ = [
     "SightingStream",
     "TrajectoryOptions",
     "TrajectorySimulation",
-    "add_arguments",
     "make_motion",
-    "run",
     "simulate_stream",
     "simulate_trajectory",
     "write_trajectory_datasets",
@@ -416,23 +413,24 @@ def _options_metadata(o: TrajectoryOptions) -> dict:
 def write_trajectory_datasets(
     sim: TrajectorySimulation, out: str | Path, overwrite: bool = False
 ) -> tuple[Path, Path]:
-    """Write OUT/measurements (kind 'trajectory') and OUT/truth (kind 'truth'); returns both."""
+    """Write OUT/measurements (kind 'trajectory') and OUT/truth (kind 'truth'), both or neither
+    (``simulation_output``; the id carries a run nonce); returns both paths."""
     from hiball_graph.dataset import DatasetWriter, write_ceiling_csv
+    from hiball_graph.output import new_run_id
+    from hiball_graph.simulate.output import MEASUREMENTS, TRUTH, simulation_output
 
     out = Path(out)
     o = sim.options
     s = sim.stream
     n = len(s)
-    ds_id = f"sim-trajectory-seed{o.seed}-{round(o.duration_s * 1000)}ms"
+    ds_id = new_run_id(f"sim-trajectory-seed{o.seed}-{round(o.duration_s * 1000)}ms")
     layout = sim.layout
     nominal = nominal_map(layout)
     ids = np.arange(layout.n_leds)
-    with tempfile.TemporaryDirectory() as tmp:
-        ceiling_path = Path(tmp) / "ceiling.csv"
+    with simulation_output(out, overwrite) as tmp, tempfile.TemporaryDirectory() as scratch:
+        ceiling_path = Path(scratch) / "ceiling.csv"
         write_ceiling_csv(ceiling_path, ids, sim.calibrated_map, sim.calibrated_sigma)
-        with DatasetWriter(
-            out / "measurements", "trajectory", ds_id, CREATED_BY, overwrite=overwrite
-        ) as w:
+        with DatasetWriter(tmp / MEASUREMENTS, "trajectory", ds_id, CREATED_BY) as w:
             w.add_table(
                 "trajectory_sightings",
                 {
@@ -475,15 +473,19 @@ def write_trajectory_datasets(
                 ceiling_csv="calibrated map (simulated): true map + N(0, map_sigma_m) per axis",
                 raw_dld_available=s.dld is not None,
             )
+        _write_trajectory_truth(sim, tmp / TRUTH, ds_id, ids)
+    return out / MEASUREMENTS, out / TRUTH
+
+
+def _write_trajectory_truth(sim: TrajectorySimulation, path: Path, ds_id: str, ids) -> None:
+    from hiball_graph.dataset import DatasetWriter
+
+    o = sim.options
+    layout = sim.layout
     R, p, v, w_body = sim.truth_samples()
     q = quat_from_rotation(R)
     with DatasetWriter(
-        out / "truth",
-        "truth",
-        ds_id + "-truth",
-        CREATED_BY,
-        measurement_dataset_id=ds_id,
-        overwrite=overwrite,
+        path, "truth", ds_id + "-truth", CREATED_BY, measurement_dataset_id=ds_id
     ) as w:
         w.add_table(
             "truth_trajectory",
@@ -519,66 +521,3 @@ def write_trajectory_datasets(
             options=_options_metadata(o),
             seeds=sim.seeds,
         )
-    return out / "measurements", out / "truth"
-
-
-# -- command line (called by hiball_graph/commands/simulate.py) -----------------------------------
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Arguments of ``hiball simulate trajectory``."""
-    parser.add_argument(
-        "-o",
-        "--out",
-        required=True,
-        type=Path,
-        help="output directory: OUT/measurements and OUT/truth",
-    )
-    parser.add_argument("--duration", type=float, default=60.0, help="seconds (default 60)")
-    parser.add_argument(
-        "--rate", type=float, default=2000.0, help="sightings per second (default 2000)"
-    )
-    parser.add_argument("--seed", type=int, default=1)
-    parser.add_argument(
-        "--depth",
-        type=float,
-        default=1.5,
-        help="mean depth of the head below the ceiling, m (default 1.5)",
-    )
-    parser.add_argument(
-        "--occlusion",
-        type=float,
-        nargs=2,
-        metavar=("START", "DUR"),
-        help="no sightings from START for DUR seconds",
-    )
-    parser.add_argument(
-        "--raw-dld",
-        action="store_true",
-        help="simulate and store the raw DLD phases of every reading",
-    )
-    parser.add_argument("--stationary", action="store_true", help="the head does not move")
-    parser.add_argument("--overwrite", action="store_true")
-
-
-def run(args: argparse.Namespace) -> int:
-    """``hiball simulate trajectory``: simulate and write the two datasets."""
-    options = TrajectoryOptions(
-        duration_s=args.duration,
-        rate_hz=args.rate,
-        seed=args.seed,
-        depth_m=args.depth,
-        occlusion=tuple(args.occlusion) if args.occlusion else None,
-        raw_dld=args.raw_dld,
-        stationary=args.stationary,
-    )
-    sim = simulate_trajectory(options, progress=True)
-    meas, truth = write_trajectory_datasets(sim, args.out, overwrite=args.overwrite)
-    _R, _p, v, w = sim.truth_samples()
-    print(
-        f"trajectory: {len(sim.stream)} sightings over {options.duration_s:g} s "
-        f"({len(sim.stream) / options.duration_s:.0f}/s); peak speed "
-        f"{np.linalg.norm(v, axis=1).max():.2f} m/s, peak rate "
-        f"{math.degrees(np.linalg.norm(w, axis=1).max()):.0f} deg/s, max tilt "
-        f"{math.degrees(sim.motion.tilt(sim.truth_t).max()):.1f} deg"
-    )
-    print(f"wrote {meas} and {truth}")
-    return 0

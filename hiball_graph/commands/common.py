@@ -1,0 +1,90 @@
+"""What the commands share: the output options, progress on stderr, warnings.
+
+Progress goes to stderr (``-q`` silences it, ``-v`` adds detail); results to stdout. Progress
+bars (tqdm) are drawn only when stderr is a terminal and ``-q`` is not given.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Callable, Iterable
+
+from hiball_graph.plausibility import Finding
+
+
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows each option's default, except where it is None or a flag's False (the help text
+    says what happens then)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if (
+            "%(default)" in text
+            or not action.option_strings
+            or action.default in (None, False, argparse.SUPPRESS)
+        ):
+            return text
+        return text + " (default: %(default)s)"
+
+
+def common_options() -> argparse.ArgumentParser:
+    """The options every command has: -q/--quiet and -v/--verbose (a parent parser)."""
+    p = argparse.ArgumentParser(add_help=False)
+    g = p.add_mutually_exclusive_group()
+    g.add_argument(
+        "-q", "--quiet", action="store_true", help="no progress on stderr (warnings still shown)"
+    )
+    g.add_argument(
+        "-v",
+        "--verbose",
+        action="store_true",
+        help="more progress detail; the traceback of an internal error",
+    )
+    return p
+
+
+def add_output_arguments(p: argparse.ArgumentParser, what: str, *, required: bool = True) -> None:
+    """``-o/--out DIR`` (a directory, always) and ``--overwrite``."""
+    p.add_argument(
+        "-o",
+        "--out",
+        required=required,
+        metavar="DIR",
+        help=f"output directory: {what}"
+        + ("" if required else " (default: write nothing, print only)"),
+    )
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace DIR if it holds an earlier output of this same command (never anything else)",
+    )
+
+
+def show_bars(args: argparse.Namespace) -> bool:
+    """Draw progress bars: stderr is a terminal and not ``-q``."""
+    return not getattr(args, "quiet", False) and sys.stderr.isatty()
+
+
+def progress_printer(args: argparse.Namespace, detail: bool = False) -> Callable[[str], None]:
+    """A ``say(msg)`` printing ``[  12.3 s] msg`` on stderr (silent with ``-q``; messages with
+    ``detail=True`` only with ``-v``)."""
+    start = time.perf_counter()
+    quiet = getattr(args, "quiet", False) or (detail and not getattr(args, "verbose", False))
+
+    def say(msg: str) -> None:
+        if not quiet:
+            print(f"[{time.perf_counter() - start:6.1f} s] {msg}", file=sys.stderr, flush=True)
+
+    return say
+
+
+def print_warnings(command: str, findings: Iterable[Finding]) -> list[dict]:
+    """Print each plausibility warning on stderr (always: ``-q`` does not hide them); returns
+    them as dicts for the report."""
+    out = []
+    for f in findings:
+        print(f"hiball {command}: warning: {f}", file=sys.stderr)
+        out.append(f.to_dict())
+    return out

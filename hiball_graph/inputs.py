@@ -1,0 +1,86 @@
+"""A command's inputs, read and checked the same way everywhere (the commands and ``hiball check``).
+
+- Head models: ``read_head(path)``, ``dataset_head(ds)``, ``head_for(path, ds)``: a regular
+  file, JSON, the head-model format (docs/head_model.md) and a valid camera for every view
+  (``plausibility.check_head``).
+- Ceiling maps: ``read_map(path)``: the map format (datasets/README.md) and
+  ``plausibility.check_map``.
+- A dataset's attachments: ``check_attachments(ds)`` validates each by its own schema.
+
+Every error is a ``ValueError`` subclass with a one-line message naming the file and the field.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from hiball_graph.head import HeadModel, head_from_bytes, load_head
+from hiball_graph.plausibility import check_head, check_map, refuse_or_warnings
+
+HEAD_ATTACHMENTS = ("head", "head_truth")
+"""Attachments that hold a head model."""
+MAP_ATTACHMENTS = ("ceiling",)
+"""Attachments that hold a ceiling map."""
+
+
+def _checked(model: HeadModel, source: str) -> HeadModel:
+    refuse_or_warnings(check_head(model, source))
+    return model
+
+
+def read_head(path: str | os.PathLike[str]) -> HeadModel:
+    """A head-model file, parsed and checked (``plausibility.check_head``)."""
+    return _checked(load_head(path), str(path))
+
+
+def dataset_head(ds, name: str = "head") -> HeadModel:
+    """The head model attached to a loaded dataset (checksum, format, camera checks)."""
+    if not ds.has_file(name):
+        raise ValueError(f"{ds.path}: no {name}.json attachment; give --head FILE")
+    source = str(ds.file_path(name))
+    return _checked(head_from_bytes(ds.read_file(name), source), source)
+
+
+def head_for(path: str | os.PathLike[str] | None, ds) -> tuple[HeadModel, str]:
+    """(head model, where it came from): the file ``path`` if given, else the dataset's own."""
+    if path:
+        return read_head(path), str(path)
+    return dataset_head(ds), str(ds.file_path("head"))
+
+
+def read_map(
+    path: str | os.PathLike[str], *, require_contiguous: bool = False
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """A ceiling-map CSV (ids, xyz m, sigma m or None), parsed and checked (``check_map``)."""
+    from hiball_graph.dataset import read_ceiling_csv
+
+    ids, xyz, sigma = read_ceiling_csv(path, require_contiguous=require_contiguous)
+    refuse_or_warnings(check_map(xyz, sigma, str(path)))
+    return ids, xyz, sigma
+
+
+def check_attachments(ds) -> list[str]:
+    """Validate every attachment of a loaded dataset by its own schema (head models, ceiling
+    maps; others are checked by their SHA-256 only). Returns one line per attachment; raises
+    the error of the command that would read it."""
+    from hiball_graph.dataset import parse_ceiling_csv
+
+    lines = []
+    for name in ds.manifest["files"]:
+        path = ds.file_path(name)
+        if name in HEAD_ATTACHMENTS:
+            model = _checked(head_from_bytes(ds.read_file(name), str(path)), str(path))
+            lines.append(f"  attachment {name} ({Path(path).name}): head model '{model.model}' OK")
+        elif name in MAP_ATTACHMENTS:
+            _ids, xyz, sigma = parse_ceiling_csv(ds.read_file(name), str(path))
+            refuse_or_warnings(check_map(xyz, sigma, str(path)))
+            lines.append(
+                f"  attachment {name} ({Path(path).name}): ceiling map, {len(xyz)} LEDs OK"
+            )
+        else:
+            ds.read_file(name)
+            lines.append(f"  attachment {name} ({Path(path).name}): no schema, checksum OK")
+    return lines
