@@ -24,6 +24,7 @@ import importlib
 import signal
 import sys
 import threading
+import warnings
 
 from hiball_graph.commands.common import HelpFormatter, common_options
 
@@ -110,7 +111,10 @@ def main(argv: list[str] | None = None) -> int:
     in_main = threading.current_thread() is threading.main_thread()
     old = signal.signal(signal.SIGTERM, _on_sigterm) if in_main else None
     try:
-        return int(modules[args.command].run(args) or 0)
+        with warnings.catch_warnings():
+            if not getattr(args, "verbose", False):  # numpy's overflow notes are not messages
+                warnings.simplefilter("ignore", RuntimeWarning)
+            return int(modules[args.command].run(args) or 0)
     except Terminated:
         print(f"hiball {name}: terminated; nothing partial was left behind", file=sys.stderr)
         return 143

@@ -79,6 +79,7 @@ class Finding:
     value: object
     message: str
     count: int = 1
+    count_of: str = "rows"
 
     def __post_init__(self) -> None:
         if self.severity not in (REFUSE, WARN):
@@ -91,7 +92,7 @@ class Finding:
         if self.field is not None:
             where += f", field '{self.field}'"
         value = "" if self.value is None else f"{_fmt(self.value)}: "
-        more = f" ({self.count} rows)" if self.count > 1 else ""
+        more = f" ({self.count} {self.count_of})" if self.count > 1 else ""
         return f"{where}: {value}{self.message}{more}"
 
     def to_dict(self) -> dict:
@@ -174,7 +175,9 @@ def check_count(n: int, minimum: int, file: str, what: str) -> list[Finding]:
     """At least ``minimum`` rows of ``what``."""
     if n >= minimum:
         return []
-    return [Finding(REFUSE, file, None, None, None, f"{n} {what}: at least {minimum} are needed")]
+    return [
+        Finding(REFUSE, file, None, None, None, f"only {n} {what}: at least {minimum} are needed")
+    ]
 
 
 def check_timestamps(
@@ -282,6 +285,7 @@ def check_view_counts(view: np.ndarray, file: str, *, minimum: int = 6) -> list[
                 v,
                 f"view with {int(counts[v])} readings (< {minimum}): it keeps the starting model",
                 int(few.sum()),
+                "views",
             )
         ]
     return []
@@ -363,6 +367,7 @@ def check_head(model, source: str) -> list[Finding]:
                     f"focal length {name} outside [{lo:g}, {hi:g}] (normalized units): "
                     "not a camera",
                     n,
+                    "views",
                 )
             )
     if not out:
@@ -380,6 +385,7 @@ def check_head(model, source: str) -> list[Finding]:
                     aspect[i],
                     f"aspect ratio fy/fx outside [{a_lo:g}, {a_hi:g}]",
                     n,
+                    "views",
                 )
             )
     for name in ("u0", "v0"):
@@ -396,6 +402,7 @@ def check_head(model, source: str) -> list[Finding]:
                     v[i],
                     f"principal point beyond {PRINCIPAL_POINT_MAX:g} (normalized units)",
                     n,
+                    "views",
                 )
             )
     c = np.linalg.norm(np.asarray(model.lens_centres, dtype=float), axis=1)
@@ -411,6 +418,7 @@ def check_head(model, source: str) -> list[Finding]:
                 c[i],
                 f"a lens centre {c[i]:.3g} m from the head origin (over {LENS_CENTRE_MAX_M:g} m)",
                 n,
+                "lenses",
             )
         )
     R = np.asarray(model.view_rotations, dtype=float)
@@ -427,6 +435,7 @@ def check_head(model, source: str) -> list[Finding]:
                 None,
                 "the view's rotation is not a proper rotation",
                 n,
+                "views",
             )
         )
     return out
@@ -532,11 +541,12 @@ def check_pose_sightings(
                 REFUSE,
                 pose_file,
                 i + first_line,
-                "x",
-                t[i, 0],
-                f"the pose guess does not explain its own sightings ({what}; limit "
-                f"{POSE_RESIDUAL_REFUSE_RAD:g} rad)",
+                None,
+                None,
+                f"the pose guess (x, y, z, qw..qz) does not explain its own sightings ({what}; "
+                f"limit {POSE_RESIDUAL_REFUSE_RAD:g} rad)",
                 n,
+                "poses",
             )
         )
         return out
@@ -548,11 +558,12 @@ def check_pose_sightings(
                 WARN,
                 pose_file,
                 i + first_line,
-                "x",
-                t[i, 0],
-                f"the pose guess explains its sightings poorly (median angle {med[i]:.3g} rad, "
-                f"over {POSE_RESIDUAL_WARN_RAD:g})",
+                None,
+                None,
+                f"the pose guess (x, y, z, qw..qz) explains its sightings poorly (median angle "
+                f"{med[i]:.3g} rad, over {POSE_RESIDUAL_WARN_RAD:g})",
                 n,
+                "poses",
             )
         )
     with np.errstate(all="ignore"):

@@ -240,10 +240,14 @@ def run(args: argparse.Namespace) -> int:
                 {m: r.stats_no_tables.per_view for m, r in results.items()},
                 out / "intrinsics.rrd",
             )
-    s1 = result.stats_tables.rms if result.stats_tables else float("nan")
+    with_tables = (
+        f"{result.stats_tables.rms * 1e4:.3f}e-4 with"
+        if result.stats_tables
+        else "no tables fitted"
+    )
     print(
         f"intrinsics ({args.model}): RMS {result.stats_no_tables.rms * 1e4:.3f}e-4 without tables, "
-        f"{s1 * 1e4:.3f}e-4 with (floor {result.noise_floor * 1e4:.3f}e-4)"
+        f"{with_tables} (floor {result.noise_floor * 1e4:.3f}e-4)"
         + (
             f", axis offset {result.axis_offset_m * 1e6:.2f} µm"
             if result.axis_offset_m is not None
