@@ -16,8 +16,9 @@ Every command that writes (``simulate``, ``calibrate``, ``validate``, ``compare`
   aside first and deleted after). Signals are held during the renames. On any exception,
   Ctrl-C and SIGTERM included, the sibling is deleted and OUT is left as it was.
 - After a ``kill -9`` only a hidden sibling remains; the next run on the same OUT deletes it
-  if its marker says hiball wrote it and its process is gone (a sibling left in the middle of a
-  replacement is put back as OUT first).
+  if its marker says hiball wrote it and its process is gone, or if it is still empty (killed
+  before its marker was written); a sibling left in the middle of a replacement is put back as
+  OUT first.
 """
 
 from __future__ import annotations
@@ -146,7 +147,15 @@ def _clean_stale_siblings(out: Path) -> None:
             if p.is_symlink() or not p.is_dir():
                 continue
             m = read_marker(p)
-            if m is None or _process_alive(m):
+            if m is None:
+                try:
+                    inside = set(os.listdir(p))
+                except OSError:
+                    continue
+                if inside <= {f"{MARKER_NAME}.tmp"}:  # killed before its marker was written
+                    shutil.rmtree(p, ignore_errors=True)
+                continue
+            if _process_alive(m):
                 continue
             if tag == _OLD and not os.path.lexists(out):
                 os.rename(p, out)  # a replacement was killed between its two renames

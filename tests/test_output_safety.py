@@ -37,7 +37,7 @@ def camp(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def traj(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("safety") / "traj"
-    assert main(["simulate", "trajectory", "-o", str(out), "--duration", "1.0"]) == 0
+    assert main(["simulate", "trajectory", "-o", str(out), "--duration", "0.6"]) == 0
     return out
 
 
