@@ -1,4 +1,4 @@
-"""Calibration-bar factors (thesis §4.2.1, SPEC §6).
+"""Calibration-bar factors (thesis §4.2.1, docs/system.md: calibration).
 
 The bar has 4 stations (0..3 here; the thesis's 1..4); the HiBall plate mounts at each station in
 4 orientations. Two factor families:

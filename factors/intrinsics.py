@@ -11,7 +11,7 @@ Frames and unknowns
 - LED positions are in the head frame H (m): p = p0 + delta g, affine in the goniometer axis offset
   delta (m) when that is an unknown (``hiball_graph.intrinsics.rig`` computes p0, g); else p = p0.
 - Camera frame of a view: x_c = R (p - c), R = camera_from_head (Rot3), c the lens centre (Point3).
-- Revised model (SPEC §2): R = R_s of the view's sensor, c = c_l of its lens, calibration
+- Revised model (docs/system.md: head): R = R_s of the view's sensor, c = c_l of its lens, calibration
   Cal3_S2 (fx, fy, s, u0, v0) of the view, fx = alpha, fy = beta / sin(gamma), s = beta cot(gamma):
   u = fx x/z + s y/z + u0, v = fy y/z + v0.
 - UNC model (eq. 3.17-3.18): R = Rz(roll) R_s,mech and c = c_l,mech fixed; unknown per view the
@@ -21,7 +21,7 @@ Jacobians (analytic, GTSAM tangents): Point3 and Vector are vector spaces; Rot3 
 right, R' = R Exp(omega), so d x_c / d omega = -R [p - c]x; Cal3_S2's tangent is its 5-vector in the
 order (fx, fy, s, u0, v0).
 
-Behind the lens (z_c <= 0), as GTSAM's projection factors do (SPEC §11): that sighting's error is
+Behind the lens (z_c <= 0), as GTSAM's projection factors do (docs/system.md: library notes): that sighting's error is
 the constant 2 fx per axis with zero Jacobian rows, so it neither moves the solution nor crashes it.
 """
 

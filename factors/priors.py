@@ -2,7 +2,7 @@
 
 - LED prior: ``PriorFactorPoint3`` at the vendor's nominal position, isotropic sigma (m). The
   default sigma treats the installation tolerance of 1/2 in (12.7 mm, thesis §2.2.2) as a 3-sigma
-  bound: 4.23 mm per axis. (The simulated installation error of SPEC §4, uniform in a 10 mm
+  bound: 4.23 mm per axis. (The simulated installation error of docs/system.md: ceiling, uniform in a 10 mm
   sphere per strip end plus 1 mm per LED, has a standard deviation of about 4.5 mm per axis, so
   this prior is honest, not optimistic.)
 - Pose prior: two C++ factors, ``PoseRotationPrior3D`` (error Log(R0^T R), rad) and

@@ -3,7 +3,7 @@
 The factor is GTSAM's C++ ``GenericProjectionFactorCal3_S2`` with ``body_P_sensor``: the pose
 variable ``X(i)`` is ``world_from_head`` (Pose3), the LED variable ``L(j)`` is a Point3 in W, and
 the view's camera sits at ``head_from_camera(view)`` in the head frame, with the pinhole
-calibration ``Cal3_S2(fx, fy, s, u0, v0)`` of that view (SPEC §2, revised model of thesis §5.3).
+calibration ``Cal3_S2(fx, fy, s, u0, v0)`` of that view (docs/system.md: head, revised model of thesis §5.3).
 
 Error (2-vector, normalized LEPD units): predicted (u, v) - measured ideal (u, v), where the
 measurement has already been through the view's correction table (``head.ideal_from_measured``).
@@ -11,7 +11,7 @@ The noise is ``Diagonal.Sigmas([sigma_u, sigma_v])`` (the sample standard error 
 reading), optionally wrapped in a robust Huber or Cauchy kernel whose threshold is in units of
 sigma. Jacobians follow GTSAM's Pose3 tangent [omega, v] (right perturbation).
 
-Behind the camera (SPEC §11): GTSAM's factor returns a constant error of 2·fx per axis and zero
+Behind the camera (docs/system.md: library notes): GTSAM's factor returns a constant error of 2·fx per axis and zero
 Jacobians (``throwCheirality=False``), so such a sighting neither moves the solution nor crashes
 it; the calibration flags sightings whose depth is not positive.
 """

@@ -1,4 +1,4 @@
-"""The LED ceiling: layout, serpentine chain addresses, nominal map and ceiling frame (SPEC §1, §4).
+"""The LED ceiling: layout, serpentine chain addresses, nominal map and ceiling frame (docs/system.md: frames, ceiling).
 
 Layout (thesis §2.2.2): rigid strips of 8 LEDs at 76.2 mm pitch laid end to end along rows; rows
 203.2 mm apart; the default is 35 rows x 10 strips = 2,800 LEDs over about 6.1 x 6.9 m. Strips are
@@ -9,7 +9,7 @@ id is its chain address (its position in the chain, 0-based), which is how a com
 Grid indices: ``row`` (0..n_rows-1, along y) and ``col`` (0..leds_per_row-1, along x), so the
 nominal position of an LED is (col * pitch, row * row_spacing, 0).
 
-Ceiling frame W (SPEC §1): origin at LED 0 (first LED of the chain), x along the first row, y along
+Ceiling frame W (docs/system.md: frames): origin at LED 0 (first LED of the chain), x along the first row, y along
 the first column (LEDs with col = 0), z = x cross y. Directions are least-squares line fits through
 those LEDs, so the frame is defined for any map, planar or not. With the default layout z points up.
 """
@@ -135,7 +135,7 @@ def ceiling_frame(positions: np.ndarray, layout: CeilingLayout) -> tuple[np.ndar
 
 
 def express_in_ceiling_frame(positions: np.ndarray, layout: CeilingLayout) -> np.ndarray:
-    """The same map expressed in its own ceiling frame (LED 0 at the origin, SPEC §1)."""
+    """The same map expressed in its own ceiling frame (LED 0 at the origin, docs/system.md: frames)."""
     R, o = ceiling_frame(positions, layout)
     return (np.asarray(positions, dtype=float) - o) @ R
 

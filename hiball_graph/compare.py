@@ -1,8 +1,8 @@
-"""Comparison of two ceiling maps: id matching, rigid / similarity alignment, differences (SPEC §4, §7).
+"""Comparison of two ceiling maps: id matching, rigid / similarity alignment, differences (docs/system.md: ceiling, validation).
 
 Two maps of the same ceiling (e.g. a calibrated map and the truth, or two calibrations) are
 matched LED by LED on their ids (chain addresses), never by proximity: ICP aliases on the
-regular LED grid (SPEC §11). The rigid motion (and, separately, the best similarity scale) that
+regular LED grid (docs/system.md: library notes). The rigid motion (and, separately, the best similarity scale) that
 maps A onto B is the closed-form least-squares solution of Umeyama (1991) / Kabsch on the
 id-matched points: B ≈ s R A + t.
 

@@ -1,6 +1,6 @@
 """Rotation and pose helpers shared by the library (pure numpy, vectorized).
 
-Conventions (SPEC §1): a pose is ``world_from_head`` (R, t) with p_W = R p_H + t. Quaternions are
+Conventions (docs/system.md: frames): a pose is ``world_from_head`` (R, t) with p_W = R p_H + t. Quaternions are
 (w, x, y, z), unit norm, w >= 0 after normalisation. Tangent-space perturbations follow GTSAM's
 ``Pose3`` convention: T' = T * Exp(xi), xi = [omega (rad), v (m)], so that to first order
 R' = R (I + [omega]x) and t' = t + R v.

@@ -1,4 +1,4 @@
-"""The HiBall sensor head: 26 views, physical geometry, pinhole models, projection (SPEC §2).
+"""The HiBall sensor head: 26 views, physical geometry, pinhole models, projection (docs/system.md: head).
 
 Frames and units
 - Head frame H (thesis §3.2): origin at the centre of the dodecahedron, z along the central lens
@@ -116,7 +116,7 @@ def nominal_geometry(
     sensor_distance_m: float = SENSOR_DISTANCE_M,
     half_width_m: float = HALF_WIDTH_M,
 ) -> HeadGeometry:
-    """The mechanical design of SPEC §2: sensor k on the face antipodal to lens k."""
+    """The mechanical design of docs/system.md: head: sensor k on the face antipodal to lens k."""
     lenses = np.array([lens_distance_m * lens_axis(k) for k in range(N_LENSES)])
     centres, u_axes, v_axes = [], [], []
     for k in range(N_SENSORS):

@@ -2,7 +2,7 @@
 
 Simulates what the HiBall electronics report for one LED seen by one lateral-effect photodiode
 (LEPD), and turns raw readings into the averaged sensor coordinates used by calibration
-(SPEC §3; thesis §2.2.1 eq. 2.1, §2.3 eq. 2.2-2.3, §4.2.3 for the 100-reading averages).
+(docs/system.md: LEPD; thesis §2.2.1 eq. 2.1, §2.3 eq. 2.2-2.3, §4.2.3 for the 100-reading averages).
 
 Units
 -----
@@ -27,7 +27,7 @@ after the light also cancels a linear drift of the background (``ambient_drift``
 
 Noise model and its derivation
 ------------------------------
-SPEC §3: one DLD reading has σ0 = 1.5e-3 per axis at d0 = 1.5 m and nominal intensity I0, and
+docs/system.md: LEPD: one DLD reading has σ0 = 1.5e-3 per axis at d0 = 1.5 m and nominal intensity I0, and
 σ_u(d, I) = σ0 · (d/d0)² · (I0/I)  (``reading_sigma``). The signal sum is
 S(d, I) = x+ + x− = S0 · (I/I0) · (d0/d)²  (``signal_level``).
 
@@ -36,13 +36,13 @@ For u = (a − b)/S with a = S(1+u)/2, b = S(1−u)/2 and independent noise σ_c
 
     σ_u = √2 · σ_c · √(1 + u²) / S          (first order in σ_c/S ≈ 1e-3; at u = 0: √2·σ_c/S).
 
-Equating with the SPEC scaling, S cancels: σ_c = σ0 · S0 / (√2 · √(1 + u²)), independent of
-distance and intensity. The SPEC's d²/I law is thus a signal-independent noise floor on each
+Equating with the stated scaling (docs/system.md: LEPD), S cancels: σ_c = σ0 · S0 / (√2 · √(1 + u²)), independent of
+distance and intensity. The d²/I law is thus a signal-independent noise floor on each
 corrected current — shot noise of the background (bias/dark current + ambient) plus read noise;
 the LED's own photon noise would scale as d/√I instead and is neglected.
 
 Position dependence: with ``uniform_sigma=True`` (default) σ_c is set per axis from the true
-centroid, so σ_u equals ``reading_sigma`` everywhere on the sensor (the SPEC states one σ per axis,
+centroid, so σ_u equals ``reading_sigma`` everywhere on the sensor (the system description states one σ per axis,
 and downstream factor weights use it). With ``uniform_sigma=False`` σ_c is fixed at its u = 0
 value and σ_u grows as √(1 + u²) (×1.28 at |u| = 0.8); ``centroid_sigma`` returns the σ for
 either choice.
@@ -53,7 +53,7 @@ referred to the full-time scale their background variance doubles); rounding add
 phase. Hence Var m = σ_light² + σ_dark²/2 + 1/8 = 1.5 r² + 2k + 1/8 = σ_c², which fixes k ≥ 0.
 The rounding term assumes noise ≫ 1 count (≈ 40 counts with the defaults).
 
-Rejection (SPEC §3): a reading with any clipped phase (≥ full scale) or with a corrected signal
+Rejection (docs/system.md: LEPD): a reading with any clipped phase (≥ full scale) or with a corrected signal
 sum x+ + x− or y+ + y− below ``min_signal`` is flagged invalid and never used; a sighting with
 fewer than ``min_valid_readings`` valid readings is flagged invalid.
 """
@@ -287,7 +287,7 @@ def signal_level(
 def reading_sigma(
     distance_m: np.ndarray, intensity: np.ndarray, config: LepdConfig | None = None
 ) -> np.ndarray:
-    """σ of one DLD reading per axis (normalized units): σ0 · (d/d0)² · (I0/I) (SPEC §3).
+    """σ of one DLD reading per axis (normalized units): σ0 · (d/d0)² · (I0/I) (docs/system.md: LEPD).
 
     This is the position-independent σ (exact everywhere if ``uniform_sigma``, else at u = 0).
     """

@@ -1,9 +1,9 @@
 """Calibration-campaign planner: choose bar positions from the predicted LED uncertainty.
 
-The thesis (§4.2.2, §5.1, SPEC §6) grows its set of bar positions until every LED's depth
+The thesis (§4.2.2, §5.1, docs/system.md: calibration) grows its set of bar positions until every LED's depth
 uncertainty δz = z²/(f·B)·δd (eq. 5.1), minimized over the pairs of poses that saw it, is below
 0.05 mm. Here the same idea uses the tools we have: for a candidate design (a set of bar
-placements, 4 stations x 4 orientations each, SPEC §6) the LEDs each of its poses sees are
+placements, 4 stations x 4 orientations each, docs/system.md: calibration) the LEDs each of its poses sees are
 predicted on the *nominal* map with the *nominal* head poses (``visibility``), and each LED's 3x3
 covariance is predicted from the information matrix of the bundle adjustment restricted to that
 LED with the poses fixed:
@@ -11,7 +11,7 @@ LED with the poses fixed:
     I_j = I_prior + Σ_sightings J_pointᵀ Σ_eff⁻¹ J_point,   Σ_j = I_j⁻¹,
 
 with J_point the 2x3 Jacobian of (u, v) with respect to the LED (``head.project``), and
-Σ = σ² I₂, σ = ``lepd.reading_sigma(distance, intensity) / sqrt(n_readings)`` (SPEC §3). The
+Σ = σ² I₂, σ = ``lepd.reading_sigma(distance, intensity) / sqrt(n_readings)`` (docs/system.md: LEPD). The
 poses of a free-pose calibration are not known, so, optionally (default on), each sighting's
 noise is inflated by its pose's own uncertainty: Σ_eff = Σ + J_pose C_pose J_poseᵀ, with C_pose
 the covariance of a resection of that pose from all its sightings on a known map
@@ -22,13 +22,13 @@ Design cost (lower is better; adding a placement never increases it, since infor
 adds): Σ_j w_j [1(σ_j > σ_thr) + α·log(max(σ_j, σ_thr)/σ_thr) + β·1(σ_j > k·σ_thr)], σ_j the
 LED's largest per-axis 1-sigma (β makes an LED left far above the threshold, which would corrupt
 every later pose that sights it, much dearer than a small excess on many), w_j = ``frame_weight`` for LED 0 and ``axis_weight`` for the LEDs of row 0 and column 0
-(they define the ceiling frame, SPEC §1), else 1. Greedy selection adds, one at a time, the
+(they define the ceiling frame, docs/system.md: frames), else 1. Greedy selection adds, one at a time, the
 candidate placement that lowers the cost most; then exchange passes try to replace each chosen
 placement by the best other candidate, keeping a swap only when it lowers the cost. Candidates: a grid of bar centres over the
 ceiling x yaw ∈ {0, 45, 90, 135 deg}, every station inside the LED grid's extent (shrunk by a
 margin), every pose seeing enough LEDs for its initial resection.
 
-Frames: W the ceiling frame (z up, the head below at z = -depth, SPEC §1); a placement is the
+Frames: W the ceiling frame (z up, the head below at z = -depth, docs/system.md: frames); a placement is the
 bar centre (x, y) in W, the yaw of the bar's x axis and the head height z (m, rad). The bar
 frame and its station order follow ``simulate/bar.py`` (perfect bar: no defects, no play).
 Units: m, rad; σ in m. This module never reads a truth dataset and never imports ``simulate``.
@@ -76,10 +76,10 @@ _CHUNK_POSES = 4096
 
 @dataclass(frozen=True)
 class PlanOptions:
-    """Settings of the planner (defaults: SPEC §6, §10; threshold: thesis §5.1, 0.05 mm)."""
+    """Settings of the planner (defaults: docs/system.md: calibration, defaults; threshold: thesis §5.1, 0.05 mm)."""
 
     n_positions: int = 22
-    head_depth_m: float = 1.35  # head below the ceiling (SPEC §10)
+    head_depth_m: float = 1.35  # head below the ceiling (docs/system.md: defaults)
     bar_spacing_m: float = 0.250
     grid_step_m: float = 0.25  # spacing of candidate bar centres
     yaws_deg: tuple[float, ...] = (0.0, 45.0, 90.0, 135.0)
@@ -360,7 +360,7 @@ def _sigma_max_from_info(info: np.ndarray) -> np.ndarray:
 
 
 def frame_weights(layout: CeilingLayout, options: PlanOptions) -> np.ndarray:
-    """(n,) cost weight of each LED: LED 0, then row 0 and column 0 (SPEC §1), then the rest."""
+    """(n,) cost weight of each LED: LED 0, then row 0 and column 0 (docs/system.md: frames), then the rest."""
     row, col = layout.row_col(np.arange(layout.n_leds))
     w = np.ones(layout.n_leds)
     w[(row == 0) | (col == 0)] = options.axis_weight

@@ -59,7 +59,7 @@ FOCAL_RANGE = (1.0, 1000.0)
 """Range of a view's focal lengths in normalized units (nominal 12-16)."""
 PRINCIPAL_POINT_MAX = 100.0
 """Largest |u0|, |v0| accepted (secondary views sit far off the sensor: up to ~7.4 nominal)."""
-ASPECT_RANGE = (0.5, 2.0)
+FY_FX_RANGE = (0.5, 2.0)
 """Range of fy / fx of a view."""
 LENS_CENTRE_MAX_M = 0.5
 """Largest distance of a lens centre from the head origin (the head is ~5 cm across)."""
@@ -345,7 +345,7 @@ def check_map(
 
 def check_head(model, source: str) -> list[Finding]:
     """A head model is a valid camera for every view: focal lengths in ``FOCAL_RANGE`` (so
-    positive), aspect ratio in ``ASPECT_RANGE``, principal point within ``PRINCIPAL_POINT_MAX``,
+    positive), aspect ratio in ``FY_FX_RANGE``, principal point within ``PRINCIPAL_POINT_MAX``,
     lens centres within ``LENS_CENTRE_MAX_M`` of the origin, finite view rotations."""
     out = []
     lo, hi = FOCAL_RANGE
@@ -372,7 +372,7 @@ def check_head(model, source: str) -> list[Finding]:
             )
     if not out:
         aspect = np.asarray(model.fy, float) / np.asarray(model.fx, float)
-        a_lo, a_hi = ASPECT_RANGE
+        a_lo, a_hi = FY_FX_RANGE
         bad = ~((aspect >= a_lo) & (aspect <= a_hi))
         if bad.any():
             i, n = _rows(bad)

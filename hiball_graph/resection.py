@@ -1,9 +1,9 @@
-"""Pose of the HiBall head from sightings of a known LED map (thesis §4.2.4, SPEC §7).
+"""Pose of the HiBall head from sightings of a known LED map (thesis §4.2.4, docs/system.md: validation).
 
 A *sighting* is one LED seen through one view: its view index (0..25), its ideal sensor
 coordinates (u, v) (already corrected by the tables, normalized LEPD units), the sigma of (u, v)
 and the LED's position in the world (ceiling) frame W. The result is the head pose
-``world_from_head`` (R, t), p_W = R p_H + t (SPEC §1), in metres and radians.
+``world_from_head`` (R, t), p_W = R p_H + t (docs/system.md: frames), in metres and radians.
 
 Initial guess (no prior pose): a planar homography of the near-planar ceiling (thesis eq. 4.27-4.29,
 DLT by SVD as in §3.1.1), adapted to the multi-view head:

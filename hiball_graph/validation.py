@@ -1,4 +1,4 @@
-"""Validation of a ceiling map: poses from sightings, the bar metric, pose errors (SPEC §7).
+"""Validation of a ceiling map: poses from sightings, the bar metric, pose errors (docs/system.md: validation).
 
 Thesis §4.2.4 and §4.3.1. With a calibrated (or any given) map, every static pose is solved from
 its own sightings (``solve_poses``: measured (u, v) through the head's correction tables, then

@@ -1,4 +1,4 @@
-"""Which LEDs each view of the head sees from a pose (thesis §2.4.2, §4.3, eq. 4.30; SPEC §4).
+"""Which LEDs each view of the head sees from a pose (thesis §2.4.2, §4.3, eq. 4.30; docs/system.md: ceiling).
 
 Definition ("seen", the reference implemented by ``brute_force_sightings``): LED j is seen by view
 v from the head pose world_from_head (R, t) iff
@@ -27,7 +27,7 @@ LEDs of the box get the convex-polygon sign test of eq. 4.30 on their actual (x,
 get the exact tests (a)-(d), so the result is exactly the brute-force set: the shortcut only ever
 discards LEDs that provably fail (a)-(c).
 
-Frames: W the ceiling frame (z up, head below, SPEC §1), H the head frame, poses world_from_head.
+Frames: W the ceiling frame (z up, head below, docs/system.md: frames), H the head frame, poses world_from_head.
 Units: metres, radians; (u, v) normalized sensor coordinates.
 """
 

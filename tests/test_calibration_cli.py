@@ -61,7 +61,7 @@ def test_calibrate_command_writes_readable_outputs(campaign, tmp_path):
         pts, xyz[np.argsort(ids)], atol=1e-6
     )  # open3d may keep float32 in the PLY
 
-    # `rerun rrd verify` exits 0 on garbage (SPEC §11): read the chunks back instead
+    # `rerun rrd verify` exits 0 on garbage (docs/system.md: library notes): read the chunks back instead
     import rerun as rr
 
     chunks = {}

@@ -838,7 +838,7 @@ def test_check_truth(tmp_path):
 
 
 # --------------------------------------------------------------------------------------------
-# Ceiling map CSV (SPEC §4)
+# Ceiling map CSV (docs/system.md: ceiling)
 
 
 def test_ceiling_csv_round_trip(tmp_path):

@@ -491,9 +491,11 @@ def _exercise(case: Case, bases, tmp_path, capsys) -> None:
     if case.expect == "refuse":
         assert not (tmp_path / "result").exists()  # nothing written
     if case.check:
-        rc, _out, err = _run(["check", str(d)], capsys)
-        assert rc == 2, (rc, err)
-        assert len(err.strip().splitlines()) == 1 and case.names in err, err
+        rc, _out, check_err = _run(["check", str(d)], capsys)
+        assert rc == 2, (rc, check_err)
+        assert len(check_err.strip().splitlines()) == 1 and case.names in check_err, check_err
+        # the same error as the command's (the same reader and checks)
+        assert check_err.split(": error: ", 1)[1] == err.split(": error: ", 1)[1]
 
 
 @pytest.mark.parametrize("case", [c for c in CASES if c.fast], ids=lambda c: c.name)

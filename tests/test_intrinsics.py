@@ -1,5 +1,5 @@
 """Intrinsic calibration: DLT (eq. 3.9-3.15), rig kinematics, correction tables, and the revised
-model recovering a perturbed head from goniometer readings (SPEC §8)."""
+model recovering a perturbed head from goniometer readings (docs/system.md: intrinsics)."""
 
 from __future__ import annotations
 
@@ -159,7 +159,7 @@ def test_calibration_on_noisy_distorted_campaign_meets_targets():
 
 @pytest.mark.slow
 def test_full_campaign_tables_within_ten_percent_of_floor():
-    """The 0.1 deg campaign of SPEC §8 (~360k readings, ~15 s): revised + axis with tables within
+    """The 0.1 deg campaign of docs/system.md: intrinsics (~360k readings, ~15 s): revised + axis with tables within
     10 % of the noise floor on held-out readings (2-fold), lens centres and offset within 20 µm."""
     sim = gsim.simulate_goniometer(gsim.GoniometerOptions(step_deg=0.1, seed=0))
     res = calibrate_intrinsics(_data(sim), hd.nominal_head(), IntrinsicsOptions("revised+axis"))

@@ -60,7 +60,7 @@ def test_overwrite_refuses_what_the_marker_does_not_list(tmp_path):
     out = tmp_path / "out"
     _write(out)
     (out / "notes.txt").write_text("mine")
-    with pytest.raises(OutputError, match="notes.txt: not written by"):
+    with pytest.raises(OutputError, match=r"notes\.txt: not written by"):
         prepare_output(out, "calibrate", overwrite=True)
 
 

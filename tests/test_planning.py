@@ -145,7 +145,7 @@ def test_greedy_never_makes_the_cost_worse(small_plan, model):
 
 
 def test_planned_design_covers_the_frame_leds(small_plan):
-    """LED 0 (the frame's origin) and row 0 / column 0 (its axes, SPEC §1) are below the
+    """LED 0 (the frame's origin) and row 0 / column 0 (its axes, docs/system.md: frames) are below the
     threshold on a 16 x 5-strip ceiling."""
     plan, opts = small_plan
     sigma = plan.led_sigma_max

@@ -23,7 +23,7 @@ from hiball_graph.resection import (
 )
 
 LAYOUT = ceiling.CeilingLayout()
-SIGMA = 1.5e-4  # averaged readings (SPEC §3)
+SIGMA = 1.5e-4  # averaged readings (docs/system.md: LEPD)
 
 
 # -- scene construction -------------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""Validation library and ``hiball validate``: bar metric, pose errors, poses on a map (SPEC §7)."""
+"""Validation library and ``hiball validate``: bar metric, pose errors, poses on a map (docs/system.md: validation)."""
 
 from __future__ import annotations
 
@@ -136,7 +136,7 @@ def test_solve_poses_on_the_true_map_is_noise_limited(random_set):
     v_H = np.einsum("nji,nj->ni", sim.true_R, e.position_m)
     z = np.abs(np.concatenate([e.rotation_rad, v_H], axis=1)) / sp.sigmas
     assert np.max(z) < 5.0
-    # With sigma <= 0.04 mm per axis (averaged sightings, SPEC §3), sub-0.1 mm everywhere.
+    # With sigma <= 0.04 mm per axis (averaged sightings, docs/system.md: LEPD), sub-0.1 mm everywhere.
     assert e.position["max"] < 1e-4
     assert e.orientation["max"] < math.radians(0.01)
     assert 0.8 < np.median(sp.rms) < 1.2  # the stated sigmas are right on the true map

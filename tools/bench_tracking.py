@@ -1,4 +1,4 @@
-"""Benchmark both trackers on the same simulated stream (SPEC §5 targets, issue 4).
+"""Benchmark both trackers on the same simulated stream (the vendor targets of docs/system.md: tracking).
 
     taskset -c 0 .venv/bin/python tools/bench_tracking.py [--duration 60] [--rate 2000] [--seed 1]
 

@@ -1,4 +1,4 @@
-"""Reproduce the thesis's simulated tables 4.1, 5.1 and 5.5 (SPEC §9) in one command.
+"""Reproduce the thesis's simulated tables 4.1, 5.1 and 5.5 (the thesis's own simulation figures) in one command.
 
 For one seed: simulate the real ceiling, the bar (imperfections on unless --perfect-bar), a
 14-position and a 22-position calibration campaign, and an independent validation set of 15 bar
@@ -6,7 +6,7 @@ positions near the edges plus 1000 random poses under the same ceiling. Then:
 - "before calibration": validation poses solved on the nominal map;
 - constrained bar (thesis eq. 4.26) with 14 and 22 positions;
 - free poses (thesis §5.2) with 22 positions;
-each scored by the bar metric of SPEC §7 (max translation error and per-axis orientation error
+each scored by the bar metric of docs/system.md: validation (max translation error and per-axis orientation error
 over all station pairs of the validation bar set) and by pose errors against truth on the random
 validation poses. Prints the table beside the thesis's figures and writes it as Markdown.
 
@@ -65,7 +65,7 @@ def _score(
     map_ids, map_xyz, val_bar: Path, val_rand: Path, truth_xyz: np.ndarray, map_sigma=None
 ) -> dict:
     out = {}
-    # the gauge: the map's ceiling frame is defined by a few edge LEDs (SPEC §1); to separate the
+    # the gauge: the map's ceiling frame is defined by a few edge LEDs (docs/system.md: frames); to separate the
     # frame definition's error from the map's shape error, poses are also compared after the
     # rigid alignment of the map onto the true map
     R_al, t_al, _ = align_maps(map_xyz, truth_xyz)
@@ -167,7 +167,7 @@ def main() -> int:
         f"{time.perf_counter() - start:.0f} s in all).",
         "",
         "Validation on an independent set under the same ceiling: 15 bar positions near the edges "
-        "(bar metric, SPEC §7) and 1000 random poses (errors against truth).",
+        "(bar metric, docs/system.md: validation) and 1000 random poses (errors against truth).",
         "",
         "| method | max bar translation error, mm (thesis) | max orientation error x/y/z, deg (thesis) "
         "| random poses: max / RMS position error, mm | max orientation error, deg "
@@ -207,7 +207,7 @@ def main() -> int:
         "simulation, with defects on, the constrained bar forces a rigid translation that the "
         "real bar does not have, which is why the free-pose method wins (thesis §5.2).",
         "- Initial poses here are solved from each station's own sightings on the nominal map "
-        "(SPEC §10), not truth plus noise as in thesis §4.3.",
+        "(docs/system.md: defaults), not truth plus noise as in thesis §4.3.",
     ]
     text = "\n".join(lines) + "\n"
     print(text)

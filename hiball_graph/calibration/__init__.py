@@ -1,4 +1,4 @@
-"""Ceiling calibration by bundle adjustment (SPEC §6): ``calibrate(campaign_from_dataset(path))``."""
+"""Ceiling calibration by bundle adjustment (docs/system.md: calibration): ``calibrate(campaign_from_dataset(path))``."""
 
 from hiball_graph.calibration.problem import CampaignData, campaign_from_dataset
 from hiball_graph.calibration.solve import (

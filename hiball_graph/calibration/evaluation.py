@@ -1,10 +1,10 @@
-"""Comparison of a calibration with ground truth, for reports only (SPEC §7; architecture layer 5).
+"""Comparison of a calibration with ground truth, for reports only (docs/system.md: validation; architecture layer 5).
 
 The estimator never calls this. A report compares against a truth dataset (kind "truth") that
 the user names or that sits beside the measurements (``DATASET/../truth``).
 
 Two comparisons, each against its matching covariance:
-- in the ceiling frame (SPEC §1, what ``ceiling.csv`` holds): error = estimate - truth, against
+- in the ceiling frame (docs/system.md: frames, what ``ceiling.csv`` holds): error = estimate - truth, against
   ``led_cov`` (which includes the uncertainty of the frame's definition: LED 0, first row and
   column). The frame is set by a single LED, so these errors are strongly correlated: one draw.
 - shape: after the best rigid fit of the estimate on the truth over the seen LEDs (unweighted

@@ -1,4 +1,4 @@
-"""Expressing a calibrated map in its ceiling frame, covariances included (SPEC §1).
+"""Expressing a calibrated map in its ceiling frame, covariances included (docs/system.md: frames).
 
 The ceiling frame is defined by the map itself: origin at LED 0, x along the first row, y along
 the first column (``ceiling.ceiling_frame``). Its definition is uncertain too, so the covariance

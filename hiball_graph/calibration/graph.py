@@ -1,4 +1,4 @@
-"""Factor-graph assembly of the ceiling calibration (SPEC §6, thesis §4.1-4.2, §5.2).
+"""Factor-graph assembly of the ceiling calibration (docs/system.md: calibration, thesis §4.1-4.2, §5.2).
 
 Small functions, each returning a ``NonlinearFactorGraph`` (or ``Values``), assembled by
 ``solve``. Variables: ``L(j)`` LED j (Point3, W, m) for every LED with at least one active

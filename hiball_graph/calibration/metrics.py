@@ -1,4 +1,4 @@
-"""Quality measures of a calibration: sighting residuals and the bar metric (thesis §4.2.4, SPEC §7).
+"""Quality measures of a calibration: sighting residuals and the bar metric (thesis §4.2.4, docs/system.md: validation).
 
 - Residual of a sighting: predicted ideal (u, v) - measured ideal (u, v), normalized LEPD units;
   divided by the sighting's sigma it is the whitened residual (dimensionless). As an angle:
@@ -101,7 +101,7 @@ class BarMetric:
 
 
 def bar_metric(data: CampaignData, t: np.ndarray) -> BarMetric:
-    """Bar metric of head translations ``t`` (P, 3) (SPEC §7)."""
+    """Bar metric of head translations ``t`` (P, 3) (docs/system.md: validation)."""
     rows = []
     on_bar = np.flatnonzero(data.bar_position >= 0)
     groups: dict[tuple[int, int], dict[int, int]] = {}

@@ -1,12 +1,12 @@
-"""Input of the ceiling calibration: one static campaign, in memory (SPEC §6, thesis §4.2).
+"""Input of the ceiling calibration: one static campaign, in memory (docs/system.md: calibration, thesis §4.2).
 
 ``CampaignData`` is deliberately narrow: the head model, the ceiling layout, the vendor's nominal
 map (the initial guess), the static poses with their initial guesses (solved by the vendor
-tracker on the nominal map, SPEC §10) and bar metadata, the bar's known station distances, and
+tracker on the nominal map, docs/system.md: defaults) and bar metadata, the bar's known station distances, and
 the averaged sightings with their standard errors. Sightings hold *ideal* (u, v), i.e. already
 through the head's correction tables (``campaign_from_dataset`` does it).
 
-Frames and units: W is the ceiling frame of the nominal map (SPEC §1), metres; poses are
+Frames and units: W is the ceiling frame of the nominal map (docs/system.md: frames), metres; poses are
 world_from_head (R, t); (u, v) normalized LEPD units. Stations are 0..3 (the thesis's 1..4);
 orientation_deg is 0/90/180/270, or -1 with bar_position = station = -1 for poses off the bar.
 

@@ -49,7 +49,7 @@ def _frame_fields(result: CalibrationResult) -> dict | None:
     origin, axes = fs
     reach = float(np.max(np.linalg.norm(result.leds[result.led_seen], axis=1), initial=0.0))
     return {
-        "defined_by": "origin LED 0, x along the first row, y along the first column (SPEC §1)",
+        "defined_by": "origin LED 0, x along the first row, y along the first column (docs/system.md: frames)",
         "origin_sigma_mm": [float(x) for x in 1e3 * origin],
         "axes_sigma_mrad": [float(x) for x in 1e3 * axes],
         "max_lever_arm_m": reach,

@@ -1,4 +1,4 @@
-"""Ceiling calibration by bundle adjustment (SPEC §6, thesis §4.1-4.2, §5.2).
+"""Ceiling calibration by bundle adjustment (docs/system.md: calibration, thesis §4.1-4.2, §5.2).
 
 ``calibrate(data, options)`` estimates every LED position (and every head pose) of a static
 campaign:
@@ -20,7 +20,7 @@ campaign:
    removed and the problem is solved again (warm start); every removal is listed. When the
    whitened residuals are wider than N(0, 1) (robust spread 1.4826·median|w| > 1) the threshold
    is ``reject_sigma`` times that spread, so a model that does not fit is reported, not gutted.
-5. Frame and scale: the map is expressed in its own ceiling frame (SPEC §1,
+5. Frame and scale: the map is expressed in its own ceiling frame (docs/system.md: frames,
    ``ceiling.express_in_ceiling_frame``), poses with it; with ``bar="free"`` the map and the
    pose translations are multiplied by η = mean(known / estimated station distance) about the
    frame origin (LED 0).
@@ -77,7 +77,7 @@ Progress = Callable[[str, int, float], None]
 
 @dataclass(frozen=True)
 class CalibrationOptions:
-    """Settings of ``calibrate`` (defaults: SPEC §6, thesis §4.1, §5.2)."""
+    """Settings of ``calibrate`` (defaults: docs/system.md: calibration, thesis §4.1, §5.2)."""
 
     bar: str = "free"
     optimizer: str = "dogleg"
@@ -182,7 +182,7 @@ class CalibrationSummary:
 
 @dataclass(frozen=True)
 class CalibrationResult:
-    """Calibrated map and poses in the ceiling frame (SPEC §1), with diagnostics."""
+    """Calibrated map and poses in the ceiling frame (docs/system.md: frames), with diagnostics."""
 
     options: CalibrationOptions
     summary: CalibrationSummary

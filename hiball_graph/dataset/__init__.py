@@ -8,11 +8,11 @@ the loader checks all of it and every value against the schemas of ``schemas.py`
 table per schema, is ``datasets/README.md``; the schema tables in it are generated from
 ``SCHEMAS`` (``python -m hiball_graph.dataset --schema-markdown``) and a test keeps them in sync.
 
-Frames and units (SPEC §1): SI only (m, rad, s). World W is the ceiling frame; a pose is
+Frames and units (docs/system.md: frames): SI only (m, rad, s). World W is the ceiling frame; a pose is
 ``world_from_head`` (p_W = R p_H + t) stored as t = (x, y, z) in m and a unit quaternion
 (qw, qx, qy, qz); (u, v) are normalized LEPD centroids in [-1, 1].
 
-Truth apart (SPEC §10): a measurement dataset (kind campaign, validation, trajectory,
+Truth apart (docs/system.md: defaults): a measurement dataset (kind campaign, validation, trajectory,
 goniometer) never holds ground truth; truth is a separate dataset of kind "truth" whose
 ``metadata.measurement_dataset_id`` names the measurements' ``dataset_id``.
 

@@ -1,4 +1,4 @@
-"""Ceiling-map CSV files (SPEC §4), the schema documentation, locating datasets, the module's command line.
+"""Ceiling-map CSV files (docs/system.md: ceiling), the schema documentation, locating datasets, the module's command line.
 
 Part of the dataset format v1 (see ``hiball_graph.dataset`` and datasets/README.md).
 """

@@ -27,11 +27,11 @@ CANONICAL_UNITS: dict[str, str] = {
 DEFAULT_UNITS: dict[str, str] = {**CANONICAL_UNITS, "current": "ADC counts (0..65535)"}
 DEFAULT_FRAMES: dict[str, str] = {
     "world": (
-        "W, the ceiling frame (SPEC §1): origin at LED 0 of the chain, x along the first row, "
+        "W, the ceiling frame (docs/system.md: frames): origin at LED 0 of the chain, x along the first row, "
         "y along the first column, z = x cross y (up by default)"
     ),
     "head": (
-        "H (SPEC §1): origin at the centre of the dodecahedron, z along lens 0's axis, "
+        "H (docs/system.md: frames): origin at the centre of the dodecahedron, z along lens 0's axis, "
         "x toward lens 1's azimuth"
     ),
     "pose": (
@@ -41,7 +41,7 @@ DEFAULT_FRAMES: dict[str, str] = {
     "sensor": "(u, v): normalized LEPD centroid of the view's sensor, [-1, 1] per axis",
 }
 _GONIOMETER_FRAME = (
-    "azimuth_rad, elevation_rad: goniometer motor angles as read (SPEC §8); the axes are meant "
+    "azimuth_rad, elevation_rad: goniometer motor angles as read (docs/system.md: intrinsics); the axes are meant "
     "to cross at H's origin but may not; the rig model belongs to the intrinsics module"
 )
 
@@ -198,13 +198,20 @@ def _sighting_id() -> Column:
     )
 
 
-def _led_id(doc: str = "LED address: its 0-based position in the chain (SPEC §4)") -> Column:
+def _led_id(
+    doc: str = "LED address: its 0-based position in the chain (docs/system.md: ceiling)",
+) -> Column:
     return _c("led_id", "int", "-", doc, min=0)
 
 
 def _view() -> Column:
     return _c(
-        "view", "int", "-", "view index (lens, sensor) of `head.VIEWS` (SPEC §2)", min=0, max=25
+        "view",
+        "int",
+        "-",
+        "view index (lens, sensor) of `head.VIEWS` (docs/system.md: head)",
+        min=0,
+        max=25,
     )
 
 
@@ -247,7 +254,7 @@ SCHEMAS: dict[str, TableSchema] = {
     for s in (
         TableSchema(
             "sightings",
-            "One averaged sighting (one LED on one view from one static pose), SPEC §6.",
+            "One averaged sighting (one LED on one view from one static pose), docs/system.md: calibration.",
             (
                 _sighting_id(),
                 _c("pose_id", "int", "-", "the pose it was taken from (`poses.pose_id`)", min=0),
@@ -260,7 +267,7 @@ SCHEMAS: dict[str, TableSchema] = {
         ),
         TableSchema(
             "poses",
-            "Static HiBall poses of a campaign: the initial guess world_from_head (SPEC §10: the "
+            "Static HiBall poses of a campaign: the initial guess world_from_head (docs/system.md: defaults: the "
             "pose solved against the nominal map, never the truth) and where the head was.",
             (
                 _c("pose_id", "int", "-", "id of the pose, unique", min=0, unique=True),
@@ -288,7 +295,7 @@ SCHEMAS: dict[str, TableSchema] = {
         ),
         TableSchema(
             "bar",
-            "Known spacing of the calibration bar's stations (SPEC §6): one row per station pair.",
+            "Known spacing of the calibration bar's stations (docs/system.md: calibration): one row per station pair.",
             (
                 _c("station_a", "int", "-", "first station, 0..3", min=0, max=3),
                 _c("station_b", "int", "-", "second station, 0..3, > station_a", min=0, max=3),
@@ -305,7 +312,7 @@ SCHEMAS: dict[str, TableSchema] = {
         ),
         TableSchema(
             "nominal_ceiling",
-            "The map the measurements come with: the nominal layout (vendor's map, SPEC §10), "
+            "The map the measurements come with: the nominal layout (vendor's map, docs/system.md: defaults), "
             "the calibration's initial guess. Never the installed (true) positions.",
             (
                 _c(
@@ -316,7 +323,7 @@ SCHEMAS: dict[str, TableSchema] = {
         ),
         TableSchema(
             "trajectory_sightings",
-            "Tracking stream (SPEC §5, §10): one DLD reading of one LED on one view per row, in "
+            "Tracking stream (docs/system.md: tracking, defaults): one DLD reading of one LED on one view per row, in "
             "time order.",
             (
                 _sighting_id(),
@@ -324,13 +331,19 @@ SCHEMAS: dict[str, TableSchema] = {
                 _led_id(),
                 _view(),
                 *_uv(averaged=False),
-                _c("sigma", "float", "normalized", "σ of one reading, per axis (SPEC §3)", gt=0.0),
+                _c(
+                    "sigma",
+                    "float",
+                    "normalized",
+                    "σ of one reading, per axis (docs/system.md: LEPD)",
+                    gt=0.0,
+                ),
             ),
             monotonic=(("t", False),),
         ),
         TableSchema(
             "dld_readings",
-            "Raw Dark-Light-Dark readings behind sightings (SPEC §3): three rows (phases) per "
+            "Raw Dark-Light-Dark readings behind sightings (docs/system.md: LEPD): three rows (phases) per "
             "reading, four 16-bit photocurrents each.",
             (
                 _c(
@@ -363,7 +376,7 @@ SCHEMAS: dict[str, TableSchema] = {
         ),
         TableSchema(
             "goniometer",
-            "Intrinsic calibration readings (SPEC §8): the fixed LED seen at one pair of motor "
+            "Intrinsic calibration readings (docs/system.md: intrinsics): the fixed LED seen at one pair of motor "
             "angles, averaged over n_readings.",
             (
                 _sighting_id(),
@@ -428,7 +441,7 @@ SCHEMAS: dict[str, TableSchema] = {
         ),
         TableSchema(
             "ceiling_map",
-            "Standalone ceiling map file (SPEC §4), read by `read_ceiling_csv`; not a dataset "
+            "Standalone ceiling map file (docs/system.md: ceiling), read by `read_ceiling_csv`; not a dataset "
             "table. Calibrated maps add the 1-σ columns.",
             (
                 _c(
@@ -447,22 +460,22 @@ SCHEMAS: dict[str, TableSchema] = {
 
 KINDS: dict[str, KindRule] = {
     "campaign": KindRule(
-        "static calibration campaign (SPEC §6): averaged sightings from bar poses",
+        "static calibration campaign (docs/system.md: calibration): averaged sightings from bar poses",
         ("sightings", "poses"),
         ("bar", "nominal_ceiling", "dld_readings"),
     ),
     "validation": KindRule(
-        "validation set (SPEC §7): static poses, compared with the bar or with truth",
+        "validation set (docs/system.md: validation): static poses, compared with the bar or with truth",
         ("sightings", "poses"),
         ("bar", "nominal_ceiling", "dld_readings"),
     ),
     "trajectory": KindRule(
-        "tracking stream (SPEC §5): single-reading sightings in time order",
+        "tracking stream (docs/system.md: tracking): single-reading sightings in time order",
         ("trajectory_sightings",),
         ("nominal_ceiling", "dld_readings"),
     ),
     "goniometer": KindRule(
-        "intrinsic calibration readings on the goniometer (SPEC §8)",
+        "intrinsic calibration readings on the goniometer (docs/system.md: intrinsics)",
         ("goniometer",),
         ("dld_readings",),
     ),

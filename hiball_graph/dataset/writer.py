@@ -310,4 +310,4 @@ class DatasetWriter:
 
 
 # --------------------------------------------------------------------------------------------
-# Ceiling map files (SPEC §4)
+# Ceiling map files (docs/system.md: ceiling)

@@ -1,4 +1,4 @@
-"""Intrinsic calibration of the head from goniometer readings (SPEC §8; docs/intrinsics.md).
+"""Intrinsic calibration of the head from goniometer readings (docs/system.md: intrinsics; docs/intrinsics.md).
 
 Modules: ``rig`` (goniometer kinematics: LED position in H), ``dlt`` (per-view DLT, thesis
 eq. 3.9-3.15), ``tables`` (correction tables from residuals), ``calibrate`` (UNC / revised /

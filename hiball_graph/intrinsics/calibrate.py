@@ -1,4 +1,4 @@
-"""Intrinsic calibration of the head from goniometer readings (SPEC §8; thesis §3.1-3.3, §5.3).
+"""Intrinsic calibration of the head from goniometer readings (docs/system.md: intrinsics; thesis §3.1-3.3, §5.3).
 
 Pipeline (``calibrate_intrinsics``):
 1. Per view, the DLT on all its readings (``intrinsics.dlt``, eq. 3.9-3.15): a diagnostic and the
@@ -6,7 +6,7 @@ Pipeline (``calibrate_intrinsics``):
 2. UNC model (eq. 3.17-3.18): mechanical lens centres and sensor rotations from the starting head
    (the nominal ``head.json``), per view (alpha, u0, v0, roll) refined by a GTSAM graph
    (``factors.intrinsics.unc_factor``, Levenberg-Marquardt).
-3. Revised model (eq. 5.11, SPEC §2): lens centres shared by the views of a lens (Point3), sensor
+3. Revised model (eq. 5.11, docs/system.md: head): lens centres shared by the views of a lens (Point3), sensor
    rotations shared by the views of a sensor (Rot3), K' per view (Cal3_S2): 166 unknowns, started
    from the mechanical centres, the mechanical rotations turned by each sensor's mean UNC roll, and
    K' by linear least squares; weak priors toward the mechanical design

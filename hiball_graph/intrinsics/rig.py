@@ -1,4 +1,4 @@
-"""The goniometer rig as the estimator models it (SPEC §8, thesis §3.3): LED position in H.
+"""The goniometer rig as the estimator models it (docs/system.md: intrinsics, thesis §3.3): LED position in H.
 
 Kinematics (the same convention as ``hiball_graph.simulate.goniometer``, which implements it
 independently as a chain of rigid transforms; a test checks that both agree):

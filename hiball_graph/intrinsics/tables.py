@@ -1,4 +1,4 @@
-"""Correction tables from calibration residuals (thesis §2.3, §3.2-3.3; SPEC §2).
+"""Correction tables from calibration residuals (thesis §2.3, §3.2-3.3; docs/system.md: head).
 
 One table per view and LED distance: a 25x25 grid of (du, dv) over [-1, 1]^2, bilinearly
 interpolated (``head.CorrectionTable``), with ideal = measured + d(measured). The target of d at a

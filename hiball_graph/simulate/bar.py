@@ -1,4 +1,4 @@
-"""The calibration bar (thesis §4.2.1, §5.2; SPEC §6): stations, orientations, imperfections.
+"""The calibration bar (thesis §4.2.1, §5.2; docs/system.md: calibration): stations, orientations, imperfections.
 
 A tripod holds a bar with 4 stations 250 mm apart (default); the HiBall plate mounts at a station in
 4 orientations (0/90/180/270 deg about the vertical): 16 head poses per bar position. The bar's

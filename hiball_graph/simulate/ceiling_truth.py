@@ -1,9 +1,9 @@
-"""Simulated "real" ceiling (thesis §4.3, SPEC §4): strips displaced, then LEDs displaced.
+"""Simulated "real" ceiling (thesis §4.3, docs/system.md: ceiling): strips displaced, then LEDs displaced.
 
 For each strip, its first and last LEDs are displaced uniformly inside a 10 mm sphere; the 8 LEDs
 are placed on the line through them at the nominal pitch (centred between the two displaced
 ends); then every LED is displaced uniformly inside a 1 mm sphere. The result is expressed in its
-own ceiling frame (SPEC §1), so truth and calibrated maps share the frame definition. Metres.
+own ceiling frame (docs/system.md: frames), so truth and calibrated maps share the frame definition. Metres.
 """
 
 from __future__ import annotations

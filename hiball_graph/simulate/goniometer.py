@@ -1,4 +1,4 @@
-"""Simulated goniometer campaign for the intrinsic calibration (SPEC §8, thesis §3.3).
+"""Simulated goniometer campaign for the intrinsic calibration (docs/system.md: intrinsics, thesis §3.3).
 
 Truth first, then noise (separate seeded streams: ``head``, ``noise``).
 
@@ -18,11 +18,11 @@ Angle grid: phi in steps of ``step_deg``; on each phi row theta in steps of k * 
 k = max(1, floor(1 / sin phi)), so that readings are ~``step_deg`` apart on the sphere everywhere
 (the literal 0.1 x 0.1 deg grid would give lens 0's view ~100k readings around the pole); with
 ``thin_azimuth=False`` k = 1. Only the grid points where the LED falls inside a view's usable
-square (|u|, |v| <= 0.8, SPEC §2) are read, view by view: with 0.1 deg each view gets ~3,500
+square (|u|, |v| <= 0.8, docs/system.md: head) are read, view by view: with 0.1 deg each view gets ~3,500
 readings per distance (the thesis: > 2,500 per view).
 
 Readings: each is the average of ``n_readings`` (100) DLD readings. The LED controller sets the
-intensity so that the signal stays 10 % under the ADC range (SPEC §3), so one reading has
+intensity so that the signal stays 10 % under the ADC range (docs/system.md: LEPD), so one reading has
 sigma = lepd.reading_sigma(d, I) ~ 1.0e-3 (0.6, 1.0 m) and 1.3e-3 (1.4 m), and the mean has
 ~1e-4. ``lepd="direct"`` (default) draws the mean ~ N(uv, sigma^2 / n) and the sample variance
 ~ sigma^2 chi2(n-1) / (n-1) directly; ``lepd="full"`` simulates every DLD reading through
@@ -214,7 +214,7 @@ def _grid_candidates(centre: np.ndarray, radius: float, step: float, thin: bool)
 
 def _lepd_intensity(distance_m: np.ndarray, cfg: LepdConfig) -> np.ndarray:
     """LED intensity chosen by the controller: nominal, reduced so the signal stays 10 % under
-    the ADC range (SPEC §3)."""
+    the ADC range (docs/system.md: LEPD)."""
     target = 0.9 * (cfg.full_scale - cfg.background)
     s1 = signal_level(distance_m, 1.0, cfg)
     return np.minimum(1.0, target / s1) * cfg.intensity_nominal

@@ -5,7 +5,7 @@ frame H, m) through a view as
 
     uv_measured = Distortion.apply(view, ray_plane_measurement(geometry, view, p_H)),
 
-i.e. the exact ray-plane intersection of the machined geometry (SPEC §2; a pinhole camera per view,
+i.e. the exact ray-plane intersection of the machined geometry (docs/system.md: head; a pinhole camera per view,
 ``head.model_from_geometry``), then the per-view lens distortion, then the per-sensor LEPD
 non-linearity. Neither distortion is representable by a pinhole model; they are what the
 correction tables of thesis §2.3/§3.2 absorb.

@@ -1,4 +1,4 @@
-"""Static campaigns: bar calibration campaigns and validation sets (thesis §4.2-4.3, SPEC §6-7, §10).
+"""Static campaigns: bar calibration campaigns and validation sets (thesis §4.2-4.3, docs/system.md: calibration, validation, defaults).
 
 Truth first, then noise, one seeded stream per source (``numpy.random.SeedSequence.spawn``):
 1. truth: the real ceiling (``ceiling_truth``), the true head, the bar and its defects, the true
@@ -6,7 +6,7 @@ Truth first, then noise, one seeded stream per source (``numpy.random.SeedSequen
 2. which LEDs each view sees from each true pose (``visibility``), on the true ceiling;
 3. measurements: ideal (u, v) through the true head, then ``lepd.measure_sightings`` (100 DLD
    readings per sighting, averaged, with their standard error);
-4. initial pose guesses as the vendor tracker would report them (SPEC §10): each pose solved from
+4. initial pose guesses as the vendor tracker would report them (docs/system.md: defaults): each pose solved from
    its own sightings against the *nominal* map with the head model the user has (``resection``).
 
 Everything is returned in memory (``StaticSimulation``); ``write_static_datasets`` writes the
@@ -56,7 +56,7 @@ STREAMS = ("ceiling", "head", "bar", "placement", "poses", "lepd")
 
 @dataclass(frozen=True)
 class StaticOptions:
-    """Options of a static simulation (defaults: SPEC §4, §6, §10)."""
+    """Options of a static simulation (defaults: docs/system.md: ceiling, calibration, defaults)."""
 
     layout: CeilingLayout = field(default_factory=CeilingLayout)
     kind: str = "campaign"  # "campaign" (bar) or "validation"
@@ -65,7 +65,7 @@ class StaticOptions:
     placements: tuple[BarPlacement, ...] = ()  # explicit bar positions (override n_bar_positions)
     validation: str = "random"  # validation: "random" (1000 poses) or "bar" (15 edge positions)
     n_random_poses: int = 1000
-    head_depth_m: float = 1.35  # head below the ceiling during campaigns (SPEC §10)
+    head_depth_m: float = 1.35  # head below the ceiling during campaigns (docs/system.md: defaults)
     validation_depth_m: float = 1.5
     bar_spacing_m: float = 0.250
     bar_imperfect: bool = True
@@ -74,7 +74,7 @@ class StaticOptions:
     head: str = "nominal"  # true head: "nominal" or "perturbed"
     seed: int = 0
     user_head_path: str | None = None  # head model the user has; None: the true pinhole model
-    # true head = that of a goniometer simulation (its truth dir); overrides `head` (SPEC §8)
+    # true head = that of a goniometer simulation (its truth dir); overrides `head` (docs/system.md: intrinsics)
     true_head_path: str | None = None
     lepd_config: lepd.LepdConfig = field(default_factory=lepd.LepdConfig)
 

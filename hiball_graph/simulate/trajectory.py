@@ -1,4 +1,4 @@
-"""Tracking-stream simulator: hand-held motion under the ceiling, then single sightings (SPEC §5, §10).
+"""Tracking-stream simulator: hand-held motion under the ceiling, then single sightings (docs/system.md: tracking, defaults).
 
 Truth first, then measurements, one seeded random stream per source (``SeedSequence.spawn``,
 ``STREAMS``):
@@ -16,7 +16,7 @@ Truth first, then measurements, one seeded random stream per source (``SeedSeque
    (e.g. SCAAT's least-recently-used choice, ``hiball_graph.tracking.selection``) replaces the
    choice; it is passed in so that this module does not depend on the estimators.
 3. noise: one DLD reading per sighting, sigma = ``lepd.reading_sigma(distance, intensity)``
-   (distance LED-lens centre, SPEC §3), Gaussian on (u, v); with ``raw_dld`` the reading is
+   (distance LED-lens centre, docs/system.md: LEPD), Gaussian on (u, v); with ``raw_dld`` the reading is
    simulated as raw 16-bit DLD phases (``lepd.simulate_dld_readings``) and (u, v) is their
    centroid, and the phases are stored. If the head has correction tables, the measurement is
    the ideal point mapped back through them (what the LEPD reports).
@@ -66,7 +66,7 @@ Selector = Callable[[float, Sightings, np.random.Generator], int]
 
 @dataclass(frozen=True)
 class TrajectoryOptions:
-    """Options of a tracking-stream simulation (defaults: SPEC §5, §10)."""
+    """Options of a tracking-stream simulation (defaults: docs/system.md: tracking, defaults)."""
 
     duration_s: float = 60.0
     rate_hz: float = 2000.0

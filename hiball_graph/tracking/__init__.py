@@ -1,4 +1,4 @@
-"""Online tracking (SPEC §5): SCAAT (``scaat``, the thesis's baseline, §2.4) and the fixed-lag
+"""Online tracking (docs/system.md: tracking): SCAAT (``scaat``, the thesis's baseline, §2.4) and the fixed-lag
 iSAM2 factor-graph tracker (``isam2``, the product), fed one ``common.Sighting`` at a time.
 
 Modules: ``common`` (Sighting, PoseEstimate, LedMap, SingleProjector), ``initialization`` (burst

@@ -1,6 +1,6 @@
 """Shared tracking types: sightings in, pose estimates out, the LED map, a fast single projection.
 
-A *sighting* is one LED on one view at one time (SPEC §5): t (s), led_id (chain address), view
+A *sighting* is one LED on one view at one time (docs/system.md: tracking): t (s), led_id (chain address), view
 (0..25), measured (u, v) (normalized sensor units) and sigma per axis. Trackers consume them one
 at a time from any iterator (a dataset, a simulator, later a live device) and emit
 ``PoseEstimate`` records: world_from_head (R, p) at the time of the latest sighting they used,

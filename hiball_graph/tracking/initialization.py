@@ -1,4 +1,4 @@
-"""(Re-)initialization of a tracker from a burst of sightings (thesis §2.4.3, SPEC §5, §7).
+"""(Re-)initialization of a tracker from a burst of sightings (thesis §2.4.3, docs/system.md: tracking, validation).
 
 The thesis's SCAAT starts by brute-force search; with a known map the product instead solves the
 pose of a short burst of sightings by resection (``hiball_graph.resection.resect``: homography

@@ -1,4 +1,4 @@
-"""Online tracking on a factor graph solved by iSAM2 with a fixed lag (SPEC §5) — the product.
+"""Online tracking on a factor graph solved by iSAM2 with a fixed lag (docs/system.md: tracking) — the product.
 
 Graph (keys from ``hiball_graph.keys``; factors in ``factors.tracking``; docs/tracking.md):
 - states at a decimated rate: one (X(i), V(i)) per ``sightings_per_state`` accepted sightings

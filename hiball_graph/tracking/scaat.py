@@ -1,4 +1,4 @@
-"""SCAAT: the extended Kalman filter fed one sighting at a time (thesis §2.4, SPEC §5) — baseline.
+"""SCAAT: the extended Kalman filter fed one sighting at a time (thesis §2.4, docs/system.md: tracking) — baseline.
 
 State (eq. 2.6), 12 elements in the thesis's order: x = [p (3, m, W), v (3, m/s, W),
 dtheta (3, rad), omega (3, rad/s)]; the orientation is kept outside as a unit quaternion

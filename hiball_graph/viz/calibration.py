@@ -1,4 +1,4 @@
-"""Plots, rerun recording and PLY export of a ceiling calibration (SPEC §6; all viz code here).
+"""Plots, rerun recording and PLY export of a ceiling calibration (docs/system.md: calibration; all viz code here).
 
 - ``plot_residual_histogram``: whitened residuals (u and v) of the used sightings vs N(0, 1).
 - ``plot_per_view_rms``: RMS residual per view, µrad.

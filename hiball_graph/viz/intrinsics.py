@@ -1,4 +1,4 @@
-"""Plots and rerun recording of the intrinsic calibration report (thesis §5.3, SPEC §8).
+"""Plots and rerun recording of the intrinsic calibration report (thesis §5.3, docs/system.md: intrinsics).
 
 - ``plot_residual_fields``: one quiver panel per view (6 x 5 grid, 26 used) of the residuals
   predicted - measured (or, with tables, predicted - ideal) averaged in 12 x 12 bins over the sensor;
@@ -7,7 +7,7 @@
   positions in H coloured by residual, and the per-view RMS as series on a "view" timeline.
 
 Inputs in SI units (m) and normalized sensor units. matplotlib via a bare ``Figure`` (Agg, no
-pyplot state); all rerun calls live here (the API moves fast, SPEC §11).
+pyplot state); all rerun calls live here (the API moves fast, docs/system.md: library notes).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Plot of a campaign plan: predicted per-LED depth uncertainty and the bar positions (SPEC §6).
+"""Plot of a campaign plan: predicted per-LED depth uncertainty and the bar positions (docs/system.md: calibration).
 
 A bare ``matplotlib.figure.Figure`` (no pyplot, no global backend state); written atomically.
 """

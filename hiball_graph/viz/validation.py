@@ -1,4 +1,4 @@
-"""Plots of the validation and map comparison reports (matplotlib, PNG; SPEC §7).
+"""Plots of the validation and map comparison reports (matplotlib, PNG; docs/system.md: validation).
 
 - ``plot_bar_errors``: histogram of the bar metric's translation errors |known − estimated|
   (thesis §4.2.4), with the max, the RMS and the requirement of thesis table 1.1 (0.5 mm).
