@@ -87,6 +87,24 @@ def read_marker(directory: str | os.PathLike[str]) -> dict | None:
     return m
 
 
+def _legacy_simulation(out: Path, entries: set[str]) -> dict | None:
+    """A simulation output written before markers existed (``measurements/`` and ``truth/``,
+    each a hiball dataset, nothing else): treated as written by ``hiball simulate``."""
+    if not entries or not entries <= {"measurements", "truth"}:
+        return None
+    for name in entries:
+        p = out / name / "manifest.json"
+        try:
+            st = os.lstat(p)
+            ok = stat.S_ISREG(st.st_mode) and st.st_size <= _MARKER_MAX_BYTES
+            m = json.loads(p.read_text(encoding="utf-8")) if ok else None
+        except (OSError, ValueError):
+            return None
+        if not isinstance(m, dict) or m.get("format") != "hiball-dataset":
+            return None
+    return {"format": MARKER_FORMAT, "command": "simulate", "files": sorted(entries)}
+
+
 def _marker(command: str, state: str, files: list[str], inputs: list[str]) -> dict:
     from hiball_graph import __version__
 
@@ -198,7 +216,7 @@ def _check_state(out: Path, command: str, overwrite: bool) -> None:
         raise OutputError(f"{out}: cannot be listed ({exc.strerror})") from None
     if not entries:
         return
-    m = read_marker(out)
+    m = read_marker(out) or _legacy_simulation(out, entries)
     if m is None:
         raise OutputError(
             f"{out}: not empty and not written by hiball (no {MARKER_NAME}); "

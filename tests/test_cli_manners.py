@@ -71,7 +71,7 @@ def test_every_option_has_help_and_shows_its_default(name):
         if not a.option_strings:
             continue
         shown = p._get_formatter()._expand_help(a) if a.help else ""
-        if a.default not in (None, False, argparse.SUPPRESS):
+        if not any(a.default is x for x in (None, False, argparse.SUPPRESS)):  # 0 is shown
             assert "(default: " in shown, f"{name}: {a.option_strings[0]} hides its default"
         elif a.default is None and not a.required and a.nargs != 0:
             # no default value: the help says what happens without the option

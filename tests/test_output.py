@@ -146,3 +146,19 @@ def test_an_output_moved_aside_by_a_killed_replacement_is_put_back(tmp_path):
 def test_run_ids_differ():
     ids = {new_run_id("sim-campaign-seed0") for _ in range(50)}
     assert len(ids) == 50 and all(i.startswith("sim-campaign-seed0-r") for i in ids)
+
+
+def test_a_simulation_written_before_markers_counts_as_a_simulation(tmp_path):
+    import shutil
+    from pathlib import Path
+
+    demo = Path(__file__).resolve().parents[1] / "datasets" / "demo"
+    old = tmp_path / "demo"
+    shutil.copytree(demo, old)
+    assert read_marker(old) is None
+    prepare_output(old, "simulate", overwrite=True)  # accepted: only measurements/ and truth/
+    with pytest.raises(OutputError, match="holds the output of `hiball simulate`"):
+        prepare_output(old, "calibrate", overwrite=True)
+    (old / "notes.txt").write_text("mine")
+    with pytest.raises(OutputError, match="not written by hiball"):
+        prepare_output(old, "simulate", overwrite=True)

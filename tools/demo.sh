@@ -8,13 +8,13 @@ OUT=${1:-out/demo}
 HB=.venv/bin/hiball
 mkdir -p "$OUT"
 echo "== 1/3 calibrate the LED ceiling (bundle adjustment, Dog-Leg, free poses) =="
-$HB calibrate datasets/demo -o "$OUT/calibration"
+$HB calibrate datasets/demo -o "$OUT/calibration" --overwrite
 echo
 echo "== 2/3 validate the calibrated map on an independent validation set =="
-$HB validate datasets/demo-validation --ceiling "$OUT/calibration/ceiling.csv" -o "$OUT/validation"
+$HB validate datasets/demo-validation --ceiling "$OUT/calibration/ceiling.csv" -o "$OUT/validation" --overwrite
 echo
 echo "== 3/3 compare the calibrated map with the simulated truth =="
-$HB compare "$OUT/calibration/ceiling.csv" datasets/demo/truth/truth_ceiling.csv -o "$OUT/compare"
+$HB compare "$OUT/calibration/ceiling.csv" datasets/demo/truth/truth_ceiling.csv -o "$OUT/compare" --overwrite
 echo
 echo "Outputs in $OUT: calibration/ (ceiling.csv, report.json, plots, calibration.rrd, ceiling.ply),"
 echo "validation/, compare/. Open a recording with: .venv/bin/rerun $OUT/calibration/calibration.rrd"

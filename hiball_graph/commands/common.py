@@ -23,7 +23,7 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
         if (
             "%(default)" in text
             or not action.option_strings
-            or action.default in (None, False, argparse.SUPPRESS)
+            or any(action.default is x for x in (None, False, argparse.SUPPRESS))
         ):
             return text
         return text + " (default: %(default)s)"
