@@ -592,10 +592,13 @@ def check_bar(
     orientation_deg: np.ndarray,
     t: np.ndarray,
     poses_file: str,
+    *,
+    min_positions: int = MIN_BAR_POSITIONS,
 ) -> list[Finding]:
     """The bar: lengths (m) inside ``BAR_LENGTH_RANGE_M`` and within ``BAR_TOLERANCE`` of the
     median distance between the pose guesses t (P, 3) at the two stations (same position and
-    orientation); at least ``MIN_BAR_POSITIONS`` positions with two stations or more."""
+    orientation); at least ``min_positions`` positions with two stations or more (the scale
+    of a calibration needs ``MIN_BAR_POSITIONS``; a validation's bar metric needs one)."""
     out = []
     length_m = np.asarray(length_m, dtype=float)
     lo, hi = BAR_LENGTH_RANGE_M
@@ -642,7 +645,7 @@ def check_bar(
                 )
                 break
     positions = {p for (p, _o), s in keys.items() if len(s) >= 2}
-    if len(positions) < MIN_BAR_POSITIONS:
+    if len(positions) < min_positions:
         out.append(
             Finding(
                 REFUSE,
@@ -651,8 +654,10 @@ def check_bar(
                 "bar_position",
                 len(positions),
                 f"bar position(s) with two stations: the scale needs at least "
-                f"{MIN_BAR_POSITIONS} (one position fixes it along one line only; "
-                "--bar off calibrates without the bar)",
+                f"{min_positions} (one position fixes it along one line only; "
+                "--bar off calibrates without the bar)"
+                if min_positions > 1
+                else "bar positions with two stations: the bar metric needs one",
             )
         )
     return out

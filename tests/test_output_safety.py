@@ -248,12 +248,15 @@ def test_sigterm_while_writing_leaves_nothing(camp, tmp_path):
     assert "terminated; nothing partial was left behind" in err
 
 
-@pytest.mark.slow
 def test_kill_9_leaves_only_a_hidden_sibling_that_the_next_run_removes(camp, tmp_path):
     out = tmp_path / "cal"
-    proc = _run_until_writing(["calibrate", str(camp), "-o", str(out)], out)
-    proc.kill()
-    proc.wait(timeout=60)
+    for _attempt in range(3):  # the kill may land after the output was moved into place
+        proc = _run_until_writing(["calibrate", str(camp), "-o", str(out)], out)
+        proc.kill()
+        proc.wait(timeout=60)
+        if not out.exists():
+            break
+        shutil.rmtree(out)
     left = _hidden_siblings(out)
     assert left and not out.exists()  # only the hidden temporary
     assert main(["calibrate", str(camp), "-o", str(out), *FAST_CAL]) == 0

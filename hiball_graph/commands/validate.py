@@ -125,9 +125,23 @@ def run(args: argparse.Namespace) -> int:
     s_file = str(meas_dir / ds.manifest["tables"]["sightings"]["file"])
     s_tab = ds.table("sightings")
     sig = np.column_stack([s_tab["sigma_u"], s_tab["sigma_v"]])
-    warnings = print_warnings(
-        "validate", pl.refuse_or_warnings(pl.check_sigmas(sig, s_file, ("sigma_u", "sigma_v")))
-    )
+    findings = pl.check_sigmas(sig, s_file, ("sigma_u", "sigma_v"))
+    p_tab = ds.table("poses")
+    if ds.has_table("bar") and (p_tab["bar_position"] >= 0).any():
+        bar = ds.table("bar")
+        findings += pl.check_bar(
+            bar["station_a"],
+            bar["station_b"],
+            bar["length_m"],
+            str(meas_dir / ds.manifest["tables"]["bar"]["file"]),
+            p_tab["bar_position"],
+            p_tab["station"],
+            p_tab["orientation_deg"],
+            np.column_stack([p_tab["x"], p_tab["y"], p_tab["z"]]),
+            str(meas_dir / ds.manifest["tables"]["poses"]["file"]),
+            min_positions=1,
+        )
+    warnings = print_warnings("validate", pl.refuse_or_warnings(findings))
     truth = None
     if truth_dir is not None:
         truth = load_dataset(truth_dir, expected_kind="truth")
