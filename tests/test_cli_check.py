@@ -67,3 +67,31 @@ def test_check_rejects_a_modified_file_without_new_checksum(dataset, tmp_path, c
     assert cli.main(["check", str(bad)]) == 2
     err = capsys.readouterr().err
     assert "sightings.csv" in err and "SHA-256" in err
+
+
+def test_check_validates_attachments_and_a_truth_with_its_measurements(dataset, capsys):
+    assert cli.main(["check", str(dataset / "truth")]) == 0  # the measurements beside it too
+    out = capsys.readouterr().out
+    assert "is the truth of" in out and "kind 'validation'" in out
+    assert "attachment head (head.json): head model" in out
+    assert "attachment head_truth (head_truth.json): head model" in out
+
+
+def test_check_refuses_what_the_commands_refuse_in_a_head(dataset, tmp_path, capsys):
+    bad = tmp_path / "bad3"
+    shutil.copytree(dataset / "measurements", bad)
+    head = json.loads((bad / "head.json").read_text())
+    head["views"][5]["alpha"] = -head["views"][5]["alpha"]
+    data = json.dumps(head).encode()
+    (bad / "head.json").write_bytes(data)
+    manifest = json.loads((bad / "manifest.json").read_text())
+    manifest["files"]["head"]["sha256"] = hashlib.sha256(data).hexdigest()
+    (bad / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
+    assert cli.main(["check", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "head.json: views[5], field 'alpha'" in err and "not a camera" in err
+    ceiling = tmp_path / "map.csv"
+    ceiling.write_text("led_id,x,y,z\n" + "".join(f"{i},{i}.0,0.5,0\n" for i in range(48)))
+    argv = ["validate", str(bad), "--ceiling", str(ceiling)]
+    assert cli.main(argv) == 2
+    assert err.split("error: ")[1] == capsys.readouterr().err.split("error: ")[1]

@@ -53,6 +53,8 @@ def run(args: argparse.Namespace) -> int:
     from hiball_graph.viz.planning import plot_plan
 
     say = progress_printer(args)
+    if args.positions < 1:
+        raise ValueError(f"--positions {args.positions}: a plan has at least 1 bar position")
     target = prepare_output(args.out, "plan", overwrite=args.overwrite, inputs=[args.head])
     layout = CeilingLayout(n_rows=args.rows, strips_per_row=args.strips)
     model = read_head(args.head) if args.head else nominal_head()

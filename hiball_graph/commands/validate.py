@@ -106,6 +106,8 @@ def run(args: argparse.Namespace) -> int:
 
     t_start = time.perf_counter()
     say = progress_printer(args)
+    if args.reject_k is not None and not args.reject_k > 0:
+        raise ValueError(f"--reject-k {args.reject_k}: a rejection threshold is > 0 (sigma)")
     meas_dir, truth_dir = resolve_dataset(args.dataset, args.truth)
     sigma_csv = {"auto": Path(args.ceiling).with_name("ceiling_shape_sigma.csv"), "none": None}
     inputs = [

@@ -83,6 +83,12 @@ class StaticOptions:
             raise ValueError(f"kind must be 'campaign' or 'validation', not {self.kind!r}")
         if self.validation not in ("random", "bar"):
             raise ValueError(f"validation must be 'random' or 'bar', not {self.validation!r}")
+        if self.n_random_poses < 1:
+            raise ValueError("n_random_poses must be >= 1")
+        if not self.bar_spacing_m > 0:
+            raise ValueError(f"bar_spacing_m must be > 0, not {self.bar_spacing_m}")
+        if not (self.head_depth_m > 0 and self.validation_depth_m > 0):
+            raise ValueError("head_depth_m and validation_depth_m must be > 0")
         if self.n_readings < 2:
             raise ValueError("n_readings must be >= 2 (the sample sigma needs two readings)")
         if self.design not in ("thesis", "planned"):

@@ -89,6 +89,11 @@ class TrajectoryOptions:
     def __post_init__(self) -> None:
         if not self.duration_s > 0 or not self.rate_hz > 0 or not self.truth_rate_hz > 0:
             raise ValueError("duration_s, rate_hz and truth_rate_hz must be > 0")
+        if self.duration_s * self.rate_hz > 5e7:
+            raise ValueError(
+                f"{self.duration_s:g} s at {self.rate_hz:g} sightings/s: at most 5e7 sightings "
+                "(7 hours at 2,000/s) per stream"
+            )
         if not 0.5 <= self.depth_m <= 3.0:
             raise ValueError(f"depth_m {self.depth_m} is outside 0.5..3 m")
         if self.occlusion is not None and not (self.occlusion[1] > 0 and self.occlusion[0] >= 0):
