@@ -1,4 +1,4 @@
-"""``hiball capture --device SPEC -o OUT [--plan PLAN.csv | --positions N] [--resume]``.
+"""``hiball capture --device DEVICE -o OUT [--plan PLAN.csv | --positions N] [--resume]``.
 
 Static acquisition of a bar campaign through a controller (thesis §4.2.3;
 ``hiball_graph.device.capture``): at every station the operator mounts the head, the LEDs in view

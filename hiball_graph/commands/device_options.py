@@ -22,7 +22,7 @@ def add_device_arguments(parser: argparse.ArgumentParser, required: bool = True)
     g.add_argument(
         "--device",
         required=required,
-        metavar="SPEC",
+        metavar="DEVICE",
         help="controller: usb[:VID:PID[:SERIAL]] (hex ids; default 1209:0001) or sim[:SEED], "
         "a simulated rig reached through the same pyusb code",
     )

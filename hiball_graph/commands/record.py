@@ -1,4 +1,4 @@
-"""``hiball record --device SPEC -o OUT [--duration S]``: record a live stream.
+"""``hiball record --device DEVICE -o OUT [--duration S]``: record a live stream.
 
 Tracks live (the tracker chooses the LEDs to read, as in ``hiball track --device``) and records
 every sighting with its raw DLD phases into a trajectory dataset, OUT/measurements (journal
@@ -58,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
         )
         return 0
     if not args.device:
-        raise ValueError("--device SPEC is required")
+        raise ValueError("--device DEVICE is required")
     if getattr(args, "replay", None):
         raise ValueError("hiball record takes --device, not --replay")
     if (out / JOURNAL_NAME).exists():

@@ -1,4 +1,4 @@
-"""Live tracking for ``hiball track --device SPEC`` / ``--replay DATASET`` and ``hiball record``
+"""Live tracking for ``hiball track --device DEVICE`` / ``--replay DATASET`` and ``hiball record``
 (a helper of those commands, not a subcommand).
 
 One session: a source (a controller through pyusb, or a recording), a tracker, the pose stream

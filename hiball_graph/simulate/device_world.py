@@ -1,5 +1,5 @@
 """The physical world behind the simulated controller: where the head is, what each sensor
-sees when an LED is lit, and the raw DLD phases it reports (thesis §2.2-2.3, SPEC §3-4).
+sees when an LED is lit, and the raw DLD phases it reports (thesis §2.2-2.3).
 
 Two worlds, both built from the simulator's own truth (truth first, seeded streams):
 
