@@ -7,7 +7,7 @@ PY := $(VENV)/bin/python
 APT_PACKAGES := libusb-1.0-0 libudev1 libegl1 libgl1 libx11-6 libidn2-0 libgomp1
 DEMO_OUT ?= out/demo
 
-.PHONY: setup demo test test-slow bench lint format clean
+.PHONY: setup demo live test test-slow bench lint format clean
 
 $(VENV)/.installed: pyproject.toml constraints.txt
 	@missing=""; for p in $(APT_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
@@ -24,6 +24,11 @@ setup: $(VENV)/.installed
 
 demo: setup
 	bash tools/demo.sh $(DEMO_OUT)
+
+# a simulated rig tracked live for a minute: a status line a second on the terminal, every pose
+# as OSC on 127.0.0.1:9000 (watch it with: .venv/bin/python tools/pose_listener.py)
+live: setup
+	$(VENV)/bin/hiball track --device sim --duration 60
 
 test: setup
 	$(PY) -m pytest -m "not slow" -q

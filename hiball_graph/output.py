@@ -344,3 +344,45 @@ def write_output(
     """``prepare_output`` then ``writing``: a context manager yielding the temporary directory."""
     inputs = list(inputs)
     return writing(prepare_output(path, command, overwrite=overwrite, inputs=inputs), inputs)
+
+
+# -- outputs built in place over a long run (a capture, a recording, a live session) ----------
+def start_working(
+    target: OutputTarget, files: Iterable[str], inputs: Iterable[str | os.PathLike[str] | None] = ()
+) -> Path:
+    """Create (or keep) ``target.path`` as a working directory of ``target.command``: a
+    directory whose files (``files``: e.g. a journal that must survive a crash, so it cannot
+    live in a temporary sibling) grow in place while the command runs. Its marker, in state
+    "working", lists ``files`` plus what the same command wrote there before (an earlier output
+    being replaced with ``--overwrite`` stays until the new one is complete). Call after
+    ``prepare_output``; finish with ``writing`` (the complete output replaces the directory
+    whole) or ``finish_working``."""
+    out = target.path
+    out.mkdir(parents=True, exist_ok=True)
+    old = read_marker(out)
+    listed = set(files)
+    if old is not None and old["command"] == target.command:
+        listed |= set(map(str, old.get("files", [])))
+    recorded = [str(p) for p in inputs if p is not None]
+    _write_marker(out, _marker(target.command, "working", sorted(listed), recorded))
+    _fsync_dir(out)
+    return out
+
+
+def working_state(path: str | os.PathLike[str], command: str) -> str | None:
+    """The marker state ("working", "complete", ...) of an output of ``command``, else None."""
+    m = read_marker(path)
+    if m is None or m["command"] != command:
+        return None
+    return str(m.get("state", ""))
+
+
+def finish_working(
+    target: OutputTarget, inputs: Iterable[str | os.PathLike[str] | None] = ()
+) -> None:
+    """Mark a working directory complete, listing what it holds."""
+    out = target.path
+    files = sorted(e for e in os.listdir(out) if e != MARKER_NAME)
+    recorded = [str(p) for p in inputs if p is not None]
+    _write_marker(out, _marker(target.command, "complete", files, recorded))
+    _fsync_dir(out)

@@ -13,7 +13,17 @@ import pytest
 from hiball_graph import __version__, cli
 from hiball_graph.cli import main
 
-WRITERS = ("simulate", "calibrate", "validate", "compare", "track", "intrinsics", "plan")
+WRITERS = (
+    "simulate",
+    "calibrate",
+    "validate",
+    "compare",
+    "track",
+    "intrinsics",
+    "plan",
+    "capture",
+    "record",
+)
 
 
 def _leaf_parsers() -> dict[str, argparse.ArgumentParser]:
@@ -55,6 +65,8 @@ def test_the_leaf_commands_are_all_there():
         "intrinsics",
         "check",
         "plan",
+        "capture",
+        "record",
     }
 
 

@@ -1,12 +1,12 @@
-"""``hiball capture --device DEVICE -o OUT [--plan PLAN.csv | --positions N] [--resume]``.
+"""``hiball capture --device DEVICE -o DIR [--plan FILE | --positions N] [--resume]``.
 
 Static acquisition of a bar campaign through a controller (thesis §4.2.3;
 ``hiball_graph.device.capture``): at every station the operator mounts the head, the LEDs in view
-are found and each is read ``--readings`` times. Results go to the journal OUT/capture.journal
+are found and each is read ``--readings`` times. Results go to the journal DIR/capture.journal
 as they come (crash-safe: after a crash or an unplug, rerun with ``--resume``); when every
-station is done the journal becomes the dataset OUT/measurements (kind campaign, with gaps.csv
+station is done the journal becomes the dataset DIR/measurements (kind campaign, with gaps.csv
 listing every fault) and is removed. With ``--device sim[:SEED]`` the simulated operator mounts
-the head, and OUT/truth is written beside the measurements for reports.
+the head, and DIR/truth is written beside the measurements for reports.
 """
 
 from __future__ import annotations
@@ -20,34 +20,44 @@ HELP = "capture a bar campaign through a controller (static acquisition, crash-s
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from hiball_graph.commands.common import add_output_arguments
     from hiball_graph.commands.device_options import add_device_arguments
 
     add_device_arguments(parser)
-    parser.add_argument("-o", "--out", required=True, type=Path, help="output directory")
+    add_output_arguments(
+        parser, "measurements/ (+ truth/ with a simulated rig); capture.journal while capturing"
+    )
     plan = parser.add_mutually_exclusive_group()
-    plan.add_argument("--plan", metavar="PLAN_CSV", help="bar positions from `hiball plan`")
+    plan.add_argument(
+        "--plan",
+        metavar="FILE",
+        help="bar positions from `hiball plan` (default: the thesis's positions, --positions)",
+    )
     plan.add_argument(
         "--positions",
         type=int,
         default=22,
-        help="the thesis's bar positions: 14 (cross), 22 (cross + diagonals, default) or 27",
+        help="the thesis's bar positions: 14 (cross), 22 (cross + diagonals) or 27",
     )
     parser.add_argument("--depth", type=float, default=1.35, help="head below the ceiling, m")
-    parser.add_argument("--rows", type=int, default=35, help="LED rows of the ceiling (35)")
-    parser.add_argument("--strips", type=int, default=10, help="strips of 8 LEDs per row (10)")
-    parser.add_argument("--readings", type=int, default=100, help="readings per sighting (100)")
+    parser.add_argument("--rows", type=int, default=35, help="LED rows of the ceiling")
+    parser.add_argument("--strips", type=int, default=10, help="strips of 8 LEDs per row")
+    parser.add_argument("--readings", type=int, default=100, help="readings per sighting")
     parser.add_argument("--bar-spacing", type=float, default=0.25, help="station spacing, m")
     parser.add_argument(
-        "--head", help="head model JSON (required for usb; default for sim: the rig's head)"
+        "--head",
+        metavar="FILE",
+        help="head model JSON (required with a real controller; default with a simulated rig: "
+        "the rig's head)",
     )
     parser.add_argument(
         "--exposure",
         choices=("auto", "fixed"),
         default="auto",
-        help="LED current / integration time: automatic (default) or always nominal",
+        help="LED current and integration time: automatic, or always nominal",
     )
     parser.add_argument(
-        "--resume", action="store_true", help="continue the unfinished capture in OUT"
+        "--resume", action="store_true", help="continue the unfinished capture in DIR"
     )
 
 
@@ -90,18 +100,28 @@ def run(args: argparse.Namespace) -> int:
     from hiball_graph.device.exposure import ExposureOptions
     from hiball_graph.device.journal import Journal
     from hiball_graph.head import load_head
+    from hiball_graph.output import (
+        OutputTarget,
+        new_run_id,
+        prepare_output,
+        start_working,
+        working_state,
+        writing,
+    )
 
     spec = device_spec(args)
-    out: Path = args.out
+    out = Path(args.out)
     journal_path = out / JOURNAL_NAME
-    if (out / "measurements").exists():
-        raise FileExistsError(f"{out}/measurements exists: this capture is finished")
-    if journal_path.exists() and not args.resume:
-        raise FileExistsError(f"{journal_path}: an unfinished capture is there; pass --resume")
-    if args.resume and not journal_path.exists():
-        raise FileNotFoundError(f"{journal_path}: nothing to resume")
-    if out.exists() and not journal_path.exists() and any(out.iterdir()):
-        raise FileExistsError(f"{out} exists and is not a capture directory")
+    inputs = [args.plan, args.head]
+    state = working_state(out, "capture")
+    if args.resume:
+        if state != "working" or not journal_path.exists():
+            raise ValueError(f"{out}: no unfinished capture to resume (no {JOURNAL_NAME})")
+        target = OutputTarget(out, "capture", overwrite=True)
+    elif state == "working" and journal_path.exists():
+        raise ValueError(f"{journal_path}: an unfinished capture is there; pass --resume")
+    else:
+        target = prepare_output(out, "capture", overwrite=args.overwrite, inputs=inputs)
     layout = CeilingLayout(n_rows=args.rows, strips_per_row=args.strips)
     placements = _placements(args, layout)
     stations = plan_stations(placements, args.bar_spacing)
@@ -131,13 +151,13 @@ def run(args: argparse.Namespace) -> int:
         )
         head = rig.user_head
         operator = rig.operator()
-        dataset_id = f"capture-sim{spec.seed}"
+        dataset_id = new_run_id(f"capture-sim{spec.seed}")
     else:
         if not args.head:
             raise ValueError("--head HEAD_JSON is required with a real controller")
         head = load_head(args.head)
         operator = PromptOperator()
-        dataset_id = f"capture-{time.strftime('%Y%m%dT%H%M%S', time.gmtime())}"
+        dataset_id = new_run_id(f"capture-{time.strftime('%Y%m%dT%H%M%S', time.gmtime())}")
     controller = connect(args, spec, rig)
     info = controller.info
     device = {"spec": str(spec), "transport": controller.transport.description, **info.to_dict()}
@@ -147,11 +167,12 @@ def run(args: argparse.Namespace) -> int:
         journal = Journal.open(journal_path)
         old, done, attempts = journal_state(journal.records)
         check_resumable(old, header, journal_path)
+        dataset_id = old["dataset_id"]
         if journal.torn_tail:
             say("the journal's last record was cut by the interruption; it was dropped")
         say(f"resuming: {len(done)} of {len(stations)} stations already done")
     else:
-        out.mkdir(parents=True, exist_ok=True)
+        start_working(target, [JOURNAL_NAME], inputs)
         journal = Journal.create(journal_path, header)
         done, attempts = set(), {}
     capture = StaticCapture(
@@ -179,12 +200,13 @@ def run(args: argparse.Namespace) -> int:
         return 130
     journal.close()
     controller.close()
-    summary = finalize_capture(journal_path, out / "measurements")
-    if rig is not None:
-        import numpy as np
+    # the complete output replaces the working directory (and its journal) whole
+    with writing(OutputTarget(out, "capture", overwrite=True), inputs) as tmp:
+        summary = finalize_capture(journal_path, tmp / "measurements")
+        if rig is not None:
+            import numpy as np
 
-        rig.write_truth(out / "truth", dataset_id, np.array([s.pose_id for s in stations]))
-    journal_path.unlink()
+            rig.write_truth(tmp / "truth", dataset_id, np.array([s.pose_id for s in stations]))
     wall = time.perf_counter() - start
     print(
         f"capture: {summary['poses']} poses, {summary['sightings']} sightings, "

@@ -23,23 +23,23 @@ def add_device_arguments(parser: argparse.ArgumentParser, required: bool = True)
         "--device",
         required=required,
         metavar="DEVICE",
-        help="controller: usb[:VID:PID[:SERIAL]] (hex ids; default 1209:0001) or sim[:SEED], "
-        "a simulated rig reached through the same pyusb code",
+        help="controller: usb[:VID:PID[:SERIAL]] (hex ids; usb alone: 1209:0001) or sim[:SEED], "
+        "a simulated rig reached through the same pyusb code (default: unused)",
     )
     g.add_argument(
-        "--timeout", type=float, default=0.5, help="seconds without data before a timeout (0.5)"
+        "--timeout", type=float, default=0.5, help="seconds without data before a timeout"
     )
     g.add_argument(
         "--reconnect",
         type=float,
         default=10.0,
-        help="seconds to wait for an unplugged controller to come back (10)",
+        help="seconds to wait for an unplugged controller to come back",
     )
     g.add_argument(
         "--sim-faults",
         metavar="LIST",
         help="simulated rig only: faults to inject, kind@packet[:seconds],... with kinds "
-        "corrupt, truncate, drop, duplicate, reorder, stall, unplug, saturate",
+        "corrupt, truncate, drop, duplicate, reorder, stall, unplug, saturate (default: none)",
     )
 
 

@@ -35,11 +35,12 @@ HELP = (
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("dataset", nargs="?", help="trajectory dataset (OUT or OUT/measurements)")
     parser.add_argument(
-        "dataset", nargs="?", help="trajectory dataset (OUT or OUT/measurements)"
-    )
-    parser.add_argument(
-        "--ceiling", help="ceiling map CSV (led_id,x,y,z[,sx,sy,sz]); required with a DATASET"
+        "--ceiling",
+        metavar="FILE",
+        help="ceiling map CSV (led_id,x,y,z[,sx,sy,sz]); required with a DATASET (default live: "
+        "the recording's or the simulated rig's map)",
     )
     parser.add_argument(
         "--head", metavar="FILE", help="head model JSON (default: the dataset's head.json)"
@@ -123,7 +124,7 @@ def run(args: argparse.Namespace) -> int:
 
         if args.dataset:
             raise ValueError("give a DATASET, --device or --replay, not several")
-        return run_session(args, args.record)
+        return run_session(args, args.record, args.out)
     if not (args.dataset and args.ceiling and args.out):
         raise ValueError("a DATASET needs --ceiling and -o DIR (or track live: --device, --replay)")
     from hiball_graph import plausibility as pl

@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -26,38 +25,56 @@ def add_live_arguments(parser: argparse.ArgumentParser, record: bool = False) ->
 
     if not record:
         g = parser.add_argument_group("live tracking (instead of a DATASET)")
-        g.add_argument("--replay", metavar="DATASET", help="play a trajectory dataset live")
+        g.add_argument(
+            "--replay",
+            metavar="DATASET",
+            help="play a trajectory dataset through the live path (default: unused)",
+        )
         g.add_argument(
             "--realtime", action="store_true", help="--replay at the recording's own pace"
         )
-        g.add_argument("--record", metavar="DIR", type=Path, help="also record the live stream")
+        g.add_argument(
+            "--record",
+            metavar="DIR",
+            type=Path,
+            help="also record the live stream into DIR, as `hiball record` (default: unused)",
+        )
     add_device_arguments(parser, required=False)
     g = parser.add_argument_group("live output")
     g.add_argument(
         "--osc",
         default="127.0.0.1:9000",
         metavar="HOST:PORT",
-        help="send every pose as OSC over UDP here (default 127.0.0.1:9000; 'off' to disable)",
+        help="send every pose as OSC over UDP to HOST:PORT ('off': do not)",
     )
     g.add_argument("--spawn", action="store_true", help="watch live in a new rerun viewer")
-    g.add_argument("--connect", metavar="URL", help="watch live in a running rerun viewer")
-    g.add_argument("--rrd", metavar="FILE", help="record the live view to a rerun file")
-    g.add_argument("--duration", type=float, help="stop after this many seconds of device time")
-    g.add_argument("-q", "--quiet", action="store_true", help="no status line on stderr")
-    g.add_argument("--rows", type=int, default=35, help="LED rows of the ceiling (35)")
-    g.add_argument("--strips", type=int, default=10, help="strips of 8 LEDs per row (10)")
+    g.add_argument(
+        "--connect", metavar="URL", help="watch live in a running rerun viewer (default: unused)"
+    )
+    g.add_argument(
+        "--view-file",
+        metavar="FILE",
+        help="write the live view to a rerun recording file (default: unused)",
+    )
+    g.add_argument(
+        "--duration",
+        type=float,
+        help="stop after this many seconds of device time (default: run until Ctrl-C)",
+    )
+    g.add_argument("--rows", type=int, default=35, help="LED rows of the ceiling")
+    g.add_argument("--strips", type=int, default=10, help="strips of 8 LEDs per row")
     g.add_argument(
         "--sim-clock",
         choices=("realtime", "virtual"),
         default="realtime",
-        help="simulated rig only: device time runs with the wall clock (default) or as fast as "
-        "the host reads (tests)",
+        help="simulated rig only: device time runs with the wall clock, or as fast as the host "
+        "reads (tests)",
     )
     g.add_argument(
         "--sim-hold",
         type=float,
         default=2.0,
-        help="simulated rig only: the head is held still this long at start (acquisition)",
+        help="simulated rig only: seconds the head is held still at the start (acquisition)",
     )
 
 
@@ -83,7 +100,9 @@ def _ceiling_text(ids, xyz, sigma) -> str:
     return "\n".join(lines) + "\n"
 
 
-def run_session(args: argparse.Namespace, record_dir: Path | None = None) -> int:
+def run_session(
+    args: argparse.Namespace, record_dir: Path | None = None, session_out: str | None = None
+) -> int:
     """Run one live session (module docstring); returns the exit code."""
     from hiball_graph import __version__
     from hiball_graph.ceiling import CeilingLayout
@@ -101,8 +120,26 @@ def run_session(args: argparse.Namespace, record_dir: Path | None = None) -> int
         raise ValueError("give --device or --replay, not both")
     if record_dir is not None and replay:
         raise ValueError("--record records a device, not a replay")
-    if record_dir is not None and (record_dir / "measurements").exists():
-        raise FileExistsError(f"{record_dir}/measurements exists")
+    from hiball_graph.output import (
+        OutputTarget,
+        finish_working,
+        new_run_id,
+        prepare_output,
+        start_working,
+        writing,
+    )
+
+    inputs = [replay, args.ceiling, args.head]
+    out_target = rec_target = None
+    if session_out is not None:
+        out_target = prepare_output(session_out, "track", overwrite=args.overwrite, inputs=inputs)
+    if record_dir is not None:
+        rec_target = prepare_output(
+            record_dir,
+            "record",
+            overwrite=getattr(args, "overwrite", False) and session_out is None,
+            inputs=inputs,
+        )
     layout = CeilingLayout(n_rows=args.rows, strips_per_row=args.strips)
     rig = controller = None
     map_data = None
@@ -172,15 +209,15 @@ def run_session(args: argparse.Namespace, record_dir: Path | None = None) -> int
     if args.osc and args.osc != "off":
         host, port = parse_endpoint(args.osc)
         pose_sinks.append(OscPoseStream(host, port))
-    out = Path(args.out) if args.out else None
+    out = out_target.path if out_target is not None else None
     if out is not None:
-        out.mkdir(parents=True, exist_ok=True)
+        start_working(out_target, ["poses.csv"], inputs)
         pose_sinks.append(PoseCsv(out / "poses.csv"))
-    if args.spawn or args.connect or args.rrd:
+    if args.spawn or args.connect or args.view_file:
         from hiball_graph.viz.live import LiveViewer
 
         pose_sinks.append(
-            LiveViewer(leds.positions, spawn=args.spawn, connect=args.connect, save=args.rrd)
+            LiveViewer(leds.positions, spawn=args.spawn, connect=args.connect, save=args.view_file)
         )
     if not getattr(args, "quiet", False):
         from hiball_graph.tracking.publish import StatusLine
@@ -189,11 +226,9 @@ def run_session(args: argparse.Namespace, record_dir: Path | None = None) -> int
     sighting_sinks = []
     dataset_id = None
     if record_dir is not None:
-        from hiball_graph.tracking.recording import Recorder, make_header
+        from hiball_graph.tracking.recording import JOURNAL_NAME, Recorder, make_header
 
-        dataset_id = f"record-{time.strftime('%Y%m%dT%H%M%S', time.gmtime())}"
-        if rig is not None:
-            dataset_id = f"record-sim{rig.seed}-{time.strftime('%Y%m%dT%H%M%S', time.gmtime())}"
+        dataset_id = new_run_id(f"record-sim{rig.seed}" if rig is not None else "record")
         header = make_header(
             dataset_id,
             f"hiball record (hiball-graph {__version__})",
@@ -203,6 +238,7 @@ def run_session(args: argparse.Namespace, record_dir: Path | None = None) -> int
             {"spec": str(args.device), **controller.info.to_dict()},
             {"method": args.method, "options": opts},
         )
+        start_working(rec_target, [JOURNAL_NAME], inputs)
         sighting_sinks.append(Recorder.create(record_dir, header))
     say(
         f"tracking live from {origin} with {args.method}; poses to "
@@ -231,19 +267,17 @@ def run_session(args: argparse.Namespace, record_dir: Path | None = None) -> int
         result["controller"] = dict(controller.counters)
         result["device_source"] = dict(source.counters)
     if record_dir is not None:
-        from hiball_graph.tracking.recording import JOURNAL_NAME, finalize_recording
+        from hiball_graph.tracking.recording import finalize_recording
 
-        rec = finalize_recording(record_dir / JOURNAL_NAME, record_dir / "measurements")
-        if rig is not None:
-            rig.write_truth(
-                record_dir / "truth",
-                dataset_id,
-                t_span=(summary.t_first - 0.01, summary.t_last + 0.01),
-            )
-        (record_dir / JOURNAL_NAME).unlink()
+        with writing(OutputTarget(rec_target.path, "record", overwrite=True), inputs) as tmp:
+            rec = finalize_recording(record_dir / JOURNAL_NAME, tmp / "measurements")
+            if rig is not None:
+                span = (summary.t_first - 0.01, summary.t_last + 0.01)
+                rig.write_truth(tmp / "truth", dataset_id, t_span=span)
         result["recording"] = {"path": str(record_dir / "measurements"), **rec}
     if out is not None:
         atomic_write_text(out / "summary.json", json.dumps(json_safe(result), indent=2) + "\n")
+        finish_working(out_target, inputs)
     lat = summary.latency
     print(
         f"live {args.method}: {summary.sightings} sightings, {summary.poses} poses over "
