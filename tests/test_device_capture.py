@@ -136,7 +136,8 @@ def test_full_campaign_through_the_device_calibrates_identically(tmp_path):
             sim / "measurements" / name
         ).read_bytes(), name
     for d in (sim, cap):
-        assert main(["calibrate", str(d), "-o", str(d / "cal"), "--no-rrd"]) == 0
-    a = (sim / "cal" / "ceiling.csv").read_bytes()
-    b = (cap / "cal" / "ceiling.csv").read_bytes()
-    assert a == b
+        assert main(["calibrate", str(d), "-o", f"{d}-cal", "--no-rrd", "--no-plots"]) == 0
+    for name in ("ceiling.csv", "ceiling_shape_sigma.csv"):
+        assert (tmp_path / "sim-cal" / name).read_bytes() == (
+            tmp_path / "cap-cal" / name
+        ).read_bytes()

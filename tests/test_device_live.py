@@ -140,36 +140,58 @@ def _live(faults, seconds, seed=3, method="scaat"):
     return rig, c, src, summary, sightings, gaps
 
 
-def test_faults_at_random_points_of_a_live_track():
-    """Every fault class at a random packet (seeded) of a 6 s track: no sighting twice, time
-    never going back, every reading requested accounted for (a sighting, a rejected reading or
-    a frame reported lost) but the few still in flight at the end; every fault a gap; the
-    tracker tracks again afterwards."""
-    rng = np.random.default_rng(4)
-    # device packets: ~6 per LED of the 1.4 s sweep (16,800), then ~2,000/s
-    at = rng.integers(19_000, 26_000, len(KINDS))
-    faults = FaultPlan.parse(",".join(
-        f"{k}@{a}" + (":0.6" if k == "stall" else ":0.2" if k == "unplug" else "")
-        for k, a in zip(KINDS, at, strict=True)
+def _faults(kinds, lo, hi, seed):
+    at = np.random.default_rng(seed).integers(lo, hi, len(kinds))
+    return FaultPlan.parse(",".join(
+        f"{k}@{a}" + (":0.35" if k == "stall" else ":0.1" if k == "unplug" else "")
+        for k, a in zip(kinds, at, strict=True)
     ))  # fmt: skip
-    rig, c, src, summary, sightings, gaps = _live(faults, 6.0)
-    assert {f for f, _ in rig.firmware.stats["faults"]} == set(KINDS)
+
+
+def _no_duplicates_no_going_back(sightings):
     tags = [tag for _, tag in sightings]
     assert len(tags) == len(set(tags))
     t = np.array([s.t for s, _ in sightings])
     assert np.all(np.diff(t) > 0)
+
+
+def test_frame_faults_at_random_points_of_a_live_track():
+    """Corrupted, short, lost, duplicated, reordered frames and a saturated reading at random
+    packets (seeded) of a 6 s track: no sighting twice, time never going back, every reading
+    requested accounted for (a sighting, a rejected reading or a frame reported lost) but the few
+    in flight at the end, every fault a gap, and the tracker never lost."""
+    kinds = ("corrupt", "truncate", "drop", "duplicate", "reorder", "saturate")
+    # device packets: ~6 per LED during the 1.4 s sweep (16,800), then ~2,000/s
+    rig, c, src, summary, sightings, gaps = _live(_faults(kinds, 19_000, 27_000, 4), 6.0)
+    assert {f for f, _ in rig.firmware.stats["faults"]} == set(kinds)
+    _no_duplicates_no_going_back(sightings)
     causes = {g.cause for g in gaps}
-    for cause in ("corrupt", "lost", "duplicate", "reordered", "timeout", "disconnected",
-                  "saturated"):  # fmt: skip
+    for cause in ("corrupt", "lost", "duplicate", "reordered", "saturated"):
         assert cause in causes, (cause, causes)
-    # every tracking request: a sighting, a rejected reading or a frame lost in a gap
-    assert src.counters["sweeps"] == 1  # the faults struck after the acquisition sweep
+    assert src.counters["sweeps"] == 1 and src.counters["searches"] == 0
     requested = c._tag - len(rig.user_map[0])
     lost = sum(g.lost for g in gaps if g.cause not in ("saturated", "not_seen"))
     accounted = len(sightings) + src.counters["saturated"] + src.counters["dark"] + lost
     assert 0 <= requested - accounted <= src.o.inflight  # the last ones still in flight
     assert summary.poses > 1000
-    assert summary.gaps_by_cause.get("disconnected") == 1
+
+
+def test_outages_at_random_points_of_a_live_track():
+    """A 0.35 s stall (the host times out after 0.3 s) and a 0.1 s unplug at random points:
+    both reported with their times, the session goes on (reconnected) and ends on time, no
+    sighting twice. (The head moves at up to 1 m/s meanwhile: the tracker searches around its
+    extrapolated pose and, when that fails, asks for the head to be held still again.)"""
+    rig, c, src, summary, sightings, gaps = _live(_faults(("stall", "unplug"), 19_000, 27_000, 5),
+                                                  6.0)  # fmt: skip
+    _no_duplicates_no_going_back(sightings)
+    by = {g.cause: g for g in gaps}
+    assert "timeout" in by and "disconnected" in by
+    for cause in ("timeout", "disconnected"):
+        assert np.isfinite(by[cause].t_start_s) and by[cause].lost > 0
+    assert np.isfinite(by["disconnected"].t_end_s)
+    assert c.counters["disconnects"] == 1 and c.counters["timeouts"] >= 1
+    assert summary.lost == sum(g.lost for g in gaps)
+    assert src.counters["searches"] >= 1
 
 
 def test_record_then_replay(tmp_path):

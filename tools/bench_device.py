@@ -79,6 +79,8 @@ def run_one(method: str, seconds: float, seed: int, realtime: bool) -> dict:
     osc.close()
     rx.close()
     t, p, R = keep.t[: keep.k], keep.p[: keep.k], keep.R[: keep.k]
+    if len(t) == 0:
+        return {"failed": "no pose", **s.to_dict()}
     Rt, pt = rig.world.pose(t)
     ok = t > t[0] + 0.5
     e_pos = np.linalg.norm(p - pt, axis=1)[ok]
@@ -126,6 +128,9 @@ def main() -> int:
             f"{'+after 5s':>9} {'RMS mm':>7} {'deg':>7} gaps")  # fmt: skip
     print(head)
     for m, d in results.items():
+        if "failed" in d:
+            print(f"{m:7} failed: {d['failed']} ({d['gaps_by_cause']})")
+            continue
         lat, pr, mem, err = (
             d["latency_frame_to_pose"],
             d["tracker_process"],

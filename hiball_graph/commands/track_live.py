@@ -73,7 +73,7 @@ def add_live_arguments(parser: argparse.ArgumentParser, record: bool = False) ->
     g.add_argument(
         "--sim-hold",
         type=float,
-        default=2.0,
+        default=3.0,
         help="simulated rig only: seconds the head is held still at the start (acquisition)",
     )
 
@@ -106,6 +106,7 @@ def run_session(
     """Run one live session (module docstring); returns the exit code."""
     from hiball_graph import __version__
     from hiball_graph.ceiling import CeilingLayout
+    from hiball_graph.commands.common import progress_printer
     from hiball_graph.dataset import load_dataset, read_ceiling_csv, resolve_dataset
     from hiball_graph.fileio import atomic_write_text, json_safe
     from hiball_graph.head import head_from_dict, head_to_dict, load_head
@@ -114,7 +115,7 @@ def run_session(
     from hiball_graph.tracking.pipeline import make_tracker
     from hiball_graph.tracking.publish import OscPoseStream, PoseCsv, parse_endpoint
 
-    say = lambda msg: print(f"hiball: {msg}", file=sys.stderr, flush=True)  # noqa: E731
+    say = progress_printer(args)
     replay = getattr(args, "replay", None)
     if replay and args.device:
         raise ValueError("give --device or --replay, not both")
@@ -240,11 +241,8 @@ def run_session(
         )
         start_working(rec_target, [JOURNAL_NAME], inputs)
         sighting_sinks.append(Recorder.create(record_dir, header))
-    say(
-        f"tracking live from {origin} with {args.method}; poses to "
-        + ", ".join(type(s).__name__ for s in pose_sinks)
-        + "; Ctrl-C to stop"
-    )
+    names = ", ".join(type(x).__name__ for x in pose_sinks) or "nowhere"
+    say(f"tracking live from {origin} with {args.method}; poses to {names}; Ctrl-C to stop")
     try:
         summary = run_live(tracker, source, pose_sinks, sighting_sinks, args.duration)
     finally:

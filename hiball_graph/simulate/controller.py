@@ -85,8 +85,12 @@ class SimController:
         self.power_on()
 
     # -- power / clocks ----------------------------------------------------------------------
-    def power_on(self) -> None:
-        """Fresh power-up: empty queue and FIFO, sequence 0, device clock 0."""
+    def power_on(self, off_s: float = 0.0) -> None:
+        """Fresh power-up after ``off_s`` seconds without power: empty queue and FIFO, sequence
+        0, device clock 0. The world's time goes on (in virtual mode it moves on by ``off_s``:
+        the head kept moving while the controller was off)."""
+        if not self.realtime and hasattr(self, "_epoch_phys_us"):
+            self._phys_virtual_us = self._epoch_phys_us + self._vnow_us + off_s * 1e6
         self._decoder = P.StreamDecoder()
         self._seq = 0
         self._sched: deque[list] = deque()  # [due us (n,), frames (n,), next index]
@@ -365,6 +369,10 @@ class SimController:
                 return
             elif f.kind == "stall":
                 self.stall_until = self.clock() + f.duration_s
+                if not self.realtime:  # the controller's clock runs on while its USB is stuck
+                    self._vnow_us += f.duration_s * 1e6
+                    self._busy_until_us = max(self._busy_until_us, self._vnow_us)
+                    self._phys_virtual_us = self._epoch_phys_us + self._vnow_us
             elif f.kind == "unplug":
                 self.unplug_request = f.duration_s
         self._fifo += packet

@@ -148,7 +148,7 @@ def static_rig(
 def motion_rig(
     seed: int,
     layout: CeilingLayout | None = None,
-    hold_s: float = 2.0,
+    hold_s: float = 3.0,
     realtime: bool = True,
     faults: FaultPlan | None = None,
     depth_m: float = 1.5,

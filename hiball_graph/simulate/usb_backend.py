@@ -134,15 +134,16 @@ class SimUsbBackend(usb.backend.IBackend):
     def unplug(self, duration_s: float) -> None:
         """Pull the cable for ``duration_s`` seconds."""
         with self.lock:
-            self.unplugged_until = time.monotonic() + duration_s
+            self._unplugged_at = time.monotonic()
+            self.unplugged_until = self._unplugged_at + duration_s
             self.generation += 1
             self.claimed_by = None
             self.log.append((time.monotonic(), f"unplugged for {duration_s:g} s"))
 
     def _plugged(self) -> bool:
         if self.unplugged_until and time.monotonic() >= self.unplugged_until:
+            self.firmware.power_on(off_s=time.monotonic() - self._unplugged_at)
             self.unplugged_until = 0.0
-            self.firmware.power_on()
             self.log.append((time.monotonic(), "plugged in"))
         return not self.unplugged_until
 

@@ -46,6 +46,7 @@ class BurstInitializer:
         min_leds: int = 8,
         max_speed_mps: float = 1.0,
         max_rate_rad_s: float = np.pi,
+        max_gap_s: float = 0.1,
     ) -> None:
         self.model = model
         self.leds = leds
@@ -53,6 +54,7 @@ class BurstInitializer:
         self.min_leds = min_leds
         self.max_speed = max_speed_mps
         self.max_rate = max_rate_rad_s
+        self.max_gap_s = max_gap_s
         self.window: deque[Sighting] = deque(maxlen=burst)
         self.attempts = 0
         self.failures: list[str] = []
@@ -61,7 +63,11 @@ class BurstInitializer:
         self.window.clear()
 
     def add(self, s: Sighting) -> BurstPose | None:
-        """Add a sighting; returns a pose when the window solves, else None."""
+        """Add a sighting; returns a pose when the window solves, else None. A gap of more than
+        ``max_gap_s`` empties the window first: a burst never spans an interruption (the head
+        may have moved meanwhile, and the blur allowance assumes a short burst)."""
+        if self.window and s.t - self.window[-1].t > self.max_gap_s:
+            self.window.clear()
         self.window.append(s)
         if len(self.window) < self.burst:
             return None

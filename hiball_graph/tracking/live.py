@@ -15,6 +15,7 @@ per sighting is a fixed-size histogram, so a run of any length holds constant me
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -169,9 +170,11 @@ def run_live(
     sighting_sinks: list = (),
     duration_s: float | None = None,
     clock=time.perf_counter,
+    max_wait_s: float = 30.0,
 ) -> LiveSummary:
-    """Run until the source ends, ``duration_s`` of device time has been covered, or Ctrl-C
-    (which ends the run cleanly: the summary is returned and the sinks closed by the caller)."""
+    """Run until the source ends, ``duration_s`` of device time has been covered (or, with no
+    sightings coming, ``duration_s + max_wait_s`` of wall time has passed), or Ctrl-C (which
+    ends the run cleanly: the summary is returned and the sinks closed by the caller)."""
     out = LiveSummary()
     lat = LatencyHistogram()
     proc_hist = LatencyHistogram()
@@ -184,9 +187,16 @@ def run_live(
     cpu0 = time.process_time()
     start = clock()
     first_arrival = None
+    t_zero = math.nan  # device time of the first sighting: the duration counts from it
     try:
         for ev in source.events():
             if isinstance(ev, Gap):
+                if duration_s is not None:
+                    t = ev.t_end_s if math.isfinite(ev.t_end_s) else ev.t_start_s
+                    if math.isfinite(t) and math.isfinite(t_zero) and t - t_zero >= duration_s:
+                        break  # the duration has passed, in gaps (e.g. the head is lost)
+                    if clock() - start > duration_s + max_wait_s:
+                        break  # nothing but gaps for too long, without times
                 out.gaps += 1
                 out.lost += ev.lost
                 out.gaps_by_cause[ev.cause] = out.gaps_by_cause.get(ev.cause, 0) + 1
@@ -216,6 +226,7 @@ def run_live(
             if out.sightings == 0:
                 out.t_first = s.t
                 first_arrival = ev.arrival_s
+                t_zero = s.t
             out.t_last = s.t
             out.sightings += 1
             if t1 >= next_mem:

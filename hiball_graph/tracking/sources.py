@@ -10,9 +10,11 @@ least recently used LED of that view). States:
   LEDs). Until it succeeds, "not found" gaps are reported and the sweep repeats.
 - ``track``: readings chosen inside ``track_limit`` of each view's sensor square.
 - ``search``: after a disconnection, a timeout or ``dark_streak`` dark readings in a row, the
-  LEDs are chosen from a wider square (``search_limit``) around the extrapolated pose, and every
-  answer is passed on with the view that predicted it; the tracker re-initializes from them.
-  Back to ``track`` at its first tracking estimate, to ``acquire`` after ``search_timeout_s``.
+  LEDs are chosen from a wider square (``search_limit``) around the extrapolated pose, among the
+  (LED, sensor) pairs that only one view can explain (so that an answer cannot come through
+  another lens), and every answer is passed on with that view; the tracker re-initializes from
+  them. Back to ``track`` at its first tracking estimate, to ``acquire`` after
+  ``search_timeout_s`` (the head must then be held still again).
 
 Every reading that comes back unusable is reported: saturated ones (and, while tracking, those
 that saw nothing) as ``Gap`` records; the automatic exposure (``device.exposure``, integration
@@ -60,6 +62,7 @@ class DeviceSourceOptions:
     refresh_s: float = 0.025  # re-predict the cached visible set this often (device time)
     dark_streak: int = 25
     search_timeout_s: float = 1.0
+    search_reach_m: float = 0.3  # estimates farther than this from the searched pose are ignored
     exposure: ExposureOptions = field(default_factory=ExposureOptions)
     seed: int = 0
 
@@ -90,7 +93,14 @@ class DeviceSource:
         self.rng = np.random.default_rng(self.o.seed)
         self.last_used = np.full(len(leds.positions), -np.inf)
         self.state = "acquire"
-        self.counters = {"acquisitions": 0, "searches": 0, "dark": 0, "saturated": 0, "sweeps": 0}
+        self.counters = {
+            "acquisitions": 0,
+            "searches": 0,
+            "dark": 0,
+            "saturated": 0,
+            "sweeps": 0,
+            "rejected_estimates": 0,
+        }
         self._est: PoseEstimate | None = None
         self._tags: dict[int, tuple[int, int]] = {}
         self._t_dev = 0.0  # device time of the latest frame
@@ -103,6 +113,13 @@ class DeviceSource:
 
     # -- SightingSource -----------------------------------------------------------------------
     def feedback(self, estimate: PoseEstimate) -> None:
+        if self.state == "search" and self._est is not None:
+            # a restarting tracker's first poses must agree with the prediction being searched
+            # around (within the search's reach) before they steer the choice of LEDs
+            _R, p = self._predicted_pose(estimate.t)
+            if np.linalg.norm(np.asarray(estimate.p) - p) > self.o.search_reach_m:
+                self.counters["rejected_estimates"] += 1
+                return
         self._est = estimate
         if estimate.status == "tracking" and self.state == "search":
             self.state = "track"
@@ -171,14 +188,14 @@ class DeviceSource:
         self.counters["acquisitions"] += 1
         z = np.zeros(3)
         self._est = PoseEstimate(t_end, found.R, found.t, z, z, z, z, "init")
-        self.state = "track"
+        self.state = "track"  # the head was still for the sweep: its pose is good
         self._cache_t = -math.inf
         self._dark_run = 0
 
     # -- tracking ---------------------------------------------------------------------------------
     def _predicted_pose(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         e = self._est
-        dt = min(max(t - e.t, 0.0), 0.5)
+        dt = min(max(t - e.t, 0.0), 1.0)
         R = e.R @ so3_exp(np.asarray(e.omega) * dt) if dt > 0 else e.R
         return R, e.p + np.asarray(e.v) * dt
 
@@ -192,6 +209,11 @@ class DeviceSource:
             self.model, R, p, self.leds.positions, self.layout, limit=limit, index=self.index
         )
         groups = []
+        if len(vis) and self.state != "track":
+            # keep the (LED, sensor) pairs that a single view predicts: unambiguous answers
+            key = vis.led_ids * 6 + VIEW_SENSOR[vis.views]
+            _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
+            vis = _subset(vis, counts[inv] == 1)
         if len(vis):
             dt = 0.005
             R1, p1 = self._predicted_pose(t + dt)
@@ -209,7 +231,12 @@ class DeviceSource:
         self._cache_state = self.state
 
     def _limit(self) -> float:
-        return self.o.track_limit if self.state == "track" else self.o.search_limit
+        """Sensor half-width to choose in: ``track_limit``; while searching ``search_limit``,
+        growing to twice that over ``search_timeout_s`` (the prediction ages)."""
+        if self.state == "track":
+            return self.o.track_limit
+        age = max(self._t_dev - self._search_since, 0.0) / self.o.search_timeout_s
+        return self.o.search_limit * (1.0 + min(age, 1.0))
 
     def _choose(self, t: float) -> tuple[int, int] | None:
         """SCAAT's choice at reading time t: a random view among those with LEDs in the cache,
@@ -226,10 +253,16 @@ class DeviceSource:
         for k in range(n):
             view, leds, uv0, rate = self._cache[(first + k) % n]
             uv = uv0 + rate * dt
-            inside = np.flatnonzero(np.abs(uv).max(axis=1) <= lim)
+            r = np.abs(uv).max(axis=1)
+            inside = np.flatnonzero(r <= lim)
             if len(inside) == 0:
                 continue
-            led = int(leds[inside[np.argmin(self.last_used[leds[inside]])]])
+            if self.state == "track":
+                j = inside[np.argmin(self.last_used[leds[inside]])]
+            else:  # searching: the LED most likely in view, not read in the last 50 ms
+                recent = self.last_used[leds[inside]] > t - 0.05
+                j = inside[np.argmin(r[inside] + 10.0 * recent)]
+            led = int(leds[j])
             self.last_used[led] = t
             return led, view
         return None
@@ -417,6 +450,14 @@ class ReplaySource:
                 Sighting(t, led_l[i], view_l[i], u_l[i], v_l[i], s_l[i]), arrival, raw, seq_l[i]
             )
         yield from gaps[gi:]
+
+
+def _subset(vis, keep: np.ndarray):
+    from hiball_graph.visibility import Sightings
+
+    return Sightings(
+        vis.pose_index[keep], vis.led_ids[keep], vis.views[keep], vis.uv[keep], vis.depth[keep]
+    )
 
 
 def _frames_from_table(tab, n: int) -> np.ndarray:
