@@ -33,8 +33,22 @@ def plan(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def simulated(tmp_path_factory, plan) -> Path:
     out = tmp_path_factory.mktemp("sim") / "camp"
-    assert main(["simulate", "campaign", "--seed", "3", "--plan", str(plan), "-o", str(out),
-                 *LAYOUT_ARGS]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "simulate",
+                "campaign",
+                "--seed",
+                "3",
+                "--plan",
+                str(plan),
+                "-o",
+                str(out),
+                *LAYOUT_ARGS,
+            ]
+        )
+        == 0
+    )
     return out / "measurements"
 
 
@@ -45,8 +59,10 @@ def _keys(ds_dir: Path) -> list[tuple[int, int, int]]:
 
 def test_capture_equals_the_simulator_to_the_byte(tmp_path, plan, simulated):
     out = tmp_path / "cap"
-    assert main(["capture", "--device", "sim:3", "--plan", str(plan), "-o", str(out),
-                 *LAYOUT_ARGS]) == 0  # fmt: skip
+    assert (
+        main(["capture", "--device", "sim:3", "--plan", str(plan), "-o", str(out), *LAYOUT_ARGS])
+        == 0
+    )
     for name in TABLES:
         assert (out / "measurements" / name).read_bytes() == (simulated / name).read_bytes(), name
     assert not (out / "capture.journal").exists()
@@ -57,8 +73,19 @@ def test_capture_equals_the_simulator_to_the_byte(tmp_path, plan, simulated):
 
 def test_kill_9_then_resume(tmp_path, plan, simulated):
     out = tmp_path / "cap"
-    cmd = [sys.executable, "-m", "hiball_graph.cli", "capture", "--device", "sim:3", "--plan",
-           str(plan), "-o", str(out), *LAYOUT_ARGS]  # fmt: skip
+    cmd = [
+        sys.executable,
+        "-m",
+        "hiball_graph.cli",
+        "capture",
+        "--device",
+        "sim:3",
+        "--plan",
+        str(plan),
+        "-o",
+        str(out),
+        *LAYOUT_ARGS,
+    ]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     journal = out / "capture.journal"
     deadline = time.monotonic() + 120
@@ -77,10 +104,26 @@ def test_kill_9_then_resume(tmp_path, plan, simulated):
     with open(journal, "ab") as fh:  # a torn last line, as a power loss would leave
         fh.write(b'1234abcd {"type":"sigh')
     # without --resume: refused (one-line error, exit 2), nothing touched
-    assert main(["capture", "--device", "sim:3", "--plan", str(plan), "-o", str(out),
-                 *LAYOUT_ARGS]) == 2  # fmt: skip
-    assert main(["capture", "--device", "sim:3", "--plan", str(plan), "-o", str(out), "--resume",
-                 *LAYOUT_ARGS]) == 0  # fmt: skip
+    assert (
+        main(["capture", "--device", "sim:3", "--plan", str(plan), "-o", str(out), *LAYOUT_ARGS])
+        == 2
+    )
+    assert (
+        main(
+            [
+                "capture",
+                "--device",
+                "sim:3",
+                "--plan",
+                str(plan),
+                "-o",
+                str(out),
+                "--resume",
+                *LAYOUT_ARGS,
+            ]
+        )
+        == 0
+    )
     assert n_before > 0
     for name in TABLES:
         assert (out / "measurements" / name).read_bytes() == (simulated / name).read_bytes(), name
@@ -108,16 +151,38 @@ def test_faults_at_random_points_lose_and_duplicate_nothing(tmp_path, plan, simu
         for k, a in zip(kinds, at, strict=True)
     )
     out = tmp_path / "cap"
-    assert main(["capture", "--device", "sim:3", "--plan", str(plan), "-o", str(out),
-                 "--sim-faults", spec, *LAYOUT_ARGS]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "capture",
+                "--device",
+                "sim:3",
+                "--plan",
+                str(plan),
+                "-o",
+                str(out),
+                "--sim-faults",
+                spec,
+                *LAYOUT_ARGS,
+            ]
+        )
+        == 0
+    )
     got = _keys(out / "measurements")
     assert len(got) == len(set(got))
     assert got == _keys(simulated)
     ds = load_dataset(out / "measurements")
     rows = list(csv.DictReader(io.StringIO(ds.read_file("gaps").decode())))
     causes = {r["cause"] for r in rows}
-    for cause in ("corrupt", "lost", "duplicate", "reordered", "timeout", "disconnected",
-                  "saturated"):  # fmt: skip
+    for cause in (
+        "corrupt",
+        "lost",
+        "duplicate",
+        "reordered",
+        "timeout",
+        "disconnected",
+        "saturated",
+    ):
         assert cause in causes, (cause, causes)
     assert all(r["t_start"] for r in rows if r["cause"] != "abandoned")
     sat = [r for r in rows if r["cause"] == "saturated"]

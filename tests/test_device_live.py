@@ -21,7 +21,7 @@ from hiball_graph.device.readings import frame_readings
 from hiball_graph.device.usb import UsbTransport
 from hiball_graph.geometry import so3_log
 from hiball_graph.simulate.device_world import Readout
-from hiball_graph.simulate.faults import KINDS, FaultPlan
+from hiball_graph.simulate.faults import FaultPlan
 from hiball_graph.simulate.rig import motion_rig
 from hiball_graph.tracking.acquisition import acquire_pose
 from hiball_graph.tracking.common import LedMap
@@ -64,8 +64,9 @@ def test_acquisition_from_one_sweep(seed):
     f["dark1"], f["light"], f["dark2"] = raw[:, 0], raw[:, 1], raw[:, 2]
     fr = frame_readings(f)
     ok = fr.valid & (np.abs(fr.u) <= 1) & (np.abs(fr.v) <= 1)
-    found = acquire_pose(rig.user_head, rig.user_map[0], led[ok], sensor[ok],
-                         np.column_stack([fr.u, fr.v])[ok])  # fmt: skip
+    found = acquire_pose(
+        rig.user_head, rig.user_map[0], led[ok], sensor[ok], np.column_stack([fr.u, fr.v])[ok]
+    )
     assert found is not None
     R, p = w.pose(np.zeros(1))
     # single readings (sigma ~2e-3 of the 3.5 deg half field) on ~150 LEDs: well under 1 mm
@@ -83,8 +84,23 @@ def test_live_track_to_a_subscriber_process(tmp_path):
     try:
         port = int(sub.stdout.readline())
         out = tmp_path / "live"
-        rc = main(["track", "--device", "sim:2", "--sim-clock", "virtual", "--duration", "3",
-                   "--method", "scaat", "--osc", f"127.0.0.1:{port}", "-o", str(out)])  # fmt: skip
+        rc = main(
+            [
+                "track",
+                "--device",
+                "sim:2",
+                "--sim-clock",
+                "virtual",
+                "--duration",
+                "3",
+                "--method",
+                "scaat",
+                "--osc",
+                f"127.0.0.1:{port}",
+                "-o",
+                str(out),
+            ]
+        )
         assert rc == 0
         import socket
 
@@ -142,10 +158,12 @@ def _live(faults, seconds, seed=3, method="scaat"):
 
 def _faults(kinds, lo, hi, seed):
     at = np.random.default_rng(seed).integers(lo, hi, len(kinds))
-    return FaultPlan.parse(",".join(
-        f"{k}@{a}" + (":0.35" if k == "stall" else ":0.1" if k == "unplug" else "")
-        for k, a in zip(kinds, at, strict=True)
-    ))  # fmt: skip
+    return FaultPlan.parse(
+        ",".join(
+            f"{k}@{a}" + (":0.35" if k == "stall" else ":0.1" if k == "unplug" else "")
+            for k, a in zip(kinds, at, strict=True)
+        )
+    )
 
 
 def _no_duplicates_no_going_back(sightings):
@@ -181,8 +199,9 @@ def test_outages_at_random_points_of_a_live_track():
     both reported with their times, the session goes on (reconnected) and ends on time, no
     sighting twice. (The head moves at up to 1 m/s meanwhile: the tracker searches around its
     extrapolated pose and, when that fails, asks for the head to be held still again.)"""
-    rig, c, src, summary, sightings, gaps = _live(_faults(("stall", "unplug"), 19_000, 27_000, 5),
-                                                  6.0)  # fmt: skip
+    _rig, c, src, summary, sightings, gaps = _live(
+        _faults(("stall", "unplug"), 19_000, 27_000, 5), 6.0
+    )
     _no_duplicates_no_going_back(sightings)
     by = {g.cause: g for g in gaps}
     assert "timeout" in by and "disconnected" in by
@@ -196,8 +215,24 @@ def test_outages_at_random_points_of_a_live_track():
 
 def test_record_then_replay(tmp_path):
     rec = tmp_path / "rec"
-    assert main(["record", "--device", "sim:4", "--sim-clock", "virtual", "--duration", "2",
-                 "--osc", "off", "-o", str(rec)]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "record",
+                "--device",
+                "sim:4",
+                "--sim-clock",
+                "virtual",
+                "--duration",
+                "2",
+                "--osc",
+                "off",
+                "-o",
+                str(rec),
+            ]
+        )
+        == 0
+    )
     ds = load_dataset(rec / "measurements", expected_kind="trajectory")
     tab = ds.table("trajectory_sightings")
     assert len(tab["t"]) > 3500 and ds.has_table("dld_readings") and ds.has_file("frames")
@@ -208,13 +243,41 @@ def test_record_then_replay(tmp_path):
     # the recording tracks like any trajectory dataset, truth beside it
     (tmp_path / "ceiling.csv").write_bytes(ds.read_file("ceiling"))
     out = tmp_path / "track"
-    assert main(["track", str(rec), "--ceiling", str(tmp_path / "ceiling.csv"), "--method",
-                 "scaat", "-o", str(out), "--no-rrd"]) in (0, 1)  # fmt: skip
+    assert main(
+        [
+            "track",
+            str(rec),
+            "--ceiling",
+            str(tmp_path / "ceiling.csv"),
+            "--method",
+            "scaat",
+            "-o",
+            str(out),
+            "--no-rrd",
+        ]
+    ) in (0, 1)
     s = json.loads((out / "summary.json").read_text())
     assert s["errors_vs_truth"]["rms_pos_mm"] < 1.5
     # realtime replay runs at the recording's pace
     t0 = time.perf_counter()
-    assert main(["track", "--replay", str(rec), "--realtime", "--duration", "1", "--osc", "off",
-                 "--method", "scaat", "-o", str(tmp_path / "rt")]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "track",
+                "--replay",
+                str(rec),
+                "--realtime",
+                "--duration",
+                "1",
+                "--osc",
+                "off",
+                "--method",
+                "scaat",
+                "-o",
+                str(tmp_path / "rt"),
+            ]
+        )
+        == 0
+    )
     wall = time.perf_counter() - t0
     assert 1.0 <= wall < 3.0

@@ -84,8 +84,24 @@ def test_decoder_resynchronizes_after_damage():
 
 
 def test_hello_reply_and_burst_round_trip():
-    info = P.DeviceInfo(1, 0, 6, 16, 2800, 255, 100.0, 400.0, 5.0, 200e-6, 50e-6, 1600e-6,
-                        100e-6, 12.5, "SN-1", "fw 2")  # fmt: skip
+    info = P.DeviceInfo(
+        1,
+        0,
+        6,
+        16,
+        2800,
+        255,
+        100.0,
+        400.0,
+        5.0,
+        200e-6,
+        50e-6,
+        1600e-6,
+        100e-6,
+        12.5,
+        "SN-1",
+        "fw 2",
+    )
     (pkt,) = P.StreamDecoder().feed(P.encode_hello_reply(3, 99, info))
     cmd, back = P.decode_hello_reply(pkt.payload)
     assert cmd == 99 and back == info
@@ -146,8 +162,9 @@ def test_integration_time_scales_signal_and_noise():
     """tau = 2: twice the signal; the sigma from the signal accounts for the extra background."""
     rng = np.random.default_rng(5)
     r1 = lepd.simulate_dld_readings(np.zeros(2000), np.zeros(2000), 2.5, 1.0, 1, rng)
-    r2 = lepd.simulate_dld_readings(np.zeros(2000), np.zeros(2000), 2.5, 1.0, 1, rng,
-                                    integration_scale=2.0)  # fmt: skip
+    r2 = lepd.simulate_dld_readings(
+        np.zeros(2000), np.zeros(2000), 2.5, 1.0, 1, rng, integration_scale=2.0
+    )
     s1 = lepd.dld_combine(r1)
     s2 = lepd.dld_combine(r2)
     sum1 = float(np.mean(s1.x_minus + s1.x_plus))
