@@ -8,7 +8,7 @@ The bar has 4 stations (0..3 here; the thesis's 1..4); the HiBall plate mounts a
   ||t_a - t_b|| - length (m).
 - ``station_translation_factor`` (constrained bar, thesis eq. 4.26): for one bar position and one
   orientation, the pose at station i is the pose at station 0 moved by a pure translation T (a
-  Point3 variable ``T(k)``, expressed in the station-0 head frame, shared by all bar positions):
+  Point3 variable ``T(orientation, station)``, expressed in the station-0 head frame, shared by all bar positions):
   ``X_i = X_0 ∘ Pose3(I, T)``. A ``CustomFactor`` on (X_0, X_i, T) with error in the Pose3 tangent
   [omega (rad), v (m)] (GTSAM convention, right perturbation):
 

@@ -21,8 +21,9 @@ Jacobians (analytic, GTSAM tangents): Point3 and Vector are vector spaces; Rot3 
 right, R' = R Exp(omega), so d x_c / d omega = -R [p - c]x; Cal3_S2's tangent is its 5-vector in the
 order (fx, fy, s, u0, v0).
 
-Behind the lens (z_c <= 0), as GTSAM's projection factors do (SPEC §11): that sighting's error is
-the constant 2 fx per axis with zero Jacobian rows, so it neither moves the solution nor crashes it.
+Behind the lens (z_c <= 0), the rule of every projection factor (``head.behind_camera_error``,
+GTSAM's own): that sighting's error is the constant 2 fx per axis with zero Jacobian rows, so it
+neither moves the solution nor crashes it.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ import gtsam
 import numpy as np
 
 from hiball_graph.geometry import rot_z, skew
+from hiball_graph.head import behind_camera_error
 
 __all__ = [
     "SightingBatch",
@@ -147,10 +149,11 @@ def project_unc(
 
 
 def _behind(uv: np.ndarray, depth: np.ndarray, fx: float, meas: np.ndarray, Js: list[np.ndarray]):
-    """GTSAM's convention behind the lens: constant 2 fx error, zero Jacobian rows."""
+    """The behind-the-lens rule (``head.behind_camera_error``): constant 2 fx error, zero
+    Jacobian rows."""
     bad = ~(depth > 0)
     if np.any(bad):
-        uv[bad] = meas[bad] + 2.0 * fx
+        uv[bad] = meas[bad] + behind_camera_error(fx)
         for J in Js:
             J[bad] = 0.0
     return uv

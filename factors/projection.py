@@ -11,9 +11,10 @@ The noise is ``Diagonal.Sigmas([sigma_u, sigma_v])`` (the sample standard error 
 reading), optionally wrapped in a robust Huber or Cauchy kernel whose threshold is in units of
 sigma. Jacobians follow GTSAM's Pose3 tangent [omega, v] (right perturbation).
 
-Behind the camera (SPEC §11): GTSAM's factor returns a constant error of 2·fx per axis and zero
-Jacobians (``throwCheirality=False``), so such a sighting neither moves the solution nor crashes
-it; the calibration flags sightings whose depth is not positive.
+Behind the camera: GTSAM's factor returns a constant error of 2·fx per axis and zero Jacobians
+(``throwCheirality=False``), the rule every projection factor here follows
+(``head.behind_camera_error``), so such a sighting neither moves the solution nor crashes it; the
+calibration flags sightings whose depth is not positive.
 """
 
 from __future__ import annotations

@@ -3,7 +3,9 @@
 Each subcommand lives in ``hiball_graph/commands/<name>.py`` and provides
 ``HELP: str``, ``add_arguments(parser: argparse.ArgumentParser) -> None`` and
 ``run(args: argparse.Namespace) -> int`` (the exit code). Bad input raises a ``ValueError``
-subclass whose message names the file, row and field; it is printed and the exit code is 2.
+subclass whose message names the file, row and field; it is printed and the exit code is 2. A
+subcommand module that fails to import is an error (``ImportError`` naming it), never a
+subcommand silently missing from ``--help``.
 """
 
 from __future__ import annotations
@@ -37,10 +39,11 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, object]]:
     for name, module_name in SUBCOMMANDS.items():
         try:
             module = importlib.import_module(f"hiball_graph.commands.{module_name}")
-        except ModuleNotFoundError as exc:
-            if exc.name != f"hiball_graph.commands.{module_name}":
-                raise
-            continue
+        except ImportError as exc:  # a broken install: say so, never drop the subcommand
+            raise ImportError(
+                f"hiball: subcommand {name!r} is unavailable: hiball_graph.commands."
+                f"{module_name} failed to import ({exc})"
+            ) from exc
         p = sub.add_parser(name, help=module.HELP, description=module.HELP)
         module.add_arguments(p)
         modules[name] = module

@@ -21,6 +21,18 @@ Models
   intersection exactly.
 - Correction tables (thesis §2.3, §3.2): per view and calibration distance, a 25x25 grid of
   (du, dv) over [-1, 1]^2, bilinearly interpolated: ideal = measured + d(measured).
+
+Projection: ``project`` (world points, with Jacobians) and ``project_head`` are the reference
+implementation; every other path (GTSAM's C++ projection factor with ``Cal3_S2`` and
+``body_P_sensor``, the scalar ``kernels.project_one``, ``factors.intrinsics.project_revised``)
+is held to them by one test (tests/test_projection_paths.py).
+
+Behind the camera, one rule for every factor: a sighting whose LED is not in front of its lens
+(depth z_c <= 0) has the constant error ``behind_camera_error(fx)`` = 2 fx of its view on both
+axes and zero Jacobians. It is GTSAM's own rule for its projection factors (a cheirality
+failure with ``throwCheirality`` off), so the C++ calibration factor and our custom factors
+agree; such a sighting neither moves the solution nor crashes it, and callers flag it by its
+depth. ``project`` itself returns the (meaningless) pinhole values with the depth.
 """
 
 from __future__ import annotations
@@ -448,6 +460,12 @@ class Projection:
     J_pose: np.ndarray | None = None
     J_point: np.ndarray | None = None
     J_head_point: np.ndarray | None = None
+
+
+def behind_camera_error(fx: float | np.ndarray) -> float | np.ndarray:
+    """Error per axis (normalized units) of a sighting behind its lens: 2 fx of its view (module
+    docstring: GTSAM's rule, with zero Jacobians)."""
+    return 2.0 * fx
 
 
 def project_head(

@@ -5,14 +5,8 @@ its own sightings (``solve_poses``: measured (u, v) through the head's correctio
 ``resection.resect``: ceiling-sensor homography for the initial guess, then non-linear
 refinement on the map). Two measures of quality follow:
 
-- the *bar metric* (``bar_metric``, §4.2.4): for every bar position and plate orientation, and
-  every pair of stations (a, b), the translation error |known − estimated distance| between the
-  head origins at the two stations (known lengths from the dataset's ``bar`` table), and the
-  orientation error: the relative rotation R_b R_a^T between the two stations, which is the
-  identity for a perfect bar, as a rotation vector in W (x, y, z of the ceiling, so the three
-  axes mean the same thing for every orientation). The thesis keeps the maximum; we also give the
-  RMS, median, 95th percentile and the distribution. The orientation figures are meaningful only
-  with a perfect bar: a real bar's stations are rotated by up to ~0.5° (thesis §5.2).
+- the *bar metric* (``bar.bar_metric``, §4.2.4) of a bar dataset's solved poses
+  (``bar_metric_of_dataset``);
 - *pose errors against truth* (``pose_errors``, §4.3.1): position error t_est − t_true in W
   (m) and rotation error log(R_true^T R_est) in H (rad; the body-frame tangent of GTSAM's Pose3,
   T_est = T_true Exp([ω, ·])). ``align_poses`` gives the rigid motion of W that best maps the
@@ -32,6 +26,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from hiball_graph import head as head_mod
+from hiball_graph.bar import (
+    REQUIREMENT_ORIENTATION_RAD,
+    REQUIREMENT_POSITION_M,
+    BarMetric,
+    bar_lengths_from_table,
+    bar_metric,
+    stats,
+    verdict,
+)
 from hiball_graph.compare import align_maps
 from hiball_graph.geometry import so3_log
 from hiball_graph.resection import resect
@@ -39,37 +42,17 @@ from hiball_graph.resection import resect
 __all__ = [
     "REQUIREMENT_ORIENTATION_RAD",
     "REQUIREMENT_POSITION_M",
-    "BarMetric",
     "PoseErrors",
     "Sightings",
     "SolvedPoses",
     "align_poses",
     "apply_alignment",
-    "bar_lengths_from_table",
-    "bar_metric",
-    "format_bar_metric",
+    "bar_metric_of_dataset",
     "format_pose_errors",
     "pose_errors",
     "sightings_from_dataset",
     "solve_poses",
 ]
-
-REQUIREMENT_POSITION_M = 0.5e-3  # thesis table 1.1: max position error
-REQUIREMENT_ORIENTATION_RAD = math.radians(0.1)  # thesis table 1.1: max orientation error
-
-
-def _stats(x: np.ndarray) -> dict[str, float]:
-    """max, rms, median, p95 of non-negative magnitudes x (NaN when empty)."""
-    x = np.asarray(x, dtype=float)
-    if x.size == 0:
-        nan = float("nan")
-        return {"max": nan, "rms": nan, "median": nan, "p95": nan}
-    return {
-        "max": float(np.max(x)),
-        "rms": float(np.sqrt(np.mean(x**2))),
-        "median": float(np.median(x)),
-        "p95": float(np.percentile(x, 95)),
-    }
 
 
 # -- poses from sightings ------------------------------------------------------------------------
@@ -273,197 +256,6 @@ def solve_poses(
     )
 
 
-# -- bar metric ----------------------------------------------------------------------------------
-def bar_lengths_from_table(bar_table: Mapping[str, np.ndarray]) -> dict[tuple[int, int], float]:
-    """{(station_a, station_b): length_m} from a dataset's ``bar`` table columns."""
-    return {
-        (int(a), int(b)): float(length)
-        for a, b, length in zip(
-            bar_table["station_a"], bar_table["station_b"], bar_table["length_m"]
-        )
-    }
-
-
-def _as_lengths(lengths) -> dict[tuple[int, int], float]:
-    if isinstance(lengths, Mapping) and "station_a" in lengths:
-        return bar_lengths_from_table(lengths)
-    if isinstance(lengths, Mapping):
-        items = lengths.items()
-        out = {(int(min(a, b)), int(max(a, b))): float(v) for (a, b), v in items}
-    else:
-        out = {(int(min(a, b)), int(max(a, b))): float(v) for a, b, v in lengths}
-    if not out:
-        raise ValueError("bar_metric: no known bar lengths")
-    return out
-
-
-@dataclass(frozen=True)
-class BarMetric:
-    """Bar metric of thesis §4.2.4, one entry per (bar position, orientation, station pair).
-
-    bar_position, orientation_deg, station_a, station_b (K,); pose_a, pose_b (K,) the pose ids
-    (or indices) at the two stations; known_m, estimated_m (K,) the known and estimated distances
-    between the head origins; rotation_rad (K, 3) the rotation vector of R_b R_a^T in W.
-    incomplete: (bar position, orientation, station a, station b) pairs with a known length that
-    could not be measured (a pose failed or is absent).
-    """
-
-    bar_position: np.ndarray
-    orientation_deg: np.ndarray
-    station_a: np.ndarray
-    station_b: np.ndarray
-    pose_a: np.ndarray
-    pose_b: np.ndarray
-    known_m: np.ndarray
-    estimated_m: np.ndarray
-    rotation_rad: np.ndarray
-    incomplete: tuple[tuple[int, int, int, int], ...] = ()
-
-    @property
-    def n_pairs(self) -> int:
-        return len(self.known_m)
-
-    @property
-    def signed_error_m(self) -> np.ndarray:
-        """estimated − known (K,), m."""
-        return self.estimated_m - self.known_m
-
-    @property
-    def error_m(self) -> np.ndarray:
-        """|known − estimated| (K,), m."""
-        return np.abs(self.signed_error_m)
-
-    @property
-    def translation(self) -> dict[str, float]:
-        """max (the thesis's figure), rms, median, p95 of ``error_m``, m."""
-        return _stats(self.error_m)
-
-    @property
-    def orientation_axes_max_rad(self) -> np.ndarray:
-        """Max |rotation error| per W axis x, y, z (3,), rad (the thesis's figures)."""
-        if self.n_pairs == 0:
-            return np.full(3, np.nan)
-        return np.max(np.abs(self.rotation_rad), axis=0)
-
-    @property
-    def orientation_axes_rms_rad(self) -> np.ndarray:
-        if self.n_pairs == 0:
-            return np.full(3, np.nan)
-        return np.sqrt(np.mean(self.rotation_rad**2, axis=0))
-
-    @property
-    def orientation_angle(self) -> dict[str, float]:
-        """Statistics of the relative rotation angle |rotvec| (rad)."""
-        return _stats(np.linalg.norm(self.rotation_rad, axis=1))
-
-    def summary_dict(self) -> dict:
-        """JSON-ready summary (SI units) with the per-pair table."""
-        return {
-            "n_pairs": self.n_pairs,
-            "n_incomplete": len(self.incomplete),
-            "incomplete": [list(x) for x in self.incomplete],
-            "translation_error_m": self.translation,
-            "orientation_axes_max_rad": self.orientation_axes_max_rad.tolist(),
-            "orientation_axes_rms_rad": self.orientation_axes_rms_rad.tolist(),
-            "orientation_angle_rad": self.orientation_angle,
-            "orientation_note": (
-                "relative rotation between the stations' poses vs identity, rotation vector in W; "
-                "meaningful only with a perfect bar (a real bar's stations differ by up to ~0.5°)"
-            ),
-            "pairs": [
-                {
-                    "bar_position": int(self.bar_position[k]),
-                    "orientation_deg": int(self.orientation_deg[k]),
-                    "station_a": int(self.station_a[k]),
-                    "station_b": int(self.station_b[k]),
-                    "pose_a": int(self.pose_a[k]),
-                    "pose_b": int(self.pose_b[k]),
-                    "known_m": float(self.known_m[k]),
-                    "estimated_m": float(self.estimated_m[k]),
-                    "rotation_rad": self.rotation_rad[k].tolist(),
-                }
-                for k in range(self.n_pairs)
-            ],
-        }
-
-
-def bar_metric(
-    R: np.ndarray,
-    t: np.ndarray,
-    bar_position: np.ndarray,
-    station: np.ndarray,
-    orientation_deg: np.ndarray,
-    lengths,
-    valid: np.ndarray | None = None,
-    pose_ids: np.ndarray | None = None,
-) -> BarMetric:
-    """Bar metric (thesis §4.2.4) of poses R (P, 3, 3), t (P, 3) (world_from_head, m).
-
-    bar_position, station, orientation_deg (P,) label each pose (-1: not on the bar, ignored).
-    lengths: known station spacings, {(a, b): m}, rows (a, b, m), or a ``bar`` table's columns.
-    valid (P,): poses to use (default: finite t). pose_ids (P,) name the poses in the result
-    (default: their index). Every pair (a, b) with a known length at every (bar position,
-    orientation) gives one entry; pairs whose pose is missing or invalid are listed in
-    ``incomplete``. Two poses with the same (bar position, station, orientation) raise ValueError.
-    """
-    R = np.asarray(R, dtype=float)
-    t = np.asarray(t, dtype=float)
-    bp = np.asarray(bar_position, dtype=np.int64)
-    st = np.asarray(station, dtype=np.int64)
-    ori = np.asarray(orientation_deg, dtype=np.int64)
-    P = len(t)
-    if R.shape != (P, 3, 3) or t.shape != (P, 3) or not (bp.shape == st.shape == ori.shape == (P,)):
-        raise ValueError("bar_metric: expected R (P, 3, 3), t (P, 3) and (P,) labels")
-    ok = np.all(np.isfinite(t), axis=1) & np.all(np.isfinite(R), axis=(1, 2))
-    if valid is not None:
-        ok &= np.asarray(valid, dtype=bool)
-    names = np.arange(P) if pose_ids is None else np.asarray(pose_ids, dtype=np.int64)
-    known = _as_lengths(lengths)
-    slots: dict[tuple[int, int, int], int] = {}
-    groups: set[tuple[int, int]] = set()
-    for i in np.flatnonzero(bp >= 0):
-        key = (int(bp[i]), int(ori[i]), int(st[i]))
-        if key in slots:
-            raise ValueError(
-                f"bar_metric: poses {names[slots[key]]} and {names[i]} are both bar position "
-                f"{key[0]}, orientation {key[1]}, station {key[2]}"
-            )
-        slots[key] = int(i)
-        groups.add(key[:2])
-    rows: list[tuple] = []
-    incomplete: list[tuple[int, int, int, int]] = []
-    for b, o in sorted(groups):
-        for (a, c), length in sorted(known.items()):
-            ia, ic = slots.get((b, o, a)), slots.get((b, o, c))
-            if ia is None or ic is None or not ok[ia] or not ok[ic]:
-                incomplete.append((b, o, a, c))
-                continue
-            rows.append((b, o, a, c, names[ia], names[ic], length, ia, ic))
-    if rows:
-        cols = list(zip(*rows))
-        ia = np.array(cols[7], dtype=np.int64)
-        ic = np.array(cols[8], dtype=np.int64)
-        est = np.linalg.norm(t[ic] - t[ia], axis=1)
-        rot = so3_log(R[ic] @ np.swapaxes(R[ia], 1, 2))
-    else:
-        cols = [()] * 7
-        est = np.zeros(0)
-        rot = np.zeros((0, 3))
-    return BarMetric(
-        np.array(cols[0], dtype=np.int64),
-        np.array(cols[1], dtype=np.int64),
-        np.array(cols[2], dtype=np.int64),
-        np.array(cols[3], dtype=np.int64),
-        np.array(cols[4], dtype=np.int64),
-        np.array(cols[5], dtype=np.int64),
-        np.array(cols[6], dtype=float),
-        est,
-        rot.reshape(-1, 3),
-        tuple(incomplete),
-    )
-
-
-# -- pose errors against truth --------------------------------------------------------------------
 def bar_metric_of_dataset(
     model: head_mod.HeadModel,
     dataset,
@@ -499,6 +291,7 @@ def bar_metric_of_dataset(
     return metric, solved
 
 
+# -- pose errors against truth --------------------------------------------------------------------
 @dataclass(frozen=True)
 class PoseErrors:
     """Errors of estimated poses against the truth.
@@ -522,12 +315,12 @@ class PoseErrors:
     @property
     def position(self) -> dict[str, float]:
         """max, rms, median, p95 of |position error|, m."""
-        return _stats(self.position_norm_m)
+        return stats(self.position_norm_m)
 
     @property
     def orientation(self) -> dict[str, float]:
         """max, rms, median, p95 of the rotation error angle, rad."""
-        return _stats(self.angle_rad)
+        return stats(self.angle_rad)
 
     @property
     def position_rms_axes_m(self) -> np.ndarray:
@@ -594,33 +387,6 @@ def apply_alignment(
 
 
 # -- text --------------------------------------------------------------------------------------
-def _verdict(ok: bool) -> str:
-    return "meets" if ok else "does NOT meet"
-
-
-def format_bar_metric(m: BarMetric) -> list[str]:
-    """Human summary lines (mm, degrees) of a bar metric, with the requirement of table 1.1."""
-    if m.n_pairs == 0:
-        return [f"bar metric: no complete station pair ({len(m.incomplete)} incomplete)"]
-    tr = m.translation
-    ax = np.degrees(m.orientation_axes_max_rad)
-    axr = np.degrees(m.orientation_axes_rms_rad)
-    n_groups = len(set(zip(m.bar_position.tolist(), m.orientation_deg.tolist())))
-    lines = [
-        f"bar metric: {m.n_pairs} station pairs over {n_groups} (bar position, orientation)"
-        + (f", {len(m.incomplete)} pairs incomplete (a pose failed)" if m.incomplete else ""),
-        f"  translation |known - estimated|: max {tr['max'] * 1e3:.4f} mm, RMS "
-        f"{tr['rms'] * 1e3:.4f} mm, median {tr['median'] * 1e3:.4f} mm, 95% "
-        f"{tr['p95'] * 1e3:.4f} mm",
-        f"  orientation between stations, max per axis x/y/z (W): {ax[0]:.4f} / {ax[1]:.4f} / "
-        f"{ax[2]:.4f} deg (RMS {axr[0]:.4f} / {axr[1]:.4f} / {axr[2]:.4f} deg)",
-        "    (meaningful only with a perfect bar: a real bar's stations are rotated by up to "
-        "~0.5 deg)",
-        f"  requirement (thesis table 1.1, max <= 0.5 mm): {_verdict(tr['max'] <= REQUIREMENT_POSITION_M)}",
-    ]
-    return lines
-
-
 def format_pose_errors(e: PoseErrors, label: str = "pose errors vs truth") -> list[str]:
     """Human summary lines (mm, degrees) of pose errors, with the requirement of table 1.1."""
     if len(e.pose_ids) == 0:
@@ -634,5 +400,5 @@ def format_pose_errors(e: PoseErrors, label: str = "pose errors vs truth") -> li
         f"{p['p95'] * 1e3:.4f} mm (RMS x/y/z {pa[0]:.4f} / {pa[1]:.4f} / {pa[2]:.4f} mm)",
         f"  orientation: max {math.degrees(o['max']):.5f} deg, RMS {math.degrees(o['rms']):.5f} "
         f"deg, 95% {math.degrees(o['p95']):.5f} deg",
-        f"  requirement (thesis table 1.1, max <= 0.5 mm and <= 0.1 deg): {_verdict(ok)}",
+        f"  requirement (thesis table 1.1, max <= 0.5 mm and <= 0.1 deg): {verdict(ok)}",
     ]

@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 from test_calibration_scene import make_scene
 
+from hiball_graph.bar import bar_metric
 from hiball_graph.calibration import covariance as C
 from hiball_graph.calibration import graph as G
 from hiball_graph.calibration.evaluation import compare_to_truth, rigid_fit
 from hiball_graph.calibration.frame import ceiling_frame_covariance
-from hiball_graph.calibration.metrics import bar_metric, scale_factor_gradient
-from hiball_graph.calibration.solve import CalibrationOptions, calibrate, indeterminate_key
+from hiball_graph.calibration.solve import CalibrationOptions, calibrate
 from hiball_graph.ceiling import express_in_ceiling_frame
-from hiball_graph.keys import L
+from hiball_graph.keys import L, key_in_message
 
 
 @pytest.fixture(scope="module")
@@ -106,17 +106,19 @@ def test_consistency_second_seed():
 def test_scale_factor_gradient_matches_central_differences(noisy):
     scene, r = noisy
     t = r.t
-    grad = scale_factor_gradient(scene.data, t)
+    d = scene.data
+
+    def metric(t):
+        return bar_metric(r.R, t, d.bar_position, d.station, d.orientation_deg, d.bar_lengths)
+
+    grad = metric(t).scale_factor_gradient(t)
     h = 1e-4  # m; eta ~ 1 with gradients ~1e-6 /m: smaller steps drown in round-off
     for i in (0, 5, 17):
         for k in range(3):
             tp, tm = t.copy(), t.copy()
             tp[i, k] += h
             tm[i, k] -= h
-            num = (
-                bar_metric(scene.data, tp).scale_factor()
-                - bar_metric(scene.data, tm).scale_factor()
-            ) / (2 * h)
+            num = (metric(tp).scale_factor() - metric(tm).scale_factor()) / (2 * h)
             assert grad[i, k] == pytest.approx(num, rel=1e-4, abs=1e-10)
 
 
@@ -185,8 +187,7 @@ def test_constrained_bar_recovers_station_translations():
     r = calibrate(scene.data, CalibrationOptions(bar="constrained"))
     assert r.summary.usable, r.summary.reasons
     assert len(r.bar_translations) == 12
-    for k, T in r.bar_translations.items():
-        o, s = 90 * (k // 4), k % 4
+    for (o, s), T in r.bar_translations.items():
         expected = np.array([np.cos(np.radians(o)), -np.sin(np.radians(o)), 0.0]) * 0.25 * s
         np.testing.assert_allclose(T, expected, atol=3e-4)  # scene pose noise: sub-mm
     assert r.summary.bar_max_m < 1e-5  # the known lengths are enforced
@@ -258,8 +259,8 @@ def test_ceiling_frame_covariance_matches_dense_propagation(noisy):
 
 def test_indeterminate_key_parses_gtsam_message():
     msg = "Indeterminant linear system detected while working near variable 7782220156096218497 (Symbol: l1393)."
-    assert indeterminate_key(msg) == L(1393)
-    assert indeterminate_key("something else") is None
+    assert key_in_message(msg) == L(1393)
+    assert key_in_message("something else") is None
 
 
 def test_options_validated():

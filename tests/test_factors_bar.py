@@ -25,13 +25,13 @@ def _values(X0, Xi, t):
     v = gtsam.Values()
     v.insert(X(0), X0)
     v.insert(X(1), Xi)
-    v.insert(T(0), np.asarray(t, dtype=float))
+    v.insert(T(0, 1), np.asarray(t, dtype=float))
     return v
 
 
 def _numeric(factor, values, h=1e-6):
     cols = []
-    for key, dim in ((X(0), 6), (X(1), 6), (T(0), 3)):
+    for key, dim in ((X(0), 6), (X(1), 6), (T(0, 1), 3)):
         for k in range(dim):
             d = np.zeros(dim)
             d[k] = h
@@ -73,7 +73,7 @@ def test_jacobians_vs_central_differences():
         # away from the constraint, so that the Logmap derivative is exercised
         Xi = X0.compose(_pose(rng, 0.2))
         t = rng.normal(scale=0.3, size=3)
-        f = station_translation_factor(X(0), X(1), T(0), 1.0, 1.0)  # unit sigmas: A = J
+        f = station_translation_factor(X(0), X(1), T(0, 1), 1.0, 1.0)  # unit sigmas: A = J
         values = _values(X0, Xi, t)
         A = f.linearize(values).jacobian()[0]
         # error entries O(1); h = 1e-6 central differences: truncation ~1e-12, rounding ~1e-10
@@ -93,15 +93,15 @@ def test_tiny_constrained_graph_recovers_translation():
     graph.add(gtsam.PriorFactorPose3(X(0), P0[0], noise6))
     graph.add(gtsam.PriorFactorPose3(X(1), truth_i[0], noise6))
     graph.add(gtsam.PriorFactorPose3(X(2), P0[1], noise6))
-    graph.add(station_translation_factor(X(0), X(1), T(0), 1e-6, 1e-6))
-    graph.add(station_translation_factor(X(2), X(3), T(0), 1e-6, 1e-6))
+    graph.add(station_translation_factor(X(0), X(1), T(0, 1), 1e-6, 1e-6))
+    graph.add(station_translation_factor(X(2), X(3), T(0, 1), 1e-6, 1e-6))
     values.insert(X(0), P0[0])
     values.insert(X(1), truth_i[0].retract(rng.normal(scale=0.01, size=6)))
     values.insert(X(2), P0[1])
     values.insert(X(3), P0[1])
-    values.insert(T(0), np.array([0.2, 0.0, 0.0]))
+    values.insert(T(0, 1), np.array([0.2, 0.0, 0.0]))
     result = gtsam.LevenbergMarquardtOptimizer(graph, values).optimize()
-    np.testing.assert_allclose(result.atPoint3(T(0)), t_true, atol=1e-9)
+    np.testing.assert_allclose(result.atPoint3(T(0, 1)), t_true, atol=1e-9)
     assert result.atPose3(X(3)).equals(truth_i[1], 1e-8)
 
 

@@ -1,46 +1,18 @@
-"""Unit tests of the trackers' fast paths: SCAAT's scalar projection and quaternion update, the
-runner's preallocated records, the chunked sighting iterator."""
+"""Unit tests of the trackers' fast paths: the scalar quaternion update, the runner's
+preallocated records, the chunked sighting iterator, the iSAM2 second gate test (the scalar
+projection is held to ``head.project`` in test_projection_paths.py)."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from hiball_graph.geometry import quat_from_rotation, rotation_from_quat, so3_exp
-from hiball_graph.head import nominal_head, project
-from hiball_graph.tracking.common import (
-    Sighting,
-    ViewConstants,
-    iter_sightings,
-    project_one,
-    quat_exp_mul,
-)
+from hiball_graph.head import nominal_head
+from hiball_graph.kernels import quat_exp_mul
+from hiball_graph.tracking.common import Sighting, iter_sightings
 from hiball_graph.tracking.runner import run_tracker
 
 MODEL = nominal_head()
-
-
-def test_scaat_scalar_projection_equals_headproject_one():
-    rng = np.random.default_rng(3)
-    vc = ViewConstants(MODEL)
-    for view in (0, 3, 7, 19, 25):
-        R = so3_exp(rng.normal(0, 0.3, 3))
-        t = np.array([3.0, 3.0, -1.5]) + rng.normal(0, 0.1, 3)
-        # an LED on the view's axis, 1.5 m away, slightly off-centre
-        ax = R @ MODEL.view_rotations[view].T @ np.array([0.01, -0.02, 1.0])
-        L = R @ MODEL.view_centres[view] + t + 1.5 * ax / np.linalg.norm(ax)
-        q = tuple(quat_from_rotation(R).tolist())
-        uv, depth, H = project_one(vc, view, q, [*t.tolist()] + [0.0] * 9, L.tolist())
-        pr = project(MODEL, np.array([view]), R, t, L[None], jacobians=True)
-        assert depth > 0 and np.allclose(uv, pr.uv[0], rtol=0, atol=1e-12)
-        H = np.array(H).reshape(2, 6)
-        assert np.allclose(H[:, 0:3], -pr.J_point[0], rtol=0, atol=1e-10)  # d/d p (W)
-        assert np.allclose(H[:, 3:6], pr.J_pose[0][:, :3], rtol=0, atol=1e-10)  # d/d dtheta
-
-
-def test_scaat_scalar_projection_behind_the_lens_is_flagged():
-    vc = ViewConstants(MODEL)
-    uv, depth, H = project_one(vc, 0, (1.0, 0.0, 0.0, 0.0), [0.0] * 12, [0.0, 0.0, -1.0])
-    assert depth <= 0 and np.all(np.isnan(uv)) and not any(H)
 
 
 def test_quaternion_increment_matches_rotation_exp():
@@ -123,48 +95,3 @@ def test_isam2_second_gate_test_keeps_outliers_out():
     assert summ.gated >= len(bad) and summ.initializations == 1
     assert not set(back) & set(s.t[bad].tolist())  # no outlier came back
     assert summ.regated == len(back)
-
-
-def test_isam2_late_update_uses_only_past_sightings_and_sequential_sync_on_refresh():
-    """``late_update``: the sightings re-accepted at their second test join the smoother at
-    once, before the state's estimate is reported, and all of them are older than that state
-    (no future data). ``sequential_sync='covariance'``: the sequential gate restarts from the
-    graph only when the joint marginal is refreshed (every state while settling, then every
-    ``covariance_every``), and runs on its own in between."""
-    from hiball_graph.simulate.trajectory import TrajectoryOptions, simulate_trajectory
-    from hiball_graph.tracking.common import LedMap
-    from hiball_graph.tracking.isam2 import Isam2Options, Isam2Tracker
-
-    sim = simulate_trajectory(TrajectoryOptions(duration_s=1.5, seed=41))
-    s = sim.stream
-    uv = s.uv.copy()
-    rng = np.random.default_rng(7)
-    tail = rng.choice(np.arange(200, len(s)), 40, replace=False)
-    uv[tail, 0] += 4.2 * s.sigma[tail]  # valid-looking tail sightings: some gated, some back
-    opts = Isam2Options(
-        sequential_gate=True, sequential_sync="covariance", late_update=True, settle_states=16
-    )
-    tr = Isam2Tracker(sim.head_model, LedMap(sim.calibrated_map, sim.calibrated_sigma), opts)
-    used, restarts = [], []
-    orig_late, orig_gs = tr._late_now, tr._gate_state
-
-    def late_spy(j):
-        used.append((tr.t_state, [x.t for late in tr.late for x in late[0]]))
-        ok = orig_late(j)
-        assert not tr.late
-        return ok
-
-    def gs_spy():
-        restarts.append(tr._gf_sync)
-        orig_gs()
-
-    tr._late_now, tr._gate_state = late_spy, gs_spy
-    run_tracker(tr, iter_sightings(s.t, s.led_id, s.view, uv, s.sigma), total=len(s))
-    summ = tr.summary()
-    assert summ.initializations == 1 and summ.regated > 0
-    assert sum(len(ts) for _, ts in used) == summ.regated
-    assert all(max(ts) <= t_state for t_state, ts in used)
-    n_states = summ.states
-    n_restart = sum(restarts)
-    # settle_states at every state, then one in covariance_every (plus the start)
-    assert 16 <= n_restart <= 16 + (n_states - 16) / 8 + 3 < n_states

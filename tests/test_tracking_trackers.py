@@ -11,9 +11,8 @@ import numpy as np
 import pytest
 
 from hiball_graph.geometry import so3_exp
-from hiball_graph.head import project
 from hiball_graph.simulate.trajectory import TrajectoryOptions, simulate_trajectory
-from hiball_graph.tracking.common import LedMap, SingleProjector, iter_sightings
+from hiball_graph.tracking.common import LedMap, iter_sightings
 from hiball_graph.tracking.evaluate import TruthTrajectory, error_stats, pose_errors
 from hiball_graph.tracking.isam2 import Isam2Options, Isam2Tracker
 from hiball_graph.tracking.runner import run_tracker
@@ -46,21 +45,6 @@ def _make(method, sim, initial_pose=None, **kw):
 
 STILL = {"q_v": 1e-2, "q_omega": 1e-2}
 MOVING = {"q_v": 1.0, "q_omega": 5.0}
-
-
-def test_single_projector_equals_head_project():
-    sim = _sim(1.0, 11)
-    sp = SingleProjector(sim.head_model)
-    R = so3_exp(np.array([0.1, -0.2, 0.3]))
-    t = np.array([3.0, 3.0, -1.5])
-    for view in (0, 7, 19):
-        L = np.array([3.1, 3.3, 0.0])
-        pr = project(sim.head_model, np.array([view]), R, t, L[None], jacobians=True)
-        uv, _z, J_th, J_t, J_p = sp.project(view, R, t, L)
-        assert np.allclose(uv, pr.uv[0], atol=1e-13)
-        assert np.allclose(J_th, pr.J_pose[0][:, :3], atol=1e-12)
-        assert np.allclose(J_p, pr.J_point[0], atol=1e-12)
-        assert np.allclose(J_t, -pr.J_point[0], atol=1e-12)
 
 
 def test_scaat_A_Q():

@@ -10,6 +10,7 @@ import pytest
 
 from hiball_graph import cli
 from hiball_graph import validation as val
+from hiball_graph.bar import bar_metric
 from hiball_graph.ceiling import CeilingLayout
 from hiball_graph.dataset import load_dataset, write_ceiling_csv
 from hiball_graph.geometry import rot_x, rot_z, so3_exp
@@ -38,7 +39,7 @@ def _perfect_bar_poses(n_positions: int = 2):
 
 def test_bar_metric_is_zero_on_exact_poses():
     R, t, bp, st, ori = _perfect_bar_poses()
-    m = val.bar_metric(R, t, bp, st, ori, LENGTHS)
+    m = bar_metric(R, t, bp, st, ori, LENGTHS)
     assert m.n_pairs == 2 * 4 * 6
     assert m.incomplete == ()
     assert m.translation["max"] < 1e-12
@@ -50,7 +51,7 @@ def test_bar_metric_detects_an_injected_millimetre_exactly():
     i = int(np.flatnonzero((bp == 1) & (ori == 90) & (st == 3))[0])
     along = (t[i] - t[i - 1]) / np.linalg.norm(t[i] - t[i - 1])
     t[i] = t[i] + 1e-3 * along  # station 3 moved 1 mm outward along the bar
-    m = val.bar_metric(R, t, bp, st, ori, LENGTHS)
+    m = bar_metric(R, t, bp, st, ori, LENGTHS)
     hit = (m.bar_position == 1) & (m.orientation_deg == 90) & (m.station_b == 3)
     assert hit.sum() == 3  # pairs (0,3), (1,3), (2,3)
     np.testing.assert_allclose(m.signed_error_m[hit], 1e-3, atol=1e-12)
@@ -64,7 +65,7 @@ def test_bar_metric_orientation_per_axis():
     i = int(np.flatnonzero((bp == 0) & (ori == 0) & (st == 2))[0])
     angle = math.radians(0.05)
     R[i] = rot_z(angle) @ R[i]  # rotated 0.05 deg about W's z
-    m = val.bar_metric(R, t, bp, st, ori, LENGTHS)
+    m = bar_metric(R, t, bp, st, ori, LENGTHS)
     np.testing.assert_allclose(np.degrees(m.orientation_axes_max_rad), [0, 0, 0.05], atol=1e-9)
     assert m.translation["max"] < 1e-12
 
@@ -72,12 +73,12 @@ def test_bar_metric_orientation_per_axis():
 def test_bar_metric_lists_incomplete_pairs_and_rejects_duplicates():
     R, t, bp, st, ori = _perfect_bar_poses(1)
     t[5] = np.nan  # orientation 90, station 1 failed
-    m = val.bar_metric(R, t, bp, st, ori, LENGTHS)
+    m = bar_metric(R, t, bp, st, ori, LENGTHS)
     assert m.n_pairs == 4 * 6 - 3
     assert set(m.incomplete) == {(0, 90, 0, 1), (0, 90, 1, 2), (0, 90, 1, 3)}
     st[1] = 0
     with pytest.raises(ValueError, match="station 0"):
-        val.bar_metric(R, t, bp, st, ori, LENGTHS)
+        bar_metric(R, t, bp, st, ori, LENGTHS)
 
 
 def test_pose_errors_hand_case():

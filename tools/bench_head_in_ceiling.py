@@ -44,9 +44,8 @@ from hiball_graph.calibration.problem import campaign_from_dataset
 from hiball_graph.calibration.solve import CalibrationOptions, calibrate
 from hiball_graph.ceiling import CeilingLayout
 from hiball_graph.compare import align_maps
-from hiball_graph.dataset import load_dataset
+from hiball_graph.dataset import load_dataset, truth_poses
 from hiball_graph.fileio import atomic_write_text
-from hiball_graph.geometry import rotation_from_quat
 from hiball_graph.head import HeadModel, nominal_head, save_head
 from hiball_graph.intrinsics.calibrate import (
     GoniometerData,
@@ -104,12 +103,9 @@ def _random_pose_errors(head: HeadModel, ds, truth, ids, leds, R_al, t_al) -> np
     (R_al, t_al) of the map onto the true map (separates the map's shape from its frame)."""
     solved = solve_poses(head, sightings_from_dataset(ds), ids, leds)
     ok = np.isfinite(solved.t[:, 0])
-    tp = truth.table("truth_poses")
-    tidx = np.searchsorted(tp["pose_id"], solved.pose_ids[ok])
-    t_true = np.column_stack([tp[k][tidx] for k in "xyz"])
-    q = np.column_stack([tp[k][tidx] for k in ("qw", "qx", "qy", "qz")])
+    R_true, t_true = truth_poses(truth, solved.pose_ids[ok])
     t_est = solved.t[ok] @ R_al.T + t_al
-    pe = pose_errors(R_al @ solved.R[ok], t_est, rotation_from_quat(q), t_true)
+    pe = pose_errors(R_al @ solved.R[ok], t_est, R_true, t_true)
     return np.linalg.norm(pe.position_m, axis=1)
 
 

@@ -15,10 +15,8 @@ table:
   below SCAAT). Every reported estimate for time t uses only sightings up to t.
 Extras (``--extras``, separate runs on the same stream, after the table's): iSAM2's lagged
 (smoothed) output, each state re-read just before it leaves the lag (uses sightings up to
-``lag`` later: not an online figure), and iSAM2 with relinearization on, with the sequential
-gate, without the second gate test, and the candidate of ``--candidate`` (alone: only that
-one): the sequential gate restarted from the graph at covariance refreshes only, plus
-``late_update`` (re-accepted sightings join before the estimate is read).
+``lag`` later: not an online figure; ``LaggedIsam2Tracker`` below, not a library option), and
+iSAM2 with relinearization on and without the second gate test.
 Paired check (always): SCAAT re-run untimed with an estimate at every sighting, its errors at
 exactly iSAM2's estimate times next to iSAM2's. Each method's own RMS uses its own estimate
 times (SCAAT every 4th processed sighting, iSAM2 every 4th accepted): that sampling alone moves
@@ -30,10 +28,52 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
+from collections import deque
 
 import numpy as np
+
+from hiball_graph.keys import X as pose_key
+from hiball_graph.tracking.isam2 import Isam2Options, Isam2Tracker
+
+
+class LaggedIsam2Tracker(Isam2Tracker):
+    """iSAM2 that also keeps each state's estimate just before it leaves the lag (a lagged,
+    smoothed output using sightings up to ``lag_s`` after the state: not an online figure)."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        self._window_states: deque = deque()  # (index, t) of the states in the window
+        self._lagged: list[tuple] = []
+        super().__init__(*args, **kwargs)
+
+    def _add_state(self):
+        t_prev = self.t_state if self.t_state > -math.inf else self.pending[0].t
+        est = super()._add_state()
+        if est is not None:  # read the states the next update will marginalize
+            j, t_new = self.i, self.t_state
+            self._window_states.append((j, t_new))
+            horizon = t_new + max(t_new - t_prev, 1e-6) - self.options.lag_s
+            while self._window_states and self._window_states[0][1] < horizon:
+                k, t_k = self._window_states.popleft()
+                try:
+                    Xk = self.smoother.calculateEstimatePose3(pose_key(k))
+                except (RuntimeError, IndexError):  # already marginalized
+                    continue
+                self._lagged.append((t_k, Xk.rotation().matrix(), Xk.translation()))
+        return est
+
+    def _lost(self) -> None:
+        super()._lost()
+        self._window_states.clear()
+
+    def lagged_estimates(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(t (M,), R (M, 3, 3), p (M, 3)) of the lagged estimates."""
+        if not self._lagged:
+            return np.zeros(0), np.zeros((0, 3, 3)), np.zeros((0, 3))
+        t, R, p = zip(*self._lagged)
+        return np.array(t), np.array(R), np.array(p)
 
 
 def _lat(ms: np.ndarray) -> dict:
@@ -50,11 +90,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--q-omega", type=float, default=0.05, help="(rad/s)^2/s, both methods")
     ap.add_argument("--sightings-per-state", type=int, default=4)
     ap.add_argument("--lag", type=float, default=0.05)
-    ap.add_argument("--extras", action="store_true", help="lagged output, relinearization on")
     ap.add_argument(
-        "--candidate",
-        action="store_true",
-        help="also iSAM2 with the sequential gate (synced at covariance refreshes) + late_update",
+        "--extras", action="store_true", help="lagged output, relinearization on, no 2nd test"
     )
     ap.add_argument("--json", help="write the figures to this JSON file")
     args = ap.parse_args(argv)
@@ -82,25 +119,17 @@ def main(argv: list[str] | None = None) -> int:
     isam = {**common, "sightings_per_state": args.sightings_per_state, "lag_s": args.lag}
     configs = {"scaat": ("scaat", common), "isam2": ("isam2", isam)}
     if args.extras:
-        configs["isam2 lagged"] = ("isam2", {**isam, "smoothed_output": True})
+        configs["isam2 lagged"] = ("isam2 lagged", isam)
         configs["isam2 relin."] = ("isam2", {**isam, "relinearize": True})
-        configs["isam2 seq. gate"] = ("isam2", {**isam, "sequential_gate": True})
         configs["isam2 no regate"] = ("isam2", {**isam, "regate": False})
-    if args.extras or args.candidate:
-        configs["isam2 seq.+late"] = (
-            "isam2",
-            {
-                **isam,
-                "sequential_gate": True,
-                "sequential_sync": "covariance",
-                "late_update": True,
-            },
-        )
     res = {}
     runs = {}
     for name, (method, opts) in configs.items():
         print(f"running {name} ...", flush=True)
-        tracker = make_tracker(method, sim.head_model, leds, **opts)
+        if method == "isam2 lagged":
+            tracker = LaggedIsam2Tracker(sim.head_model, leds, Isam2Options(**opts))
+        else:
+            tracker = make_tracker(method, sim.head_model, leds, **opts)
         run = run_tracker(
             tracker,
             iter_sightings(s.t, s.led_id, s.view, s.uv, s.sigma),
@@ -116,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
         summ["options"] = opts
         summ["memory_series_mb"] = {"at": run.memory_at.tolist(), "rss": run.memory_mb.tolist()}
         if name == "isam2 lagged":
-            t, Rs, ps = tracker.smoothed()
+            t, Rs, ps = tracker.lagged_estimates()
             keep = (t >= run.t[0] + 0.5) & (t <= truth.t[-1])
             ep, er = pose_errors(truth, t[keep], Rs[keep], ps[keep])
             summ["errors_vs_truth"] = {"settle_s": 0.5, **error_stats(ep, er).to_dict()}

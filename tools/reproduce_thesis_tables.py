@@ -27,7 +27,7 @@ from hiball_graph.calibration.problem import campaign_from_dataset
 from hiball_graph.calibration.solve import CalibrationOptions, calibrate
 from hiball_graph.ceiling import CeilingLayout, nominal_map
 from hiball_graph.compare import align_maps
-from hiball_graph.dataset import load_dataset
+from hiball_graph.dataset import load_dataset, truth_poses
 from hiball_graph.fileio import atomic_write_text
 from hiball_graph.head import load_head
 from hiball_graph.simulate.static import StaticOptions, simulate_static, write_static_datasets
@@ -79,15 +79,11 @@ def _score(
     out["bar_failed"] = len(solved.failed)
 
     ds = load_dataset(val_rand / "measurements")
-    truth = load_dataset(val_rand / "truth").table("truth_poses")
+    truth = load_dataset(val_rand / "truth")
     solved = solve_poses(head, sightings_from_dataset(ds), map_ids, map_xyz, map_sigma=map_sigma)
     ok = np.isfinite(solved.t[:, 0])
-    tidx = np.searchsorted(truth["pose_id"], solved.pose_ids[ok])
-    from hiball_graph.geometry import rotation_from_quat
-
-    q = np.column_stack([truth[k][tidx] for k in ("qw", "qx", "qy", "qz")])
-    t_true = np.column_stack([truth[k][tidx] for k in ("x", "y", "z")])
-    pe = pose_errors(solved.R[ok], solved.t[ok], rotation_from_quat(q), t_true)
+    R_true, t_true = truth_poses(truth, solved.pose_ids[ok])
+    pe = pose_errors(solved.R[ok], solved.t[ok], R_true, t_true)
     pos = np.linalg.norm(pe.position_m, axis=1)
     rot = np.degrees(np.linalg.norm(pe.rotation_rad, axis=1))
     out["rand_pos_max_mm"] = 1e3 * float(pos.max())
@@ -95,7 +91,7 @@ def _score(
     out["rand_rot_max_deg"] = float(rot.max())
     t_al_est = solved.t[ok] @ R_al.T + t_al
     pos_al = np.linalg.norm(t_al_est - t_true, axis=1)
-    pe_al = pose_errors(R_al @ solved.R[ok], t_al_est, rotation_from_quat(q), t_true)
+    pe_al = pose_errors(R_al @ solved.R[ok], t_al_est, R_true, t_true)
     out["rand_pos_al_max_mm"] = 1e3 * float(pos_al.max())
     out["rand_pos_al_rms_mm"] = 1e3 * float(np.sqrt(np.mean(pos_al**2)))
     out["rand_rot_al_max_deg"] = float(np.degrees(np.linalg.norm(pe_al.rotation_rad, axis=1)).max())

@@ -21,7 +21,7 @@ import numpy as np
 
 from hiball_graph.calibration.problem import CampaignData
 from hiball_graph.calibration.solve import CalibrationResult
-from hiball_graph.geometry import angle_between_rotations, rotation_from_quat
+from hiball_graph.geometry import angle_between_rotations
 
 CHI2_3DOF_9973 = 14.156
 
@@ -29,22 +29,20 @@ CHI2_3DOF_9973 = 14.156
 def load_truth(path: str | Path, measurement) -> dict:
     """Truth arrays {'leds': (n, 3), 'pose_ids', 'R', 't'} of a truth dataset (checked against
     the measurement dataset when ``measurement`` is a loaded Dataset)."""
-    from hiball_graph.dataset import check_truth, load_dataset
+    from hiball_graph.dataset import check_truth, load_dataset, truth_ceiling, truth_poses
 
     truth = load_dataset(path, expected_kind="truth")
     if measurement is not None:
         check_truth(truth, measurement)
     out: dict = {}
     if truth.has_table("truth_ceiling"):
-        tc = truth.table("truth_ceiling")
-        leds = np.full((int(tc["led_id"].max()) + 1, 3), np.nan)
-        leds[tc["led_id"]] = np.column_stack([tc["x"], tc["y"], tc["z"]])
+        ids, xyz = truth_ceiling(truth)
+        leds = np.full((int(ids.max()) + 1, 3), np.nan)
+        leds[ids] = xyz
         out["leds"] = leds
     if truth.has_table("truth_poses"):
-        tp = truth.table("truth_poses")
-        out["pose_ids"] = tp["pose_id"]
-        out["R"] = rotation_from_quat(np.column_stack([tp[k] for k in ("qw", "qx", "qy", "qz")]))
-        out["t"] = np.column_stack([tp["x"], tp["y"], tp["z"]])
+        out["pose_ids"] = truth.table("truth_poses")["pose_id"]
+        out["R"], out["t"] = truth_poses(truth, out["pose_ids"])
     return out
 
 

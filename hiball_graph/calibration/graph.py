@@ -3,8 +3,8 @@
 Small functions, each returning a ``NonlinearFactorGraph`` (or ``Values``), assembled by
 ``solve``. Variables: ``L(j)`` LED j (Point3, W, m) for every LED with at least one active
 sighting; ``X(i)`` head pose i (Pose3, world_from_head) for every pose index i; with the
-constrained bar, ``T(k)`` the station-0 -> station-s translation of plate orientation o, with
-k = 4·(o / 90) + s (Point3, m, in the station-0 head frame).
+constrained bar, ``T(o, s)`` the station-0 -> station-s translation of plate orientation o
+(Point3, m, in the station-0 head frame). Placements come from ``bar.placements``.
 """
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
+from hiball_graph.bar import placements
 from hiball_graph.calibration.problem import CampaignData
 from hiball_graph.factors.bar import bar_range_factor, station_translation_factor
 from hiball_graph.factors.priors import led_prior, pose_prior
@@ -19,18 +20,9 @@ from hiball_graph.factors.projection import ViewCameras, projection_factor, sigh
 from hiball_graph.keys import L, T, X
 
 
-def bar_translation_index(orientation_deg: int, station: int) -> int:
-    """k of T(k): station s (1..3) relative to station 0 for plate orientation o (deg)."""
-    return 4 * (int(orientation_deg) // 90) + int(station)
-
-
 def bar_groups(data: CampaignData) -> dict[tuple[int, int], dict[int, int]]:
     """{(bar_position, orientation_deg): {station: pose index}} of the poses on the bar."""
-    groups: dict[tuple[int, int], dict[int, int]] = {}
-    for i in np.flatnonzero(data.bar_position >= 0):
-        key = (int(data.bar_position[i]), int(data.orientation_deg[i]))
-        groups.setdefault(key, {})[int(data.station[i])] = int(i)
-    return groups
+    return placements(data.bar_position, data.orientation_deg, data.station, data.pose_ids)
 
 
 def to_pose3(R: np.ndarray, t: np.ndarray) -> gtsam.Pose3:
@@ -100,11 +92,11 @@ def first_pose_gauge(data: CampaignData, sigma: float = 1e-7) -> gtsam.Nonlinear
     return graph
 
 
-def initial_bar_translations(data: CampaignData) -> dict[int, np.ndarray]:
-    """T(k) initial guesses (thesis §4.2.1): the mean over bar positions of the station-0 ->
-    station-s translation of the initial poses, in the station-0 head frame, scaled to the known
-    length of (0, s) when the bar table gives it."""
-    sums: dict[int, list[np.ndarray]] = {}
+def initial_bar_translations(data: CampaignData) -> dict[tuple[int, int], np.ndarray]:
+    """{(orientation_deg, station): T} initial guesses (thesis §4.2.1): the mean over bar
+    positions of the station-0 -> station-s translation of the initial poses, in the station-0
+    head frame, scaled to the known length of (0, s) when the bar table gives it."""
+    sums: dict[tuple[int, int], list[np.ndarray]] = {}
     for (_, ori), stations in bar_groups(data).items():
         if 0 not in stations:
             continue
@@ -113,14 +105,14 @@ def initial_bar_translations(data: CampaignData) -> dict[int, np.ndarray]:
             if s == 0:
                 continue
             rel = data.initial_R[i0].T @ (data.initial_t[i] - data.initial_t[i0])
-            sums.setdefault(bar_translation_index(ori, s), []).append(rel)
+            sums.setdefault((ori, s), []).append(rel)
     out = {}
-    for k, rels in sums.items():
+    for (ori, s), rels in sums.items():
         mean = np.mean(rels, axis=0)
-        length = data.bar_lengths.get((0, k % 4))
+        length = data.bar_lengths.get((0, s))
         if length is not None:
             mean = mean * (length / np.linalg.norm(mean))
-        out[k] = mean
+        out[(ori, s)] = mean
     return out
 
 
@@ -141,7 +133,7 @@ def constrained_bar_factors(
                         station_translation_factor(
                             X(stations[0]),
                             X(i),
-                            T(bar_translation_index(ori, s)),
+                            T(ori, s),
                             sigma_rot_rad,
                             sigma_trans_m,
                         )
@@ -168,7 +160,7 @@ def initial_values(
     R: np.ndarray | None = None,
     t: np.ndarray | None = None,
     leds: np.ndarray | None = None,
-    bar_translations: dict[int, np.ndarray] | None = None,
+    bar_translations: dict[tuple[int, int], np.ndarray] | None = None,
 ) -> gtsam.Values:
     """Values: LEDs at ``leds`` (default nominal), poses at (R, t) (default initial guesses)."""
     R = data.initial_R if R is None else R
@@ -179,6 +171,6 @@ def initial_values(
         values.insert(X(i), to_pose3(R[i], t[i]))
     for j in led_ids:
         values.insert(L(int(j)), np.asarray(leds[int(j)], dtype=float))
-    for k, v in (bar_translations or {}).items():
-        values.insert(T(k), np.asarray(v, dtype=float))
+    for (ori, s), v in (bar_translations or {}).items():
+        values.insert(T(ori, s), np.asarray(v, dtype=float))
     return values

@@ -21,9 +21,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from hiball_graph.bar import bar_lengths_from_table
 from hiball_graph.ceiling import CeilingLayout
 from hiball_graph.geometry import rotation_from_quat
-from hiball_graph.head import N_VIEWS, HeadModel, load_head
+from hiball_graph.head import N_VIEWS, HeadModel
 
 
 class CampaignError(ValueError):
@@ -151,15 +152,15 @@ def campaign_from_dataset(
     ``head`` overrides the dataset's ``head.json``. Measured (u, v) are mapped to ideal ones with
     the head's correction tables, at the distance from the initial pose to the nominal LED.
     """
-    from hiball_graph.dataset import load_dataset
+    from hiball_graph.dataset import dataset_head, load_dataset
 
     if isinstance(dataset, str | os.PathLike):
         dataset = load_dataset(dataset, expected_kind=kinds)
     src = str(dataset.path)
     if head is None:
         if not dataset.has_file("head"):
-            raise CampaignError(f"{src}: no head.json attachment; pass --head")
-        head = load_head(dataset.file_path("head"))
+            raise CampaignError(f"{src}: no head.json attachment; give --head")
+        head, _ = dataset_head(dataset)
     layout_dict = dataset.metadata.get("layout")
     if not isinstance(layout_dict, dict):
         raise CampaignError(f"{src}/manifest.json, field 'metadata.layout': missing")
@@ -183,11 +184,7 @@ def campaign_from_dataset(
     R0 = rotation_from_quat(np.column_stack([poses[k] for k in ("qw", "qx", "qy", "qz")]))
     t0 = np.column_stack([poses["x"], poses["y"], poses["z"]])
 
-    lengths = {}
-    if dataset.has_table("bar"):
-        bar = dataset.table("bar")
-        for a, b, length in zip(bar["station_a"], bar["station_b"], bar["length_m"]):
-            lengths[(int(a), int(b))] = float(length)
+    lengths = bar_lengths_from_table(dataset.table("bar")) if dataset.has_table("bar") else {}
 
     s = dataset.table("sightings")
     order = np.argsort(pose_ids)

@@ -135,7 +135,7 @@ def build_report(
             "scale_factor": s.bar_scale,
             "scale_applied": s.bar_scale_applied,
             "scale_sigma": result.scale_sigma,
-            "n_distances": result.bar_final.n,
+            "n_distances": result.bar_final.n_pairs,
             "max_mm": None if s.bar_max_m is None else 1e3 * s.bar_max_m,
             "rms_mm": None if s.bar_rms_m is None else 1e3 * s.bar_rms_m,
             "initial_max_mm": None if s.bar_max_initial_m is None else 1e3 * s.bar_max_initial_m,
@@ -145,7 +145,7 @@ def build_report(
             "per_pair": result.bar_final.per_pair(),
         },
         "bar_translations_m": {
-            str(k): [float(x) for x in v] for k, v in result.bar_translations.items()
+            f"{o}/{s}": [float(x) for x in v] for (o, s), v in result.bar_translations.items()
         },
         "runtime_s": s.runtime_s,
     }

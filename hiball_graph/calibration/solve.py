@@ -1,35 +1,33 @@
 """Ceiling calibration by bundle adjustment (SPEC §6, thesis §4.1-4.2, §5.2).
 
 ``calibrate(data, options)`` estimates every LED position (and every head pose) of a static
-campaign:
+campaign, in stages that each take and return typed values:
 
-1. Graph (``graph``): one projection factor per averaged sighting, a prior per LED at its nominal
-   position (σ = 12.7 mm / 3 by default), rotation and translation priors at each initial pose,
-   and with ``bar="constrained"`` the thesis's eq. 4.26 (station poses tied by shared pure
-   translations T(k), plus the known station distances). ``bar="free"`` (default, thesis §5.2):
-   every pose is free and the bar only sets the final scale η and validates; ``bar="off"``: the
-   bar is not used at all (its metric is still reported).
-2. Gauge: ``"led-priors"`` (default): the LED priors define position, orientation and scale;
-   ``"first-pose"``: the thesis's choice, the first pose held at its initial guess.
-3. Solver: Powell's Dog-Leg (``gtsam.DoglegOptimizer``, initial trust region Δ0 = 1, thesis
-   §4.1.1) or Levenberg-Marquardt, iterated by hand to record the cost of every iteration.
-   GTSAM's cost is ½ Σ ‖whitened residual‖². An indeterminate system (GTSAM names the symbol in
-   its RuntimeError) gets a prior on that variable and the solve is retried; the variable is
-   flagged.
-4. Rejection: sightings whose whitened residual exceeds ``reject_sigma`` on either axis are
-   removed and the problem is solved again (warm start); every removal is listed. When the
-   whitened residuals are wider than N(0, 1) (robust spread 1.4826·median|w| > 1) the threshold
-   is ``reject_sigma`` times that spread, so a model that does not fit is reported, not gutted.
-5. Frame and scale: the map is expressed in its own ceiling frame (SPEC §1,
-   ``ceiling.express_in_ceiling_frame``), poses with it; with ``bar="free"`` the map and the
-   pose translations are multiplied by η = mean(known / estimated station distance) about the
-   frame origin (LED 0).
-6. Covariances: 3x3 marginal per LED (``covariance``), in the solver's gauge, then expressed in
-   the ceiling frame *with* the frame definition's own uncertainty (LED 0, first row and column;
-   ``frame``), and, with the free bar, scaled by η with η's own uncertainty propagated (η is an
-   estimate from the pose distances, correlated with the map). ``led_cov_shape``: the same after
-   the best rigid fit (the map's shape, free of the frame definition). ``frame_cov``: the frame's
-   own uncertainty. LEDs without a sighting keep the nominal position and the prior σ.
+1. ``build_graph`` (factor pieces in ``graph``): one projection factor per used sighting, a
+   prior per LED at its nominal position (σ = 12.7 mm / 3 by default), rotation and translation
+   priors at each initial pose, and with ``bar="constrained"`` the thesis's eq. 4.26 (station
+   poses tied by shared pure translations T(o, s), plus the known station distances).
+   ``bar="free"`` (default, thesis §5.2): every pose is free and the bar only sets the final
+   scale η and validates; ``bar="off"``: the bar is not used at all (its metric is still
+   reported). Gauge: ``"led-priors"`` (default): the LED priors define position, orientation
+   and scale; ``"first-pose"``: the thesis's choice, the first pose held at its initial guess.
+2. ``optimize.solve_pass``: Powell's Dog-Leg (Δ0 = 1, thesis §4.1.1) or Levenberg-Marquardt,
+   one iteration at a time; an indeterminate variable gets a prior and is flagged.
+3. ``reject_outliers``: sightings whose whitened residual exceeds ``reject_sigma`` on either axis
+   (or behind the camera) are removed and the problem is solved again (warm start, one more
+   pass); every removal is listed. When the whitened residuals are wider than N(0, 1) (robust
+   spread 1.4826·median|w| > 1) the threshold is ``reject_sigma`` times that spread, so a model
+   that does not fit is reported, not gutted. (``bundle_adjust`` runs 1-3.)
+4. ``led_covariances``: 3x3 marginal per LED (``covariance``) in the solver's gauge; LEDs without
+   a sighting keep the prior σ. ``flag_leds``: unseen, seen from one pose, σ above the limit.
+5. ``express_in_ceiling_frame``: the map and poses in the map's own ceiling frame (SPEC §1), the
+   covariance *with* the frame definition's own uncertainty (LED 0, first row and column;
+   ``frame``), ``led_cov_shape`` after the best rigid fit (the map's shape) and ``frame_cov``.
+6. ``apply_bar_scale``: with ``bar="free"`` the map and pose translations are multiplied by
+   η = mean(known / estimated station distance) (``bar.BarMetric.scale_factor``) about the frame
+   origin (LED 0), the covariances scaled by η with η's own uncertainty propagated (η is an
+   estimate from the pose distances, correlated with the map).
+7. ``summarize``: usable or not, and why (``usability``).
 
 The estimator reads only ``CampaignData``: never the simulator, never truth.
 """
@@ -37,17 +35,20 @@ The estimator reads only ``CampaignData``: never the simulator, never truth.
 from __future__ import annotations
 
 import math
-import re
 import time
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import gtsam
 import numpy as np
 
 from hiball_graph import keys
+from hiball_graph.bar import BarMetric, bar_metric
 from hiball_graph.calibration import graph as G
-from hiball_graph.calibration.covariance import METHODS, led_covariances_gtsam, led_information
+from hiball_graph.calibration.covariance import (
+    LedInformation,
+    led_covariances_gtsam,
+    led_information,
+)
 from hiball_graph.calibration.frame import (
     ceiling_frame_covariance,
     ceiling_frame_cross,
@@ -57,398 +58,261 @@ from hiball_graph.calibration.frame import (
     rigid_aligned_cross,
     scaled_covariance,
 )
-from hiball_graph.calibration.metrics import (
-    BarMetric,
-    bar_metric,
-    scale_factor_gradient,
-    sighting_residuals,
-)
+from hiball_graph.calibration.metrics import sighting_residuals
+from hiball_graph.calibration.optimize import PassResult, Recovery, solve_pass
 from hiball_graph.calibration.problem import CampaignData
+from hiball_graph.calibration.result import (
+    BAR_MODES,
+    GAUGES,
+    OPTIMIZERS,
+    CalibrationOptions,
+    CalibrationResult,
+    CalibrationSummary,
+    IterationRecord,
+    Progress,
+    RemovedSighting,
+)
 from hiball_graph.ceiling import ceiling_frame
-from hiball_graph.factors.priors import LED_PRIOR_SIGMA_M, led_prior, pose_prior
-from hiball_graph.factors.projection import ROBUST_KINDS, view_cameras
+from hiball_graph.factors.projection import ViewCameras, view_cameras
 
-BAR_MODES = ("free", "constrained", "off")
-OPTIMIZERS = ("dogleg", "lm")
-GAUGES = ("led-priors", "first-pose")
+__all__ = [
+    "BAR_MODES",
+    "GAUGES",
+    "OPTIMIZERS",
+    "BundleAdjustment",
+    "CalibrationOptions",
+    "CalibrationResult",
+    "CalibrationSummary",
+    "Covariances",
+    "FramedSolution",
+    "Rejection",
+    "ScaledSolution",
+    "apply_bar_scale",
+    "build_graph",
+    "bundle_adjust",
+    "calibrate",
+    "express_in_ceiling_frame",
+    "flag_leds",
+    "led_covariances",
+    "reject_outliers",
+    "summarize",
+    "usability",
+]
 
-Progress = Callable[[str, int, float], None]
+WHITENED_RMS_LIMIT = 2.0  # above: the model or the sigmas do not fit the data (not usable)
+REJECTED_FRACTION_LIMIT = 0.05  # more rejected sightings: not usable
 
 
-@dataclass(frozen=True)
-class CalibrationOptions:
-    """Settings of ``calibrate`` (defaults: SPEC §6, thesis §4.1, §5.2)."""
-
-    bar: str = "free"
-    optimizer: str = "dogleg"
-    robust: str = "none"
-    robust_threshold: float = 3.0  # kernel parameter, in sigma
-    reject_sigma: float | None = 4.0  # None or 0: no rejection pass
-    gauge: str = "led-priors"
-    led_prior_sigma_m: float = LED_PRIOR_SIGMA_M  # 12.7 mm taken as 3 sigma
-    pose_prior_sigma_rot_rad: float = math.radians(2.0)
-    pose_prior_sigma_trans_m: float = 0.02
-    bar_sigma_rot_rad: float = 1e-6  # constrained bar: 1e-6 makes eq. 4.26 a hard constraint
-    bar_sigma_trans_m: float = 1e-6
-    bar_range_sigma_m: float | None = 1e-6  # constrained bar: known lengths (None: not used)
-    max_iterations: int = 100
-    relative_tolerance: float = 1e-8
-    absolute_tolerance: float = 1e-9
-    delta_initial: float = 1.0  # Dog-Leg initial trust region (thesis: 1)
-    covariance: str = "schur"  # "schur", "gtsam" or "none"
-    min_poses_per_led: int = 2  # LEDs seen from fewer distinct poses are flagged
-    flag_sigma_m: float = 0.5e-3  # LEDs with a larger 1-sigma (any axis) are flagged
-    max_indeterminate_retries: int = 20
-
-    def __post_init__(self) -> None:
-        checks = (
-            ("bar", BAR_MODES),
-            ("optimizer", OPTIMIZERS),
-            ("robust", ROBUST_KINDS),
-            ("gauge", GAUGES),
-            ("covariance", (*METHODS, "none")),
+# -- 1. graph -------------------------------------------------------------------------------------
+def build_graph(
+    data: CampaignData,
+    options: CalibrationOptions,
+    cameras: ViewCameras,
+    used: np.ndarray,
+    recovery: Recovery,
+) -> tuple[gtsam.NonlinearFactorGraph, np.ndarray]:
+    """(graph, LED ids with a used sighting) of the sightings ``used`` (N,) (module docstring),
+    with the priors ``recovery`` added to indeterminate variables in earlier passes."""
+    seen = np.unique(data.led_id[used])
+    g = G.sighting_factors(data, cameras, used, options.robust, options.robust_threshold)
+    g.push_back(G.led_prior_factors(data, seen, options.led_prior_sigma_m))
+    g.push_back(
+        G.pose_prior_factors(
+            data, options.pose_prior_sigma_rot_rad, options.pose_prior_sigma_trans_m
         )
-        for name, allowed in checks:
-            if getattr(self, name) not in allowed:
-                raise ValueError(
-                    f"CalibrationOptions.{name}: {getattr(self, name)!r} not in {allowed}"
-                )
-        positive = (
-            "robust_threshold",
-            "led_prior_sigma_m",
-            "pose_prior_sigma_rot_rad",
-            "pose_prior_sigma_trans_m",
-            "bar_sigma_rot_rad",
-            "bar_sigma_trans_m",
-            "delta_initial",
-            "flag_sigma_m",
+    )
+    if options.gauge == "first-pose":
+        g.push_back(G.first_pose_gauge(data))
+    if options.bar == "constrained":
+        g.push_back(
+            G.constrained_bar_factors(
+                data,
+                options.bar_sigma_rot_rad,
+                options.bar_sigma_trans_m,
+                options.bar_range_sigma_m,
+            )
         )
-        for name in positive:
-            if not getattr(self, name) > 0:
-                raise ValueError(f"CalibrationOptions.{name} must be > 0")
-        if self.reject_sigma is not None and self.reject_sigma < 0:
-            raise ValueError("CalibrationOptions.reject_sigma must be >= 0 (0: no rejection)")
-        if self.max_iterations < 1:
-            raise ValueError("CalibrationOptions.max_iterations must be >= 1")
+    g.push_back(recovery.factors_for(set(seen.tolist())))
+    return g, seen
 
 
+# -- 2.-3. solve, reject, solve again --------------------------------------------------------------
 @dataclass(frozen=True)
-class IterationRecord:
-    """Cost after one optimizer iteration (iteration 0: the starting cost of that pass)."""
+class Rejection:
+    """Sightings to remove after a pass: ``bad`` (N,) bool, their records, the threshold used
+    (in sigma) and the robust spread of the whitened residuals it came from."""
 
-    solve_pass: int  # 0 first solve, 1 after rejection, ...
-    iteration: int
-    error: float  # GTSAM cost ½ Σ ‖whitened‖²
-    elapsed_s: float
-
-
-@dataclass(frozen=True)
-class RemovedSighting:
-    sighting_id: int
-    pose_id: int
-    led_id: int
-    view: int
-    whitened: tuple[float, float]
-    reason: str
-
-
-@dataclass(frozen=True)
-class CalibrationSummary:
-    """What happened and whether the result can be used (``usable``, ``reasons``)."""
-
-    usable: bool
-    reasons: tuple[str, ...]
-    bar: str
-    optimizer: str
-    gauge: str
-    initial_error: float
-    final_error: float
-    iterations: int  # over all passes
-    termination: str
-    n_sightings: int
-    n_used: int
-    n_removed: int
-    n_leds: int
-    n_leds_seen: int
-    n_flagged: int
-    whitened_rms: float  # RMS of the whitened residuals of the used sightings (1 if consistent)
-    bar_scale: float | None  # eta from the bar (before it is applied)
-    bar_scale_applied: bool
-    bar_max_m: float | None  # after calibration (and scaling)
-    bar_rms_m: float | None
-    bar_max_initial_m: float | None  # with the initial poses
-    runtime_s: dict[str, float] = field(default_factory=dict)
-
-
-@dataclass(frozen=True)
-class CalibrationResult:
-    """Calibrated map and poses in the ceiling frame (SPEC §1), with diagnostics."""
-
-    options: CalibrationOptions
-    summary: CalibrationSummary
-    leds: np.ndarray  # (n, 3) m
-    led_cov: np.ndarray  # (n, 3, 3) m², in the ceiling frame (its definition's uncertainty in)
-    led_cov_shape: np.ndarray  # (n, 3, 3) m², relative to the best rigid fit (NaN: not seen)
-    led_seen: np.ndarray  # (n,) bool: had at least one used sighting
-    led_flags: dict[int, str]  # LED id -> why it is flagged
-    R: np.ndarray  # (P, 3, 3) world_from_head
-    t: np.ndarray  # (P, 3)
-    bar_translations: dict[int, np.ndarray]  # constrained bar: T(k), station-0 head frame
-    residuals: np.ndarray  # (N, 2) normalized units, at the solution (NaN: never used)
-    used: np.ndarray  # (N,) bool
+    bad: np.ndarray
     removed: tuple[RemovedSighting, ...]
-    history: tuple[IterationRecord, ...]
-    bar_initial: BarMetric
-    bar_final: BarMetric
-    frame_R: np.ndarray  # ceiling frame of the solution: p_W = frame_R^T (p - frame_o), then ·eta
-    frame_o: np.ndarray
-    scale: float  # eta applied (1 if none)
-    scale_sigma: float | None = None  # 1-sigma of eta (free bar with covariances), propagated
-    frame_cov: np.ndarray | None = None  # (6, 6) frame vs shape [origin m, axes rad] (frame.py)
+    threshold: float
+    spread: float
+
+
+def reject_outliers(
+    data: CampaignData,
+    residuals: np.ndarray,
+    depth: np.ndarray,
+    used: np.ndarray,
+    reject_sigma: float,
+) -> Rejection:
+    """The used sightings whose whitened |residual| exceeds ``reject_sigma`` times
+    max(1, 1.4826 median |w|) on either axis, or whose LED is behind the camera."""
+    w = np.abs(residuals / data.sigma)
+    # the threshold is reject_sigma sigmas, or as many robust standard deviations of the
+    # whitened residuals when they are wider than N(0, 1) (a model that does not fit, e.g.
+    # the constrained bar on a real bar, must not lose most of its sightings)
+    spread = 1.4826 * float(np.median(w[used])) if np.any(used) else 1.0
+    threshold = reject_sigma * max(1.0, spread)
+    bad = used & ((np.max(w, axis=1) > threshold) | (depth <= 0))
+    removed = []
+    for n in np.flatnonzero(bad):
+        reason = (
+            "behind the camera"
+            if depth[n] <= 0
+            else f"whitened residual {np.max(w[n]):.1f} > {threshold:.3g} sigma"
+        )
+        removed.append(
+            RemovedSighting(
+                int(data.sighting_ids[n]),
+                int(data.pose_ids[data.pose_index[n]]),
+                int(data.led_id[n]),
+                int(data.view[n]),
+                (
+                    float(residuals[n, 0] / data.sigma[n, 0]),
+                    float(residuals[n, 1] / data.sigma[n, 1]),
+                ),
+                reason,
+                int(n),
+            )
+        )
+    return Rejection(bad, tuple(removed), threshold, spread)
+
+
+@dataclass(frozen=True)
+class BundleAdjustment:
+    """The solution in the solver's gauge after the last pass: the graph (with any added
+    priors) and values it was solved with, poses R (P, 3, 3), t (P, 3), LEDs (n, 3) (nominal
+    where unseen), the LEDs seen, bar translations {(o, s): T}, per-sighting residuals (N, 2)
+    and depths (N,) at the solution, the used mask, the removals, every pass's record."""
+
+    graph: gtsam.NonlinearFactorGraph
+    values: gtsam.Values
+    R: np.ndarray
+    t: np.ndarray
+    leds: np.ndarray
+    seen: np.ndarray
+    bar_translations: dict[tuple[int, int], np.ndarray]
+    residuals: np.ndarray
+    depth: np.ndarray
+    used: np.ndarray
+    removed: tuple[RemovedSighting, ...]
+    passes: tuple[PassResult, ...]
+    flags: dict[int, str]
 
     @property
-    def led_sigma_shape(self) -> np.ndarray:
-        """(n, 3) 1-sigma per axis relative to the best rigid fit (m): the map's shape, free of
-        the frame definition; LEDs without a sighting get their ceiling-frame sigma (prior)."""
-        d = np.einsum("nii->ni", self.led_cov_shape)
-        d = np.where(np.isfinite(d), d, np.einsum("nii->ni", self.led_cov))
-        return np.sqrt(np.maximum(d, 0.0))
-
-    @property
-    def frame_sigma(self) -> tuple[np.ndarray, np.ndarray] | None:
-        """(origin 1-sigma (3,) m, axes 1-sigma (3,) rad) of the ceiling frame's definition
-        (LED 0, first row, first column) relative to the map's shape, on the ceiling axes
-        (``frame.frame_relative_covariance``); None without covariances."""
-        if self.frame_cov is None:
-            return None
-        s = np.sqrt(np.maximum(np.diag(self.frame_cov), 0.0))
-        return s[:3], s[3:]
-
-    @property
-    def led_sigma(self) -> np.ndarray:
-        """(n, 3) 1-sigma per axis, m."""
-        return np.sqrt(np.maximum(np.einsum("nii->ni", self.led_cov), 0.0))
+    def history(self) -> tuple[IterationRecord, ...]:
+        return tuple(r for p in self.passes for r in p.records)
 
 
-_SYMBOL_RE = re.compile(r"Symbol:\s*([A-Za-z])(\d+)")
-
-
-def indeterminate_key(message: str) -> int | None:
-    """The key GTSAM names in an indeterminate-system error message, if any."""
-    m = _SYMBOL_RE.search(message)
-    return gtsam.symbol(m.group(1), int(m.group(2))) if m else None
-
-
-def _optimizer(graph, values, options: CalibrationOptions):
-    if options.optimizer == "dogleg":
-        params = gtsam.DoglegParams()
-        params.setDeltaInitial(options.delta_initial)
-    else:
-        params = gtsam.LevenbergMarquardtParams()
-    params.setRelativeErrorTol(options.relative_tolerance)
-    params.setAbsoluteErrorTol(options.absolute_tolerance)
-    params.setMaxIterations(options.max_iterations)
-    if options.optimizer == "dogleg":
-        return gtsam.DoglegOptimizer(graph, values, params)
-    return gtsam.LevenbergMarquardtOptimizer(graph, values, params)
-
-
-def _iterate(graph, values, options, solve_pass, t0, progress) -> tuple[gtsam.Values, list, str]:
-    """Run the optimizer one iteration at a time; returns (values, records, termination)."""
-    opt = _optimizer(graph, values, options)
-    err = graph.error(values)
-    records = [IterationRecord(solve_pass, 0, err, time.perf_counter() - t0)]
-    if progress:
-        progress(f"solve {solve_pass}", 0, err)
-    termination = f"maximum iterations ({options.max_iterations})"
-    for it in range(1, options.max_iterations + 1):
-        opt.iterate()
-        new = opt.error()
-        records.append(IterationRecord(solve_pass, it, new, time.perf_counter() - t0))
-        if progress:
-            progress(f"solve {solve_pass}", it, new)
-        if new > err * (1 + 1e-12):
-            termination = "cost increased: stopped"
-            break
-        if gtsam.checkConvergence(
-            options.relative_tolerance, options.absolute_tolerance, 0.0, err, new
-        ):
-            termination = "converged (relative or absolute cost decrease below tolerance)"
-            err = new
-            break
-        err = new
-    return opt.values(), records, termination
-
-
-def _solve_with_recovery(
-    graph, values, data, options, solve_pass, t0, progress, flags, extra
-) -> tuple[gtsam.Values, list, str]:
-    """``_iterate``, adding a prior to whatever variable GTSAM reports as indeterminate."""
-    for _ in range(options.max_indeterminate_retries + 1):
-        try:
-            return _iterate(graph, values, options, solve_pass, t0, progress)
-        except RuntimeError as exc:
-            key = indeterminate_key(str(exc))
-            if key is None:
-                raise
-            kind, index = keys.parse(key)
-            if kind == "led":
-                sigma = min(options.led_prior_sigma_m, LED_PRIOR_SIGMA_M)
-                f = led_prior(key, data.nominal_leds[index], sigma)
-                graph.add(f)
-                extra.add(f)
-                flags[index] = "indeterminate: held by an added prior at the nominal position"
-            elif kind == "pose":
-                for f in pose_prior(
-                    key,
-                    G.to_pose3(data.initial_R[index], data.initial_t[index]),
-                    options.pose_prior_sigma_rot_rad / 10,
-                    options.pose_prior_sigma_trans_m / 10,
-                ):
-                    graph.add(f)
-                    extra.add(f)
-            elif kind == "bar":
-                f = gtsam.PriorFactorPoint3(
-                    key, values.atPoint3(key), gtsam.noiseModel.Isotropic.Sigma(3, 1e-3)
-                )
-                graph.add(f)
-                extra.add(f)
-            else:
-                raise
-            if progress:
-                progress(f"indeterminate {keys.describe(key)}: prior added, retrying", 0, 0.0)
-    raise RuntimeError("calibration: too many indeterminate variables (see the flagged LEDs)")
-
-
-def _extract(values, data, led_ids, R_prev, t_prev, leds_prev):
-    R = R_prev.copy()
-    t = t_prev.copy()
-    leds = leds_prev.copy()
+def _extract(values: gtsam.Values, data: CampaignData, seen, R, t, leds):
+    """Poses and seen LEDs read from ``values`` into copies of (R, t, leds)."""
+    R, t, leds = R.copy(), t.copy(), leds.copy()
     for i in range(data.n_poses):
         p = values.atPose3(keys.X(i))
         R[i] = p.rotation().matrix()
         t[i] = p.translation()
-    for j in led_ids:
+    for j in seen:
         leds[int(j)] = values.atPoint3(keys.L(int(j)))
     return R, t, leds
 
 
-def calibrate(
+def bundle_adjust(
     data: CampaignData,
-    options: CalibrationOptions | None = None,
-    progress: Progress | None = None,
-) -> CalibrationResult:
-    """Calibrate the ceiling of ``data`` (see module docstring). ``progress(stage, it, cost)``
-    is called after every iteration."""
-    options = options or CalibrationOptions()
-    t_start = time.perf_counter()
-    runtime: dict[str, float] = {}
+    options: CalibrationOptions,
+    progress: Progress | None,
+    t_start: float,
+    runtime: dict[str, float],
+) -> BundleAdjustment:
+    """Stages 1-3: build, solve, reject, solve again (timings into ``runtime``)."""
     cameras = view_cameras(data.head)
     used = np.ones(data.n_sightings, dtype=bool)
-    flags: dict[int, str] = {}
-    extra = gtsam.NonlinearFactorGraph()
-    T_init = G.initial_bar_translations(data) if options.bar == "constrained" else {}
+    recovery = Recovery()
     R, t, leds = data.initial_R.copy(), data.initial_t.copy(), data.nominal_leds.copy()
-    T_est = dict(T_init)
-    history: list[IterationRecord] = []
+    T_est = G.initial_bar_translations(data) if options.bar == "constrained" else {}
+    passes: list[PassResult] = []
     removed: list[RemovedSighting] = []
-    terminations = []
-    initial_error = None
-
-    def build(used_mask):
-        seen = np.unique(data.led_id[used_mask])
-        g = G.sighting_factors(data, cameras, used_mask, options.robust, options.robust_threshold)
-        g.push_back(G.led_prior_factors(data, seen, options.led_prior_sigma_m))
-        g.push_back(
-            G.pose_prior_factors(
-                data, options.pose_prior_sigma_rot_rad, options.pose_prior_sigma_trans_m
-            )
-        )
-        if options.gauge == "first-pose":
-            g.push_back(G.first_pose_gauge(data))
-        if options.bar == "constrained":
-            g.push_back(
-                G.constrained_bar_factors(
-                    data,
-                    options.bar_sigma_rot_rad,
-                    options.bar_sigma_trans_m,
-                    options.bar_range_sigma_m,
-                )
-            )
-        for f in range(extra.size()):
-            if all(values_keys_ok(k, seen) for k in extra.at(f).keys()):
-                g.add(extra.at(f))
-        return g, seen
-
-    def values_keys_ok(key, seen):
-        kind, idx = keys.parse(key)
-        return kind != "led" or idx in set(seen.tolist())
-
-    solve_pass = 0
-    while True:
+    for n_pass in range(2):  # the first solve, then at most one after rejection
         t0 = time.perf_counter()
-        graph, seen = build(used)
+        graph, seen = build_graph(data, options, cameras, used, recovery)
         values = G.initial_values(data, seen, R, t, leds, T_est)
-        runtime[f"build_{solve_pass}"] = time.perf_counter() - t0
+        runtime[f"build_{n_pass}"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        values, records, termination = _solve_with_recovery(
-            graph, values, data, options, solve_pass, t_start, progress, flags, extra
-        )
-        runtime[f"optimize_{solve_pass}"] = time.perf_counter() - t0
-        if initial_error is None:
-            initial_error = records[0].error
-        history.extend(records)
-        terminations.append(termination)
+        result = solve_pass(graph, values, data, options, n_pass, t_start, progress, recovery)
+        runtime[f"optimize_{n_pass}"] = time.perf_counter() - t0
+        passes.append(result)
+        values = result.values
         R, t, leds = _extract(values, data, seen, R, t, leds)
-        for k in T_est:
-            T_est[k] = values.atPoint3(keys.T(k))
+        T_est = {k: values.atPoint3(keys.T(*k)) for k in T_est}
         res, depth = sighting_residuals(data, R, t, leds)
-        if not options.reject_sigma or solve_pass >= 1:
+        if not options.reject_sigma or n_pass >= 1:
             break
-        w = np.abs(res / data.sigma)
-        # the threshold is reject_sigma sigmas, or as many robust standard deviations of the
-        # whitened residuals when they are wider than N(0, 1) (a model that does not fit, e.g.
-        # the constrained bar on a real bar, must not lose most of its sightings)
-        spread = 1.4826 * float(np.median(w[used])) if np.any(used) else 1.0
-        threshold = options.reject_sigma * max(1.0, spread)
-        bad = used & ((np.max(w, axis=1) > threshold) | (depth <= 0))
-        if not np.any(bad):
+        rejection = reject_outliers(data, res, depth, used, options.reject_sigma)
+        if not np.any(rejection.bad):
             break
-        for n in np.flatnonzero(bad):
-            reason = (
-                "behind the camera"
-                if depth[n] <= 0
-                else f"whitened residual {np.max(w[n]):.1f} > {threshold:.3g} sigma"
-            )
-            removed.append(
-                RemovedSighting(
-                    int(data.sighting_ids[n]),
-                    int(data.pose_ids[data.pose_index[n]]),
-                    int(data.led_id[n]),
-                    int(data.view[n]),
-                    (float(res[n, 0] / data.sigma[n, 0]), float(res[n, 1] / data.sigma[n, 1])),
-                    reason,
-                )
-            )
-        used &= ~bad
-        solve_pass += 1
-    final_error = history[-1].error
-    residuals = np.where(used[:, None], res, np.nan) if data.n_sightings else res
+        removed.extend(rejection.removed)
+        used = used & ~rejection.bad
+    return BundleAdjustment(
+        graph,
+        values,
+        R,
+        t,
+        leds,
+        seen,
+        {k: np.asarray(v) for k, v in T_est.items()},
+        res,
+        depth,
+        used,
+        tuple(removed),
+        tuple(passes),
+        recovery.flags,
+    )
 
-    # covariances in the solver's gauge
-    t0 = time.perf_counter()
+
+# -- 4. covariances and flags ---------------------------------------------------------------------
+@dataclass(frozen=True)
+class Covariances:
+    """(n, 3, 3) LED covariances in the solver's gauge (m²; the prior's where unseen) and the
+    Schur information they came from (None with ``covariance='gtsam'`` or ``'none'``)."""
+
+    cov: np.ndarray
+    info: LedInformation | None
+
+
+def led_covariances(
+    ba: BundleAdjustment, data: CampaignData, options: CalibrationOptions
+) -> Covariances:
+    """Stage 4: marginal covariance of every seen LED (``options.covariance``)."""
     cov = np.tile(np.eye(3) * options.led_prior_sigma_m**2, (data.n_leds, 1, 1))
     info = None
-    if options.covariance == "schur" and len(seen):
-        info = led_information(graph, values)
+    if options.covariance == "schur" and len(ba.seen):
+        info = led_information(ba.graph, ba.values)
         cov[info.seen] = info.marginals()
-    elif options.covariance == "gtsam" and len(seen):
-        cov[seen] = led_covariances_gtsam(graph, values, seen)
-    runtime["covariance"] = time.perf_counter() - t0
+    elif options.covariance == "gtsam" and len(ba.seen):
+        cov[ba.seen] = led_covariances_gtsam(ba.graph, ba.values, ba.seen)
+    return Covariances(cov, info)
 
-    # flags
-    led_seen = np.zeros(data.n_leds, dtype=bool)
-    led_seen[seen] = True
+
+def flag_leds(
+    data: CampaignData,
+    used: np.ndarray,
+    led_seen: np.ndarray,
+    cov: np.ndarray,
+    options: CalibrationOptions,
+    flags: dict[int, str],
+) -> dict[int, str]:
+    """{LED id: why} of the LEDs to distrust (sorted), added to ``flags`` (the solver's): unseen,
+    seen from fewer than ``min_poses_per_led`` poses, or 1-sigma above ``flag_sigma_m``."""
+    flags = dict(flags)
     pairs = np.unique(np.stack([data.led_id[used], data.pose_index[used]], axis=1), axis=0)
     n_poses_per_led = (
         np.bincount(pairs[:, 0], minlength=data.n_leds)
@@ -466,84 +330,174 @@ def calibrate(
             flags[j] = (
                 f"1-sigma {1e3 * np.sqrt(np.max(np.diag(cov[j]))):.2f} mm above the flag limit"
             )
+    return dict(sorted(flags.items()))
 
-    # ceiling frame, then the bar scale about its origin
-    bar_initial = bar_metric(data, data.initial_t)
-    Rc, o = ceiling_frame(leds, data.layout)
-    leds_c = (leds - o) @ Rc
-    R_c = np.einsum("ji,njk->nik", Rc, R)
-    t_c = (t - o) @ Rc
-    t0 = time.perf_counter()
-    cov_c = ceiling_frame_covariance(leds, data.layout, cov, info)
-    frame_cov = None if info is None else frame_relative_covariance(leds, data.layout, cov, info)
+
+# -- 5. ceiling frame -----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class FramedSolution:
+    """The solution in the map's ceiling frame: LEDs (n, 3), poses R (P, 3, 3), t (P, 3); the
+    frame (p_c = frame_R^T (p - frame_o)); LED covariances with the frame definition's
+    uncertainty (n, 3, 3), after the best rigid fit (NaN: unseen or no Schur information), and
+    the frame's own (6, 6) (None without Schur information). m, m²."""
+
+    leds: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    frame_R: np.ndarray
+    frame_o: np.ndarray
+    led_cov: np.ndarray
+    led_cov_shape: np.ndarray
+    frame_cov: np.ndarray | None
+
+
+def express_in_ceiling_frame(
+    ba: BundleAdjustment, covs: Covariances, data: CampaignData
+) -> FramedSolution:
+    """Stage 5 (module docstring)."""
+    Rc, o = ceiling_frame(ba.leds, data.layout)
+    leds_c = (ba.leds - o) @ Rc
+    R_c = np.einsum("ji,njk->nik", Rc, ba.R)
+    t_c = (ba.t - o) @ Rc
+    cov_c = ceiling_frame_covariance(ba.leds, data.layout, covs.cov, covs.info)
+    frame_cov = None
     cov_shape = np.full((data.n_leds, 3, 3), np.nan)
-    if info is not None:
-        cov_shape[info.seen] = rigid_aligned_covariance(leds, cov, info, Rc)
-    runtime["frame_covariance"] = time.perf_counter() - t0
-    bar_before = bar_metric(data, t_c)
-    eta = bar_before.scale_factor()
-    scale = 1.0
-    scale_sigma = None
-    if options.bar == "free" and eta is not None:
-        scale = eta
-        t0 = time.perf_counter()
-        if info is not None:  # eta is an estimate too: propagate it (frame.py)
-            g = pose_translation_functional(info, R, scale_factor_gradient(data, t))
-            c_seen, var_eta = info.led_cross_pose_functional(g)
-            scale_sigma = math.sqrt(max(var_eta, 0.0))
-            c = np.zeros((data.n_leds, 3))
-            c[info.seen] = c_seen
-            cov_c = scaled_covariance(
-                cov_c, leds_c, ceiling_frame_cross(leds, data.layout, c), var_eta, scale
-            )
-            d_s, q_s = rigid_aligned_cross(leds, info, c_seen, Rc)
-            cov_shape[info.seen] = scaled_covariance(cov_shape[info.seen], q_s, d_s, var_eta, scale)
-            frame_cov = frame_relative_covariance(
-                leds, data.layout, cov, info, (scale, c_seen, var_eta)
-            )
-        else:
-            cov_c = cov_c * scale**2
-            cov_shape = cov_shape * scale**2
-        runtime["frame_covariance"] += time.perf_counter() - t0
-        leds_c = leds_c * scale
-        t_c = t_c * scale
-    bar_final = bar_metric(data, t_c)
-    runtime["total"] = time.perf_counter() - t_start
+    if covs.info is not None:
+        frame_cov = frame_relative_covariance(ba.leds, data.layout, covs.cov, covs.info)
+        cov_shape[covs.info.seen] = rigid_aligned_covariance(ba.leds, covs.cov, covs.info, Rc)
+    return FramedSolution(leds_c, R_c, t_c, Rc, o, cov_c, cov_shape, frame_cov)
 
-    whitened = residuals[used] / data.sigma[used] if np.any(used) else np.zeros((0, 2))
-    w_rms = float(np.sqrt(np.mean(whitened**2))) if whitened.size else float("nan")
-    reasons = []
-    if not terminations[-1].startswith("converged"):
-        reasons.append(f"optimizer did not converge: {terminations[-1]}")
-    if not np.isfinite(w_rms):
-        reasons.append("no sighting used")
-    elif w_rms > 2.0:
-        reasons.append(
-            f"whitened residual RMS {w_rms:.2f} > 2: the model or the sigmas do not fit the data"
+
+# -- 6. bar scale ---------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ScaledSolution:
+    """The framed solution after the bar scale (``framed`` unchanged when not applied): the
+    metric before scaling, eta applied (1 if none), its 1-sigma (free bar with Schur
+    information; None otherwise)."""
+
+    framed: FramedSolution
+    bar_before: BarMetric
+    scale: float
+    scale_sigma: float | None
+
+
+def _bar_metric(data: CampaignData, R: np.ndarray, t: np.ndarray) -> BarMetric:
+    return bar_metric(R, t, data.bar_position, data.station, data.orientation_deg, data.bar_lengths)
+
+
+def apply_bar_scale(
+    framed: FramedSolution,
+    ba: BundleAdjustment,
+    covs: Covariances,
+    data: CampaignData,
+    options: CalibrationOptions,
+) -> ScaledSolution:
+    """Stage 6 (module docstring): free bar only, and only with bar pairs."""
+    bar_before = _bar_metric(data, framed.R, framed.t)
+    eta = bar_before.scale_factor()
+    if options.bar != "free" or eta is None:
+        return ScaledSolution(framed, bar_before, 1.0, None)
+    info, scale, scale_sigma = covs.info, eta, None
+    cov_c, cov_shape, frame_cov = framed.led_cov, framed.led_cov_shape, framed.frame_cov
+    if info is not None:  # eta is an estimate too: propagate it (frame.py)
+        g = pose_translation_functional(info, ba.R, bar_before.scale_factor_gradient(ba.t))
+        c_seen, var_eta = info.led_cross_pose_functional(g)
+        scale_sigma = math.sqrt(max(var_eta, 0.0))
+        c = np.zeros((data.n_leds, 3))
+        c[info.seen] = c_seen
+        cov_c = scaled_covariance(
+            cov_c, framed.leds, ceiling_frame_cross(ba.leds, data.layout, c), var_eta, scale
         )
-    if data.n_sightings and len(removed) > 0.05 * data.n_sightings:
-        reasons.append(f"{len(removed)} sightings rejected (> 5 %)")
-    if not np.all(np.isfinite(leds_c)) or not np.all(np.isfinite(cov_c)):
+        d_s, q_s = rigid_aligned_cross(ba.leds, info, c_seen, framed.frame_R)
+        cov_shape = cov_shape.copy()
+        cov_shape[info.seen] = scaled_covariance(cov_shape[info.seen], q_s, d_s, var_eta, scale)
+        frame_cov = frame_relative_covariance(
+            ba.leds, data.layout, covs.cov, info, (scale, c_seen, var_eta)
+        )
+    else:
+        cov_c = cov_c * scale**2
+        cov_shape = cov_shape * scale**2
+    scaled = FramedSolution(
+        framed.leds * scale,
+        framed.R,
+        framed.t * scale,
+        framed.frame_R,
+        framed.frame_o,
+        cov_c,
+        cov_shape,
+        frame_cov,
+    )
+    return ScaledSolution(scaled, bar_before, scale, scale_sigma)
+
+
+# -- 7. summary -----------------------------------------------------------------------------------
+def usability(
+    termination: str,
+    whitened_rms: float,
+    n_removed: int,
+    n_sightings: int,
+    finite: bool,
+) -> tuple[bool, tuple[str, ...]]:
+    """(usable, reasons): the last pass converged, the whitened residual RMS is at most
+    ``WHITENED_RMS_LIMIT`` (the sigmas fit), at most ``REJECTED_FRACTION_LIMIT`` of the
+    sightings were rejected, and every estimate is finite."""
+    reasons = []
+    if not termination.startswith("converged"):
+        reasons.append(f"optimizer did not converge: {termination}")
+    if not np.isfinite(whitened_rms):
+        reasons.append("no sighting used")
+    elif whitened_rms > WHITENED_RMS_LIMIT:
+        reasons.append(
+            f"whitened residual RMS {whitened_rms:.2f} > {WHITENED_RMS_LIMIT:g}: the model or "
+            "the sigmas do not fit the data"
+        )
+    if n_sightings and n_removed > REJECTED_FRACTION_LIMIT * n_sightings:
+        reasons.append(f"{n_removed} sightings rejected (> {100 * REJECTED_FRACTION_LIMIT:g} %)")
+    if not finite:
         reasons.append("non-finite estimate")
     usable = not reasons
     if usable:
         reasons.append("converged; residuals consistent with the sigmas")
-    summary = CalibrationSummary(
+    return usable, tuple(reasons)
+
+
+def summarize(
+    data: CampaignData,
+    options: CalibrationOptions,
+    ba: BundleAdjustment,
+    residuals: np.ndarray,
+    final: FramedSolution,
+    led_seen: np.ndarray,
+    n_flagged: int,
+    bar_initial: BarMetric,
+    bar_final: BarMetric,
+    eta: float | None,
+    runtime: dict[str, float],
+) -> CalibrationSummary:
+    """Stage 7: what happened and whether the result can be used."""
+    used = ba.used
+    whitened = residuals[used] / data.sigma[used] if np.any(used) else np.zeros((0, 2))
+    w_rms = float(np.sqrt(np.mean(whitened**2))) if whitened.size else float("nan")
+    finite = bool(np.all(np.isfinite(final.leds)) and np.all(np.isfinite(final.led_cov)))
+    terminations = [p.termination for p in ba.passes]
+    usable, reasons = usability(terminations[-1], w_rms, len(ba.removed), data.n_sightings, finite)
+    history = ba.history
+    return CalibrationSummary(
         usable=usable,
-        reasons=tuple(reasons),
+        reasons=reasons,
         bar=options.bar,
         optimizer=options.optimizer,
         gauge=options.gauge,
-        initial_error=float(initial_error),
-        final_error=float(final_error),
+        initial_error=float(history[0].error),
+        final_error=float(history[-1].error),
         iterations=sum(1 for r in history if r.iteration > 0),
         termination="; ".join(terminations),
         n_sightings=data.n_sightings,
         n_used=int(used.sum()),
-        n_removed=len(removed),
+        n_removed=len(ba.removed),
         n_leds=data.n_leds,
         n_leds_seen=int(led_seen.sum()),
-        n_flagged=len(flags),
+        n_flagged=n_flagged,
         whitened_rms=w_rms,
         bar_scale=eta,
         bar_scale_applied=options.bar == "free" and eta is not None,
@@ -552,26 +506,76 @@ def calibrate(
         bar_max_initial_m=bar_initial.max_m(),
         runtime_s=runtime,
     )
+
+
+# -- all stages -----------------------------------------------------------------------------------
+def calibrate(
+    data: CampaignData,
+    options: CalibrationOptions | None = None,
+    progress: Progress | None = None,
+) -> CalibrationResult:
+    """Calibrate the ceiling of ``data`` (see module docstring). ``progress(stage, it, cost)``
+    is called after every iteration."""
+    options = options or CalibrationOptions()
+    t_start = time.perf_counter()
+    runtime: dict[str, float] = {}
+    ba = bundle_adjust(data, options, progress, t_start, runtime)
+    residuals = (
+        np.where(ba.used[:, None], ba.residuals, np.nan) if data.n_sightings else ba.residuals
+    )
+
+    t0 = time.perf_counter()
+    covs = led_covariances(ba, data, options)
+    runtime["covariance"] = time.perf_counter() - t0
+    led_seen = np.zeros(data.n_leds, dtype=bool)
+    led_seen[ba.seen] = True
+    flags = flag_leds(data, ba.used, led_seen, covs.cov, options, ba.flags)
+
+    bar_initial = _bar_metric(data, data.initial_R, data.initial_t)
+    t0 = time.perf_counter()
+    framed = express_in_ceiling_frame(ba, covs, data)
+    scaled = apply_bar_scale(framed, ba, covs, data, options)
+    runtime["frame_covariance"] = time.perf_counter() - t0
+    final = scaled.framed
+    bar_final = _bar_metric(data, final.R, final.t)
+    runtime["total"] = time.perf_counter() - t_start
+
+    eta = scaled.bar_before.scale_factor()
+    summary = summarize(
+        data,
+        options,
+        ba,
+        residuals,
+        final,
+        led_seen,
+        len(flags),
+        bar_initial,
+        bar_final,
+        eta,
+        runtime,
+    )
     return CalibrationResult(
         options=options,
         summary=summary,
-        leds=leds_c,
-        led_cov=cov_c,
-        led_cov_shape=cov_shape,
+        leds=final.leds,
+        led_cov=final.led_cov,
+        led_cov_shape=final.led_cov_shape,
         led_seen=led_seen,
-        led_flags=dict(sorted(flags.items())),
-        R=R_c,
-        t=t_c,
-        bar_translations={k: np.asarray(v) for k, v in T_est.items()},
+        led_flags=flags,
+        R=final.R,
+        t=final.t,
+        bar_translations=ba.bar_translations,
         residuals=residuals,
-        used=used,
-        removed=tuple(removed),
-        history=tuple(history),
+        used=ba.used,
+        removed=ba.removed,
+        history=ba.history,
         bar_initial=bar_initial,
         bar_final=bar_final,
-        frame_R=Rc,
-        frame_o=o,
-        scale=scale,
-        scale_sigma=scale_sigma,
-        frame_cov=frame_cov,
+        frame_R=final.frame_R,
+        frame_o=final.frame_o,
+        scale=scaled.scale,
+        scale_sigma=scaled.scale_sigma,
+        frame_cov=final.frame_cov,
+        residuals_all=ba.residuals,
+        depth=ba.depth,
     )

@@ -92,90 +92,64 @@ def _map_changes_csv(changes) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hiball_graph.commands.validate import _load_head
     from hiball_graph.dataset import (
         check_truth,
+        dataset_head,
         load_dataset,
         read_ceiling_csv,
         resolve_dataset,
         write_ceiling_csv,
     )
     from hiball_graph.fileio import atomic_write_text
-    from hiball_graph.tracking.common import LedMap, iter_sightings
+    from hiball_graph.tracking.common import LedMap
     from hiball_graph.tracking.evaluate import TruthTrajectory
-    from hiball_graph.tracking.pipeline import make_tracker, summarize_run
-    from hiball_graph.tracking.runner import run_tracker
+    from hiball_graph.tracking.pipeline import track_stream, tracker_options
     from hiball_graph.viz.tracking import plot_errors, plot_latency, write_rrd
 
     meas_dir, truth_dir = resolve_dataset(args.dataset, args.truth)
     ds = load_dataset(meas_dir, expected_kind="trajectory")
-    model, head_src = _load_head(args, ds)
+    model, head_src = dataset_head(ds, args.head)
     ids, xyz, sig = read_ceiling_csv(args.ceiling)
     leds = LedMap.from_ids(ids, xyz, sig)
-    tab = ds.table("trajectory_sightings")
-    if int(tab["led_id"].max()) >= len(leds.positions):
-        raise ValueError(
-            f"{args.ceiling}: the map has {len(leds.positions)} LEDs but the dataset "
-            f"sights LED {int(tab['led_id'].max())}"
-        )
     truth = None
     if truth_dir is not None:
         tds = load_dataset(truth_dir, expected_kind="truth")
         check_truth(tds, ds)
         if tds.has_table("truth_trajectory"):
             truth = TruthTrajectory.from_table(tds.table("truth_trajectory"))
-    opts = {"q_v": args.q_v, "q_omega": args.q_omega}
-    if args.method == "isam2":
-        opts.update(sightings_per_state=args.sightings_per_state, lag_s=args.lag)
-        if args.refine_map:
-            opts.update(refine_map=True)
-        if args.relinearize:
-            opts.update(relinearize=True)
-    else:
-        if args.refine_map:
-            raise ValueError("--refine-map is an iSAM2 option (SCAAT has --autocalibrate)")
-        if args.autocalibrate:
-            opts.update(autocalibrate=True)
-    tracker = make_tracker(args.method, model, leds, **opts)
-    uv = np.column_stack([tab["u"], tab["v"]])
-    result = run_tracker(
-        tracker,
-        iter_sightings(tab["t"], tab["led_id"], tab["view"], uv, tab["sigma"]),
-        progress=True,
-        total=len(uv),
+    opts = tracker_options(
+        args.method,
+        args.q_v,
+        args.q_omega,
+        args.sightings_per_state,
+        args.lag,
+        refine_map=args.refine_map,
+        relinearize=args.relinearize,
+        autocalibrate=args.autocalibrate,
     )
-    duration = float(tab["t"][-1] - tab["t"][0]) if len(uv) else 0.0
-    summary, errors = summarize_run(result, duration, truth)
-    summary = {
-        "method": args.method,
+    names = {
         "dataset": str(meas_dir),
         "ceiling": str(args.ceiling),
         "head": head_src,
         "truth": str(truth_dir) if truth is not None else None,
-        "options": opts,
-        "tracker": dict(tracker.summary().__dict__),
-        **summary,
     }
+    report = track_stream(
+        args.method, model, leds, ds.table("trajectory_sightings"), opts, truth, names, True
+    )
+    result, errors, summary = report.run, report.errors, report.summary
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "poses.csv", _poses_csv(result))
-    atomic_write_text(out / "summary.json", json.dumps(json_safe(summary), indent=2) + "\n")
     extra = []
-    if args.method == "isam2" and args.refine_map:
+    if "map_refinement" in summary:
+        tracker = report.tracker
         atomic_write_text(out / "map_changes.csv", _map_changes_csv(tracker.map_changes))
         ref = tracker.refined_map()
         write_ceiling_csv(
             out / "ceiling_refined.csv", np.arange(len(ref.positions)), ref.positions, ref.sigma
         )
         extra = ["map_changes.csv", "ceiling_refined.csv"]
-        summary["map_refinement"] = {
-            "changes": len(tracker.map_changes),
-            "leds_moved": summary["tracker"]["leds_refined"],
-            "max_move_mm": max(
-                (float(np.linalg.norm(c.delta)) * 1e3 for c in tracker.map_changes), default=0.0
-            ),
-        }
-        atomic_write_text(out / "summary.json", json.dumps(json_safe(summary), indent=2) + "\n")
+    atomic_write_text(out / "summary.json", json.dumps(json_safe(summary), indent=2) + "\n")
     plot_latency(out / "latency.png", result.latency_s, f"{args.method}: latency per sighting")
     if errors is not None:
         plot_errors(
@@ -187,7 +161,6 @@ def run(args: argparse.Namespace) -> int:
             f"{args.method}: error vs truth",
         )
     if not args.no_rrd:
-        tp = truth.at(result.t)[1] if truth is not None and len(result.t) else None
         write_rrd(
             out / "track.rrd",
             leds.positions,
@@ -197,31 +170,15 @@ def run(args: argparse.Namespace) -> int:
             result.t_sighting,
             result.d2,
             result.latency_s,
-            tp,
+            report.truth_positions,
             None if errors is None else np.nan_to_num(errors[0]),
             None if errors is None else np.nan_to_num(errors[1]),
         )
-    lat = summary["latency"]
-    print(
-        f"{args.method}: {summary['sightings']} sightings in {result.wall_s:.1f} s = "
-        f"{result.throughput:.0f} sightings/s (real-time x{summary['real_time_factor']:.2f}); "
-        f"latency p50 {lat['p50_ms']:.3f} / p99 {lat['p99_ms']:.3f} / max {lat['max_ms']:.2f} ms; "
-        f"memory {summary['memory_mb']['start']:.0f} -> {summary['memory_mb']['end']:.0f} MB"
-    )
-    ts = summary["tracker"]
-    print(
-        f"accepted {ts['accepted']}, gated {ts['gated']}, initializations {ts['initializations']}"
-    )
-    if "errors_vs_truth" in summary:
-        e = summary["errors_vs_truth"]
-        print(
-            f"vs truth: position RMS {e['rms_pos_mm']:.3f} mm (max {e['max_pos_mm']:.3f}), "
-            f"orientation RMS {e['rms_rot_deg']:.4f} deg (max {e['max_rot_deg']:.4f})"
-        )
+    print("\n".join(report.lines()))
     print(
         f"wrote {out}/poses.csv, summary.json, latency.png"
         + (", errors.png" if errors is not None else "")
         + ("" if args.no_rrd else ", track.rrd")
         + "".join(f", {x}" for x in extra)
     )
-    return 0 if ts["usable"] else 1
+    return 0 if report.usable else 1

@@ -23,6 +23,7 @@ directory, fsyncs it and renames it into place; ``atomic_write_bytes``/``atomic_
 
 from __future__ import annotations
 
+from hiball_graph.dataset.access import dataset_head, map_sigma_beside, truth_ceiling, truth_poses
 from hiball_graph.dataset.maps import (
     main,
     read_ceiling_csv,
@@ -69,11 +70,15 @@ __all__ = [
     "atomic_write_bytes",
     "atomic_write_text",
     "check_truth",
+    "dataset_head",
     "load_dataset",
     "main",
+    "map_sigma_beside",
     "read_ceiling_csv",
     "resolve_dataset",
     "schema_markdown",
+    "truth_ceiling",
+    "truth_poses",
     "validate_dataset",
     "write_ceiling_csv",
 ]

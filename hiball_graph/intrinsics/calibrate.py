@@ -18,8 +18,8 @@ Residual statistics are per axis in normalized sensor units: rms = sqrt(mean(du^
 The *noise floor* is the RMS the readings' own noise would leave, estimated without truth as
 sqrt(mean(sigma^2)) of the standard errors (a simulation report also computes it from the truth).
 
-Graph keys: this graph has its own variables (lens, sensor, view calibration, axis offset), not
-the X/L symbols of ``hiball_graph.keys``; they are plain integers built only by ``_Keys``.
+Graph keys (``hiball_graph.keys``): this graph has its own variables, ``lens_centre(k)``,
+``sensor_rotation(s)``, ``view_calibration(v)``, ``unc_params(v)`` and ``AXIS_OFFSET``.
 """
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
+from hiball_graph import keys
 from hiball_graph.factors.intrinsics import SightingBatch, revised_factor, unc_factor
 from hiball_graph.geometry import rot_z
 from hiball_graph.head import (
@@ -241,28 +242,6 @@ class IntrinsicsResult:
     reason: str
 
 
-class _Keys:
-    """Integer keys of the intrinsics graph (the only place that makes them)."""
-
-    @staticmethod
-    def lens(k: int) -> int:
-        return 1000 + int(k)
-
-    @staticmethod
-    def sensor(s: int) -> int:
-        return 2000 + int(s)
-
-    @staticmethod
-    def calibration(v: int) -> int:
-        return 3000 + int(v)
-
-    @staticmethod
-    def unc(v: int) -> int:
-        return 4000 + int(v)
-
-    AXIS = 5000
-
-
 def residual_stats(
     residual: np.ndarray, sigma: np.ndarray, views: np.ndarray, distance: np.ndarray
 ) -> ResidualStats:
@@ -365,17 +344,19 @@ def fit_unc(
             init[v] = [start.alpha[v], start.u0[v], start.v0[v], start.roll[v]]
             graph.add(
                 gtsam.PriorFactorVector(
-                    _Keys.unc(v), init[v], gtsam.noiseModel.Isotropic.Sigma(4, 1.0)
+                    keys.unc_params(v), init[v], gtsam.noiseModel.Isotropic.Sigma(4, 1.0)
                 )
             )
-        values.insert(_Keys.unc(v), init[v])
+        values.insert(keys.unc_params(v), init[v])
     for v, batch in _batches(data, with_gradient=False):
         lens, s = VIEW_LENS[v], VIEW_SENSOR[v]
         graph.add(
-            unc_factor(_Keys.unc(v), start.lens_centres[lens], start.sensor_rotations[s], batch)
+            unc_factor(
+                keys.unc_params(v), start.lens_centres[lens], start.sensor_rotations[s], batch
+            )
         )
     result, iters, e0, e1 = _optimize(graph, values, options)
-    x = np.array([result.atVector(_Keys.unc(v)) for v in range(N_VIEWS)])
+    x = np.array([result.atVector(keys.unc_params(v)) for v in range(N_VIEWS)])
     model = HeadModel(
         start.lens_centres,
         start.sensor_rotations,
@@ -441,16 +422,18 @@ def fit_revised(
     lens_noise = gtsam.noiseModel.Isotropic.Sigma(3, options.prior_lens_sigma_m)
     rot_noise = gtsam.noiseModel.Isotropic.Sigma(3, options.prior_rotation_sigma_rad)
     for k in range(N_LENSES):
-        values.insert(_Keys.lens(k), start.lens_centres[k])
-        graph.add(gtsam.PriorFactorPoint3(_Keys.lens(k), start.lens_centres[k], lens_noise))
+        values.insert(keys.lens_centre(k), start.lens_centres[k])
+        graph.add(gtsam.PriorFactorPoint3(keys.lens_centre(k), start.lens_centres[k], lens_noise))
     R_init = np.empty((N_SENSORS, 3, 3))
     for s in range(N_SENSORS):
         views = np.nonzero(VIEW_SENSOR == s)[0]
         roll = _angle_mean(unc.roll[views]) if unc.model == "unc" else 0.0
         R_init[s] = nearest_rotation(rot_z(roll) @ start.sensor_rotations[s])
-        values.insert(_Keys.sensor(s), gtsam.Rot3(R_init[s]))
+        values.insert(keys.sensor_rotation(s), gtsam.Rot3(R_init[s]))
         graph.add(
-            gtsam.PriorFactorRot3(_Keys.sensor(s), gtsam.Rot3(start.sensor_rotations[s]), rot_noise)
+            gtsam.PriorFactorRot3(
+                keys.sensor_rotation(s), gtsam.Rot3(start.sensor_rotations[s]), rot_noise
+            )
         )
     for v in range(N_VIEWS):
         lens, s = VIEW_LENS[v], VIEW_SENSOR[v]
@@ -460,7 +443,7 @@ def fit_revised(
             cal = _linear_calibration(p[m], data.uv[m], start.lens_centres[lens], R_init[s])
         else:
             cal = nominal
-        values.insert(_Keys.calibration(v), gtsam.Cal3_S2(*cal))
+        values.insert(keys.view_calibration(v), gtsam.Cal3_S2(*cal))
         f = 0.5 * (nominal[0] + nominal[1])
         sig = np.array(
             [
@@ -473,14 +456,14 @@ def fit_revised(
         )
         graph.add(
             gtsam.PriorFactorCal3_S2(
-                _Keys.calibration(v),
+                keys.view_calibration(v),
                 gtsam.Cal3_S2(*nominal),
                 gtsam.noiseModel.Diagonal.Sigmas(sig),
             )
         )
     axis_key = None
     if with_axis:
-        axis_key = _Keys.AXIS
+        axis_key = keys.AXIS_OFFSET
         values.insert(axis_key, np.zeros(1))
         graph.add(
             gtsam.PriorFactorVector(
@@ -492,17 +475,19 @@ def fit_revised(
     for v, batch in _batches(data, with_gradient=with_axis):
         graph.add(
             revised_factor(
-                _Keys.lens(VIEW_LENS[v]),
-                _Keys.sensor(VIEW_SENSOR[v]),
-                _Keys.calibration(v),
+                keys.lens_centre(VIEW_LENS[v]),
+                keys.sensor_rotation(VIEW_SENSOR[v]),
+                keys.view_calibration(v),
                 batch,
                 axis_key,
             )
         )
     result, iters, e0, e1 = _optimize(graph, values, options)
-    centres = np.array([result.atPoint3(_Keys.lens(k)) for k in range(N_LENSES)])
-    rotations = np.array([result.atRot3(_Keys.sensor(s)).matrix() for s in range(N_SENSORS)])
-    cals = np.array([result.atCal3_S2(_Keys.calibration(v)).vector() for v in range(N_VIEWS)])
+    centres = np.array([result.atPoint3(keys.lens_centre(k)) for k in range(N_LENSES)])
+    rotations = np.array(
+        [result.atRot3(keys.sensor_rotation(s)).matrix() for s in range(N_SENSORS)]
+    )
+    cals = np.array([result.atCal3_S2(keys.view_calibration(v)).vector() for v in range(N_VIEWS)])
     delta = float(result.atVector(axis_key)[0]) if with_axis else None
     desc = "revised model (thesis eq. 5.11) from goniometer readings" + (
         f"; goniometer axis offset {delta * 1e3:.4f} mm estimated" if with_axis else ""
@@ -586,10 +571,13 @@ def calibrate_intrinsics(
         try:
             marg = gtsam.Marginals(graph, values)
             centre_sigma = np.array(
-                [np.sqrt(np.diag(marg.marginalCovariance(_Keys.lens(k)))) for k in range(N_LENSES)]
+                [
+                    np.sqrt(np.diag(marg.marginalCovariance(keys.lens_centre(k))))
+                    for k in range(N_LENSES)
+                ]
             )
             if delta is not None:
-                delta_sigma = float(np.sqrt(marg.marginalCovariance(_Keys.AXIS)[0, 0]))
+                delta_sigma = float(np.sqrt(marg.marginalCovariance(keys.AXIS_OFFSET)[0, 0]))
         except RuntimeError:
             centre_sigma = None
     d = 0.0 if delta is None else delta

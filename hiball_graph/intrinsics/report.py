@@ -6,8 +6,12 @@
   generalize to a distance they were not fitted at, which is what tracking needs.
 - ``table57_markdown`` / ``per_view_markdown``: the tables of the report (per-axis RMS, sensor
   units, and in units of the noise floor).
+- ``intrinsics_report``: the whole report of ``hiball intrinsics`` (``IntrinsicsReport``: the
+  Markdown, ``summary.json``'s dictionary, the residuals the plots need).
 
-No truth here: comparisons with a truth dataset belong to the command that names it.
+Truth: the estimator never sees it. A simulation's truth (``IntrinsicsTruth``: the true head,
+axis offset and noise-free readings), built by the caller that names the truth dataset, is only
+compared with (``truth_section``).
 """
 
 from __future__ import annotations
@@ -17,7 +21,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from hiball_graph.head import N_VIEWS, VIEWS
+from hiball_graph.geometry import angle_between_rotations
+from hiball_graph.head import N_VIEWS, VIEWS, HeadModel
 from hiball_graph.intrinsics.calibrate import (
     MODELS,
     GoniometerData,
@@ -30,10 +35,14 @@ from hiball_graph.intrinsics.calibrate import (
 
 __all__ = [
     "HoldoutResult",
+    "IntrinsicsReport",
+    "IntrinsicsTruth",
     "compare_models",
     "distance_holdout",
+    "intrinsics_report",
     "per_view_markdown",
     "table57_markdown",
+    "truth_section",
 ]
 
 _LABELS = {
@@ -148,3 +157,163 @@ def per_view_markdown(results: dict[str, IntrinsicsResult]) -> str:
         lens, sensor = VIEWS[v]
         lines.append(f"| {v} ({lens}→{sensor}) | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+@dataclass(frozen=True)
+class IntrinsicsTruth:
+    """A simulation's truth, for comparison only: the true head model, the goniometer's true
+    axis offset (m) and the noise-free (distorted) measurement of every reading (N, 2)."""
+
+    head: HeadModel
+    axis_offset_m: float
+    clean_uv: np.ndarray
+
+
+def truth_section(
+    result: IntrinsicsResult, data: GoniometerData, truth: IntrinsicsTruth
+) -> tuple[str, dict, float]:
+    """(Markdown, JSON fields, noise RMS) of the errors against the truth: lens centres and
+    sensor rotations (revised model), axis offset, and the RMS of the noise itself (measured -
+    noise-free)."""
+    true_model, delta_true = truth.head, truth.axis_offset_m
+    true_floor = float(np.sqrt(np.mean((data.uv - truth.clean_uv) ** 2)))
+    out: dict = {"noise_rms_truth": true_floor, "axis_offset_true_m": delta_true}
+    lines = ["## Against the simulation truth", ""]
+    if result.head.model == "revised":
+        err = result.head.lens_centres - true_model.lens_centres
+        rot = angle_between_rotations(result.head.sensor_rotations, true_model.sensor_rotations)
+        out["lens_centre_error_m"] = err.tolist()
+        out["lens_centre_error_max_m"] = float(np.max(np.linalg.norm(err, axis=1)))
+        out["sensor_rotation_error_rad"] = rot.tolist()
+        lines.append("| lens | error x, y, z (µm) | norm (µm) | marginal σ (µm) |")
+        lines.append("|---|---|---|---|")
+        for k in range(6):
+            sig = (
+                ", ".join(f"{s * 1e6:.2f}" for s in result.lens_centre_sigma_m[k])
+                if result.lens_centre_sigma_m is not None
+                else "—"
+            )
+            lines.append(
+                f"| {k} | {', '.join(f'{e * 1e6:.2f}' for e in err[k])} | "
+                f"{np.linalg.norm(err[k]) * 1e6:.2f} | {sig} |"
+            )
+        lines.append("")
+        lines.append(
+            "Sensor rotation errors (mrad): " + ", ".join(f"{r * 1e3:.3f}" for r in rot) + "."
+        )
+    if result.axis_offset_m is not None:
+        e = result.axis_offset_m - delta_true
+        out["axis_offset_error_m"] = e
+        lines.append(
+            f"Axis offset: estimated {result.axis_offset_m * 1e6:.2f} µm "
+            f"(σ {result.axis_offset_sigma_m * 1e6:.2f} µm), true {delta_true * 1e6:.2f} µm, "
+            f"error {e * 1e6:.2f} µm."
+        )
+    lines.append(f"RMS of the simulated noise itself: {true_floor * 1e4:.3f}e-4.")
+    return "\n".join(lines) + "\n", out, true_floor
+
+
+@dataclass(frozen=True)
+class IntrinsicsReport:
+    """The report of one intrinsic calibration: ``markdown`` (report.md), ``summary``
+    (summary.json), the models compared, the residuals of the chosen model without and with its
+    tables (N, 2) and its axis offset (m, 0 if not estimated), for the plots."""
+
+    result: IntrinsicsResult
+    results: dict[str, IntrinsicsResult]
+    markdown: str
+    summary: dict
+    residuals_no_tables: np.ndarray
+    residuals_tables: np.ndarray
+    axis_offset_m: float
+
+    def line(self, model: str) -> str:
+        """One printed line: RMS without / with tables, the floor, the axis offset."""
+        r = self.result
+        s1 = r.stats_tables.rms if r.stats_tables else float("nan")
+        return (
+            f"intrinsics ({model}): RMS {r.stats_no_tables.rms * 1e4:.3f}e-4 without tables, "
+            f"{s1 * 1e4:.3f}e-4 with (floor {r.noise_floor * 1e4:.3f}e-4)"
+            + (
+                f", axis offset {r.axis_offset_m * 1e6:.2f} µm"
+                if r.axis_offset_m is not None
+                else ""
+            )
+        )
+
+
+def intrinsics_report(
+    data: GoniometerData,
+    start: HeadModel,
+    options: IntrinsicsOptions,
+    result: IntrinsicsResult,
+    compare: bool = True,
+    truth: IntrinsicsTruth | None = None,
+    names: dict[str, str] | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> IntrinsicsReport:
+    """The report of ``result`` (``options.model`` on ``data`` from ``start``): with
+    ``compare``, every other model of ``MODELS`` and a distance hold-out per model (thesis
+    table 5.7); residual statistics; the truth comparison when given. ``names``: 'dataset' and
+    'head' (the written head model) as they appear in the text."""
+    names = {"dataset": "<dataset>", "head": "<head>", **(names or {})}
+    say = progress or (lambda _msg: None)
+    model = options.model
+    if compare:
+        others = tuple(m for m in MODELS if m != model)
+        say("comparison models: " + ", ".join(others))
+        results = {model: result, **compare_models(data, start, options, others)}
+        results = {m: results[m] for m in MODELS}
+        holdouts = {}
+        for m in results:
+            say(f"distance hold-out, {m}")
+            holdouts[m] = distance_holdout(data, start, replace(options, model=m))
+    else:
+        results, holdouts = {model: result}, {}
+    delta = result.axis_offset_m or 0.0
+    pred = predict(result.head, data, delta)
+    res0 = pred - data.uv
+    res1 = pred - result.head.ideal_from_measured(data.view, data.uv, data.distance)
+    truth_md, truth_json, true_floor = "", {}, None
+    if truth is not None:
+        truth_md, truth_json, true_floor = truth_section(result, data, truth)
+    md = [
+        f"# Intrinsic calibration report: {names['dataset']}",
+        "",
+        f"Model written: {model} ({names['head']}); {len(data)} readings; "
+        f"usable: {result.usable} ({result.reason}); LM iterations {result.iterations}, "
+        f"graph error {result.initial_error:.4g} → {result.final_error:.4g}.",
+        "",
+        "## Reprojection RMS (like thesis table 5.7)",
+        "",
+        table57_markdown(results, result.noise_floor, holdouts, true_floor),
+        "## Per view (1e-4 sensor units, without / with tables)",
+        "",
+        per_view_markdown(results),
+        truth_md,
+    ]
+    if result.axis_offset_m is not None and truth is None:
+        md.append(f"Axis offset: {result.axis_offset_m * 1e6:.2f} µm.\n")
+    summary = {
+        "model": model,
+        "head": names["head"],
+        "n_readings": len(data),
+        "usable": result.usable,
+        "reason": result.reason,
+        "noise_floor": result.noise_floor,
+        "axis_offset_m": result.axis_offset_m,
+        "axis_offset_sigma_m": result.axis_offset_sigma_m,
+        "models": {
+            m: {
+                "no_tables": r.stats_no_tables.to_dict(),
+                "tables": r.stats_tables.to_dict() if r.stats_tables else None,
+                "tables_2fold": r.stats_tables_holdout.to_dict()
+                if r.stats_tables_holdout
+                else None,
+                "distance_holdout": None if holdouts.get(m) is None else holdouts[m].__dict__,
+            }
+            for m, r in results.items()
+        },
+        "truth": truth_json or None,
+    }
+    return IntrinsicsReport(result, results, "\n".join(md), summary, res0, res1, delta)

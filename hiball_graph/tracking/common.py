@@ -1,11 +1,12 @@
-"""Shared tracking types: sightings in, pose estimates out, the LED map, a fast single projection.
+"""Shared tracking types: sightings in, pose estimates out, the LED map.
 
 A *sighting* is one LED on one view at one time (SPEC §5): t (s), led_id (chain address), view
 (0..25), measured (u, v) (normalized sensor units) and sigma per axis. Trackers consume them one
 at a time from any iterator (a dataset, a simulator, later a live device) and emit
 ``PoseEstimate`` records: world_from_head (R, p) at the time of the latest sighting they used,
 the origin's velocity in W, the body rate, and 1-sigma per axis of position (W, m) and
-orientation (body tangent, rad).
+orientation (body tangent, rad). The scalar per-sighting projection the trackers use is
+``hiball_graph.kernels.project_one``.
 """
 
 from __future__ import annotations
@@ -17,20 +18,12 @@ from typing import NamedTuple
 
 import numpy as np
 
-from hiball_graph.geometry import skew
-from hiball_graph.head import HeadModel
-
 __all__ = [
     "CHI2_2DOF_999",
     "LedMap",
     "PoseEstimate",
     "Sighting",
-    "SingleProjector",
-    "ViewConstants",
     "iter_sightings",
-    "project_one",
-    "quat_exp_mul",
-    "rot_from_quat",
 ]
 
 CHI2_2DOF_999 = -2.0 * math.log(1e-3)  # 13.8: 99.9 % quantile of chi-square with 2 dof
@@ -126,146 +119,3 @@ def iter_sightings(
             strict=True,
         ):
             yield Sighting(*row)
-
-
-class SingleProjector:
-    """Projection of one LED through one view with Jacobians, for per-sighting filters.
-
-    Same model and conventions as ``head.project`` (tested equal), without its vectorization
-    overhead: ``project(view, R, t, p_W)`` returns (uv (2,), depth, J_theta (2, 3) w.r.t. the
-    body rotation increment (R' = R Exp(theta)), J_t (2, 3) w.r.t. the head position in W,
-    J_p (2, 3) w.r.t. the LED position in W). Note J_t = -J_p.
-    """
-
-    def __init__(self, model: HeadModel) -> None:
-        self.Rv = [np.array(r) for r in model.view_rotations]
-        self.c = [np.array(c) for c in model.view_centres]
-        self.fx = model.fx.tolist()
-        self.fy = model.fy.tolist()
-        self.sk = model.skew.tolist()
-        self.u0 = model.u0.tolist()
-        self.v0 = model.v0.tolist()
-
-    def project(self, view: int, R: np.ndarray, t: np.ndarray, p_W: np.ndarray):
-        p_H = R.T @ (p_W - t)
-        Rv = self.Rv[view]
-        xc = Rv @ (p_H - self.c[view])
-        z = float(xc[2])
-        fx, fy, sk = self.fx[view], self.fy[view], self.sk[view]
-        xn, yn = xc[0] / z, xc[1] / z
-        uv = np.array([fx * xn + sk * yn + self.u0[view], fy * yn + self.v0[view]])
-        J_xc = np.array([[fx / z, sk / z, -(fx * xn + sk * yn) / z], [0.0, fy / z, -fy * yn / z]])
-        J_pH = J_xc @ Rv
-        J_theta = J_pH @ skew(p_H)
-        J_p = J_pH @ R.T
-        return uv, z, J_theta, -J_p, J_p
-
-
-# -- scalar single-sighting math (per-sighting filters and factors: no numpy overhead) ---------
-class ViewConstants:
-    """Per-view constants of the pinhole model as Python floats: rows of R_v (camera_from_head),
-    lens centre c (H), A0 = fx R_v[0] + s R_v[1], A1 = fy R_v[1], and (fx, fy, s, u0, v0)."""
-
-    def __init__(self, model: HeadModel) -> None:
-        self.rows = []
-        for v in range(len(model.fx)):
-            Rv = np.asarray(model.view_rotations[v], dtype=float)
-            fx, fy, sk = float(model.fx[v]), float(model.fy[v]), float(model.skew[v])
-            A0 = fx * Rv[0] + sk * Rv[1]
-            A1 = fy * Rv[1]
-            self.rows.append(
-                (
-                    *Rv.reshape(-1).tolist(),
-                    *np.asarray(model.view_centres[v], dtype=float).tolist(),
-                    *A0.tolist(),
-                    *A1.tolist(),
-                    fx,
-                    fy,
-                    sk,
-                    float(model.u0[v]),
-                    float(model.v0[v]),
-                )
-            )
-
-
-def rot_from_quat(w: float, x: float, y: float, z: float) -> list[float]:
-    """Row-major 3 x 3 rotation of a unit quaternion (w, x, y, z), as 9 floats."""
-    return [
-        1.0 - 2.0 * (y * y + z * z),
-        2.0 * (x * y - w * z),
-        2.0 * (x * z + w * y),
-        2.0 * (x * y + w * z),
-        1.0 - 2.0 * (x * x + z * z),
-        2.0 * (y * z - w * x),
-        2.0 * (x * z - w * y),
-        2.0 * (y * z + w * x),
-        1.0 - 2.0 * (x * x + y * y),
-    ]
-
-
-def quat_exp_mul(q: tuple, a: float, b: float, c: float) -> tuple:
-    """q (x) Exp(theta) for theta = (a, b, c) rad (body increment: R <- R Exp(theta)),
-    renormalized; scalar Python (faster than numpy for one quaternion)."""
-    th2 = a * a + b * b + c * c
-    if th2 < 1e-12:
-        s = 0.5 - th2 / 48.0
-        dw = 1.0 - th2 / 8.0
-    else:
-        th = math.sqrt(th2)
-        s = math.sin(0.5 * th) / th
-        dw = math.cos(0.5 * th)
-    dx, dy, dz = s * a, s * b, s * c
-    w, x, y, z = q
-    nw = w * dw - x * dx - y * dy - z * dz
-    nx = w * dx + x * dw + y * dz - z * dy
-    ny = w * dy - x * dz + y * dw + z * dx
-    nz = w * dz + x * dy - y * dx + z * dw
-    n = 1.0 / math.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
-    return (nw * n, nx * n, ny * n, nz * n)
-
-
-def project_one(views: ViewConstants, view: int, q: tuple, x: list, d: list):
-    """Projection of LED d (W) through ``view`` at pose (q, p = x[0:3]) and the 2 x 6 Jacobian
-    w.r.t. [p (W), dtheta (body)] as 12 row-major floats: ((u, v), depth, H). Same model as
-    ``head.project`` (tested equal); J_p (w.r.t. the LED) is -H[:, 0:3]."""
-    (v00, v01, v02, v10, v11, v12, v20, v21, v22, c0, c1, c2,
-     a00, a01, a02, a10, a11, a12, fx, fy, sk, u0, v0) = views.rows[view]  # fmt: skip
-    r00, r01, r02, r10, r11, r12, r20, r21, r22 = rot_from_quat(*q)
-    e0 = d[0] - x[0]
-    e1 = d[1] - x[1]
-    e2 = d[2] - x[2]
-    h0 = r00 * e0 + r10 * e1 + r20 * e2  # p_H = R^T (d - p)
-    h1 = r01 * e0 + r11 * e1 + r21 * e2
-    h2 = r02 * e0 + r12 * e1 + r22 * e2
-    g0, g1, g2 = h0 - c0, h1 - c1, h2 - c2
-    z = v20 * g0 + v21 * g1 + v22 * g2
-    if not z > 0:
-        return (math.nan, math.nan), z, [0.0] * 12
-    iz = 1.0 / z
-    xn = (v00 * g0 + v01 * g1 + v02 * g2) * iz
-    yn = (v10 * g0 + v11 * g1 + v12 * g2) * iz
-    a = fx * xn + sk * yn
-    b = fy * yn
-    # d uv / d p_H rows: (A0 - a R_v[2]) / z, (A1 - b R_v[2]) / z
-    p0, p1, p2 = (a00 - a * v20) * iz, (a01 - a * v21) * iz, (a02 - a * v22) * iz
-    q0, q1, q2 = (a10 - b * v20) * iz, (a11 - b * v21) * iz, (a12 - b * v22) * iz
-    return (
-        (a + u0, b + v0),
-        z,
-        [
-            # d uv / d p = -(d uv / d p_H) R^T, i.e. -(R row): -R r
-            -(r00 * p0 + r01 * p1 + r02 * p2),
-            -(r10 * p0 + r11 * p1 + r12 * p2),
-            -(r20 * p0 + r21 * p1 + r22 * p2),
-            # d uv / d dtheta = (d uv / d p_H) [p_H]x: row r -> r x p_H
-            p1 * h2 - p2 * h1,
-            p2 * h0 - p0 * h2,
-            p0 * h1 - p1 * h0,
-            -(r00 * q0 + r01 * q1 + r02 * q2),
-            -(r10 * q0 + r11 * q1 + r12 * q2),
-            -(r20 * q0 + r21 * q1 + r22 * q2),
-            q1 * h2 - q2 * h1,
-            q2 * h0 - q0 * h2,
-            q0 * h1 - q1 * h0,
-        ],
-    )

@@ -1,20 +1,33 @@
-"""Build a tracker by name and summarize a run (throughput, latency, memory, errors vs truth).
+"""Build a tracker by name, run it over a stream, summarize the run (throughput, latency, memory,
+errors vs truth).
 
-Used by ``hiball track`` and ``tools/bench_tracking.py``. ``summarize_run`` compares with a truth
-trajectory only when the caller gives one (reports may compare; estimators never read truth).
-Errors exclude the first ``settle_s`` seconds after the first estimate (initial convergence).
+Used by ``hiball track`` (``track_stream``: one call, a ``TrackReport``) and
+``tools/bench_tracking.py``. ``summarize_run`` compares with a truth trajectory only when the
+caller gives one (reports may compare; estimators never read truth). Errors exclude the first
+``settle_s`` seconds after the first estimate (initial convergence).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
+import numpy as np
+
 from hiball_graph.head import HeadModel
-from hiball_graph.tracking.common import LedMap
+from hiball_graph.tracking.common import LedMap, iter_sightings
 from hiball_graph.tracking.evaluate import TruthTrajectory, error_stats, latency_stats, pose_errors
 from hiball_graph.tracking.isam2 import Isam2Options, Isam2Tracker
-from hiball_graph.tracking.runner import TrackRun
+from hiball_graph.tracking.runner import TrackRun, run_tracker
 from hiball_graph.tracking.scaat import ScaatOptions, ScaatTracker
 
-__all__ = ["METHODS", "make_tracker", "summarize_run"]
+__all__ = [
+    "METHODS",
+    "TrackReport",
+    "make_tracker",
+    "summarize_run",
+    "track_stream",
+    "tracker_options",
+]
 
 METHODS = ("isam2", "scaat")
 
@@ -60,3 +73,119 @@ def summarize_run(
         e_pos[inside], e_rot[inside] = ep, er
         errors = (e_pos, e_rot)
     return out, errors
+
+
+def tracker_options(
+    method: str,
+    q_v: float,
+    q_omega: float,
+    sightings_per_state: int = 4,
+    lag_s: float = 0.05,
+    refine_map: bool = False,
+    relinearize: bool = False,
+    autocalibrate: bool = False,
+) -> dict:
+    """The options of ``make_tracker(method, ...)`` from the command's settings; ValueError for
+    an option the method does not have (``refine_map``: iSAM2; ``autocalibrate``: SCAAT)."""
+    opts: dict = {"q_v": q_v, "q_omega": q_omega}
+    if method == "isam2":
+        opts.update(sightings_per_state=sightings_per_state, lag_s=lag_s)
+        if refine_map:
+            opts.update(refine_map=True)
+        if relinearize:
+            opts.update(relinearize=True)
+    else:
+        if refine_map:
+            raise ValueError("--refine-map is an iSAM2 option (SCAAT has --autocalibrate)")
+        if autocalibrate:
+            opts.update(autocalibrate=True)
+    return opts
+
+
+@dataclass(frozen=True)
+class TrackReport:
+    """A tracked stream: the tracker (its summary, map changes, refined map), the run (estimates,
+    latencies), the JSON-ready ``summary`` (``summary.json``), the errors (e_pos_m, e_rot_rad)
+    per estimate and the true positions at the estimate times (None without truth)."""
+
+    method: str
+    tracker: object
+    run: TrackRun
+    summary: dict
+    errors: tuple[np.ndarray, np.ndarray] | None
+    truth_positions: np.ndarray | None
+
+    def lines(self) -> list[str]:
+        """The printed summary (ms, MB, mm, degrees)."""
+        s, run = self.summary, self.run
+        lat = s["latency"]
+        out = [
+            f"{self.method}: {s['sightings']} sightings in {run.wall_s:.1f} s = "
+            f"{run.throughput:.0f} sightings/s (real-time x{s['real_time_factor']:.2f}); "
+            f"latency p50 {lat['p50_ms']:.3f} / p99 {lat['p99_ms']:.3f} / max "
+            f"{lat['max_ms']:.2f} ms; memory {s['memory_mb']['start']:.0f} -> "
+            f"{s['memory_mb']['end']:.0f} MB"
+        ]
+        ts = s["tracker"]
+        out.append(
+            f"accepted {ts['accepted']}, gated {ts['gated']}, initializations {ts['initializations']}"
+        )
+        if "errors_vs_truth" in s:
+            e = s["errors_vs_truth"]
+            out.append(
+                f"vs truth: position RMS {e['rms_pos_mm']:.3f} mm (max {e['max_pos_mm']:.3f}), "
+                f"orientation RMS {e['rms_rot_deg']:.4f} deg (max {e['max_rot_deg']:.4f})"
+            )
+        return out
+
+    @property
+    def usable(self) -> bool:
+        return bool(self.summary["tracker"]["usable"])
+
+
+def track_stream(
+    method: str,
+    model: HeadModel,
+    leds: LedMap,
+    table: dict,
+    options: dict,
+    truth: TruthTrajectory | None = None,
+    names: dict | None = None,
+    progress: bool = False,
+) -> TrackReport:
+    """Run ``method`` (``make_tracker(method, model, leds, **options)``) over a
+    ``trajectory_sightings`` table's columns (t, led_id, view, u, v, sigma) and summarize it;
+    ``names`` (dataset, ceiling, head, truth) go into the summary as given."""
+    if len(table["led_id"]) and int(table["led_id"].max()) >= len(leds.positions):
+        raise ValueError(
+            f"{(names or {}).get('ceiling', 'map')}: the map has {len(leds.positions)} LEDs but "
+            f"the dataset sights LED {int(table['led_id'].max())}"
+        )
+    tracker = make_tracker(method, model, leds, **options)
+    uv = np.column_stack([table["u"], table["v"]])
+    run = run_tracker(
+        tracker,
+        iter_sightings(table["t"], table["led_id"], table["view"], uv, table["sigma"]),
+        progress=progress,
+        total=len(uv),
+    )
+    duration = float(table["t"][-1] - table["t"][0]) if len(uv) else 0.0
+    stats, errors = summarize_run(run, duration, truth)
+    summary = {
+        "method": method,
+        **(names or {}),
+        "options": options,
+        "tracker": dict(tracker.summary().__dict__),
+        **stats,
+    }
+    changes = getattr(tracker, "map_changes", None)
+    if method == "isam2" and options.get("refine_map"):
+        summary["map_refinement"] = {
+            "changes": len(changes),
+            "leds_moved": summary["tracker"]["leds_refined"],
+            "max_move_mm": max(
+                (float(np.linalg.norm(c.delta)) * 1e3 for c in changes), default=0.0
+            ),
+        }
+    truth_p = truth.at(run.t)[1] if truth is not None and len(run.t) else None
+    return TrackReport(method, tracker, run, summary, errors, truth_p)

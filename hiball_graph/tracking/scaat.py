@@ -32,7 +32,7 @@ Implementation (for speed: ~40,000 sightings/s on one core, docs/tracking.md): t
 internally in the order [p, dtheta, v, omega], so that H is non-zero on the first 6 columns only
 and A(dt) = [[I6, dt I6], [0, I6]] (A and Q are cached: at a fixed sighting rate dt repeats);
 the orientation is a unit quaternion of Python floats, the 12-vector a Python list; the
-projection and its 2 x 6 Jacobian are scalar Python (``common.project_one``, tested equal to
+projection and its 2 x 6 Jacobian are scalar Python (``kernels.project_one``, tested equal to
 ``head.project``). The update uses the 2 x 2 Cholesky factor L of S: W = P H^T L^-T,
 x += W (L^-1 dz), P -= W W^T (exactly symmetric); P is re-symmetrized every 16 predictions
 (A P A^T is symmetric only up to rounding). ``x``, ``R`` and ``covariance()`` give the state in
@@ -54,16 +54,8 @@ import numpy as np
 
 from hiball_graph.geometry import quat_from_rotation
 from hiball_graph.head import HeadModel
-from hiball_graph.tracking.common import (
-    CHI2_2DOF_999,
-    LedMap,
-    PoseEstimate,
-    Sighting,
-    ViewConstants,
-    project_one,
-    quat_exp_mul,
-    rot_from_quat,
-)
+from hiball_graph.kernels import ViewConstants, project_one, quat_exp_mul, rot_from_quat
+from hiball_graph.tracking.common import CHI2_2DOF_999, LedMap, PoseEstimate, Sighting
 from hiball_graph.tracking.initialization import BurstInitializer, BurstPose
 
 __all__ = ["ScaatOptions", "ScaatSummary", "ScaatTracker", "scaat_A", "scaat_Q"]

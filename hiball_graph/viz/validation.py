@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
+from hiball_graph.bar import REQUIREMENT_POSITION_M, BarMetric
 from hiball_graph.compare import MapDifferences
 from hiball_graph.fileio import atomic_write_bytes
-from hiball_graph.validation import REQUIREMENT_POSITION_M, BarMetric
 
 __all__ = ["plot_bar_errors", "plot_map_differences", "plot_pose_error_map"]
 

@@ -1,0 +1,207 @@
+"""Types of the ceiling calibration: options, per-iteration records, summary and result.
+
+Units: SI (m, rad); residuals in normalized LEPD units; covariances in m². Poses world_from_head
+in the ceiling frame (``ceiling.ceiling_frame``); the map's frame definition is in
+``CalibrationResult.frame_R`` / ``frame_o`` (``calibration.solve``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from hiball_graph.bar import BarMetric
+from hiball_graph.calibration.covariance import METHODS
+from hiball_graph.factors.priors import LED_PRIOR_SIGMA_M
+from hiball_graph.factors.projection import ROBUST_KINDS
+
+__all__ = [
+    "BAR_MODES",
+    "GAUGES",
+    "OPTIMIZERS",
+    "CalibrationOptions",
+    "CalibrationResult",
+    "CalibrationSummary",
+    "IterationRecord",
+    "Progress",
+    "RemovedSighting",
+]
+
+BAR_MODES = ("free", "constrained", "off")
+OPTIMIZERS = ("dogleg", "lm")
+GAUGES = ("led-priors", "first-pose")
+
+Progress = Callable[[str, int, float], None]
+
+
+@dataclass(frozen=True)
+class CalibrationOptions:
+    """Settings of ``calibrate`` (defaults: SPEC §6, thesis §4.1, §5.2)."""
+
+    bar: str = "free"
+    optimizer: str = "dogleg"
+    robust: str = "none"
+    robust_threshold: float = 3.0  # kernel parameter, in sigma
+    reject_sigma: float | None = 4.0  # None or 0: no rejection pass
+    gauge: str = "led-priors"
+    led_prior_sigma_m: float = LED_PRIOR_SIGMA_M  # 12.7 mm taken as 3 sigma
+    pose_prior_sigma_rot_rad: float = math.radians(2.0)
+    pose_prior_sigma_trans_m: float = 0.02
+    bar_sigma_rot_rad: float = 1e-6  # constrained bar: 1e-6 makes eq. 4.26 a hard constraint
+    bar_sigma_trans_m: float = 1e-6
+    bar_range_sigma_m: float | None = 1e-6  # constrained bar: known lengths (None: not used)
+    max_iterations: int = 100
+    relative_tolerance: float = 1e-8
+    absolute_tolerance: float = 1e-9
+    delta_initial: float = 1.0  # Dog-Leg initial trust region (thesis: 1)
+    covariance: str = "schur"  # "schur", "gtsam" or "none"
+    min_poses_per_led: int = 2  # LEDs seen from fewer distinct poses are flagged
+    flag_sigma_m: float = 0.5e-3  # LEDs with a larger 1-sigma (any axis) are flagged
+    max_indeterminate_retries: int = 20
+
+    def __post_init__(self) -> None:
+        checks = (
+            ("bar", BAR_MODES),
+            ("optimizer", OPTIMIZERS),
+            ("robust", ROBUST_KINDS),
+            ("gauge", GAUGES),
+            ("covariance", (*METHODS, "none")),
+        )
+        for name, allowed in checks:
+            if getattr(self, name) not in allowed:
+                raise ValueError(
+                    f"CalibrationOptions.{name}: {getattr(self, name)!r} not in {allowed}"
+                )
+        positive = (
+            "robust_threshold",
+            "led_prior_sigma_m",
+            "pose_prior_sigma_rot_rad",
+            "pose_prior_sigma_trans_m",
+            "bar_sigma_rot_rad",
+            "bar_sigma_trans_m",
+            "delta_initial",
+            "flag_sigma_m",
+        )
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ValueError(f"CalibrationOptions.{name} must be > 0")
+        if self.reject_sigma is not None and self.reject_sigma < 0:
+            raise ValueError("CalibrationOptions.reject_sigma must be >= 0 (0: no rejection)")
+        if self.max_iterations < 1:
+            raise ValueError("CalibrationOptions.max_iterations must be >= 1")
+
+
+@dataclass(frozen=True)
+class IterationRecord:
+    """Cost after one optimizer iteration (iteration 0: the starting cost of that pass)."""
+
+    solve_pass: int  # 0 first solve, 1 after rejection, ...
+    iteration: int
+    error: float  # GTSAM cost ½ Σ ‖whitened‖²
+    elapsed_s: float
+
+
+@dataclass(frozen=True)
+class RemovedSighting:
+    """A sighting the rejection removed: its ids, whitened residual (u, v) and why; ``index``
+    is its row in the ``CampaignData`` sighting arrays."""
+
+    sighting_id: int
+    pose_id: int
+    led_id: int
+    view: int
+    whitened: tuple[float, float]
+    reason: str
+    index: int = -1
+
+
+@dataclass(frozen=True)
+class CalibrationSummary:
+    """What happened and whether the result can be used (``usable``, ``reasons``)."""
+
+    usable: bool
+    reasons: tuple[str, ...]
+    bar: str
+    optimizer: str
+    gauge: str
+    initial_error: float
+    final_error: float
+    iterations: int  # over all passes
+    termination: str
+    n_sightings: int
+    n_used: int
+    n_removed: int
+    n_leds: int
+    n_leds_seen: int
+    n_flagged: int
+    whitened_rms: float  # RMS of the whitened residuals of the used sightings (1 if consistent)
+    bar_scale: float | None  # eta from the bar (before it is applied)
+    bar_scale_applied: bool
+    bar_max_m: float | None  # after calibration (and scaling)
+    bar_rms_m: float | None
+    bar_max_initial_m: float | None  # with the initial poses
+    runtime_s: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class CalibrationResult:
+    """Calibrated map and poses in the ceiling frame (SPEC §1), with diagnostics."""
+
+    options: CalibrationOptions
+    summary: CalibrationSummary
+    leds: np.ndarray  # (n, 3) m
+    led_cov: np.ndarray  # (n, 3, 3) m², in the ceiling frame (its definition's uncertainty in)
+    led_cov_shape: np.ndarray  # (n, 3, 3) m², relative to the best rigid fit (NaN: not seen)
+    led_seen: np.ndarray  # (n,) bool: had at least one used sighting
+    led_flags: dict[int, str]  # LED id -> why it is flagged
+    R: np.ndarray  # (P, 3, 3) world_from_head
+    t: np.ndarray  # (P, 3)
+    # constrained bar: {(orientation_deg, station): T} station 0 -> s, station-0 head frame
+    bar_translations: dict[tuple[int, int], np.ndarray]
+    residuals: np.ndarray  # (N, 2) normalized units, at the solution (NaN: not used)
+    used: np.ndarray  # (N,) bool
+    removed: tuple[RemovedSighting, ...]
+    history: tuple[IterationRecord, ...]
+    bar_initial: BarMetric
+    bar_final: BarMetric
+    frame_R: np.ndarray  # ceiling frame of the solution: p_W = frame_R^T (p - frame_o), then ·eta
+    frame_o: np.ndarray
+    scale: float  # eta applied (1 if none)
+    scale_sigma: float | None = None  # 1-sigma of eta (free bar with covariances), propagated
+    frame_cov: np.ndarray | None = None  # (6, 6) frame vs shape [origin m, axes rad] (frame.py)
+    residuals_all: np.ndarray | None = None  # (N, 2) every sighting at the solution, used or not
+    depth: np.ndarray | None = None  # (N,) m, each sighting's LED depth in its camera
+
+    @property
+    def led_sigma_shape(self) -> np.ndarray:
+        """(n, 3) 1-sigma per axis relative to the best rigid fit (m): the map's shape, free of
+        the frame definition; LEDs without a sighting get their ceiling-frame sigma (prior)."""
+        d = np.einsum("nii->ni", self.led_cov_shape)
+        d = np.where(np.isfinite(d), d, np.einsum("nii->ni", self.led_cov))
+        return np.sqrt(np.maximum(d, 0.0))
+
+    @property
+    def frame_sigma(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(origin 1-sigma (3,) m, axes 1-sigma (3,) rad) of the ceiling frame's definition
+        (LED 0, first row, first column) relative to the map's shape, on the ceiling axes
+        (``frame.frame_relative_covariance``); None without covariances."""
+        if self.frame_cov is None:
+            return None
+        s = np.sqrt(np.maximum(np.diag(self.frame_cov), 0.0))
+        return s[:3], s[3:]
+
+    @property
+    def led_sigma(self) -> np.ndarray:
+        """(n, 3) 1-sigma per axis, m."""
+        return np.sqrt(np.maximum(np.einsum("nii->ni", self.led_cov), 0.0))
+
+    @property
+    def reject_reasons(self) -> tuple[str, ...]:
+        """(N,) why each sighting was removed ('' for the used ones)."""
+        out = [""] * len(self.used)
+        for r in self.removed:
+            out[r.index] = r.reason
+        return tuple(out)
