@@ -3,6 +3,7 @@ rejection, solvers, constrained bar, covariance methods and frame propagation.""
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 
 import gtsam
@@ -27,18 +28,37 @@ def noisy():
 
 
 def test_noise_free_recovers_truth():
-    """No noise, exact initial poses (their priors unbiased), LED priors loosened to 0.1 m (with
-    the default 4.2 mm the priors pull the weakly
-    observed anisotropic-scale mode of this small map by ~40 µm): the shape of the LEDs seen from
-    several poses comes back to ~1e-6 m."""
+    """No noise and exact initial poses (their priors centred on the truth): every factor but the
+    LED priors (at the nominal map, 4 mm off) is zero at the truth. Sightings of LEDs seen from a
+    single pose are dropped (their depth is held by the prior alone) and the LED priors loosened
+    to 100 m, so their pull on the optimum, ~(sighting sigma / prior sigma)² of their offset, is
+    ~1e-13 m on the LEDs and ~1e-10 m on the weakest pose (measured): the map, the bar's scale
+    and the poses come back to 1e-9."""
     scene = make_scene(seed=3, noise=False, pose_error=(0.0, 0.0))
-    r = calibrate(scene.data, CalibrationOptions(led_prior_sigma_m=0.1, flag_sigma_m=1.0))
-    good = r.led_seen & ~np.isin(np.arange(scene.data.n_leds), list(r.led_flags))
-    assert good.sum() > 100
-    R, t = rigid_fit(r.leds[good], scene.true_leds[good])
-    err = r.leds[good] @ R.T + t - scene.true_leds[good]
-    assert np.max(np.abs(err)) < 2e-6
-    assert r.summary.n_removed == 0
+    d = scene.data
+    pairs = np.unique(np.stack([d.led_id, d.pose_index], axis=1), axis=0)
+    keep = np.bincount(pairs[:, 0], minlength=d.n_leds)[d.led_id] >= 2
+    d = dataclasses.replace(
+        d,
+        pose_index=d.pose_index[keep],
+        led_id=d.led_id[keep],
+        view=d.view[keep],
+        uv=d.uv[keep],
+        sigma=d.sigma[keep],
+        sighting_ids=d.sighting_ids[keep],
+    )
+    r = calibrate(d, CalibrationOptions(led_prior_sigma_m=100.0, flag_sigma_m=1e3))
+    assert r.summary.usable and r.summary.n_removed == 0
+    seen = r.led_seen
+    assert seen.sum() > 200
+    # the ceiling frame is fixed by LEDs 0, first row and column, some of them unseen here (at
+    # their nominal positions): compare in the truth's frame by the best rigid fit of the map
+    R, t = rigid_fit(r.leds[seen], scene.true_leds[seen])
+    np.testing.assert_allclose(r.leds[seen] @ R.T + t, scene.true_leds[seen], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(r.t @ R.T + t, scene.true_t, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(R @ r.R, scene.true_R, rtol=0, atol=1e-9)
+    assert abs(r.scale - 1.0) < 1e-9 and r.summary.bar_max_m < 1e-9
+    assert r.summary.whitened_rms < 1e-6
 
 
 def test_noisy_errors_consistent_with_shape_covariance(noisy):
@@ -172,13 +192,18 @@ def test_dogleg_and_lm_reach_the_same_cost():
     assert costs[0].final_error == pytest.approx(costs[1].final_error, rel=1e-6)
 
 
-def test_robust_kernel_runs_and_agrees_on_clean_data():
+def test_robust_kernel_agrees_with_plain_on_clean_data_within_a_fraction_of_sigma():
+    """Huber at 3 sigma reweights only the ~0.3 % of clean sightings beyond 3 sigma, each a
+    little: the two maps differ by a small fraction of the LEDs' own shape sigma (measured
+    0.06 sigma at most on this scene), far less than the errors either has."""
     scene = make_scene(seed=8)
-    a = calibrate(scene.data, CalibrationOptions(covariance="none"))
-    b = calibrate(scene.data, CalibrationOptions(robust="huber", covariance="none"))
+    a = calibrate(scene.data)
+    b = calibrate(scene.data, CalibrationOptions(robust="huber"))
+    assert a.summary.usable and b.summary.usable
     seen = a.led_seen & b.led_seen
-    # Huber at 3 sigma touches ~0.3 % of clean sightings: maps agree well inside their sigma
-    assert np.max(np.abs(a.leds[seen] - b.leds[seen])) < 1e-3
+    z = np.abs(a.leds[seen] - b.leds[seen]) / a.led_sigma_shape[seen]
+    assert np.max(z) < 0.25, np.max(z)
+    assert abs(a.scale - b.scale) < 0.1 * a.scale_sigma
 
 
 def test_constrained_bar_recovers_station_translations():

@@ -1,7 +1,9 @@
 """System tests of the SCAAT and iSAM2 trackers on small synthetic streams (truth -> noise ->
-track -> compare). Thresholds: the per-sighting noise (sigma 1.5e-3 at 1.5 m, ~0.14 mm lateral)
-and the process noise give steady-state 1-sigma of ~0.3-0.6 mm and ~0.02 deg (the trackers'
-own covariances agree); the bounds are ~3x those."""
+track -> compare), at the shipped process noise (q_v 0.03, q_omega 0.05) for a moving head.
+Thresholds: docs/tracking.md measures 0.45-0.48 mm / 0.0156-0.0164 deg RMS over 60 s streams
+(seeds 1-6) and maxima of 1.2-1.3 mm / 0.045 deg; these 2.5-3 s windows measure 0.43-0.50 mm /
+0.015-0.017 deg; the bounds are ~20 % above the documented RMS and the maxima, so a change that
+costs accuracy fails."""
 
 from __future__ import annotations
 
@@ -44,7 +46,9 @@ def _make(method, sim, initial_pose=None, **kw):
 
 
 STILL = {"q_v": 1e-2, "q_omega": 1e-2}
-MOVING = {"q_v": 1.0, "q_omega": 5.0}
+MOVING: dict = {}  # the shipped defaults
+RMS_POS_MM, RMS_ROT_DEG = 0.55, 0.019  # documented 0.45-0.48 mm, 0.0156-0.0164 deg, + ~20 %
+MAX_POS_MM, MAX_ROT_DEG = 1.6, 0.055  # documented maxima 1.2-1.3 mm, 0.045 deg, + ~20 %
 
 
 def test_scaat_A_Q():
@@ -79,11 +83,12 @@ def test_moving_head_tracked_within_noise(method):
     run, ep, er = _track(sim, _make(method, sim, **MOVING))
     late = run.t > 0.5
     st = error_stats(ep[late], er[late])
-    assert st.rms_pos_mm < 1.5 and st.rms_rot_deg < 0.06, st
-    assert st.max_pos_mm < 5.0, st
-    # the reported sigma is the right size: RMS error within 0.5-2x the mean reported sigma
+    assert st.rms_pos_mm < RMS_POS_MM and st.rms_rot_deg < RMS_ROT_DEG, st
+    assert st.max_pos_mm < MAX_POS_MM and st.max_rot_deg < MAX_ROT_DEG, st
+    # the reported sigma is the right size: RMS error within 0.8-1.25x the mean reported sigma
+    # (measured 0.96 for both: ~1,250 estimates, a few dozen correlation times)
     sig = np.sqrt(np.mean(np.sum(run.sigma_p[late] ** 2, axis=1))) * 1e3
-    assert 0.5 < st.rms_pos_mm / sig < 2.0, (st, sig)
+    assert 0.8 < st.rms_pos_mm / sig < 1.25, (st, sig)
 
 
 @pytest.mark.parametrize("method", ["scaat", "isam2"])
@@ -95,7 +100,7 @@ def test_occlusion_is_recovered(method):
     after = run.t > 1.5 + 0.5
     assert after.sum() > 50
     st = error_stats(ep[after], er[after])
-    assert st.rms_pos_mm < 1.5 and st.rms_rot_deg < 0.06
+    assert st.rms_pos_mm < RMS_POS_MM and st.rms_rot_deg < RMS_ROT_DEG, st
 
 
 @pytest.mark.parametrize("method", ["scaat", "isam2"])
@@ -109,7 +114,7 @@ def test_wrong_initial_guess_is_detected_and_reinitialized(method):
     assert summ.initializations == 2 and summ.gated >= 40
     late = run.t > 0.7
     st = error_stats(ep[late], er[late])
-    assert st.rms_pos_mm < 1.5 and st.rms_rot_deg < 0.06
+    assert st.rms_pos_mm < 1.2 * RMS_POS_MM and st.rms_rot_deg < 1.2 * RMS_ROT_DEG, st
 
 
 def test_isam2_at_least_as_accurate_as_scaat_on_the_same_stream():
@@ -118,10 +123,11 @@ def test_isam2_at_least_as_accurate_as_scaat_on_the_same_stream():
     for method in ("scaat", "isam2"):
         run, ep, er = _track(sim, _make(method, sim, **MOVING))
         res[method] = error_stats(ep[run.t > 0.5], er[run.t > 0.5])
-    # same model and noise: iSAM2 may only gain (relinearization, smoothing in the lag); 5 %
-    # slack for the different sampling of the estimates.
-    assert res["isam2"].rms_pos_mm <= 1.05 * res["scaat"].rms_pos_mm
-    assert res["isam2"].rms_rot_deg <= 1.05 * res["scaat"].rms_rot_deg
+    # same model and noise: the two are the same estimator up to ~±0.15 % in RMS seed to seed
+    # (docs/tracking.md: which tail sightings each gate drops); 0.5 % slack for this short
+    # window and the different sampling of the estimates (measured: iSAM2 0.1 % below)
+    assert res["isam2"].rms_pos_mm <= 1.005 * res["scaat"].rms_pos_mm
+    assert res["isam2"].rms_rot_deg <= 1.005 * res["scaat"].rms_rot_deg
 
 
 def test_scaat_autocalibration_moves_seen_leds_toward_truth():

@@ -1,4 +1,5 @@
-"""Validation library and ``hiball validate``: bar metric, pose errors, poses on a map (SPEC §7)."""
+"""Validation library and ``hiball validate``: pose errors, poses on a map, the bar metric of a
+solved dataset (SPEC §7; the bar metric itself: test_bar.py)."""
 
 from __future__ import annotations
 
@@ -10,75 +11,11 @@ import pytest
 
 from hiball_graph import cli
 from hiball_graph import validation as val
-from hiball_graph.bar import bar_metric
 from hiball_graph.ceiling import CeilingLayout
 from hiball_graph.dataset import load_dataset, write_ceiling_csv
 from hiball_graph.geometry import rot_x, rot_z, so3_exp
 from hiball_graph.simulate.bar import BarPlacement
 from hiball_graph.simulate.static import StaticOptions, simulate_static, write_static_datasets
-
-LENGTHS = {(a, b): 0.25 * (b - a) for a in range(4) for b in range(a + 1, 4)}
-
-
-def _perfect_bar_poses(n_positions: int = 2):
-    """Exact head poses of a perfect bar: stations 0.25 m apart, 4 orientations per position."""
-    R, t, bp, st, ori = [], [], [], [], []
-    for k in range(n_positions):
-        yaw = 0.3 + 0.7 * k
-        centre = np.array([1.0 + k, 2.0 - 0.5 * k, -1.5])
-        along = rot_z(yaw)[:, 0]
-        for o in (0, 90, 180, 270):
-            for s in range(4):
-                R.append(rot_z(yaw + math.radians(o)) @ rot_x(0.01 * k))
-                t.append(centre + (s - 1.5) * 0.25 * along)
-                bp.append(k)
-                st.append(s)
-                ori.append(o)
-    return np.array(R), np.array(t), np.array(bp), np.array(st), np.array(ori)
-
-
-def test_bar_metric_is_zero_on_exact_poses():
-    R, t, bp, st, ori = _perfect_bar_poses()
-    m = bar_metric(R, t, bp, st, ori, LENGTHS)
-    assert m.n_pairs == 2 * 4 * 6
-    assert m.incomplete == ()
-    assert m.translation["max"] < 1e-12
-    assert np.max(np.abs(m.rotation_rad)) < 1e-12
-
-
-def test_bar_metric_detects_an_injected_millimetre_exactly():
-    R, t, bp, st, ori = _perfect_bar_poses()
-    i = int(np.flatnonzero((bp == 1) & (ori == 90) & (st == 3))[0])
-    along = (t[i] - t[i - 1]) / np.linalg.norm(t[i] - t[i - 1])
-    t[i] = t[i] + 1e-3 * along  # station 3 moved 1 mm outward along the bar
-    m = bar_metric(R, t, bp, st, ori, LENGTHS)
-    hit = (m.bar_position == 1) & (m.orientation_deg == 90) & (m.station_b == 3)
-    assert hit.sum() == 3  # pairs (0,3), (1,3), (2,3)
-    np.testing.assert_allclose(m.signed_error_m[hit], 1e-3, atol=1e-12)
-    assert np.max(m.error_m[~hit]) < 1e-12
-    assert m.translation["max"] == pytest.approx(1e-3, abs=1e-12)
-    assert m.translation["rms"] == pytest.approx(1e-3 * math.sqrt(3 / 48), abs=1e-12)
-
-
-def test_bar_metric_orientation_per_axis():
-    R, t, bp, st, ori = _perfect_bar_poses()
-    i = int(np.flatnonzero((bp == 0) & (ori == 0) & (st == 2))[0])
-    angle = math.radians(0.05)
-    R[i] = rot_z(angle) @ R[i]  # rotated 0.05 deg about W's z
-    m = bar_metric(R, t, bp, st, ori, LENGTHS)
-    np.testing.assert_allclose(np.degrees(m.orientation_axes_max_rad), [0, 0, 0.05], atol=1e-9)
-    assert m.translation["max"] < 1e-12
-
-
-def test_bar_metric_lists_incomplete_pairs_and_rejects_duplicates():
-    R, t, bp, st, ori = _perfect_bar_poses(1)
-    t[5] = np.nan  # orientation 90, station 1 failed
-    m = bar_metric(R, t, bp, st, ori, LENGTHS)
-    assert m.n_pairs == 4 * 6 - 3
-    assert set(m.incomplete) == {(0, 90, 0, 1), (0, 90, 1, 2), (0, 90, 1, 3)}
-    st[1] = 0
-    with pytest.raises(ValueError, match="station 0"):
-        bar_metric(R, t, bp, st, ori, LENGTHS)
 
 
 def test_pose_errors_hand_case():

@@ -55,7 +55,10 @@ def rigid_fit(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return R, cb - R @ ca
 
 
-def _consistency(err: np.ndarray, cov: np.ndarray) -> dict:
+def consistency(err: np.ndarray, cov: np.ndarray) -> dict:
+    """How many errors (K, 3) fall inside 3 sigma of their covariances (K, 3, 3): per axis
+    (|e| < 3 sigma, 99.73 % for a right Gaussian) and Mahalanobis (e^T S^-1 e < 14.156), and
+    the mean Mahalanobis square (3 for a right covariance)."""
     sig = np.sqrt(np.maximum(np.einsum("nii->ni", cov), 0.0))
     inside_axis = np.abs(err) < 3 * np.where(sig > 0, sig, np.inf)
     inside_axis |= (sig == 0) & (np.abs(err) < 1e-12)
@@ -82,7 +85,7 @@ def compare_to_truth(result: CalibrationResult, data: CampaignData, truth: dict)
             "rms_mm": float(1e3 * np.sqrt(np.mean(e**2))),
             "max_mm": float(1e3 * e.max()),
             "nominal_rms_mm": float(1e3 * np.sqrt(np.mean(nominal_err[seen] ** 2))),
-            **_consistency(err[seen], result.led_cov[seen]),
+            **consistency(err[seen], result.led_cov[seen]),
         }
         R, t = rigid_fit(result.leds[seen], true[seen])
         aligned = result.leds @ R.T + t - true
@@ -93,7 +96,7 @@ def compare_to_truth(result: CalibrationResult, data: CampaignData, truth: dict)
             "max_mm": float(1e3 * ea.max()),
             "fit_rotation_deg": float(np.degrees(angle_between_rotations(np.eye(3), R))),
             "fit_translation_mm": [float(x) for x in 1e3 * t],
-            **_consistency(aligned[seen], result.led_cov_shape[seen]),
+            **consistency(aligned[seen], result.led_cov_shape[seen]),
         }
         unflagged = seen & ~np.isin(np.arange(data.n_leds), list(result.led_flags))
         if unflagged.any():
@@ -101,7 +104,7 @@ def compare_to_truth(result: CalibrationResult, data: CampaignData, truth: dict)
                 "n_leds": int(unflagged.sum()),
                 "rms_mm": float(1e3 * np.sqrt(np.mean(np.sum(aligned[unflagged] ** 2, axis=1)))),
                 "max_mm": float(1e3 * np.max(np.linalg.norm(aligned[unflagged], axis=1))),
-                **_consistency(aligned[unflagged], result.led_cov_shape[unflagged]),
+                **consistency(aligned[unflagged], result.led_cov_shape[unflagged]),
             }
         out["leds_ceiling_frame"] = ceiling
         out["leds_shape"] = shape
