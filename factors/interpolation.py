@@ -25,6 +25,7 @@ import functools
 import gtsam
 import numpy as np
 
+from hiball_graph.factors.tracking_projection import stacked_noise
 from hiball_graph.head import behind_camera_error
 from hiball_graph.kernels import project_one, quat_exp_mul, rotate_row_by, row_times_jr
 
@@ -160,11 +161,7 @@ def projection_factor_interp(
     uv = np.asarray(uv, dtype=float).reshape(n, 2).tolist()
     sig = np.broadcast_to(np.asarray(sigma, dtype=float).reshape(n, -1), (n, 2)).reshape(-1)
     coef = gp_interpolation_coefficients(np.asarray(s, dtype=float), dt)
-    noise = gtsam.noiseModel.Diagonal.Sigmas(sig.copy())
-    if robust_k is not None:
-        noise = gtsam.noiseModel.Robust.Create(
-            gtsam.noiseModel.mEstimator.Huber.Create(robust_k), noise
-        )
+    noise = stacked_noise(sig, robust_k)
 
     return _two_state_factor(
         noise,

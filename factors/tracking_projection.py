@@ -25,7 +25,23 @@ import numpy as np
 from hiball_graph.head import behind_camera_error
 from hiball_graph.kernels import project_one, quat_exp_mul, rotate_row_by, row_times_jr
 
-__all__ = ["projection_error_world", "projection_factor_world"]
+__all__ = ["projection_error_world", "projection_factor_world", "stacked_noise"]
+
+
+def stacked_noise(
+    sigmas: np.ndarray, robust_k: float | None = None, covariance: np.ndarray | None = None
+) -> gtsam.noiseModel.Base:
+    """Noise of a stacked factor: diag(sigmas (2N,)^2) or a full ``covariance`` (2N, 2N),
+    optionally wrapped in a Huber m-estimator of threshold ``robust_k`` (in sigmas)."""
+    if covariance is None:
+        noise = gtsam.noiseModel.Diagonal.Sigmas(np.array(sigmas, dtype=float))
+    else:
+        noise = gtsam.noiseModel.Gaussian.Covariance(np.asarray(covariance, dtype=float))
+    if robust_k is not None:
+        noise = gtsam.noiseModel.Robust.Create(
+            gtsam.noiseModel.mEstimator.Huber.Create(robust_k), noise
+        )
+    return noise
 
 
 def projection_error_world(
@@ -124,14 +140,7 @@ def projection_factor_world(
     uv = np.asarray(uv, dtype=float).reshape(n, 2).copy()
     sig = np.broadcast_to(np.asarray(sigma, dtype=float).reshape(n, -1), (n, 2)).reshape(-1)
     tau = [float(t) for t in np.asarray(tau, dtype=float).reshape(n)]
-    if covariance is None:
-        noise = gtsam.noiseModel.Diagonal.Sigmas(sig.copy())
-    else:
-        noise = gtsam.noiseModel.Gaussian.Covariance(np.asarray(covariance, dtype=float))
-    if robust_k is not None:
-        noise = gtsam.noiseModel.Robust.Create(
-            gtsam.noiseModel.mEstimator.Huber.Create(robust_k), noise
-        )
+    noise = stacked_noise(sig, robust_k, covariance)
     if led_keys is None:
 
         def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list[np.ndarray]):

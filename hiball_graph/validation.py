@@ -48,6 +48,7 @@ __all__ = [
     "align_poses",
     "apply_alignment",
     "bar_metric_of_dataset",
+    "dataset_bar_metric",
     "format_pose_errors",
     "pose_errors",
     "sightings_from_dataset",
@@ -256,6 +257,22 @@ def solve_poses(
     )
 
 
+def dataset_bar_metric(dataset, solved: SolvedPoses) -> BarMetric:
+    """The bar metric (``bar.bar_metric``) of a bar dataset's poses solved in the order of its
+    ``poses`` table (their labels, its ``bar`` table of known lengths; failed poses left out)."""
+    poses = dataset.table("poses")
+    return bar_metric(
+        solved.R,
+        solved.t,
+        poses["bar_position"],
+        poses["station"],
+        poses["orientation_deg"],
+        bar_lengths_from_table(dataset.table("bar")),
+        valid=solved.converged,
+        pose_ids=poses["pose_id"],
+    )
+
+
 def bar_metric_of_dataset(
     model: head_mod.HeadModel,
     dataset,
@@ -268,27 +285,16 @@ def bar_metric_of_dataset(
     map and return its bar metric with the solved poses (see ``solve_poses``, ``bar_metric``)."""
     if not dataset.has_table("bar"):
         raise ValueError(f"{dataset.path}: no 'bar' table of known station lengths")
-    poses = dataset.table("poses")
     solved = solve_poses(
         model,
         sightings_from_dataset(dataset),
         map_ids,
         map_xyz,
-        poses["pose_id"],
+        dataset.table("poses")["pose_id"],
         reject_k=reject_k,
         map_sigma=map_sigma,
     )
-    metric = bar_metric(
-        solved.R,
-        solved.t,
-        poses["bar_position"],
-        poses["station"],
-        poses["orientation_deg"],
-        bar_lengths_from_table(dataset.table("bar")),
-        valid=solved.converged,
-        pose_ids=poses["pose_id"],
-    )
-    return metric, solved
+    return dataset_bar_metric(dataset, solved), solved
 
 
 # -- pose errors against truth --------------------------------------------------------------------

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hiball_graph import validation as val
-from hiball_graph.bar import BarMetric, bar_lengths_from_table, bar_metric, format_bar_metric
+from hiball_graph.bar import BarMetric, bar_lengths_from_table, format_bar_metric
 from hiball_graph.compare import map_differences
 from hiball_graph.dataset import Dataset, truth_ceiling, truth_poses
 from hiball_graph.geometry import quat_from_rotation
@@ -61,19 +61,9 @@ def _bar_section(ds: Dataset, solved: val.SolvedPoses) -> tuple[BarMetric | None
             ["bar metric: the dataset has bar poses but no 'bar' table of known lengths"],
             {},
         )
-    lengths = bar_lengths_from_table(ds.table("bar"))
-    if not lengths:
+    if not bar_lengths_from_table(ds.table("bar")):
         raise ValueError(f"{ds.path}: the 'bar' table has no known bar lengths")
-    metric = bar_metric(
-        solved.R,
-        solved.t,
-        poses["bar_position"],
-        poses["station"],
-        poses["orientation_deg"],
-        lengths,
-        valid=solved.converged,
-        pose_ids=poses["pose_id"],
-    )
+    metric = val.dataset_bar_metric(ds, solved)
     return metric, format_bar_metric(metric), {"bar_metric": metric.summary_dict()}
 
 

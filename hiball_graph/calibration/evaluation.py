@@ -29,11 +29,12 @@ CHI2_3DOF_9973 = 14.156
 def load_truth(path: str | Path, measurement) -> dict:
     """Truth arrays {'leds': (n, 3), 'pose_ids', 'R', 't'} of a truth dataset (checked against
     the measurement dataset when ``measurement`` is a loaded Dataset)."""
-    from hiball_graph.dataset import check_truth, load_dataset, truth_ceiling, truth_poses
+    from hiball_graph.dataset import load_dataset, truth_ceiling, truth_dataset, truth_poses
 
-    truth = load_dataset(path, expected_kind="truth")
-    if measurement is not None:
-        check_truth(truth, measurement)
+    if measurement is None:
+        truth = load_dataset(path, expected_kind="truth")
+    else:
+        truth = truth_dataset(path, measurement)
     out: dict = {}
     if truth.has_table("truth_ceiling"):
         ids, xyz = truth_ceiling(truth)

@@ -61,7 +61,7 @@ def _truth(truth, data):
 
 
 def run(args: argparse.Namespace) -> int:
-    from hiball_graph.dataset import check_truth, dataset_head, load_dataset, resolve_dataset
+    from hiball_graph.dataset import dataset_head, load_dataset, resolve_dataset, truth_dataset
     from hiball_graph.head import save_head
     from hiball_graph.intrinsics.calibrate import (
         GoniometerData,
@@ -78,10 +78,7 @@ def run(args: argparse.Namespace) -> int:
 
     meas_dir, truth_dir = resolve_dataset(args.dataset, args.truth)
     ds = load_dataset(meas_dir, expected_kind="goniometer")
-    truth = None
-    if truth_dir is not None:
-        truth = load_dataset(truth_dir, expected_kind="truth")
-        check_truth(truth, ds)
+    truth = truth_dataset(truth_dir, ds)
     start, _ = dataset_head(ds, hint="")
     data = GoniometerData.from_table(ds.table("goniometer"))
     options = IntrinsicsOptions(

@@ -93,11 +93,11 @@ def _map_changes_csv(changes) -> str:
 
 def run(args: argparse.Namespace) -> int:
     from hiball_graph.dataset import (
-        check_truth,
         dataset_head,
         load_dataset,
         read_ceiling_csv,
         resolve_dataset,
+        truth_dataset,
         write_ceiling_csv,
     )
     from hiball_graph.fileio import atomic_write_text
@@ -112,11 +112,9 @@ def run(args: argparse.Namespace) -> int:
     ids, xyz, sig = read_ceiling_csv(args.ceiling)
     leds = LedMap.from_ids(ids, xyz, sig)
     truth = None
-    if truth_dir is not None:
-        tds = load_dataset(truth_dir, expected_kind="truth")
-        check_truth(tds, ds)
-        if tds.has_table("truth_trajectory"):
-            truth = TruthTrajectory.from_table(tds.table("truth_trajectory"))
+    tds = truth_dataset(truth_dir, ds)
+    if tds is not None and tds.has_table("truth_trajectory"):
+        truth = TruthTrajectory.from_table(tds.table("truth_trajectory"))
     opts = tracker_options(
         args.method,
         args.q_v,

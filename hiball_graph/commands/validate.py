@@ -47,12 +47,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from hiball_graph.dataset import (
-        check_truth,
         dataset_head,
         load_dataset,
         map_sigma_beside,
         read_ceiling_csv,
         resolve_dataset,
+        truth_dataset,
     )
     from hiball_graph.validation_report import validate_map
 
@@ -62,10 +62,7 @@ def run(args: argparse.Namespace) -> int:
     model, head_source = dataset_head(ds, args.head)
     map_ids, map_xyz, _ = read_ceiling_csv(args.ceiling)
     map_sigma, sigma_source = map_sigma_beside(args.led_sigma, args.ceiling, map_ids)
-    truth = None
-    if truth_dir is not None:
-        truth = load_dataset(truth_dir, expected_kind="truth")
-        check_truth(truth, ds)
+    truth = truth_dataset(truth_dir, ds)
     names = {
         "map": str(args.ceiling),
         "head": head_source,

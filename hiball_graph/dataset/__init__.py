@@ -23,7 +23,13 @@ directory, fsyncs it and renames it into place; ``atomic_write_bytes``/``atomic_
 
 from __future__ import annotations
 
-from hiball_graph.dataset.access import dataset_head, map_sigma_beside, truth_ceiling, truth_poses
+from hiball_graph.dataset.access import (
+    dataset_head,
+    map_sigma_beside,
+    truth_ceiling,
+    truth_dataset,
+    truth_poses,
+)
 from hiball_graph.dataset.maps import (
     main,
     read_ceiling_csv,
@@ -78,6 +84,7 @@ __all__ = [
     "resolve_dataset",
     "schema_markdown",
     "truth_ceiling",
+    "truth_dataset",
     "truth_poses",
     "validate_dataset",
     "write_ceiling_csv",

@@ -1,5 +1,6 @@
-"""Typed accessors of loaded datasets used by every command: the head model to use, the true
-poses of given pose ids (reports only), and a ceiling map's per-LED sigma file.
+"""Typed accessors of loaded datasets used by every command: the head model to use, the truth
+beside a measurement, the true poses of given pose ids and the true ceiling (reports only), and
+a ceiling map's per-LED sigma file.
 
 Part of the dataset format v1 (see ``hiball_graph.dataset`` and datasets/README.md). SI units;
 rotations world_from_head as (P, 3, 3) matrices (files hold quaternions w, x, y, z).
@@ -14,11 +15,11 @@ from pathlib import Path
 import numpy as np
 
 from hiball_graph.dataset.maps import read_ceiling_csv
-from hiball_graph.dataset.reader import Dataset
+from hiball_graph.dataset.reader import Dataset, check_truth, load_dataset
 from hiball_graph.geometry import rotation_from_quat
 from hiball_graph.head import HeadModel, head_from_dict, load_head
 
-__all__ = ["dataset_head", "map_sigma_beside", "truth_ceiling", "truth_poses"]
+__all__ = ["dataset_head", "map_sigma_beside", "truth_ceiling", "truth_dataset", "truth_poses"]
 
 
 def dataset_head(
@@ -33,6 +34,16 @@ def dataset_head(
         raise ValueError(f"{dataset.path}: no head.json attachment{hint}")
     source = str(dataset.file_path("head"))
     return head_from_dict(json.loads(dataset.read_file("head")), source), source
+
+
+def truth_dataset(path: str | os.PathLike[str] | None, measurement: Dataset) -> Dataset | None:
+    """The truth dataset at ``path`` checked against ``measurement`` (``check_truth``), or None
+    without a path."""
+    if path is None:
+        return None
+    truth = load_dataset(path, expected_kind="truth")
+    check_truth(truth, measurement)
+    return truth
 
 
 def truth_poses(truth: Dataset, pose_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
