@@ -141,31 +141,11 @@ def projection_factor_world(
     sig = np.broadcast_to(np.asarray(sigma, dtype=float).reshape(n, -1), (n, 2)).reshape(-1)
     tau = [float(t) for t in np.asarray(tau, dtype=float).reshape(n)]
     noise = stacked_noise(sig, robust_k, covariance)
-    if led_keys is None:
+    uniq = [] if led_keys is None else list(dict.fromkeys(int(k) for k in led_keys))
+    slot = [] if led_keys is None else [uniq.index(int(k)) for k in led_keys]
 
-        def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list[np.ndarray]):
-            err, JX, JV, _ = projection_error_world(
-                views_c,
-                views,
-                leds_W,
-                uv,
-                values.atPose3(pose_key),
-                values.atVector(velocity_key),
-                tau,
-                jacobians=H is not None,
-            )
-            if H is not None:
-                H[0] = np.asfortranarray(JX)
-                H[1] = np.asfortranarray(JV)
-            return err
-
-        return gtsam.CustomFactor(noise, [pose_key, velocity_key], error)
-
-    uniq = list(dict.fromkeys(int(k) for k in led_keys))
-    slot = [uniq.index(int(k)) for k in led_keys]
-
-    def error_leds(this: gtsam.CustomFactor, values: gtsam.Values, H: list[np.ndarray]):
-        pts = np.array([values.atPoint3(k) for k in uniq])[slot]
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list[np.ndarray]):
+        pts = leds_W if led_keys is None else np.array([values.atPoint3(k) for k in uniq])[slot]
         err, JX, JV, Jd = projection_error_world(
             views_c,
             views,
@@ -179,7 +159,7 @@ def projection_factor_world(
         if H is not None:
             H[0] = np.asfortranarray(JX)
             H[1] = np.asfortranarray(JV)
-            for u in range(len(uniq)):
+            for u in range(len(uniq)):  # each LED variable: the rows of its sightings
                 J = np.zeros((2 * n, 3), order="F")
                 for k in range(n):
                     if slot[k] == u:
@@ -187,4 +167,4 @@ def projection_factor_world(
                 H[2 + u] = J
         return err
 
-    return gtsam.CustomFactor(noise, [pose_key, velocity_key, *uniq], error_leds)
+    return gtsam.CustomFactor(noise, [pose_key, velocity_key, *uniq], error)

@@ -6,7 +6,16 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 import pytest
-from tracking_factor_scene import LEDS, MODEL, VC, numeric, random_pose, seen, uv_at, world_pose_at
+from tracking_factor_scene import (
+    LEDS,
+    VC,
+    exact_lm,
+    numeric,
+    random_pose,
+    seen,
+    uv_at,
+    world_pose_at,
+)
 
 from hiball_graph import keys
 from hiball_graph.factors.interpolation import (
@@ -15,7 +24,6 @@ from hiball_graph.factors.interpolation import (
     projection_factor_interp,
 )
 from hiball_graph.factors.motion import constant_velocity_factor_world
-from hiball_graph.head import project
 
 
 def test_gp_interpolation_coefficients_limits_and_constant_velocity():
@@ -40,17 +48,7 @@ def test_interpolated_projection_zero_on_constant_motion_and_jacobians(seed):
     coef = gp_interpolation_coefficients(s, dt)
     views, leds, _ = seen(X1, 4, rng)
     P = LEDS[leds]
-    uv = np.vstack(
-        [
-            project(
-                MODEL,
-                views[k : k + 1],
-                *(lambda Q: (Q.rotation().matrix(), Q.translation()))(world_pose_at(X1, V, s[k])),
-                P[k : k + 1],
-            ).uv
-            for k in range(4)
-        ]
-    )
+    uv = uv_at(views, P, X1, V, s)
     err, _ = projection_error_interp(VC, views, P, uv, X1, V, X2, V, coef)
     assert np.max(np.abs(err)) < 1e-9  # constant motion: the interpolation is exact
     V1, V2 = V + rng.normal(0, 0.3, 6), V + rng.normal(0, 0.3, 6)
@@ -99,9 +97,6 @@ def test_tiny_graph_interpolated_sightings_recover_both_states():
     init.insert(keys.X(1), X1.retract(np.full(6, -1e-3)))
     init.insert(keys.V(0), np.zeros(6))
     init.insert(keys.V(1), np.zeros(6))
-    params = gtsam.LevenbergMarquardtParams()
-    params.setRelativeErrorTol(1e-15)
-    params.setAbsoluteErrorTol(1e-20)
-    result = gtsam.LevenbergMarquardtOptimizer(graph, init, params).optimize()
+    result = exact_lm(graph, init)
     for i, X in enumerate((X0, X1)):
         assert np.linalg.norm(result.atPose3(keys.X(i)).translation() - X.translation()) < 1e-6

@@ -12,16 +12,17 @@ from tracking_factor_scene import (
     LEDS,
     MODEL,
     VC,
+    exact_lm,
     numeric,
     random_pose,
     seen,
+    uv_at,
     world_pose_at,
 )
 
 from hiball_graph import keys
 from hiball_graph.factors.motion import constant_velocity_factor_world
 from hiball_graph.factors.tracking_projection import projection_error_world, projection_factor_world
-from hiball_graph.head import project
 
 
 def test_world_projection_equals_head_project_at_the_sighting_time():
@@ -30,19 +31,7 @@ def test_world_projection_equals_head_project_at_the_sighting_time():
     twist = np.array([0.5, -1.0, 2.0, 0.3, -0.6, 0.2])
     tau = np.array([-0.004, -0.002, 0.0])
     views, leds, _ = seen(pose, 3, rng)
-    uv = np.vstack(
-        [
-            project(
-                MODEL,
-                views[k : k + 1],
-                *(lambda P: (P.rotation().matrix(), P.translation()))(
-                    world_pose_at(pose, twist, tau[k])
-                ),
-                LEDS[leds[k : k + 1]],
-            ).uv
-            for k in range(3)
-        ]
-    )
+    uv = uv_at(views, LEDS[leds], pose, twist, tau)
     err, *_ = projection_error_world(VC, views, LEDS[leds], uv, pose, twist, tau)
     assert np.max(np.abs(err)) < 1e-12
     err2, *_ = projection_error_world(VC, views, LEDS[leds], uv + 0.01, pose, twist, tau)
@@ -107,19 +96,7 @@ def test_world_factors_tiny_graph_recovers_motion_and_a_displaced_led():
     init = gtsam.Values()
     for i, X in enumerate((X0, X1)):
         views, leds = (views0, leds0) if i == 0 else seen(X, 10, rng)[:2]
-        uv = np.vstack(
-            [
-                project(
-                    MODEL,
-                    views[k : k + 1],
-                    *(lambda P: (P.rotation().matrix(), P.translation()))(
-                        world_pose_at(X, V, tau[k])
-                    ),
-                    LEDS[leds[k : k + 1]],
-                ).uv
-                for k in range(10)
-            ]
-        )
+        uv = uv_at(views, LEDS[leds], X, V, tau)
         if i == 0:  # sightings of the free LED at several times (the same LED, repeated)
             views, uv = views.copy(), uv.copy()
             lk = [keys.L(free)] + [keys.L(int(j)) for j in leds[1:]]
@@ -145,10 +122,7 @@ def test_world_factors_tiny_graph_recovers_motion_and_a_displaced_led():
     init.insert(keys.X(1), X1.retract(np.full(6, -0.002)))
     init.insert(keys.V(0), np.zeros(6))
     init.insert(keys.V(1), np.zeros(6))
-    params = gtsam.LevenbergMarquardtParams()
-    params.setRelativeErrorTol(1e-15)
-    params.setAbsoluteErrorTol(1e-20)
-    result = gtsam.LevenbergMarquardtOptimizer(graph, init, params).optimize()
+    result = exact_lm(graph, init)
     # One exact sighting fixes the LED across its ray (the prior, 2 mm off at 5 mm sigma, keeps
     # it along the ray): the across-ray error shrinks > 10x; the poses move by the micrometres
     # that this compromise costs.

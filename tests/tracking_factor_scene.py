@@ -60,3 +60,11 @@ def uv_at(views, leds_W, pose: gtsam.Pose3, twist: np.ndarray, taus) -> np.ndarr
             ).uv
         )
     return np.vstack(out)
+
+
+def exact_lm(graph: gtsam.NonlinearFactorGraph, init: gtsam.Values) -> gtsam.Values:
+    """Levenberg-Marquardt run to machine precision (tiny graphs with an exact solution)."""
+    params = gtsam.LevenbergMarquardtParams()
+    params.setRelativeErrorTol(1e-15)
+    params.setAbsoluteErrorTol(1e-20)
+    return gtsam.LevenbergMarquardtOptimizer(graph, init, params).optimize()
