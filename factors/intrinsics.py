@@ -35,7 +35,7 @@ import gtsam
 import numpy as np
 
 from hiball_graph.geometry import rot_z, skew
-from hiball_graph.head import behind_camera_error
+from hiball_graph.head import behind_camera_error, pinhole_jacobian
 
 __all__ = [
     "SightingBatch",
@@ -89,19 +89,6 @@ def batch_noise(sigma: np.ndarray) -> gtsam.noiseModel.Diagonal:
     return gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigma, dtype=float).reshape(-1))
 
 
-def _d_uv_d_xc(xc: np.ndarray, fx, fy, s) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(xn, yn, J (N, 2, 3)) of u = fx xn + s yn + u0, v = fy yn + v0 w.r.t. x_c."""
-    z = xc[:, 2]
-    xn, yn = xc[:, 0] / z, xc[:, 1] / z
-    J = np.zeros((len(z), 2, 3))
-    J[:, 0, 0] = fx / z
-    J[:, 0, 1] = s / z
-    J[:, 0, 2] = -(fx * xn + s * yn) / z
-    J[:, 1, 1] = fy / z
-    J[:, 1, 2] = -fy * yn / z
-    return xn, yn, J
-
-
 def project_revised(
     p: np.ndarray, c: np.ndarray, R: np.ndarray, cal: np.ndarray, jacobians: bool = False
 ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray] | None]:
@@ -113,7 +100,7 @@ def project_revised(
     fx, fy, s, u0, v0 = (float(x) for x in cal)
     q = p - c
     xc = q @ R.T
-    xn, yn, Jx = _d_uv_d_xc(xc, fx, fy, s)
+    xn, yn, Jx = pinhole_jacobian(xc, fx, fy, s)
     uv = np.stack([fx * xn + s * yn + u0, fy * yn + v0], axis=1)
     if not jacobians:
         return uv, xc[:, 2], None
@@ -134,7 +121,7 @@ def project_unc(
     """UNC-model projection (fixed c, R_s; params (alpha, u0, v0, roll)): uv, depth, J (N, 2, 4)."""
     alpha, u0, v0, roll = (float(x) for x in params)
     xc = (p - c) @ (rot_z(roll) @ R_s).T
-    xn, yn, Jx = _d_uv_d_xc(xc, alpha, alpha, 0.0)
+    xn, yn, Jx = pinhole_jacobian(xc, alpha, alpha, 0.0)
     uv = np.stack([alpha * xn + u0, alpha * yn + v0], axis=1)
     if not jacobians:
         return uv, xc[:, 2], None

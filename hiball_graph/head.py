@@ -468,6 +468,22 @@ def behind_camera_error(fx: float | np.ndarray) -> float | np.ndarray:
     return 2.0 * fx
 
 
+def pinhole_jacobian(
+    xc: np.ndarray, fx: np.ndarray | float, fy: np.ndarray | float, skew: np.ndarray | float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(xn, yn, J (N, 2, 3)): the normalized coordinates of camera points x_c (N, 3) and the
+    Jacobian of u = fx xn + skew yn + u0, v = fy yn + v0 with respect to x_c."""
+    z = xc[:, 2]
+    xn, yn = xc[:, 0] / z, xc[:, 1] / z
+    J = np.zeros((len(z), 2, 3))
+    J[:, 0, 0] = fx / z
+    J[:, 0, 1] = skew / z
+    J[:, 0, 2] = -(fx * xn + skew * yn) / z
+    J[:, 1, 1] = fy / z
+    J[:, 1, 2] = -fy * yn / z
+    return xn, yn, J
+
+
 def project_head(
     model: HeadModel, views: np.ndarray, p_H: np.ndarray, jacobians: bool = False
 ) -> Projection:
@@ -482,14 +498,8 @@ def project_head(
     uv = np.stack([fx * xn + sk * yn + model.u0[views], fy * yn + model.v0[views]], axis=1)
     if not jacobians:
         return Projection(uv, z)
-    J_xc = np.zeros((len(views), 2, 3))
-    J_xc[:, 0, 0] = fx / z
-    J_xc[:, 0, 1] = sk / z
-    J_xc[:, 0, 2] = -(fx * xn + sk * yn) / z
-    J_xc[:, 1, 1] = fy / z
-    J_xc[:, 1, 2] = -fy * yn / z
-    J_pH = J_xc @ Rv
-    return Projection(uv, z, J_head_point=J_pH)
+    _, _, J_xc = pinhole_jacobian(xc, fx, fy, sk)
+    return Projection(uv, z, J_head_point=J_xc @ Rv)
 
 
 def project(

@@ -212,30 +212,12 @@ def solve_poses(
         if res.converged and multi_distance:
             dist = _view_distances(model, views, leds, res.R, res.t)
             uv = model.ideal_from_measured(views, sightings.uv[idx], dist)
-            res = resect(
-                model,
-                views,
-                uv,
-                sig,
-                leds,
-                initial=(res.R, res.t),
-                huber_k=huber_k,
-                reject_k=reject_k,
-            )
+            res = resect(model, views, uv, sig, leds, (res.R, res.t), huber_k, reject_k)
         if res.converged and led_sigma_all is not None:
             J = head_mod.project(model, views, res.R, res.t, leds, jacobians=True).J_point
             extra = np.einsum("nak,nk->na", J**2, led_sigma_all[idx] ** 2)
             sig_eff = np.sqrt(np.broadcast_to(sig, (len(idx), 2)) ** 2 + extra)
-            res = resect(
-                model,
-                views,
-                uv,
-                sig_eff,
-                leds,
-                initial=(res.R, res.t),
-                huber_k=huber_k,
-                reject_k=reject_k,
-            )
+            res = resect(model, views, uv, sig_eff, leds, (res.R, res.t), huber_k, reject_k)
         messages.append(res.message if not res.converged else "")
         if res.converged:
             R[i], t[i] = res.R, res.t
