@@ -1,4 +1,5 @@
-"""The validation of a ceiling map as one report (``hiball validate``; SPEC §7, thesis §4.2.4, §4.3.1).
+"""The validation of a ceiling map as one report (``hiball validate``; thesis §4.2.4, §4.3.1;
+docs/system.md: validation).
 
 ``validate_map``: every pose of a campaign or validation dataset solved from its own sightings
 on the map (``validation.solve_poses``), the bar metric when the dataset has bar poses and a
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -159,14 +161,19 @@ def validate_map(
     truth: Dataset | None = None,
     reject_k: float | None = None,
     names: dict[str, str] | None = None,
+    input_warnings: list[dict] | None = None,
+    progress: Callable[[str], None] | None = None,
 ) -> ValidationReport:
     """Validate the map (ids (M,), xyz (M, 3) m in W, optional per-LED sigma (M, 3)) on the
     campaign or validation dataset ``ds`` (module docstring). ``names`` ('map', 'head',
-    'sigma_source', 'truth'): how to name the inputs in the text and the report."""
+    'sigma_source', 'truth'): how to name the inputs in the text and the report;
+    ``input_warnings``: the plausibility warnings of the inputs, for the report."""
     names = {"map": "<map>", "head": "<head>", "sigma_source": "", "truth": "", **(names or {})}
     poses = ds.table("poses")
     pose_ids = poses["pose_id"]
     t0 = time.perf_counter()
+    if progress:
+        progress(f"validate: solving {len(pose_ids)} poses of {ds.path} on {names['map']}")
     solved = val.solve_poses(
         model,
         val.sightings_from_dataset(ds),
@@ -200,6 +207,7 @@ def validate_map(
         "n_solved": int(ok.sum()),
         "failed": [{"pose_id": p, "message": m} for p, m in solved.failed],
         "n_unmapped_sightings": solved.n_unmapped,
+        "input_warnings": list(input_warnings or []),
         "requirement": {
             "max_position_m": val.REQUIREMENT_POSITION_M,
             "max_orientation_rad": val.REQUIREMENT_ORIENTATION_RAD,

@@ -1,5 +1,5 @@
 """Validation library and ``hiball validate``: pose errors, poses on a map, the bar metric of a
-solved dataset (SPEC §7; the bar metric itself: test_bar.py)."""
+solved dataset (docs/system.md: validation; the bar metric itself: test_bar.py)."""
 
 from __future__ import annotations
 
@@ -74,7 +74,7 @@ def test_solve_poses_on_the_true_map_is_noise_limited(random_set):
     v_H = np.einsum("nji,nj->ni", sim.true_R, e.position_m)
     z = np.abs(np.concatenate([e.rotation_rad, v_H], axis=1)) / sp.sigmas
     assert np.max(z) < 5.0
-    # With sigma <= 0.04 mm per axis (averaged sightings, SPEC §3), sub-0.1 mm everywhere.
+    # With sigma <= 0.04 mm per axis (averaged sightings, docs/system.md: LEPD), sub-0.1 mm everywhere.
     assert e.position["max"] < 1e-4
     assert e.orientation["max"] < math.radians(0.01)
     assert 0.8 < np.median(sp.rms) < 1.2  # the stated sigmas are right on the true map

@@ -1,10 +1,10 @@
-"""Comparison of a calibration with ground truth, for reports only (SPEC §7; architecture layer 5).
+"""Comparison of a calibration with ground truth, for reports only (docs/system.md: validation; architecture layer 5).
 
 The estimator never calls this. A report compares against a truth dataset (kind "truth") that
 the user names or that sits beside the measurements (``DATASET/../truth``).
 
 Two comparisons, each against its matching covariance:
-- in the ceiling frame (SPEC §1, what ``ceiling.csv`` holds): error = estimate - truth, against
+- in the ceiling frame (docs/system.md: frames, what ``ceiling.csv`` holds): error = estimate - truth, against
   ``led_cov`` (which includes the uncertainty of the frame's definition: LED 0, first row and
   column). The frame is set by a single LED, so these errors are strongly correlated: one draw.
 - shape: after the best rigid fit of the estimate on the truth over the seen LEDs (unweighted
@@ -60,6 +60,13 @@ def consistency(err: np.ndarray, cov: np.ndarray) -> dict:
     """How many errors (K, 3) fall inside 3 sigma of their covariances (K, 3, 3): per axis
     (|e| < 3 sigma, 99.73 % for a right Gaussian) and Mahalanobis (e^T S^-1 e < 14.156), and
     the mean Mahalanobis square (3 for a right covariance)."""
+    if not np.all(np.isfinite(cov)):  # no covariances (--covariance none)
+        return {
+            "fraction_inside_3sigma_per_axis": None,
+            "fraction_inside_3sigma_per_axis_xyz": None,
+            "fraction_inside_3sigma_mahalanobis": None,
+            "mean_mahalanobis_sq": None,
+        }
     sig = np.sqrt(np.maximum(np.einsum("nii->ni", cov), 0.0))
     inside_axis = np.abs(err) < 3 * np.where(sig > 0, sig, np.inf)
     inside_axis |= (sig == 0) & (np.abs(err) < 1e-12)

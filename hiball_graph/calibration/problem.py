@@ -1,12 +1,12 @@
-"""Input of the ceiling calibration: one static campaign, in memory (SPEC §6, thesis §4.2).
+"""Input of the ceiling calibration: one static campaign, in memory (docs/system.md: calibration, thesis §4.2).
 
 ``CampaignData`` is deliberately narrow: the head model, the ceiling layout, the vendor's nominal
 map (the initial guess), the static poses with their initial guesses (solved by the vendor
-tracker on the nominal map, SPEC §10) and bar metadata, the bar's known station distances, and
+tracker on the nominal map, docs/system.md: defaults) and bar metadata, the bar's known station distances, and
 the averaged sightings with their standard errors. Sightings hold *ideal* (u, v), i.e. already
 through the head's correction tables (``campaign_from_dataset`` does it).
 
-Frames and units: W is the ceiling frame of the nominal map (SPEC §1), metres; poses are
+Frames and units: W is the ceiling frame of the nominal map (docs/system.md: frames), metres; poses are
 world_from_head (R, t); (u, v) normalized LEPD units. Stations are 0..3 (the thesis's 1..4);
 orientation_deg is 0/90/180/270, or -1 with bar_position = station = -1 for poses off the bar.
 
@@ -152,15 +152,16 @@ def campaign_from_dataset(
     ``head`` overrides the dataset's ``head.json``. Measured (u, v) are mapped to ideal ones with
     the head's correction tables, at the distance from the initial pose to the nominal LED.
     """
-    from hiball_graph.dataset import dataset_head, load_dataset
+    from hiball_graph.dataset import load_dataset
+    from hiball_graph.inputs import dataset_head
 
     if isinstance(dataset, str | os.PathLike):
         dataset = load_dataset(dataset, expected_kind=kinds)
     src = str(dataset.path)
     if head is None:
         if not dataset.has_file("head"):
-            raise CampaignError(f"{src}: no head.json attachment; give --head")
-        head, _ = dataset_head(dataset)
+            raise CampaignError(f"{src}: no head.json attachment; give --head FILE")
+        head = dataset_head(dataset)
     layout_dict = dataset.metadata.get("layout")
     if not isinstance(layout_dict, dict):
         raise CampaignError(f"{src}/manifest.json, field 'metadata.layout': missing")

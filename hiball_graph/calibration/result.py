@@ -39,7 +39,7 @@ Progress = Callable[[str, int, float], None]
 
 @dataclass(frozen=True)
 class CalibrationOptions:
-    """Settings of ``calibrate`` (defaults: SPEC §6, thesis §4.1, §5.2)."""
+    """Settings of ``calibrate`` (defaults: docs/system.md: calibration, thesis §4.1, §5.2)."""
 
     bar: str = "free"
     optimizer: str = "dogleg"
@@ -148,7 +148,7 @@ class CalibrationSummary:
 
 @dataclass(frozen=True)
 class CalibrationResult:
-    """Calibrated map and poses in the ceiling frame (SPEC §1), with diagnostics."""
+    """Calibrated map and poses in the ceiling frame (docs/system.md: frames), with diagnostics."""
 
     options: CalibrationOptions
     summary: CalibrationSummary

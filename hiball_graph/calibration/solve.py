@@ -1,4 +1,4 @@
-"""Ceiling calibration by bundle adjustment (SPEC §6, thesis §4.1-4.2, §5.2).
+"""Ceiling calibration by bundle adjustment (docs/system.md: calibration, thesis §4.1-4.2, §5.2).
 
 ``calibrate(data, options)`` estimates every LED position (and every head pose) of a static
 campaign, in stages that each take and return typed values:
@@ -20,7 +20,7 @@ campaign, in stages that each take and return typed values:
    that does not fit is reported, not gutted. (``bundle_adjust`` runs 1-3.)
 4. ``led_covariances``: 3x3 marginal per LED (``covariance``) in the solver's gauge; LEDs without
    a sighting keep the prior σ. ``flag_leds``: unseen, seen from one pose, σ above the limit.
-5. ``express_in_ceiling_frame``: the map and poses in the map's own ceiling frame (SPEC §1), the
+5. ``express_in_ceiling_frame``: the map and poses in the map's own ceiling frame (docs/system.md: frames), the
    covariance *with* the frame definition's own uncertainty (LED 0, first row and column;
    ``frame``), ``led_cov_shape`` after the best rigid fit (the map's shape) and ``frame_cov``.
 6. ``apply_bar_scale``: with ``bar="free"`` the map and pose translations are multiplied by

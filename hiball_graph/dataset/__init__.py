@@ -8,11 +8,11 @@ the loader checks all of it and every value against the schemas of ``schemas.py`
 table per schema, is ``datasets/README.md``; the schema tables in it are generated from
 ``SCHEMAS`` (``python -m hiball_graph.dataset --schema-markdown``) and a test keeps them in sync.
 
-Frames and units (SPEC §1): SI only (m, rad, s). World W is the ceiling frame; a pose is
+Frames and units (docs/system.md: frames): SI only (m, rad, s). World W is the ceiling frame; a pose is
 ``world_from_head`` (p_W = R p_H + t) stored as t = (x, y, z) in m and a unit quaternion
 (qw, qx, qy, qz); (u, v) are normalized LEPD centroids in [-1, 1].
 
-Truth apart (SPEC §10): a measurement dataset (kind campaign, validation, trajectory,
+Truth apart (docs/system.md: defaults): a measurement dataset (kind campaign, validation, trajectory,
 goniometer) never holds ground truth; truth is a separate dataset of kind "truth" whose
 ``metadata.measurement_dataset_id`` names the measurements' ``dataset_id``.
 
@@ -23,15 +23,9 @@ directory, fsyncs it and renames it into place; ``atomic_write_bytes``/``atomic_
 
 from __future__ import annotations
 
-from hiball_graph.dataset.access import (
-    dataset_head,
-    map_sigma_beside,
-    truth_ceiling,
-    truth_dataset,
-    truth_poses,
-)
 from hiball_graph.dataset.maps import (
     main,
+    parse_ceiling_csv,
     read_ceiling_csv,
     resolve_dataset,
     schema_markdown,
@@ -55,6 +49,7 @@ from hiball_graph.dataset.schemas import (
     KindRule,
     TableSchema,
 )
+from hiball_graph.dataset.truth import truth_ceiling, truth_dataset, truth_poses
 from hiball_graph.dataset.writer import (
     DatasetWriter,
 )
@@ -76,10 +71,9 @@ __all__ = [
     "atomic_write_bytes",
     "atomic_write_text",
     "check_truth",
-    "dataset_head",
     "load_dataset",
     "main",
-    "map_sigma_beside",
+    "parse_ceiling_csv",
     "read_ceiling_csv",
     "resolve_dataset",
     "schema_markdown",

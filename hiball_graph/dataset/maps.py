@@ -1,4 +1,4 @@
-"""Ceiling-map CSV files (SPEC §4), the schema documentation, locating datasets, the module's command line.
+"""Ceiling-map CSV files (docs/system.md: ceiling), the schema documentation, locating datasets, the module's command line.
 
 Part of the dataset format v1 (see ``hiball_graph.dataset`` and datasets/README.md).
 """
@@ -44,10 +44,14 @@ def read_ceiling_csv(
     Ids must be unique and non-negative (``require_contiguous``: exactly 0..N-1 in any order).
     """
     p = Path(path)
-    display = str(p)
-    cols = _parse_table(
-        SCHEMAS["ceiling_map"], _split_lines(_read(p, "ceiling map"), display), display
-    )
+    return parse_ceiling_csv(_read(p, "ceiling map"), str(p), require_contiguous=require_contiguous)
+
+
+def parse_ceiling_csv(
+    data: bytes, display: str, *, require_contiguous: bool = False
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """``read_ceiling_csv`` on the bytes of a map file; errors name ``display``."""
+    cols = _parse_table(SCHEMAS["ceiling_map"], _split_lines(data, display), display)
     ids = cols["led_id"].copy()
     if require_contiguous:
         missing = np.setdiff1d(np.arange(len(ids)), ids)

@@ -230,10 +230,12 @@ class IntrinsicsReport:
     def line(self, model: str) -> str:
         """One printed line: RMS without / with tables, the floor, the axis offset."""
         r = self.result
-        s1 = r.stats_tables.rms if r.stats_tables else float("nan")
+        with_tables = (
+            f"{r.stats_tables.rms * 1e4:.3f}e-4 with" if r.stats_tables else "no tables fitted"
+        )
         return (
             f"intrinsics ({model}): RMS {r.stats_no_tables.rms * 1e4:.3f}e-4 without tables, "
-            f"{s1 * 1e4:.3f}e-4 with (floor {r.noise_floor * 1e4:.3f}e-4)"
+            f"{with_tables} (floor {r.noise_floor * 1e4:.3f}e-4)"
             + (
                 f", axis offset {r.axis_offset_m * 1e6:.2f} µm"
                 if r.axis_offset_m is not None
@@ -251,12 +253,15 @@ def intrinsics_report(
     truth: IntrinsicsTruth | None = None,
     names: dict[str, str] | None = None,
     progress: Callable[[str], None] | None = None,
+    input_warnings: list[dict] | None = None,
 ) -> IntrinsicsReport:
     """The report of ``result`` (``options.model`` on ``data`` from ``start``): with
     ``compare``, every other model of ``MODELS`` and a distance hold-out per model (thesis
-    table 5.7); residual statistics; the truth comparison when given. ``names``: 'dataset' and
-    'head' (the written head model) as they appear in the text."""
+    table 5.7); residual statistics; the truth comparison when given. ``names``: 'dataset',
+    'head' (the written head model, in the summary) and 'head_in_report' (in the Markdown);
+    ``input_warnings``: the inputs' plausibility warnings, for the summary."""
     names = {"dataset": "<dataset>", "head": "<head>", **(names or {})}
+    names.setdefault("head_in_report", names["head"])
     say = progress or (lambda _msg: None)
     model = options.model
     if compare:
@@ -280,7 +285,7 @@ def intrinsics_report(
     md = [
         f"# Intrinsic calibration report: {names['dataset']}",
         "",
-        f"Model written: {model} ({names['head']}); {len(data)} readings; "
+        f"Model written: {model} ({names['head_in_report']}); {len(data)} readings; "
         f"usable: {result.usable} ({result.reason}); LM iterations {result.iterations}, "
         f"graph error {result.initial_error:.4g} → {result.final_error:.4g}.",
         "",
@@ -315,5 +320,6 @@ def intrinsics_report(
             for m, r in results.items()
         },
         "truth": truth_json or None,
+        "input_warnings": list(input_warnings or []),
     }
     return IntrinsicsReport(result, results, "\n".join(md), summary, res0, res1, delta)

@@ -1,4 +1,4 @@
-"""Static campaigns: bar calibration campaigns and validation sets (thesis §4.2-4.3, SPEC §6-7, §10).
+"""Static campaigns: bar calibration campaigns and validation sets (thesis §4.2-4.3, docs/system.md: calibration, validation, defaults).
 
 Truth first, then noise, one seeded stream per source (``numpy.random.SeedSequence.spawn``):
 1. truth: the real ceiling (``ceiling_truth``), the true head, the bar and its defects, the true
@@ -6,7 +6,7 @@ Truth first, then noise, one seeded stream per source (``numpy.random.SeedSequen
 2. which LEDs each view sees from each true pose (``visibility``), on the true ceiling;
 3. measurements: ideal (u, v) through the true head, then ``lepd.measure_sightings`` (100 DLD
    readings per sighting, averaged, with their standard error);
-4. initial pose guesses as the vendor tracker would report them (SPEC §10): each pose solved from
+4. initial pose guesses as the vendor tracker would report them (docs/system.md: defaults): each pose solved from
    its own sightings against the *nominal* map with the head model the user has (``resection``).
 
 Everything is returned in memory (``StaticSimulation``); ``write_static_datasets`` writes the
@@ -34,6 +34,7 @@ from hiball_graph.head import (
     nominal_geometry,
     ray_plane_measurement,
 )
+from hiball_graph.output import new_run_id
 from hiball_graph.resection import resect
 from hiball_graph.simulate.bar import (
     Bar,
@@ -55,7 +56,7 @@ STREAMS = ("ceiling", "head", "bar", "placement", "poses", "lepd")
 
 @dataclass(frozen=True)
 class StaticOptions:
-    """Options of a static simulation (defaults: SPEC §4, §6, §10)."""
+    """Options of a static simulation (defaults: docs/system.md: ceiling, calibration, defaults)."""
 
     layout: CeilingLayout = field(default_factory=CeilingLayout)
     kind: str = "campaign"  # "campaign" (bar) or "validation"
@@ -64,7 +65,7 @@ class StaticOptions:
     placements: tuple[BarPlacement, ...] = ()  # explicit bar positions (override n_bar_positions)
     validation: str = "random"  # validation: "random" (1000 poses) or "bar" (15 edge positions)
     n_random_poses: int = 1000
-    head_depth_m: float = 1.35  # head below the ceiling during campaigns (SPEC §10)
+    head_depth_m: float = 1.35  # head below the ceiling during campaigns (docs/system.md: defaults)
     validation_depth_m: float = 1.5
     bar_spacing_m: float = 0.250
     bar_imperfect: bool = True
@@ -73,7 +74,7 @@ class StaticOptions:
     head: str = "nominal"  # true head: "nominal" or "perturbed"
     seed: int = 0
     user_head_path: str | None = None  # head model the user has; None: the true pinhole model
-    # true head = that of a goniometer simulation (its truth dir); overrides `head` (SPEC §8)
+    # true head = that of a goniometer simulation (its truth dir); overrides `head` (docs/system.md: intrinsics)
     true_head_path: str | None = None
     lepd_config: lepd.LepdConfig = field(default_factory=lepd.LepdConfig)
 
@@ -82,6 +83,12 @@ class StaticOptions:
             raise ValueError(f"kind must be 'campaign' or 'validation', not {self.kind!r}")
         if self.validation not in ("random", "bar"):
             raise ValueError(f"validation must be 'random' or 'bar', not {self.validation!r}")
+        if self.n_random_poses < 1:
+            raise ValueError("n_random_poses must be >= 1")
+        if not self.bar_spacing_m > 0:
+            raise ValueError(f"bar_spacing_m must be > 0, not {self.bar_spacing_m}")
+        if not (self.head_depth_m > 0 and self.validation_depth_m > 0):
+            raise ValueError("head_depth_m and validation_depth_m must be > 0")
         if self.n_readings < 2:
             raise ValueError("n_readings must be >= 2 (the sample sigma needs two readings)")
         if self.design not in ("thesis", "planned"):
@@ -90,7 +97,7 @@ class StaticOptions:
             raise ValueError(f"head must be 'nominal' or 'perturbed', not {self.head!r}")
         if self.true_head_path is not None and self.head != "nominal":
             raise ValueError(
-                "true_head_path (--true-head) replaces head (--head): leave it nominal"
+                "true_head_path (--head-truth-from) replaces head (--head-truth): leave it nominal"
             )
 
 
@@ -308,7 +315,8 @@ def _pose_columns(R: np.ndarray, t: np.ndarray) -> dict[str, np.ndarray]:
 def write_static_datasets(
     sim: StaticSimulation, out: str | Path, dataset_id: str, overwrite: bool = False
 ) -> Path:
-    """Write ``out/measurements`` (what a real campaign records) and ``out/truth`` atomically."""
+    """Write ``out/measurements`` (what a real campaign records) and ``out/truth``, both or
+    neither (``simulation_output``); the measurements' id is ``dataset_id`` plus a run nonce."""
     from hiball_graph import __version__
     from hiball_graph.dataset import DatasetWriter
 
@@ -329,7 +337,10 @@ def write_static_datasets(
         "initial_poses": "resection of each pose on the nominal map (vendor-tracker stand-in)",
     }
     created_by = f"hiball simulate {opts.kind} (hiball-graph {__version__})"
-    with simulation_output(out, overwrite) as tmp:
+    dataset_id = new_run_id(dataset_id)
+    with simulation_output(
+        out, overwrite, inputs=(opts.user_head_path, opts.true_head_path)
+    ) as tmp:
         with DatasetWriter(tmp / MEASUREMENTS, opts.kind, dataset_id, created_by) as w:
             w.set_metadata(metadata)
             w.add_table(

@@ -1,4 +1,4 @@
-"""Online tracking on a factor graph solved by iSAM2 with a fixed lag (SPEC §5) — the product.
+"""Online tracking on a factor graph solved by iSAM2 with a fixed lag (docs/system.md: tracking) — the product.
 
 Graph (keys from ``hiball_graph.keys``; factors in ``factors.motion``, ``factors.interpolation``,
 ``factors.tracking_projection``; docs/tracking.md), built by the small ``*_graph`` functions below:

@@ -9,6 +9,8 @@ caller gives one (reports may compare; estimators never read truth). Errors excl
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -130,12 +132,14 @@ class TrackReport:
         out.append(
             f"accepted {ts['accepted']}, gated {ts['gated']}, initializations {ts['initializations']}"
         )
-        if "errors_vs_truth" in s:
-            e = s["errors_vs_truth"]
+        e = s.get("errors_vs_truth")
+        if e and math.isfinite(e["rms_pos_mm"]):
             out.append(
                 f"vs truth: position RMS {e['rms_pos_mm']:.3f} mm (max {e['max_pos_mm']:.3f}), "
                 f"orientation RMS {e['rms_rot_deg']:.4f} deg (max {e['max_rot_deg']:.4f})"
             )
+        elif s.get("truth") is not None:
+            out.append("vs truth: no estimate after the settling time to compare")
         return out
 
     @property
@@ -151,11 +155,14 @@ def track_stream(
     options: dict,
     truth: TruthTrajectory | None = None,
     names: dict | None = None,
-    progress: bool = False,
+    bars: bool = False,
+    input_warnings: list[dict] | None = None,
+    progress: Callable[[str], None] | None = None,
 ) -> TrackReport:
     """Run ``method`` (``make_tracker(method, model, leds, **options)``) over a
     ``trajectory_sightings`` table's columns (t, led_id, view, u, v, sigma) and summarize it;
-    ``names`` (dataset, ceiling, head, truth) go into the summary as given."""
+    ``names`` (dataset, ceiling, head, truth) go into the summary as given, with the inputs'
+    plausibility warnings; ``bars``: a progress bar; ``progress``: a line at the start."""
     if len(table["led_id"]) and int(table["led_id"].max()) >= len(leds.positions):
         raise ValueError(
             f"{(names or {}).get('ceiling', 'map')}: the map has {len(leds.positions)} LEDs but "
@@ -163,10 +170,12 @@ def track_stream(
         )
     tracker = make_tracker(method, model, leds, **options)
     uv = np.column_stack([table["u"], table["v"]])
+    if progress:
+        progress(f"track: {(names or {}).get('dataset', '')}: {len(uv)} sightings, method {method}")
     run = run_tracker(
         tracker,
         iter_sightings(table["t"], table["led_id"], table["view"], uv, table["sigma"]),
-        progress=progress,
+        progress=bars,
         total=len(uv),
     )
     duration = float(table["t"][-1] - table["t"][0]) if len(uv) else 0.0
@@ -176,6 +185,7 @@ def track_stream(
         **(names or {}),
         "options": options,
         "tracker": dict(tracker.summary().__dict__),
+        "input_warnings": list(input_warnings or []),
         **stats,
     }
     changes = getattr(tracker, "map_changes", None)
