@@ -5,7 +5,9 @@ Reads a campaign dataset (DATASET or DATASET/measurements), checks it for plausi
 bar lengths, sigmas, enough bar positions; refused before solving, exit 2), calibrates, and
 writes into DIR: ceiling.csv (led_id,x,y,z,sx,sy,sz in m, ceiling frame),
 ceiling_shape_sigma.csv (same map, sigma of the shape after a rigid fit), report.json
-(docs/calibration_report.md), PNG plots, calibration.rrd (rerun) and ceiling.ply (open3d).
+(docs/calibration_report.md), PNG plots, calibration.rrd (rerun, with its review layout) and
+ceiling.ply (LED ids and sigmas as vertex properties). ``--spawn`` / ``--connect [URL]`` stream
+the recording to a rerun viewer while the solver runs.
 DIR is written whole at the end (``hiball_graph.output``). Compares with the truth in
 DATASET/../truth or --truth when present (report only; the estimator never sees it).
 """
@@ -16,11 +18,18 @@ import argparse
 import json
 import sys
 import time
+from contextlib import ExitStack
 from pathlib import Path
 
 import numpy as np
 
-from hiball_graph.commands.common import add_output_arguments, print_warnings, progress_printer
+from hiball_graph.commands.common import (
+    add_live_arguments,
+    add_output_arguments,
+    live_viewer,
+    print_warnings,
+    progress_printer,
+)
 
 HELP = "calibrate the ceiling LEDs of a static bar campaign (bundle adjustment)"
 
@@ -80,6 +89,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--no-plots", action="store_true", help="do not write PNG plots")
     p.add_argument("--no-rrd", action="store_true", help="do not write calibration.rrd")
+    add_live_arguments(p)
 
 
 def _write_ceiling_csv(path: Path, leds: np.ndarray, sigma: np.ndarray) -> None:
@@ -89,15 +99,11 @@ def _write_ceiling_csv(path: Path, leds: np.ndarray, sigma: np.ndarray) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hiball_graph.calibration.evaluation import compare_to_truth, load_truth
-    from hiball_graph.calibration.metrics import per_view_rms, residual_vectors_world
     from hiball_graph.calibration.problem import campaign_from_dataset
-    from hiball_graph.calibration.report import build_report, human_summary
     from hiball_graph.calibration.solve import CalibrationOptions, calibrate
     from hiball_graph.dataset import load_dataset, resolve_dataset
-    from hiball_graph.fileio import atomic_write_text
     from hiball_graph.inputs import head_for
-    from hiball_graph.output import prepare_output, writing
+    from hiball_graph.output import prepare_output
     from hiball_graph.plausibility import campaign_findings, refuse_or_warnings
 
     t_start = time.perf_counter()
@@ -105,6 +111,7 @@ def run(args: argparse.Namespace) -> int:
     mdir, truth_path = resolve_dataset(args.dataset, args.truth)
     inputs = [mdir, truth_path, args.head]
     target = prepare_output(args.out, "calibrate", overwrite=args.overwrite, inputs=inputs)
+    live = live_viewer(args)
     dataset = load_dataset(mdir, expected_kind=("campaign", "validation"))
     head, head_source = head_for(args.head, dataset)
     data = campaign_from_dataset(dataset, head=head)
@@ -136,70 +143,162 @@ def run(args: argparse.Namespace) -> int:
         else:
             detail(line)
 
-    result = calibrate(data, options, progress)
+    with ExitStack() as stack:
+        recorder = None
+        if live is not None or not args.no_rrd:
+            from hiball_graph.viz.calibration import CalibrationRecorder, calibration_blueprint
+            from hiball_graph.viz.recording import Recording
+
+            recording = stack.enter_context(
+                Recording("hiball-calibration", calibration_blueprint(), live, not args.no_rrd)
+            )
+            recorder = CalibrationRecorder(recording)
+            recorder.start(data)
+            if live is not None:
+                say(f"streaming to the rerun viewer at {live.url}")
+
+        def progress_and_record(stage: str, it: int, cost: float) -> None:
+            progress(stage, it, cost)
+            if recorder is not None:
+                recorder.progress(stage, it, cost)
+
+        result = calibrate(data, options, progress_and_record)
+        report_inputs = {
+            "dataset": str(mdir),
+            "dataset_id": dataset.dataset_id,
+            "head": head_source,
+            "truth": None if truth_path is None else str(truth_path),
+        }
+        report = _write(
+            args,
+            target,
+            inputs,
+            data,
+            result,
+            dataset,
+            truth_path,
+            report_inputs,
+            warnings,
+            t_start,
+            say,
+            recorder,
+        )
+    return _finish(args, target, result, report)
+
+
+def _write(
+    args,
+    target,
+    inputs,
+    data,
+    result,
+    dataset,
+    truth_path,
+    report_inputs,
+    warnings,
+    t_start,
+    say,
+    recorder,
+) -> dict:
+    """Report, review, plots, PLY and the recording, written into DIR; returns the report."""
+    from hiball_graph.calibration.evaluation import compare_to_truth, load_truth
+    from hiball_graph.calibration.metrics import per_view_rms
+    from hiball_graph.calibration.report import build_report
+    from hiball_graph.calibration.review import review
+    from hiball_graph.fileio import atomic_write_text
+    from hiball_graph.output import writing
+
     comparison = None
     if truth_path is not None:
         comparison = compare_to_truth(result, data, load_truth(truth_path, dataset))
-    report_inputs = {
-        "dataset": str(mdir),
-        "dataset_id": dataset.dataset_id,
-        "head": head_source,
-        "truth": None if truth_path is None else str(truth_path),
-    }
     report = build_report(data, result, comparison, report_inputs)
     report["input_warnings"] = warnings
 
+    rv = review(data, result)
+    report["review"] = review_fields(data, result, rv)
+    if recorder is not None:
+        recorder.result(data, result, rv)
     say(f"writing {target.path}")
     with writing(target, inputs) as tmp:
         _write_ceiling_csv(tmp / "ceiling.csv", result.leds, result.led_sigma)
         _write_ceiling_csv(tmp / "ceiling_shape_sigma.csv", result.leds, result.led_sigma_shape)
-        from hiball_graph.viz.calibration import (
-            plot_cost,
-            plot_led_sigma_map,
-            plot_per_view_rms,
-            plot_residual_histogram,
-            plot_truth_error_map,
-            write_ply,
-            write_rrd,
-        )
+        from hiball_graph.viz import calibration as vc
 
-        write_ply(tmp / "ceiling.ply", result.leds, result.led_sigma)
+        vc.write_ply(
+            tmp / "ceiling.ply",
+            result.leds,
+            result.led_sigma,
+            result.led_seen,
+            result.led_sigma_shape,
+        )
         if not args.no_plots:
-            whitened = result.residuals / data.sigma
-            plot_residual_histogram(whitened[result.used], tmp / "residual_histogram.png")
-            plot_per_view_rms(
-                per_view_rms(data, np.nan_to_num(result.residuals), result.used),
-                tmp / "per_view_rms.png",
+            views = per_view_rms(data, np.nan_to_num(result.residuals), result.used)
+            vc.plot_residual_histogram(rv, tmp / "residual_histogram.png")
+            vc.plot_residual_review(
+                rv,
+                result.leds,
+                data.pose_index,
+                data.led_id,
+                data.sighting_ids,
+                tmp / "residual_review.png",
             )
-            plot_led_sigma_map(
+            vc.plot_per_view_rms(rv, [d["rms_urad"] for d in views], tmp / "per_view_rms.png")
+            vc.plot_per_pose_rms(rv, data.bar_position, tmp / "per_pose_rms.png")
+            vc.plot_led_sigma_map(
                 result.leds, result.led_sigma, result.led_seen, tmp / "led_sigma_z.png"
             )
-            plot_cost(
+            vc.plot_cost(
                 [(r.solve_pass, r.iteration, r.error) for r in result.history], tmp / "cost.png"
             )
             if comparison and "_aligned_errors_m" in comparison:
                 seen = result.led_seen & np.all(
                     np.isfinite(comparison["_aligned_errors_m"]), axis=1
                 )
-                plot_truth_error_map(
+                vc.plot_truth_error_map(
                     result.leds, comparison["_aligned_errors_m"], seen, tmp / "truth_error_map.png"
                 )
         if not args.no_rrd:
-            vec = residual_vectors_world(data, result.R, result.t, result.leds, result.used)
-            write_rrd(
-                tmp / "calibration.rrd",
-                data.nominal_leds,
-                result.leds,
-                result.led_sigma,
-                result.led_seen,
-                result.R,
-                result.t,
-                data.led_id[result.used],
-                vec,
-                [r.error for r in result.history],
-            )
+            recorder.recording.save(tmp / "calibration.rrd")
         report["runtime_s"]["command_total"] = time.perf_counter() - t_start
         atomic_write_text(tmp / "report.json", json.dumps(report, indent=1, default=float) + "\n")
+    return report
+
+
+def review_fields(data, result, rv, n: int = 20) -> dict:
+    """report.json "review": the worst sightings and LEDs (docs/calibration_report.md)."""
+    worst = rv.worst_sightings(n)
+    leds = rv.worst_leds(n)
+    return {
+        "worst_sightings": [
+            {
+                "sighting_id": int(data.sighting_ids[k]),
+                "pose_id": int(data.pose_ids[data.pose_index[k]]),
+                "led_id": int(data.led_id[k]),
+                "view": int(data.view[k]),
+                "whitened_norm": float(rv.norm[k]),
+                "whitened_uv": [float(x) for x in rv.whitened[k]],
+                "used": bool(rv.used[k]),
+                "reason": rv.reason[k],
+            }
+            for k in worst
+        ],
+        "worst_leds": [
+            {
+                "led_id": int(j),
+                "whitened_rms_all": float(rv.led_rms_all[j]),
+                "max_whitened_norm": float(rv.led_max_norm[j]),
+                "n_used": int(rv.led_n[j]),
+                "n_rejected": int(rv.led_rejected[j]),
+            }
+            for j in leds
+        ],
+        "per_pose_whitened_rms": [None if not np.isfinite(x) else float(x) for x in rv.pose_rms],
+    }
+
+
+def _finish(args, target, result, report: dict) -> int:
+    from hiball_graph.calibration.report import human_summary
+
     print(human_summary(report))
     print(
         f"  written to {target.path}/ (ceiling.csv, ceiling_shape_sigma.csv, report.json, "

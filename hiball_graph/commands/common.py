@@ -88,3 +88,37 @@ def print_warnings(command: str, findings: Iterable[Finding]) -> list[dict]:
         print(f"hiball {command}: warning: {f}", file=sys.stderr)
         out.append(f.to_dict())
     return out
+
+
+def add_live_arguments(p: argparse.ArgumentParser) -> None:
+    """``--spawn`` / ``--connect [URL]``: stream the rerun recording to a viewer as the work
+    proceeds (the .rrd file is still written unless ``--no-rrd``)."""
+    g = p.add_mutually_exclusive_group()
+    g.add_argument(
+        "--spawn",
+        action="store_true",
+        help="start a rerun viewer and stream the recording to it while the work proceeds",
+    )
+    g.add_argument(
+        "--connect",
+        nargs="?",
+        const="rerun+http://127.0.0.1:9876/proxy",
+        metavar="URL",
+        help="stream the recording to a running rerun viewer or server while the work "
+        "proceeds (URL default: rerun+http://127.0.0.1:9876/proxy)",
+    )
+
+
+def live_viewer(args: argparse.Namespace):
+    """The ``LiveViewer`` asked for by ``--spawn`` / ``--connect``, or None; a ``--connect``
+    URL nobody listens at is refused before any work (ValueError)."""
+    from hiball_graph.viz.recording import LiveViewer, check_live
+
+    if getattr(args, "spawn", False):
+        return LiveViewer("spawn")
+    url = getattr(args, "connect", None)
+    if url is None:
+        return None
+    live = LiveViewer("connect", url)
+    check_live(live)
+    return live
