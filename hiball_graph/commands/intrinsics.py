@@ -5,7 +5,8 @@ Calibrates the head from a goniometer dataset (``hiball_graph.intrinsics.calibra
 writes into DIR, whole at the end: ``head.json`` (the head model, for ``--head FILE`` of the
 other commands), ``report.md`` (table like thesis table 5.7, per-view RMS, truth comparison when
 a truth dataset is found beside the measurements or named by --truth), ``summary.json``, the
-residual quiver plots ``residuals_no_tables.png`` / ``residuals_tables.png`` and
+residual quiver plots ``residuals_no_tables.png`` / ``residuals_tables.png`` (all distances),
+``residuals_no_tables_Dm.png`` (one per LED distance D) and
 ``intrinsics.rrd``.
 """
 
@@ -228,6 +229,16 @@ def run(args: argparse.Namespace) -> int:
         plot_residual_fields(
             data.view, data.uv, res0, out / "residuals_no_tables.png", f"{args.model}: no tables"
         )
+        for d in data.distances:
+            plot_residual_fields(
+                data.view,
+                data.uv,
+                res0,
+                out / f"residuals_no_tables_{d:g}m.png",
+                f"{args.model}: no tables",
+                distance=data.distance,
+                at_distance_m=float(d),
+            )
         if result.head.tables:
             plot_residual_fields(
                 data.view, data.uv, res1, out / "residuals_tables.png", f"{args.model}: tables"
@@ -239,6 +250,9 @@ def run(args: argparse.Namespace) -> int:
                 res0,
                 {m: r.stats_no_tables.per_view for m, r in results.items()},
                 out / "intrinsics.rrd",
+                views=data.view,
+                uv=data.uv,
+                distance=data.distance,
             )
     with_tables = (
         f"{result.stats_tables.rms * 1e4:.3f}e-4 with"
