@@ -160,7 +160,7 @@ def _read_ply(path: Path) -> tuple[list[str], np.ndarray]:
 def test_ply_has_ids_and_sigmas_on_a_robust_scale(solved, tmp_path):
     import open3d as o3d
 
-    scene, result, _ = solved
+    _, result, _ = solved
     sigma = result.led_sigma.copy()
     sigma[7, 2] *= 1000  # one badly determined LED must not wash out the others
     path = vc.write_ply(

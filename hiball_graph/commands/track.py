@@ -3,7 +3,10 @@
 Runs an online tracker over a trajectory dataset's sightings and writes DIR/poses.csv
 (t, x, y, z, qw, qx, qy, qz, sigma_x..z (m, W), sigma_rx..rz (rad, body)), DIR/summary.json
 (throughput, latency per sighting, memory, errors vs truth when a truth dataset is found:
-OUT/truth beside OUT/measurements, or --truth), DIR/errors.png, DIR/latency.png, DIR/track.rrd.
+OUT/truth beside OUT/measurements, or --truth; the counts of the per-sighting decisions and the
+losses and re-initializations), DIR/errors.png, DIR/latency.png, DIR/innovation.png,
+DIR/track.rrd (rerun, with its review layout; ``--spawn`` / ``--connect [URL]`` stream it to a
+viewer while the tracker runs).
 With ``--refine-map`` (iSAM2, off by default) the LEDs are variables with priors from the map's
 sigma: DIR/map_changes.csv logs every change (t, LED, before, after, delta, sigma, sightings)
 and DIR/ceiling_refined.csv is the refined map. DIR is written whole at the end; the stream is
@@ -17,11 +20,14 @@ import argparse
 import json
 import math
 import sys
+from contextlib import ExitStack
 
 import numpy as np
 
 from hiball_graph.commands.common import (
+    add_live_arguments,
     add_output_arguments,
+    live_viewer,
     print_warnings,
     progress_printer,
     show_bars,
@@ -65,6 +71,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--relinearize", action="store_true", help="iSAM2: enable relinearization")
     parser.add_argument("--no-rrd", action="store_true", help="do not write track.rrd")
+    add_live_arguments(parser)
 
 
 def _poses_csv(run) -> str:
@@ -116,12 +123,13 @@ def run(args: argparse.Namespace) -> int:
     from hiball_graph.tracking.evaluate import TruthTrajectory
     from hiball_graph.tracking.pipeline import make_tracker, summarize_run
     from hiball_graph.tracking.runner import run_tracker
-    from hiball_graph.viz.tracking import plot_errors, plot_latency, write_rrd
+    from hiball_graph.viz.tracking import plot_errors, plot_innovation, plot_latency
 
     say = progress_printer(args)
     meas_dir, truth_dir = resolve_dataset(args.dataset, args.truth)
     inputs = [meas_dir, truth_dir, args.ceiling, args.head]
     target = prepare_output(args.out, "track", overwrite=args.overwrite, inputs=inputs)
+    live = live_viewer(args)
     if args.method == "scaat" and args.refine_map:
         raise ValueError("--refine-map is an iSAM2 option (SCAAT has --autocalibrate)")
     ds = load_dataset(meas_dir, expected_kind="trajectory")
@@ -157,73 +165,94 @@ def run(args: argparse.Namespace) -> int:
     tracker = make_tracker(args.method, model, leds, **opts)
     uv = np.column_stack([tab["u"], tab["v"]])
     say(f"track: {meas_dir}: {len(uv)} sightings, method {args.method}")
-    result = run_tracker(
-        tracker,
-        iter_sightings(tab["t"], tab["led_id"], tab["view"], uv, tab["sigma"]),
-        progress=show_bars(args),
-        total=len(uv),
-    )
-    duration = float(tab["t"][-1] - tab["t"][0]) if len(uv) else 0.0
-    summary, errors = summarize_run(result, duration, truth)
-    summary = {
-        "method": args.method,
-        "dataset": str(meas_dir),
-        "ceiling": str(args.ceiling),
-        "head": head_src,
-        "truth": str(truth_dir) if truth is not None else None,
-        "options": opts,
-        "tracker": dict(tracker.summary().__dict__),
-        "input_warnings": warnings,
-        **summary,
-    }
-    extra = []
-    if args.method == "isam2" and args.refine_map:
-        extra = ["map_changes.csv", "ceiling_refined.csv"]
-        summary["map_refinement"] = {
-            "changes": len(tracker.map_changes),
-            "leds_moved": summary["tracker"]["leds_refined"],
-            "max_move_mm": max(
-                (float(np.linalg.norm(c.delta)) * 1e3 for c in tracker.map_changes), default=0.0
-            ),
+    gate = float(getattr(tracker.options, "gate_chi2", float("nan")))
+    with ExitStack() as stack:
+        recorder = None
+        if live is not None or not args.no_rrd:
+            from hiball_graph.viz.recording import Recording
+            from hiball_graph.viz.tracking import TrackRecorder, tracking_blueprint
+
+            recording = stack.enter_context(
+                Recording("hiball-track", tracking_blueprint(), live, not args.no_rrd)
+            )
+            recorder = TrackRecorder(recording)
+            recorder.start(leds.positions, model)
+            if live is not None:
+                say(f"streaming to the rerun viewer at {live.url}")
+        result = run_tracker(
+            tracker,
+            iter_sightings(tab["t"], tab["led_id"], tab["view"], uv, tab["sigma"]),
+            progress=show_bars(args),
+            total=len(uv),
+            decisions=True,
+            observer=None if live is None else recorder.observe,
+        )
+        duration = float(tab["t"][-1] - tab["t"][0]) if len(uv) else 0.0
+        summary, errors = summarize_run(result, duration, truth)
+        summary = {
+            "method": args.method,
+            "dataset": str(meas_dir),
+            "ceiling": str(args.ceiling),
+            "head": head_src,
+            "truth": str(truth_dir) if truth is not None else None,
+            "options": opts,
+            "tracker": dict(tracker.summary().__dict__),
+            "input_warnings": warnings,
+            **summary,
+            "decisions": {
+                **result.decisions.counts(),
+                "events": [e.__dict__ for e in result.decisions.events],
+            },
         }
-    say(f"writing {target.path}")
-    with writing(target, inputs) as out:
-        atomic_write_text(out / "poses.csv", _poses_csv(result))
-        atomic_write_text(out / "summary.json", json.dumps(json_safe(summary), indent=2) + "\n")
-        if extra:
-            atomic_write_text(out / "map_changes.csv", _map_changes_csv(tracker.map_changes))
-            ref = tracker.refined_map()
-            write_ceiling_csv(
-                out / "ceiling_refined.csv",
-                np.arange(len(ref.positions)),
-                ref.positions,
-                ref.sigma,
-            )
-        plot_latency(out / "latency.png", result.latency_s, f"{args.method}: latency per sighting")
-        if errors is not None:
-            plot_errors(
-                out / "errors.png",
-                result.t,
-                errors[0],
-                errors[1],
-                result.sigma_p,
-                f"{args.method}: error vs truth",
-            )
-        if not args.no_rrd:
+        extra = []
+        if args.method == "isam2" and args.refine_map:
+            extra = ["map_changes.csv", "ceiling_refined.csv"]
+            summary["map_refinement"] = {
+                "changes": len(tracker.map_changes),
+                "leds_moved": summary["tracker"]["leds_refined"],
+                "max_move_mm": max(
+                    (float(np.linalg.norm(c.delta)) * 1e3 for c in tracker.map_changes),
+                    default=0.0,
+                ),
+            }
+        if recorder is not None:
             tp = truth.at(result.t)[1] if truth is not None and len(result.t) else None
-            write_rrd(
-                out / "track.rrd",
+            recorder.finish(
+                result,
                 leds.positions,
-                result.t,
-                result.R,
-                result.p,
-                result.t_sighting,
-                result.d2,
-                result.latency_s,
                 tp,
                 None if errors is None else np.nan_to_num(errors[0]),
                 None if errors is None else np.nan_to_num(errors[1]),
+                gate,
             )
+        say(f"writing {target.path}")
+        with writing(target, inputs) as out:
+            atomic_write_text(out / "poses.csv", _poses_csv(result))
+            atomic_write_text(out / "summary.json", json.dumps(json_safe(summary), indent=2) + "\n")
+            if extra:
+                atomic_write_text(out / "map_changes.csv", _map_changes_csv(tracker.map_changes))
+                ref = tracker.refined_map()
+                write_ceiling_csv(
+                    out / "ceiling_refined.csv",
+                    np.arange(len(ref.positions)),
+                    ref.positions,
+                    ref.sigma,
+                )
+            plot_latency(
+                out / "latency.png", result.latency_s, f"{args.method}: latency per sighting"
+            )
+            plot_innovation(out / "innovation.png", result.decisions, gate, args.method)
+            if errors is not None:
+                plot_errors(
+                    out / "errors.png",
+                    result.t,
+                    errors[0],
+                    errors[1],
+                    result.sigma_p,
+                    f"{args.method}: error vs truth",
+                )
+            if not args.no_rrd:
+                recording.save(out / "track.rrd")
     lat = summary["latency"]
     print(
         f"{args.method}: {summary['sightings']} sightings in {result.wall_s:.1f} s = "
@@ -244,7 +273,7 @@ def run(args: argparse.Namespace) -> int:
     elif truth is not None:
         print("vs truth: no estimate after the settling time to compare")
     print(
-        f"wrote {target.path}/poses.csv, summary.json, latency.png"
+        f"wrote {target.path}/poses.csv, summary.json, latency.png, innovation.png"
         + (", errors.png" if errors is not None else "")
         + ("" if args.no_rrd else ", track.rrd")
         + "".join(f", {x}" for x in extra)

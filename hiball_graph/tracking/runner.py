@@ -18,6 +18,7 @@ import psutil
 
 from hiball_graph.geometry import quat_from_rotation
 from hiball_graph.tracking.common import Sighting
+from hiball_graph.tracking.decisions import DecisionLog, DecisionRecorder
 
 __all__ = ["TrackRun", "run_tracker"]
 
@@ -43,6 +44,7 @@ class TrackRun:
     wall_s: float
     cpu_latency_s: np.ndarray | None = None  # per sighting, thread CPU time (when asked)
     cpu_s: float = float("nan")  # thread CPU time of the whole loop
+    decisions: DecisionLog | None = None  # per-sighting decisions and events (when asked)
 
     @property
     def cpu_throughput(self) -> float:
@@ -78,6 +80,9 @@ def run_tracker(
     progress: bool = False,
     total: int | None = None,
     cpu_latency: bool = False,
+    decisions: bool = False,
+    observer=None,
+    observe_every: int = 2000,
 ) -> TrackRun:
     """Feed every sighting to ``tracker.process`` and collect the results (module docstring).
 
@@ -86,7 +91,11 @@ def run_tracker(
     resident memory measured at its start already includes them: a growth of RSS over the run
     is the tracker's, not the bookkeeping's. An estimate is stored as it arrives (at most one per
     sighting). ``cpu_latency`` also records each call's thread CPU time (insensitive to other
-    processes preempting this one on a shared core; costs ~1 us per sighting).
+    processes preempting this one on a shared core; costs ~1 us per sighting). ``decisions``
+    records what the tracker decided about each sighting and the track's events
+    (``tracking.decisions``; a few us per sighting, outside the timed call). ``observer(run)``,
+    when given, is called every ``observe_every`` sightings with a ``TrackRun`` of the records
+    so far (views, not copies; e.g. to stream to a live viewer), and once at the end.
     """
     cap = max(int(total) if total else 4096, 1)
     lat = np.full(cap, np.nan)
@@ -115,6 +124,29 @@ def run_tracker(
     cpu_lat = np.full(cap, np.nan) if cpu_latency else None
     process = tracker.process
     nan = float("nan")
+    dlog = DecisionLog(cap) if decisions else None
+    drec = DecisionRecorder(tracker, dlog) if decisions else None
+
+    def partial(n: int, m: int) -> TrackRun:
+        return TrackRun(
+            e_t[:m],
+            e_R[:m],
+            e_p[:m],
+            e_sp[:m],
+            e_sr[:m],
+            np.array(_STATUS)[e_st[:m].astype(np.int64)],
+            ts[:n],
+            lat[:n],
+            d2[:n],
+            inn[:n],
+            mem[:k_mem],
+            mem_at[:k_mem],
+            clock() - start,
+            None,
+            nan,
+            dlog,
+        )
+
     n = m = 0
     cpu_start = cpu()
     start = clock()
@@ -131,6 +163,8 @@ def run_tracker(
                 _grow(mem_at, 2 + cap // memory_every),
             )
         tracker.last_d2 = nan
+        if drec is not None:
+            state = drec.before()
         if cpu_lat is not None:
             c0 = cpu()
             t0 = clock()
@@ -152,7 +186,11 @@ def run_tracker(
         ts[n] = s.t
         d2[n] = tracker.last_d2
         inn[n] = tracker.last_innovation
+        if drec is not None:
+            drec.after(s, state)
         n += 1
+        if observer is not None and n % observe_every == 0:
+            observer(partial(n, m))
         if n % memory_every == 0:
             mem[k_mem] = proc.memory_info().rss / 2**20
             mem_at[k_mem] = n
@@ -169,6 +207,8 @@ def run_tracker(
     mem[k_mem] = proc.memory_info().rss / 2**20
     mem_at[k_mem] = n
     k_mem += 1
+    if observer is not None:
+        observer(partial(n, m))
     return TrackRun(
         e_t[:m].copy(),
         e_R[:m].copy(),
@@ -185,4 +225,5 @@ def run_tracker(
         wall,
         None if cpu_lat is None else cpu_lat[:n].copy(),
         cpu_total,
+        None if dlog is None else dlog.trimmed(),
     )

@@ -1,0 +1,92 @@
+"""The tracking review: per-sighting decisions (untested never plotted), a loss and a
+re-initialization after an occlusion, and the recording read back with rerun's reader."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from hiball_graph.cli import main
+from hiball_graph.simulate.trajectory import (
+    TrajectoryOptions,
+    simulate_trajectory,
+    write_trajectory_datasets,
+)
+from hiball_graph.tracking.decisions import Reason
+
+
+@pytest.fixture(scope="module")
+def occluded(tmp_path_factory):
+    """1.2 s of stream with no sighting from 0.5 s to 0.7 s (longer than the 0.1 s gap limit)."""
+    root = tmp_path_factory.mktemp("occ")
+    sim = simulate_trajectory(TrajectoryOptions(duration_s=1.2, seed=23, occlusion=(0.5, 0.2)))
+    meas, _ = write_trajectory_datasets(sim, root / "sim")
+    return root, meas
+
+
+@pytest.mark.parametrize("method", ["scaat", "isam2"])
+def test_track_review(occluded, method, tmp_path):
+    import rerun as rr
+
+    root, meas = occluded
+    out = tmp_path / "t"
+    argv = ["track", str(root / "sim"), "--ceiling", str(meas / "ceiling.csv"), "-o", str(out)]
+    assert main([*argv, "--method", method, "-q"]) == 0
+    dec = json.loads((out / "summary.json").read_text())["decisions"]
+    kinds = [e["kind"] for e in dec["events"]]
+    assert kinds == ["initialized", "lost", "reinitialized"]
+    lost = dec["events"][1]
+    assert "gap" in lost["cause"] and 0.69 < lost["t"] < 0.75
+    assert dec["waiting"] > 0 and dec["burst"] == 2  # two bursts, their sightings untested
+    tested = dec["accepted"] + dec["gated"] + dec["invalid"] + dec["lost"]
+
+    reader = rr.chunk.RrdReader(str(out / "track.rrd"))
+    assert len(reader.blueprints()) == 1
+    rows: dict[str, int] = {}
+    batches: dict[str, list] = {}
+    for c in reader.stream():
+        if not c.is_static:
+            rows[c.entity_path] = rows.get(c.entity_path, 0) + c.num_rows
+        batches.setdefault(c.entity_path, []).append(c.to_record_batch())
+    innovation = sum(n for e, n in rows.items() if e.startswith("/plots/innovation/view_"))
+    assert innovation == tested  # only the tested sightings; the untested are not plotted as 0
+    values = np.concatenate(
+        [
+            np.concatenate([np.array(x) for x in b.column("Scalars:scalars").to_pylist()])
+            for e, bs in batches.items()
+            if e.startswith("/plots/innovation/view_")
+            for b in bs
+            if "Scalars:scalars" in b.schema.names
+        ]
+    )
+    assert np.all(np.isfinite(values)) and np.all(values > 0)
+    assert rows.get("/plots/gated", 0) == dec["gated"] + dec["lost"]
+    assert rows["/events"] == 3
+    assert any(e.startswith("/stats/view/rms_whitened/view_") for e in rows)
+    assert rows["/world/head"] > 100 and rows["/world/head_sigma"] == rows["/world/head"]
+    assert "/world/trajectory/true" in batches and "/world/trajectory/estimated" in batches
+    assert "/review/summary" in batches and "/world/events" in batches
+    led = [b for b in batches["/world/leds"] if "Led:n_tested" in b.schema.names]
+    assert len(led) == 1
+    led = led[0]
+    assert sum(led.column("Led:n_tested").to_pylist()[0]) == tested
+
+
+def test_decision_log_windows():
+    from hiball_graph.tracking.decisions import DecisionLog
+
+    log = DecisionLog(2)
+    for k in range(10):  # grows past its capacity
+        log.append(0.1 * k, k % 2, 7, 2.0 * (k % 3), int(Reason.ACCEPTED if k else Reason.WAITING))
+    assert log.n == 10 and not log.tested[0] and np.isnan(log.whitened[0])
+    tw, cnt, gated, rms = log.windowed(log.view, 2, 0.5)
+    assert cnt.sum() == 9 and gated.sum() == 0 and len(tw) == 2
+    d2 = 2.0 * (np.arange(1, 5) % 3)  # window 0 = sightings 0..4 (0 untested); view of k = k % 2
+    m = np.arange(1, 5) % 2 == 1
+    np.testing.assert_allclose(rms[0, 1], np.sqrt(d2[m].mean() / 2))
+    r = log.record(3)
+    assert (
+        r.tested and r.accepted and r.whitened == pytest.approx(0.0) and "accepted" in r.reason_text
+    )
