@@ -49,7 +49,8 @@ def test_calibrate_command_writes_readable_outputs(campaign, tmp_path):
     np.testing.assert_allclose(xyz[ids == 0], 0.0, atol=1e-12)  # LED 0 is the origin
     seen = np.median(sig_s, axis=0)
     assert np.all(seen < 1e-3)  # sub-mm shape sigma
-    for name in ("residual_histogram", "per_view_rms", "led_sigma_z", "cost", "truth_error_map"):
+    names = ("residual_histogram", "residual_review", "per_view_rms", "per_pose_rms")
+    for name in (*names, "led_sigma_z", "cost", "truth_error_map"):
         assert (out / f"{name}.png").stat().st_size > 1000, name
 
     import open3d as o3d
@@ -70,16 +71,26 @@ def test_calibrate_command_writes_readable_outputs(campaign, tmp_path):
     for ent in (
         "/world/leds/nominal",
         "/world/leds/calibrated",
-        "/plots/cost",
-        "/world/poses/origins",
+        "/plots/cost/pass_0",
+        "/world/poses/solved",
+        "/review/worst_sightings",
     ):
         assert ent in chunks, sorted(chunks)
     rb = chunks["/world/leds/calibrated"][0].to_record_batch()
     positions = rb.column("Points3D:positions").to_pylist()[0]
     assert len(positions) == n
     np.testing.assert_allclose(np.array(positions), xyz[np.argsort(ids)], atol=1e-6)
-    costs = sum(c.num_rows for c in chunks["/plots/cost"])
+    costs = sum(
+        c.num_rows
+        for e, cs in chunks.items()
+        if e.startswith("/plots/cost/pass_") and e != "/plots/cost/pass_start"
+        for c in cs
+        if not c.is_static
+    )
     assert costs == len(report["solver"]["cost_per_iteration"])
+    first = report["review"]["worst_sightings"][0]["sighting_id"]
+    rb = chunks["/review/worst_sightings"][0].to_record_batch()
+    assert rb.column("WorstSighting:sighting_id").to_pylist()[0][0] == first
 
 
 class _WithMeasuredUV:

@@ -649,7 +649,7 @@ def review_markdown(data, result, rv: CalibrationReview, n_worst: int = N_WORST)
         )
     out.append(
         markdown_table(
-            ["rank", "sighting", "pose", "LED", "view", "|w| sigma", "wu", "wv", "status"], rows
+            ["rank", "sighting", "pose", "LED", "view", "size (sigma)", "wu", "wv", "status"], rows
         )
     )
     out += ["", f"## {n_worst} worst LEDs (whitened RMS of all their sightings)"]
@@ -668,7 +668,7 @@ def review_markdown(data, result, rv: CalibrationReview, n_worst: int = N_WORST)
     ]
     out.append(
         markdown_table(
-            ["rank", "LED", "RMS sigma", "max |w|", "used", "rejected", "sigma_z mm", "flag"], rows
+            ["rank", "LED", "RMS sigma", "max size", "used", "rejected", "sigma_z mm", "flag"], rows
         )
     )
     out += ["", "## Views (whitened RMS of the used sightings, worst first)"]
