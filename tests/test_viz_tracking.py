@@ -90,3 +90,52 @@ def test_decision_log_windows():
     assert (
         r.tested and r.accepted and r.whitened == pytest.approx(0.0) and "accepted" in r.reason_text
     )
+
+
+def test_live_observer_logs_each_tested_sighting_once(occluded, tmp_path):
+    """What ``--spawn``/``--connect`` stream: the observer called every 200 sightings logs
+    each tested sighting exactly once, as the final recording does."""
+    import rerun as rr
+
+    from hiball_graph.dataset import load_dataset
+    from hiball_graph.inputs import read_map
+    from hiball_graph.tracking.common import LedMap, iter_sightings
+    from hiball_graph.tracking.pipeline import make_tracker
+    from hiball_graph.tracking.runner import run_tracker
+    from hiball_graph.viz.recording import Recording
+    from hiball_graph.viz.tracking import TrackRecorder, tracking_blueprint
+
+    _, meas = occluded
+    ds = load_dataset(meas)
+    tab = ds.table("trajectory_sightings")
+    ids, xyz, sig = read_map(meas / "ceiling.csv")
+    leds = LedMap.from_ids(ids, xyz, sig)
+    from hiball_graph.head import load_head
+
+    tracker = make_tracker("scaat", load_head(meas / "head.json"), leds)
+    uv = np.column_stack([tab["u"], tab["v"]])
+    calls = []
+    with Recording("hiball-track", tracking_blueprint()) as recording:
+        rec = TrackRecorder(recording)
+        rec.start(leds.positions)
+
+        def observe(run):
+            calls.append(len(run.t_sighting))
+            rec.observe(run)
+
+        run = run_tracker(
+            tracker,
+            iter_sightings(tab["t"], tab["led_id"], tab["view"], uv, tab["sigma"]),
+            total=len(uv),
+            decisions=True,
+            observer=observe,
+            observe_every=200,
+        )
+        rec.finish(run, leds.positions)
+        path = recording.save(tmp_path / "t.rrd")
+    assert calls[:3] == [200, 400, 600] and calls[-1] == len(uv)
+    n = 0
+    for c in rr.chunk.RrdReader(str(path)).stream():
+        if c.entity_path.startswith("/plots/innovation/view_") and not c.is_static:
+            n += c.num_rows
+    assert n == int(run.decisions.tested.sum())
