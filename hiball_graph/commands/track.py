@@ -3,7 +3,10 @@
 Runs an online tracker over a trajectory dataset's sightings and writes DIR/poses.csv
 (t, x, y, z, qw, qx, qy, qz, sigma_x..z (m, W), sigma_rx..rz (rad, body)), DIR/summary.json
 (throughput, latency per sighting, memory, errors vs truth when a truth dataset is found:
-OUT/truth beside OUT/measurements, or --truth), DIR/errors.png, DIR/latency.png, DIR/track.rrd.
+OUT/truth beside OUT/measurements, or --truth; the counts of the per-sighting decisions and the
+losses and re-initializations), DIR/errors.png, DIR/latency.png, DIR/innovation.png,
+DIR/track.rrd (rerun, with its review layout; ``--spawn`` / ``--connect [URL]`` stream it to a
+viewer while the tracker runs).
 With ``--refine-map`` (iSAM2, off by default) the LEDs are variables with priors from the map's
 sigma: DIR/map_changes.csv logs every change (t, LED, before, after, delta, sigma, sightings)
 and DIR/ceiling_refined.csv is the refined map. DIR is written whole at the end; the stream is
@@ -16,11 +19,14 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from contextlib import ExitStack
 
 import numpy as np
 
 from hiball_graph.commands.common import (
+    add_live_arguments,
     add_output_arguments,
+    live_viewer,
     print_warnings,
     progress_printer,
     show_bars,
@@ -64,6 +70,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--relinearize", action="store_true", help="iSAM2: enable relinearization")
     parser.add_argument("--no-rrd", action="store_true", help="do not write track.rrd")
+    add_live_arguments(parser)
 
 
 def _poses_csv(run) -> str:
@@ -114,12 +121,13 @@ def run(args: argparse.Namespace) -> int:
     from hiball_graph.tracking.common import LedMap
     from hiball_graph.tracking.evaluate import TruthTrajectory
     from hiball_graph.tracking.pipeline import track_stream, tracker_options
-    from hiball_graph.viz.tracking import plot_errors, plot_latency, write_rrd
+    from hiball_graph.viz.tracking import plot_errors, plot_innovation, plot_latency
 
     say = progress_printer(args)
     meas_dir, truth_dir = resolve_dataset(args.dataset, args.truth)
     inputs = [meas_dir, truth_dir, args.ceiling, args.head]
     target = prepare_output(args.out, "track", overwrite=args.overwrite, inputs=inputs)
+    live = live_viewer(args)
     opts = tracker_options(
         args.method,
         args.q_v,
@@ -155,51 +163,74 @@ def run(args: argparse.Namespace) -> int:
         "head": head_src,
         "truth": str(truth_dir) if truth is not None else None,
     }
-    report = track_stream(
-        args.method, model, leds, tab, opts, truth, names, show_bars(args), warnings, say
-    )
-    result, errors, summary, tracker = report.run, report.errors, report.summary, report.tracker
-    extra = ["map_changes.csv", "ceiling_refined.csv"] if "map_refinement" in summary else []
-    say(f"writing {target.path}")
-    with writing(target, inputs) as out:
-        atomic_write_text(out / "poses.csv", _poses_csv(result))
-        atomic_write_text(out / "summary.json", json.dumps(json_safe(summary), indent=2) + "\n")
-        if extra:
-            atomic_write_text(out / "map_changes.csv", _map_changes_csv(tracker.map_changes))
-            ref = tracker.refined_map()
-            write_ceiling_csv(
-                out / "ceiling_refined.csv",
-                np.arange(len(ref.positions)),
-                ref.positions,
-                ref.sigma,
+    with ExitStack() as stack:
+        recorder = None
+        if live is not None or not args.no_rrd:
+            from hiball_graph.viz.recording import Recording
+            from hiball_graph.viz.tracking import TrackRecorder, tracking_blueprint
+
+            recording = stack.enter_context(
+                Recording("hiball-track", tracking_blueprint(), live, not args.no_rrd)
             )
-        plot_latency(out / "latency.png", result.latency_s, f"{args.method}: latency per sighting")
-        if errors is not None:
-            plot_errors(
-                out / "errors.png",
-                result.t,
-                errors[0],
-                errors[1],
-                result.sigma_p,
-                f"{args.method}: error vs truth",
-            )
-        if not args.no_rrd:
-            write_rrd(
-                out / "track.rrd",
+            recorder = TrackRecorder(recording)
+            recorder.start(leds.positions, model)
+            if live is not None:
+                say(f"streaming to the rerun viewer at {live.url}")
+        report = track_stream(
+            args.method,
+            model,
+            leds,
+            tab,
+            opts,
+            truth,
+            names,
+            show_bars(args),
+            warnings,
+            say,
+            observer=None if live is None else recorder.observe,
+        )
+        result, errors, summary, tracker = report.run, report.errors, report.summary, report.tracker
+        extra = ["map_changes.csv", "ceiling_refined.csv"] if "map_refinement" in summary else []
+        if recorder is not None:
+            recorder.finish(
+                result,
                 leds.positions,
-                result.t,
-                result.R,
-                result.p,
-                result.t_sighting,
-                result.d2,
-                result.latency_s,
                 report.truth_positions,
                 None if errors is None else np.nan_to_num(errors[0]),
                 None if errors is None else np.nan_to_num(errors[1]),
+                report.gate,
             )
+        say(f"writing {target.path}")
+        with writing(target, inputs) as out:
+            atomic_write_text(out / "poses.csv", _poses_csv(result))
+            atomic_write_text(out / "summary.json", json.dumps(json_safe(summary), indent=2) + "\n")
+            if extra:
+                atomic_write_text(out / "map_changes.csv", _map_changes_csv(tracker.map_changes))
+                ref = tracker.refined_map()
+                write_ceiling_csv(
+                    out / "ceiling_refined.csv",
+                    np.arange(len(ref.positions)),
+                    ref.positions,
+                    ref.sigma,
+                )
+            plot_latency(
+                out / "latency.png", result.latency_s, f"{args.method}: latency per sighting"
+            )
+            plot_innovation(out / "innovation.png", result.decisions, report.gate, args.method)
+            if errors is not None:
+                plot_errors(
+                    out / "errors.png",
+                    result.t,
+                    errors[0],
+                    errors[1],
+                    result.sigma_p,
+                    f"{args.method}: error vs truth",
+                )
+            if not args.no_rrd:
+                recording.save(out / "track.rrd")
     print("\n".join(report.lines()))
     print(
-        f"wrote {target.path}/poses.csv, summary.json, latency.png"
+        f"wrote {target.path}/poses.csv, summary.json, latency.png, innovation.png"
         + (", errors.png" if errors is not None else "")
         + ("" if args.no_rrd else ", track.rrd")
         + "".join(f", {x}" for x in extra)

@@ -146,6 +146,11 @@ class TrackReport:
     def usable(self) -> bool:
         return bool(self.summary["tracker"]["usable"])
 
+    @property
+    def gate(self) -> float:
+        """The tracker's chi-square gate (NaN if it has none)."""
+        return float(getattr(self.tracker.options, "gate_chi2", float("nan")))
+
 
 def track_stream(
     method: str,
@@ -158,11 +163,14 @@ def track_stream(
     bars: bool = False,
     input_warnings: list[dict] | None = None,
     progress: Callable[[str], None] | None = None,
+    observer: Callable | None = None,
 ) -> TrackReport:
     """Run ``method`` (``make_tracker(method, model, leds, **options)``) over a
-    ``trajectory_sightings`` table's columns (t, led_id, view, u, v, sigma) and summarize it;
-    ``names`` (dataset, ceiling, head, truth) go into the summary as given, with the inputs'
-    plausibility warnings; ``bars``: a progress bar; ``progress``: a line at the start."""
+    ``trajectory_sightings`` table's columns (t, led_id, view, u, v, sigma), recording every
+    sighting's decision (``tracking.decisions``), and summarize it; ``names`` (dataset,
+    ceiling, head, truth) go into the summary as given, with the inputs' plausibility
+    warnings; ``bars``: a progress bar; ``progress``: a line at the start; ``observer``: see
+    ``runner.run_tracker`` (e.g. a live viewer)."""
     if len(table["led_id"]) and int(table["led_id"].max()) >= len(leds.positions):
         raise ValueError(
             f"{(names or {}).get('ceiling', 'map')}: the map has {len(leds.positions)} LEDs but "
@@ -177,6 +185,8 @@ def track_stream(
         iter_sightings(table["t"], table["led_id"], table["view"], uv, table["sigma"]),
         progress=bars,
         total=len(uv),
+        decisions=True,
+        observer=observer,
     )
     duration = float(table["t"][-1] - table["t"][0]) if len(uv) else 0.0
     stats, errors = summarize_run(run, duration, truth)
@@ -187,6 +197,10 @@ def track_stream(
         "tracker": dict(tracker.summary().__dict__),
         "input_warnings": list(input_warnings or []),
         **stats,
+        "decisions": {
+            **run.decisions.counts(),
+            "events": [e.__dict__ for e in run.decisions.events],
+        },
     }
     changes = getattr(tracker, "map_changes", None)
     if method == "isam2" and options.get("refine_map"):
