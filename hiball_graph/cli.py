@@ -15,6 +15,9 @@ Exit codes and messages (one line on stderr, ``hiball COMMAND: ...``):
 
 No input ever ends in a traceback: an unexpected exception prints a one-line internal error
 (``-v`` adds the traceback).
+
+A subcommand module that fails to import is an error (``ImportError`` naming it), never a
+subcommand silently missing from ``--help``.
 """
 
 from __future__ import annotations
@@ -73,10 +76,11 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, object]]:
     for name, module_name in SUBCOMMANDS.items():
         try:
             module = importlib.import_module(f"hiball_graph.commands.{module_name}")
-        except ModuleNotFoundError as exc:
-            if exc.name != f"hiball_graph.commands.{module_name}":
-                raise
-            continue
+        except ImportError as exc:  # a broken install: say so, never drop the subcommand
+            raise ImportError(
+                f"hiball: subcommand {name!r} is unavailable: hiball_graph.commands."
+                f"{module_name} failed to import ({exc})"
+            ) from exc
         nested = getattr(module, "NESTED", False)
         p = sub.add_parser(
             name,

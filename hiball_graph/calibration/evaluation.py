@@ -21,7 +21,7 @@ import numpy as np
 
 from hiball_graph.calibration.problem import CampaignData
 from hiball_graph.calibration.solve import CalibrationResult
-from hiball_graph.geometry import angle_between_rotations, rotation_from_quat
+from hiball_graph.geometry import angle_between_rotations
 
 CHI2_3DOF_9973 = 14.156
 
@@ -29,22 +29,21 @@ CHI2_3DOF_9973 = 14.156
 def load_truth(path: str | Path, measurement) -> dict:
     """Truth arrays {'leds': (n, 3), 'pose_ids', 'R', 't'} of a truth dataset (checked against
     the measurement dataset when ``measurement`` is a loaded Dataset)."""
-    from hiball_graph.dataset import check_truth, load_dataset
+    from hiball_graph.dataset import load_dataset, truth_ceiling, truth_dataset, truth_poses
 
-    truth = load_dataset(path, expected_kind="truth")
-    if measurement is not None:
-        check_truth(truth, measurement)
+    if measurement is None:
+        truth = load_dataset(path, expected_kind="truth")
+    else:
+        truth = truth_dataset(path, measurement)
     out: dict = {}
     if truth.has_table("truth_ceiling"):
-        tc = truth.table("truth_ceiling")
-        leds = np.full((int(tc["led_id"].max()) + 1, 3), np.nan)
-        leds[tc["led_id"]] = np.column_stack([tc["x"], tc["y"], tc["z"]])
+        ids, xyz = truth_ceiling(truth)
+        leds = np.full((int(ids.max()) + 1, 3), np.nan)
+        leds[ids] = xyz
         out["leds"] = leds
     if truth.has_table("truth_poses"):
-        tp = truth.table("truth_poses")
-        out["pose_ids"] = tp["pose_id"]
-        out["R"] = rotation_from_quat(np.column_stack([tp[k] for k in ("qw", "qx", "qy", "qz")]))
-        out["t"] = np.column_stack([tp["x"], tp["y"], tp["z"]])
+        out["pose_ids"] = truth.table("truth_poses")["pose_id"]
+        out["R"], out["t"] = truth_poses(truth, out["pose_ids"])
     return out
 
 
@@ -57,7 +56,10 @@ def rigid_fit(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return R, cb - R @ ca
 
 
-def _consistency(err: np.ndarray, cov: np.ndarray) -> dict:
+def consistency(err: np.ndarray, cov: np.ndarray) -> dict:
+    """How many errors (K, 3) fall inside 3 sigma of their covariances (K, 3, 3): per axis
+    (|e| < 3 sigma, 99.73 % for a right Gaussian) and Mahalanobis (e^T S^-1 e < 14.156), and
+    the mean Mahalanobis square (3 for a right covariance)."""
     if not np.all(np.isfinite(cov)):  # no covariances (--covariance none)
         return {
             "fraction_inside_3sigma_per_axis": None,
@@ -91,7 +93,7 @@ def compare_to_truth(result: CalibrationResult, data: CampaignData, truth: dict)
             "rms_mm": float(1e3 * np.sqrt(np.mean(e**2))),
             "max_mm": float(1e3 * e.max()),
             "nominal_rms_mm": float(1e3 * np.sqrt(np.mean(nominal_err[seen] ** 2))),
-            **_consistency(err[seen], result.led_cov[seen]),
+            **consistency(err[seen], result.led_cov[seen]),
         }
         R, t = rigid_fit(result.leds[seen], true[seen])
         aligned = result.leds @ R.T + t - true
@@ -102,7 +104,7 @@ def compare_to_truth(result: CalibrationResult, data: CampaignData, truth: dict)
             "max_mm": float(1e3 * ea.max()),
             "fit_rotation_deg": float(np.degrees(angle_between_rotations(np.eye(3), R))),
             "fit_translation_mm": [float(x) for x in 1e3 * t],
-            **_consistency(aligned[seen], result.led_cov_shape[seen]),
+            **consistency(aligned[seen], result.led_cov_shape[seen]),
         }
         unflagged = seen & ~np.isin(np.arange(data.n_leds), list(result.led_flags))
         if unflagged.any():
@@ -110,7 +112,7 @@ def compare_to_truth(result: CalibrationResult, data: CampaignData, truth: dict)
                 "n_leds": int(unflagged.sum()),
                 "rms_mm": float(1e3 * np.sqrt(np.mean(np.sum(aligned[unflagged] ** 2, axis=1)))),
                 "max_mm": float(1e3 * np.max(np.linalg.norm(aligned[unflagged], axis=1))),
-                **_consistency(aligned[unflagged], result.led_cov_shape[unflagged]),
+                **consistency(aligned[unflagged], result.led_cov_shape[unflagged]),
             }
         out["leds_ceiling_frame"] = ceiling
         out["leds_shape"] = shape

@@ -16,8 +16,8 @@ HELP = "record a live stream (raw DLD included) into a trajectory dataset"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from hiball_graph.commands.common import add_output_arguments
-    from hiball_graph.commands.track_live import add_live_arguments
+    from hiball_graph.commands.common import add_live_arguments, add_output_arguments
+    from hiball_graph.commands.track_live import add_device_live_arguments
 
     add_output_arguments(
         parser, "measurements/ (+ truth/ with a simulated rig); record.journal while recording"
@@ -53,7 +53,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="only turn DIR/record.journal (an interrupted recording) into the dataset",
     )
-    add_live_arguments(parser, record=True)
+    add_live_arguments(parser)
+    add_device_live_arguments(parser, record=True)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -3,7 +3,10 @@
 Runs an online tracker over a trajectory dataset's sightings and writes DIR/poses.csv
 (t, x, y, z, qw, qx, qy, qz, sigma_x..z (m, W), sigma_rx..rz (rad, body)), DIR/summary.json
 (throughput, latency per sighting, memory, errors vs truth when a truth dataset is found:
-OUT/truth beside OUT/measurements, or --truth), DIR/errors.png, DIR/latency.png, DIR/track.rrd.
+OUT/truth beside OUT/measurements, or --truth; the counts of the per-sighting decisions and the
+losses and re-initializations), DIR/errors.png, DIR/latency.png, DIR/innovation.png,
+DIR/track.rrd (rerun, with its review layout; ``--spawn`` / ``--connect [URL]`` stream it to a
+viewer while the tracker runs).
 With ``--refine-map`` (iSAM2, off by default) the LEDs are variables with priors from the map's
 sigma: DIR/map_changes.csv logs every change (t, LED, before, after, delta, sigma, sightings)
 and DIR/ceiling_refined.csv is the refined map. DIR is written whole at the end; the stream is
@@ -15,13 +18,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
+from contextlib import ExitStack
 
 import numpy as np
 
 from hiball_graph.commands.common import (
+    add_live_arguments,
     add_output_arguments,
+    live_viewer,
     print_warnings,
     progress_printer,
     show_bars,
@@ -74,9 +79,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--relinearize", action="store_true", help="iSAM2: enable relinearization")
     parser.add_argument("--no-rrd", action="store_true", help="do not write track.rrd")
-    from hiball_graph.commands.track_live import add_live_arguments
-
     add_live_arguments(parser)
+    from hiball_graph.commands.track_live import add_device_live_arguments
+
+    add_device_live_arguments(parser)
 
 
 def _poses_csv(run) -> str:
@@ -128,22 +134,30 @@ def run(args: argparse.Namespace) -> int:
     if not (args.dataset and args.ceiling and args.out):
         raise ValueError("a DATASET needs --ceiling and -o DIR (or track live: --device, --replay)")
     from hiball_graph import plausibility as pl
-    from hiball_graph.dataset import check_truth, load_dataset, resolve_dataset, write_ceiling_csv
+    from hiball_graph.dataset import load_dataset, resolve_dataset, truth_dataset, write_ceiling_csv
     from hiball_graph.fileio import atomic_write_text
     from hiball_graph.inputs import head_for, read_map
     from hiball_graph.output import prepare_output, writing
-    from hiball_graph.tracking.common import LedMap, iter_sightings
+    from hiball_graph.tracking.common import LedMap
     from hiball_graph.tracking.evaluate import TruthTrajectory
-    from hiball_graph.tracking.pipeline import make_tracker, summarize_run
-    from hiball_graph.tracking.runner import run_tracker
-    from hiball_graph.viz.tracking import plot_errors, plot_latency, write_rrd
+    from hiball_graph.tracking.pipeline import track_stream, tracker_options
+    from hiball_graph.viz.tracking import plot_errors, plot_innovation, plot_latency
 
     say = progress_printer(args)
     meas_dir, truth_dir = resolve_dataset(args.dataset, args.truth)
     inputs = [meas_dir, truth_dir, args.ceiling, args.head]
     target = prepare_output(args.out, "track", overwrite=args.overwrite, inputs=inputs)
-    if args.method == "scaat" and args.refine_map:
-        raise ValueError("--refine-map is an iSAM2 option (SCAAT has --autocalibrate)")
+    live = live_viewer(args)
+    opts = tracker_options(
+        args.method,
+        args.q_v,
+        args.q_omega,
+        args.sightings_per_state,
+        args.lag,
+        refine_map=args.refine_map,
+        relinearize=args.relinearize,
+        autocalibrate=args.autocalibrate,
+    )
     ds = load_dataset(meas_dir, expected_kind="trajectory")
     model, head_src = head_for(args.head, ds)
     ids, xyz, sig = read_map(args.ceiling)
@@ -160,115 +174,88 @@ def run(args: argparse.Namespace) -> int:
     findings += pl.check_sigmas(tab["sigma"], stream_file, ("sigma",))
     warnings = print_warnings("track", pl.refuse_or_warnings(findings))
     truth = None
-    if truth_dir is not None:
-        tds = load_dataset(truth_dir, expected_kind="truth")
-        check_truth(tds, ds)
-        if tds.has_table("truth_trajectory"):
-            truth = TruthTrajectory.from_table(tds.table("truth_trajectory"))
-    opts = {"q_v": args.q_v, "q_omega": args.q_omega}
-    if args.method == "isam2":
-        opts.update(sightings_per_state=args.sightings_per_state, lag_s=args.lag)
-        if args.refine_map:
-            opts.update(refine_map=True)
-        if args.relinearize:
-            opts.update(relinearize=True)
-    elif args.autocalibrate:
-        opts.update(autocalibrate=True)
-    tracker = make_tracker(args.method, model, leds, **opts)
-    uv = np.column_stack([tab["u"], tab["v"]])
-    say(f"track: {meas_dir}: {len(uv)} sightings, method {args.method}")
-    result = run_tracker(
-        tracker,
-        iter_sightings(tab["t"], tab["led_id"], tab["view"], uv, tab["sigma"]),
-        progress=show_bars(args),
-        total=len(uv),
-    )
-    duration = float(tab["t"][-1] - tab["t"][0]) if len(uv) else 0.0
-    summary, errors = summarize_run(result, duration, truth)
-    summary = {
-        "method": args.method,
+    tds = truth_dataset(truth_dir, ds)
+    if tds is not None and tds.has_table("truth_trajectory"):
+        truth = TruthTrajectory.from_table(tds.table("truth_trajectory"))
+    names = {
         "dataset": str(meas_dir),
         "ceiling": str(args.ceiling),
         "head": head_src,
         "truth": str(truth_dir) if truth is not None else None,
-        "options": opts,
-        "tracker": dict(tracker.summary().__dict__),
-        "input_warnings": warnings,
-        **summary,
     }
-    extra = []
-    if args.method == "isam2" and args.refine_map:
-        extra = ["map_changes.csv", "ceiling_refined.csv"]
-        summary["map_refinement"] = {
-            "changes": len(tracker.map_changes),
-            "leds_moved": summary["tracker"]["leds_refined"],
-            "max_move_mm": max(
-                (float(np.linalg.norm(c.delta)) * 1e3 for c in tracker.map_changes), default=0.0
-            ),
-        }
-    say(f"writing {target.path}")
-    with writing(target, inputs) as out:
-        atomic_write_text(out / "poses.csv", _poses_csv(result))
-        atomic_write_text(out / "summary.json", json.dumps(json_safe(summary), indent=2) + "\n")
-        if extra:
-            atomic_write_text(out / "map_changes.csv", _map_changes_csv(tracker.map_changes))
-            ref = tracker.refined_map()
-            write_ceiling_csv(
-                out / "ceiling_refined.csv",
-                np.arange(len(ref.positions)),
-                ref.positions,
-                ref.sigma,
+    with ExitStack() as stack:
+        recorder = None
+        if live is not None or not args.no_rrd:
+            from hiball_graph.viz.recording import Recording
+            from hiball_graph.viz.tracking import TrackRecorder, tracking_blueprint
+
+            recording = stack.enter_context(
+                Recording("hiball-track", tracking_blueprint(), live, not args.no_rrd)
             )
-        plot_latency(out / "latency.png", result.latency_s, f"{args.method}: latency per sighting")
-        if errors is not None:
-            plot_errors(
-                out / "errors.png",
-                result.t,
-                errors[0],
-                errors[1],
-                result.sigma_p,
-                f"{args.method}: error vs truth",
-            )
-        if not args.no_rrd:
-            tp = truth.at(result.t)[1] if truth is not None and len(result.t) else None
-            write_rrd(
-                out / "track.rrd",
+            recorder = TrackRecorder(recording)
+            recorder.start(leds.positions, model)
+            if live is not None:
+                say(f"streaming to the rerun viewer at {live.url}")
+        report = track_stream(
+            args.method,
+            model,
+            leds,
+            tab,
+            opts,
+            truth,
+            names,
+            show_bars(args),
+            warnings,
+            say,
+            observer=None if live is None else recorder.observe,
+        )
+        result, errors, summary, tracker = report.run, report.errors, report.summary, report.tracker
+        extra = ["map_changes.csv", "ceiling_refined.csv"] if "map_refinement" in summary else []
+        if recorder is not None:
+            recorder.finish(
+                result,
                 leds.positions,
-                result.t,
-                result.R,
-                result.p,
-                result.t_sighting,
-                result.d2,
-                result.latency_s,
-                tp,
+                report.truth_positions,
                 None if errors is None else np.nan_to_num(errors[0]),
                 None if errors is None else np.nan_to_num(errors[1]),
+                report.gate,
             )
-    lat = summary["latency"]
+        say(f"writing {target.path}")
+        with writing(target, inputs) as out:
+            atomic_write_text(out / "poses.csv", _poses_csv(result))
+            atomic_write_text(out / "summary.json", json.dumps(json_safe(summary), indent=2) + "\n")
+            if extra:
+                atomic_write_text(out / "map_changes.csv", _map_changes_csv(tracker.map_changes))
+                ref = tracker.refined_map()
+                write_ceiling_csv(
+                    out / "ceiling_refined.csv",
+                    np.arange(len(ref.positions)),
+                    ref.positions,
+                    ref.sigma,
+                )
+            plot_latency(
+                out / "latency.png", result.latency_s, f"{args.method}: latency per sighting"
+            )
+            plot_innovation(out / "innovation.png", result.decisions, report.gate, args.method)
+            if errors is not None:
+                plot_errors(
+                    out / "errors.png",
+                    result.t,
+                    errors[0],
+                    errors[1],
+                    result.sigma_p,
+                    f"{args.method}: error vs truth",
+                )
+            if not args.no_rrd:
+                recording.save(out / "track.rrd")
+    print("\n".join(report.lines()))
     print(
-        f"{args.method}: {summary['sightings']} sightings in {result.wall_s:.1f} s = "
-        f"{result.throughput:.0f} sightings/s (real-time x{summary['real_time_factor']:.2f}); "
-        f"latency p50 {lat['p50_ms']:.3f} / p99 {lat['p99_ms']:.3f} / max {lat['max_ms']:.2f} ms; "
-        f"memory {summary['memory_mb']['start']:.0f} -> {summary['memory_mb']['end']:.0f} MB"
-    )
-    ts = summary["tracker"]
-    print(
-        f"accepted {ts['accepted']}, gated {ts['gated']}, initializations {ts['initializations']}"
-    )
-    e = summary.get("errors_vs_truth")
-    if e and math.isfinite(e["rms_pos_mm"]):
-        print(
-            f"vs truth: position RMS {e['rms_pos_mm']:.3f} mm (max {e['max_pos_mm']:.3f}), "
-            f"orientation RMS {e['rms_rot_deg']:.4f} deg (max {e['max_rot_deg']:.4f})"
-        )
-    elif truth is not None:
-        print("vs truth: no estimate after the settling time to compare")
-    print(
-        f"wrote {target.path}/poses.csv, summary.json, latency.png"
+        f"wrote {target.path}/poses.csv, summary.json, latency.png, innovation.png"
         + (", errors.png" if errors is not None else "")
         + ("" if args.no_rrd else ", track.rrd")
         + "".join(f", {x}" for x in extra)
     )
+    ts = summary["tracker"]
     if not ts["usable"]:
         print(
             f"hiball track: not usable: {ts.get('message') or 'see summary.json'}",

@@ -17,10 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["add_live_arguments", "run_session"]
+__all__ = ["add_device_live_arguments", "run_session"]
 
 
-def add_live_arguments(parser: argparse.ArgumentParser, record: bool = False) -> None:
+def add_device_live_arguments(parser: argparse.ArgumentParser, record: bool = False) -> None:
     from hiball_graph.commands.device_options import add_device_arguments
 
     if not record:
@@ -46,10 +46,6 @@ def add_live_arguments(parser: argparse.ArgumentParser, record: bool = False) ->
         default="127.0.0.1:9000",
         metavar="HOST:PORT",
         help="send every pose as OSC over UDP to HOST:PORT ('off': do not)",
-    )
-    g.add_argument("--spawn", action="store_true", help="watch live in a new rerun viewer")
-    g.add_argument(
-        "--connect", metavar="URL", help="watch live in a running rerun viewer (default: unused)"
     )
     g.add_argument(
         "--view-file",
@@ -106,7 +102,7 @@ def run_session(
     """Run one live session (module docstring); returns the exit code."""
     from hiball_graph import __version__
     from hiball_graph.ceiling import CeilingLayout
-    from hiball_graph.commands.common import progress_printer
+    from hiball_graph.commands.common import live_viewer, progress_printer
     from hiball_graph.dataset import load_dataset, read_ceiling_csv, resolve_dataset
     from hiball_graph.fileio import atomic_write_text, json_safe
     from hiball_graph.head import head_from_dict, head_to_dict, load_head
@@ -214,12 +210,11 @@ def run_session(
     if out is not None:
         start_working(out_target, ["poses.csv"], inputs)
         pose_sinks.append(PoseCsv(out / "poses.csv"))
-    if args.spawn or args.connect or args.view_file:
-        from hiball_graph.viz.live import LiveViewer
+    live = live_viewer(args)  # --spawn / --connect [URL] (a URL nobody listens at: refused)
+    if live is not None or args.view_file:
+        from hiball_graph.viz.live import LivePoseView
 
-        pose_sinks.append(
-            LiveViewer(leds.positions, spawn=args.spawn, connect=args.connect, save=args.view_file)
-        )
+        pose_sinks.append(LivePoseView(leds.positions, live, args.view_file))
     if not getattr(args, "quiet", False):
         from hiball_graph.tracking.publish import StatusLine
 
