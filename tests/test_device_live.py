@@ -281,3 +281,38 @@ def test_record_then_replay(tmp_path):
     )
     wall = time.perf_counter() - t0
     assert 1.0 <= wall < 3.0
+
+
+def test_live_view_file(tmp_path):
+    """--view-file records what a live rerun viewer would show: the map, the head, the plots."""
+    import warnings
+
+    import rerun as rr
+
+    path = tmp_path / "live.rrd"
+    assert (
+        main(
+            [
+                "track",
+                "--device",
+                "sim:2",
+                "--sim-clock",
+                "virtual",
+                "--duration",
+                "1",
+                "--method",
+                "scaat",
+                "--osc",
+                "off",
+                "--view-file",
+                str(path),
+                "-q",
+            ]
+        )
+        == 0
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        reader = rr.chunk.RrdReader(str(path))
+    entities = {c.entity_path for c in reader.stream()}
+    assert {"/world/leds", "/world/head", "/plots/sigma_mm"} <= entities, entities

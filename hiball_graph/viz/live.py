@@ -39,6 +39,7 @@ class LivePoseView:
         self.save_path = save
         self.rec = self.recording.rec
         rr.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True, recording=self.rec)
+        rr.log("world/head", rr.TransformAxes3D(0.15), static=True, recording=self.rec)
         rr.log(
             "world/leds",
             rr.Points3D(np.asarray(leds, dtype=np.float32), radii=0.004, colors=[255, 180, 40]),
@@ -65,7 +66,6 @@ class LivePoseView:
             rr.Transform3D(
                 translation=np.asarray(e.p, dtype=float),
                 quaternion=rr.Quaternion(xyzw=[q[1], q[2], q[3], q[0]]),
-                axis_length=0.15,
             ),
             recording=rec,
         )
