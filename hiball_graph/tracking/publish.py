@@ -168,6 +168,7 @@ class StatusLine:
         self.period = period_s
         self._clock = time.perf_counter
         self._next = self._clock() + period_s
+        self._since = None  # time of the last line (rate over the poses since)
         self._poses = 0
         self._gaps = 0
         self._last: PoseEstimate | None = None
@@ -176,17 +177,20 @@ class StatusLine:
         self._poses += 1
         self._last = e
         now = self._clock()
+        if self._since is None:
+            self._since = now
         if now >= self._next:
             p = e.p
+            rate = self._poses / (now - self._since) if now > self._since else 0.0
             print(
                 f"t {e.t:8.2f} s  head at ({p[0]:+.4f}, {p[1]:+.4f}, {p[2]:+.4f}) m  "
-                f"sigma {1e3 * float(np.linalg.norm(e.sigma_p)):.2f} mm  "
-                f"{self._poses / (now - self._next + self.period):5.0f} poses/s  "
+                f"sigma {1e3 * float(np.linalg.norm(e.sigma_p)):.2f} mm  {rate:5.0f} poses/s  "
                 f"{self._gaps} gaps  [{e.status}]",
                 file=self.stream,
                 flush=True,
             )
             self._next = now + self.period
+            self._since = now
             self._poses = 0
 
     def gap(self, gap: Gap) -> None:
