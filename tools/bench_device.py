@@ -1,7 +1,7 @@
 """Benchmark: the simulated controller feeding live tracking at 2,000 readings/s.
 
 For each method (SCAAT, iSAM2) in one run, side by side: a simulated rig (``--device sim``;
-hand-held motion of ``hiball simulate trajectory``, the head held still 2 s to acquire), its
+hand-held motion of ``hiball simulate trajectory``, the head held still 3 s to acquire), its
 controller in real time on the simulated USB bus, the closed-loop ``DeviceSource``, the tracker and
 the OSC pose stream to a local UDP port, exactly as ``hiball track --device sim``. Measured over
 ``--seconds`` of device time after the acquisition:

@@ -18,8 +18,9 @@ Two worlds, both built from the simulator's own truth (truth first, seeded strea
 A sensor sees an LED only through a view whose visibility test passes (in front, inside the
 usable square, inside the LED's emission cone, as in ``hiball_graph.visibility``); otherwise the
 light phase holds only background (the reading is "too dark"). Sensor 0, for instance, can be
-reached by six lenses; their fields are far apart, and in the simulator's campaigns no LED ever
-reaches one sensor through two lenses at once.
+reached by six lenses; their fields are far apart (in the 41,429 sightings of a 22-position
+campaign checked, seed 3, no LED reached one sensor through two lenses at once); should it
+happen, the first view found is used.
 
 LED current enters as the relative intensity current / nominal current, integration time as
 ``integration_scale`` = t_on / nominal t_on (``lepd.simulate_dld_readings``).
