@@ -5,7 +5,10 @@ Ceiling calibration and tracking graphs:
   ``V(i)``: head velocity i (Vector6);
 - ``T(orientation_deg, station)``: constrained bar, the translation from the station-0 head pose
   to the station-s one (s = 1..3) of plate orientation o (0/90/180/270), shared by every bar
-  position (Point3, m, in the station-0 head frame).
+  position (Point3, m, in the station-0 head frame);
+- ``E(g)``: the non-point coefficient of LED group g (Vector1, m; ``calibration.led_model``:
+  one group for all LEDs, one per strip or one per LED). With ``--refine-head`` the ceiling
+  graph also holds the head's ``lens_centre``, ``sensor_rotation`` and ``view_calibration``.
 
 Intrinsics (goniometer) graph: ``lens_centre(k)`` (Point3 c_l, H), ``sensor_rotation(s)`` (Rot3
 R_s), ``view_calibration(v)`` (Cal3_S2 K'_v), ``unc_params(v)`` (Vector4 (alpha, u0, v0, roll) of
@@ -36,6 +39,7 @@ _CHARS = {
     "view_calibration": "k",
     "unc_params": "u",
     "axis_offset": "a",
+    "led_coefficient": "e",
 }
 _KINDS = {c: kind for kind, c in _CHARS.items()}
 _NAMES = {
@@ -48,6 +52,7 @@ _NAMES = {
     "view_calibration": "view calibration",
     "unc_params": "UNC parameters of view",
     "axis_offset": "goniometer axis offset",
+    "led_coefficient": "non-point coefficient of LED group",
 }
 _SYMBOL_IN_MESSAGE = re.compile(r"Symbol:\s*([A-Za-z])(\d+)")
 
@@ -83,6 +88,11 @@ def T(orientation_deg: int, station: int) -> int:
     return _key("bar", len(STATIONS) * ORIENTATIONS_DEG.index(o) + s)
 
 
+def E(g: int) -> int:
+    """Key of the non-point coefficient of LED group g (``calibration.led_model``)."""
+    return _key("led_coefficient", g)
+
+
 def lens_centre(k: int) -> int:
     """Key of lens k's projection centre (intrinsics)."""
     return _key("lens_centre", k)
@@ -108,7 +118,8 @@ AXIS_OFFSET = _key("axis_offset", 0)
 
 def parse(key: int) -> tuple[str, int | tuple[int, int]]:
     """(kind, index) of a key, kind one of the names above ('pose', 'led', 'velocity', 'bar',
-    'lens_centre', 'sensor_rotation', 'view_calibration', 'unc_params', 'axis_offset'); for
+    'lens_centre', 'sensor_rotation', 'view_calibration', 'unc_params', 'axis_offset',
+    'led_coefficient'); for
     'bar' the index is (orientation_deg, station)."""
     s = gtsam.Symbol(key)
     kind = _KINDS.get(chr(s.chr()))

@@ -14,6 +14,7 @@ INDEXED = [
     (keys.sensor_rotation, "sensor_rotation"),
     (keys.view_calibration, "view_calibration"),
     (keys.unc_params, "unc_params"),
+    (keys.E, "led_coefficient"),
 ]
 
 

@@ -30,11 +30,15 @@ from hiball_graph.keys import L, parse
 METHODS = ("schur", "gtsam")
 
 
+# tangent dimension of each kind of variable that is not 3-dimensional (Point3, Rot3)
+_DIMS = {"pose": 6, "view_calibration": 5, "led_coefficient": 1}
+
+
 def _column_layout(values: gtsam.Values, keys: list[int]) -> dict[int, tuple[int, int]]:
     """(offset, dim) of each key in GTSAM's default ordering (sorted keys)."""
     layout, offset = {}, 0
     for key in sorted(keys):
-        dim = 6 if parse(key)[0] == "pose" else 3
+        dim = _DIMS.get(parse(key)[0], 3)
         layout[key] = (offset, dim)
         offset += dim
     return layout
@@ -69,6 +73,8 @@ class LedInformation:
     W: sp.csr_matrix  # (3m, n_p) C^-1 H_lp
     Sigma_pp: np.ndarray  # (n_p, n_p) covariance of the non-LED variables
     pose_offsets: dict[int, int] = field(default_factory=dict)  # pose index -> row in Sigma_pp
+    # every non-LED key -> (row in Sigma_pp, dim): e.g. the head's or the LED coefficients'
+    offsets: dict[int, tuple[int, int]] = field(default_factory=dict)
 
     def marginals(self) -> np.ndarray:
         """(m, 3, 3) marginal covariance of every LED of ``seen``."""
@@ -104,7 +110,7 @@ def led_information(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> 
     H = (J.T @ J).tocsc()
     is_led = np.zeros(H.shape[0], dtype=bool)
     seen = []
-    pose_offsets, other = {}, 0
+    pose_offsets, offsets, other = {}, {}, 0
     for key in sorted(layout):
         kind, index = parse(key)
         off, dim = layout[key]
@@ -114,6 +120,7 @@ def led_information(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> 
         else:
             if kind == "pose":
                 pose_offsets[index] = other
+            offsets[key] = (other, dim)
             other += dim
     led_cols = np.flatnonzero(is_led)  # sorted keys: LED blocks of 3 in ascending id order
     other_cols = np.flatnonzero(~is_led)
@@ -128,7 +135,9 @@ def led_information(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> 
     S = H[other_cols][:, other_cols].toarray() - (Hpl @ W).toarray()
     S = 0.5 * (S + S.T)
     Sigma_pp = scipy.linalg.cho_solve(scipy.linalg.cho_factor(S), np.eye(S.shape[0]))
-    return LedInformation(np.array(seen, dtype=np.int64), C_inv, W, Sigma_pp, pose_offsets)
+    return LedInformation(
+        np.array(seen, dtype=np.int64), C_inv, W, Sigma_pp, pose_offsets, offsets
+    )
 
 
 def led_covariances_schur(

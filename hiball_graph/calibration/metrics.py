@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from hiball_graph.calibration.problem import CampaignData
-from hiball_graph.head import N_VIEWS, backproject, project
+from hiball_graph.head import N_VIEWS, HeadModel, backproject, project
 
 
 def sighting_residuals(
@@ -50,16 +50,24 @@ def per_view_rms(
 
 
 def residual_vectors_world(
-    data: CampaignData, R: np.ndarray, t: np.ndarray, leds: np.ndarray, mask: np.ndarray
+    data: CampaignData,
+    R: np.ndarray,
+    t: np.ndarray,
+    leds: np.ndarray,
+    mask: np.ndarray,
+    points: np.ndarray | None = None,
+    head: HeadModel | None = None,
 ) -> np.ndarray:
     """Per sighting of ``mask``: the displacement (m, W) at the LED's distance between the
-    measured ray and the ray to the estimated LED (a residual drawn where the LED is)."""
+    measured ray and the ray to the estimated LED (a residual drawn where the LED is).
+    ``points`` (N, 3): each sighting's own point instead (an apparent point,
+    ``calibration.led_model``); ``head``: another head than the data's (a refined one)."""
     idx = np.flatnonzero(mask)
     if idx.size == 0:
         return np.zeros((0, 3))
     Ri, ti = R[data.pose_index[idx]], t[data.pose_index[idx]]
-    p = leds[data.led_id[idx]]
-    o, d_meas = backproject(data.head, data.view[idx], data.uv[idx])
+    p = leds[data.led_id[idx]] if points is None else points[idx]
+    o, d_meas = backproject(head or data.head, data.view[idx], data.uv[idx])
     p_H = np.einsum("nji,nj->ni", Ri, p - ti)
     rng = np.linalg.norm(p_H - o, axis=1)
     q_H = o + d_meas * rng[:, None]
