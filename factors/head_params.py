@@ -150,9 +150,9 @@ class HeadPriorSigmas:
 
     lens_m: float = 1e-4
     rotation_rad: float = 1e-3
-    focal_rel: float = 1e-3
-    skew: float = 1e-3
-    principal: float = 1e-3
+    focal_rel: float = 1e-4
+    skew: float = 1e-4
+    principal: float = 1e-4
 
     def __post_init__(self) -> None:
         for name in ("lens_m", "rotation_rad", "focal_rel", "skew", "principal"):

@@ -121,7 +121,7 @@ def _slots(items: np.ndarray) -> tuple[list[int], np.ndarray]:
 
 
 def led_sightings_error(
-    batch: LedSightings,
+    uv: np.ndarray,
     p: np.ndarray,
     R: np.ndarray,
     t: np.ndarray,
@@ -132,22 +132,24 @@ def led_sightings_error(
     axis: np.ndarray = LED_AXIS_W,
     jacobians: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray] | None]:
-    """Unwhitened errors (m, 2), depths (m,) and per-sighting Jacobians of one LED's sightings.
+    """Unwhitened errors (m, 2), depths (m,) and per-sighting Jacobians of one LED's sightings
+    with measured ideal ``uv`` (m, 2).
 
-    p (3,) the LED; R (m, 3, 3), t (m, 3) each sighting's pose; c (m, 3), Rs (m, 3, 3),
+    p (3,) the LED (or (m, 3): each sighting's own LED); R (m, 3, 3), t (m, 3) each sighting's
+    pose; c (m, 3), Rs (m, 3, 3),
     cal (m, 5) each sighting's lens centre, camera_from_head rotation and calibration; k the
     coefficient (m) or None (point LED). Jacobians (m, 2, dim): 'p' (3), 'pose' (6), 'k' (1),
     'c' (3), 'Rs' (3), 'cal' (5); rows behind the lens are zero and their error 2 fx.
     """
-    m = len(batch)
+    m = len(uv)
     cW = np.einsum("nij,nj->ni", R, c) + t
-    pm = np.broadcast_to(np.asarray(p, dtype=float).reshape(1, 3), (m, 3))
+    pm = np.broadcast_to(np.asarray(p, dtype=float).reshape(-1, 3), (m, 3))
     ap = None if k is None else apparent_points(pm, k, cW, axis, jacobians)
     a = pm if ap is None else ap.a
     Rt = np.swapaxes(R, 1, 2)
     q = np.einsum("nij,nj->ni", Rt, a - t)
-    uv, depth, J = project_rows(q, c, Rs, cal, jacobians)
-    err = uv - batch.uv
+    uv_pred, depth, J = project_rows(q, c, Rs, cal, jacobians)
+    err = uv_pred - uv
     bad = ~(depth > 0)
     if np.any(bad):
         err[bad] = behind_camera_error(cal[bad, 0])[:, None]
@@ -209,15 +211,15 @@ def led_sightings_factor(
         R_const = head.view_rotations[view].copy()
         cal_const = np.stack([head.fx, head.fy, head.skew, head.u0, head.v0], axis=1)[view]
 
+    rows_m = np.arange(m)
+
     def blocks(J: np.ndarray, slot: np.ndarray, n: int) -> list[np.ndarray]:
-        d = J.shape[2]
-        out = []
-        for u in range(n):
-            B = np.zeros((m, 2, d))
-            sel = slot == u
-            B[sel] = J[sel]
-            out.append(np.asfortranarray(B.reshape(2 * m, d)))
-        return out
+        """Per key u of ``n``: the (2m, d) Jacobian whose rows are those of its sightings."""
+        if n == 1:
+            return [np.asfortranarray(J.reshape(2 * m, J.shape[2]))]
+        B = np.zeros((n, m, 2, J.shape[2]))
+        B[slot, rows_m] = J
+        return [np.asfortranarray(B[u].reshape(2 * m, J.shape[2])) for u in range(n)]
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list[np.ndarray] | None):
         p = values.atPoint3(led_key)
@@ -237,7 +239,7 @@ def led_sightings_factor(
             c, Rs, cal = c_const, R_const, cal_const
         k = None if coefficient_key is None else float(values.atVector(coefficient_key)[0])
         err, _, J = led_sightings_error(
-            batch, p, Rp[slot_p], tp[slot_p], c, Rs, cal, k, axis, jacobians=H is not None
+            batch.uv, p, Rp[slot_p], tp[slot_p], c, Rs, cal, k, axis, jacobians=H is not None
         )
         ew = err * inv_sigma
         s = g = None

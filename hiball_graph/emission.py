@@ -50,9 +50,7 @@ def _plane_projector(axis: np.ndarray) -> np.ndarray:
     return np.eye(3) - np.outer(n, n)
 
 
-def in_plane_direction(
-    p: np.ndarray, c: np.ndarray, axis: np.ndarray = LED_AXIS_W
-) -> np.ndarray:
+def in_plane_direction(p: np.ndarray, c: np.ndarray, axis: np.ndarray = LED_AXIS_W) -> np.ndarray:
     """P d (N, 3): the component in the LED's plane of the unit direction from LEDs p (N, 3)
     toward lens centres c (N, 3), both in W (dimensionless; its norm is sin(angle off axis))."""
     w = np.atleast_2d(np.asarray(c, dtype=float) - np.asarray(p, dtype=float))

@@ -63,6 +63,21 @@ def read_map(
     return ids, xyz, sigma
 
 
+def read_map_coefficients(
+    ceiling: str | os.PathLike[str], map_ids: np.ndarray
+) -> np.ndarray | None:
+    """The non-point LED coefficients k (M,) m of a map file, aligned with ``map_ids`` (the
+    ids its ``read_map`` gave), or None when the map has none (point LEDs, docs/led_model.md)."""
+    from hiball_graph.dataset import read_ceiling_coefficients
+
+    found = read_ceiling_coefficients(ceiling)
+    if found is None:
+        return None
+    ids, k, _ = found
+    pos = {int(i): n for n, i in enumerate(ids)}
+    return np.array([k[pos[int(i)]] for i in map_ids])
+
+
 def read_map_sigma(
     choice: str, ceiling: str | os.PathLike[str], map_ids: np.ndarray
 ) -> tuple[np.ndarray | None, str]:

@@ -21,6 +21,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "ViewConstants",
+    "apparent_one",
     "project_one",
     "quat_exp_mul",
     "rot_from_quat",
@@ -138,6 +139,21 @@ def project_one(views: ViewConstants, view: int, q: tuple, x: list, d: list):
             q0 * h1 - q1 * h0,
         ],
     )
+
+
+def apparent_one(views: ViewConstants, view: int, q: tuple, x: list, d: list, k: float) -> list:
+    """The point a non-point LED d (W) with coefficient k (m) shows ``view`` from the pose
+    (q, p = x[0:3]): d + k (w - (w . z) z) / |w|, w = lens centre (W) - d, the LED axis along
+    -z of W (``hiball_graph.emission.apparent_points``, the reference, tested equal). A tracker
+    projects it like a point LED; its (small, ~k / range) dependence on the pose is left out of
+    the Jacobian."""
+    c0, c1, c2 = views.rows[view][9:12]
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = rot_from_quat(*q)
+    w0 = r00 * c0 + r01 * c1 + r02 * c2 + x[0] - d[0]
+    w1 = r10 * c0 + r11 * c1 + r12 * c2 + x[1] - d[1]
+    w2 = r20 * c0 + r21 * c1 + r22 * c2 + x[2] - d[2]
+    s = k / math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+    return [d[0] + s * w0, d[1] + s * w1, d[2]]
 
 
 def rotate_row_by(r0, r1, r2, a, b, c):

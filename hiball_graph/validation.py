@@ -142,6 +142,14 @@ def _view_distances(model, views, leds_W, R, t) -> np.ndarray:
     return np.linalg.norm(p_H - model.view_centres[views], axis=1)
 
 
+def _apparent(model, views, leds_W, k, R, t) -> np.ndarray:
+    """Apparent points (N, 3) of LEDs with coefficients k (N,) seen from pose (R, t)."""
+    from hiball_graph.emission import apparent_points
+
+    lens = model.view_centres[views] @ R.T + t
+    return apparent_points(leds_W, k, lens).a
+
+
 def solve_poses(
     model: head_mod.HeadModel,
     sightings: Sightings,
@@ -151,8 +159,14 @@ def solve_poses(
     huber_k: float | None = None,
     reject_k: float | None = None,
     map_sigma: np.ndarray | None = None,
+    map_k: np.ndarray | None = None,
 ) -> SolvedPoses:
     """Solve every pose from its own sightings on the map (map_ids (M,), map_xyz (M, 3) m, in W).
+
+    ``map_k`` (M,), optional: the LEDs' non-point coefficients (m, ``hiball_graph.emission``).
+    Each sighting then sees its LED's apparent point from the lens centre at a first solution,
+    and the pose is solved again, twice (a fixed point: the apparent point moves by ~k / range
+    per radian of the pose, so its dependence on the pose is left out of the Jacobian).
 
     ``map_sigma`` (M, 3), optional: 1-σ of each LED (m). Each sighting's σ is then widened by its
     LED's uncertainty projected through the view at a first solution (σ² + J_L diag(σ_L²) J_Lᵀ,
@@ -179,6 +193,12 @@ def solve_poses(
         if map_sigma.shape != map_xyz.shape or not np.all(np.isfinite(map_sigma)):
             raise ValueError(f"map sigma: expected finite {map_xyz.shape}, got {map_sigma.shape}")
         led_sigma_all, _ = _lookup(map_ids, map_sigma, sightings.led_id)
+    k_all = None
+    if map_k is not None:
+        map_k = np.asarray(map_k, dtype=float)
+        if map_k.shape != map_ids.shape or not np.all(np.isfinite(map_k)):
+            raise ValueError(f"map k: expected finite {map_ids.shape}, got {map_k.shape}")
+        k_all = _lookup(map_ids, np.column_stack([map_k] * 3), sightings.led_id)[0][:, 0]
     ids = (
         np.unique(sightings.pose_id)
         if pose_ids is None
@@ -209,6 +229,13 @@ def solve_poses(
         sig = sightings.sigma[idx]
         uv = model.ideal_from_measured(views, sightings.uv[idx])
         res = resect(model, views, uv, sig, leds, huber_k=huber_k, reject_k=reject_k)
+        if res.converged and k_all is not None:
+            physical = leds
+            for _ in range(2):
+                leds = _apparent(model, views, physical, k_all[idx], res.R, res.t)
+                res = resect(model, views, uv, sig, leds, (res.R, res.t), huber_k, reject_k)
+                if not res.converged:
+                    break
         if res.converged and multi_distance:
             dist = _view_distances(model, views, leds, res.R, res.t)
             uv = model.ideal_from_measured(views, sightings.uv[idx], dist)

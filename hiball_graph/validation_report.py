@@ -163,11 +163,13 @@ def validate_map(
     names: dict[str, str] | None = None,
     input_warnings: list[dict] | None = None,
     progress: Callable[[str], None] | None = None,
+    map_k: np.ndarray | None = None,
 ) -> ValidationReport:
     """Validate the map (ids (M,), xyz (M, 3) m in W, optional per-LED sigma (M, 3)) on the
     campaign or validation dataset ``ds`` (module docstring). ``names`` ('map', 'head',
     'sigma_source', 'truth'): how to name the inputs in the text and the report;
-    ``input_warnings``: the plausibility warnings of the inputs, for the report."""
+    ``input_warnings``: the plausibility warnings of the inputs, for the report; ``map_k``
+    (M,): the LEDs' non-point coefficients (m) when the map has them (docs/led_model.md)."""
     names = {"map": "<map>", "head": "<head>", "sigma_source": "", "truth": "", **(names or {})}
     poses = ds.table("poses")
     pose_ids = poses["pose_id"]
@@ -182,6 +184,7 @@ def validate_map(
         pose_ids,
         reject_k=reject_k,
         map_sigma=map_sigma,
+        map_k=map_k,
     )
     t_solve = time.perf_counter() - t0
     ok = solved.converged
@@ -189,6 +192,12 @@ def validate_map(
         f"validation of {names['map']} on {ds.path} ({ds.kind}, id {ds.dataset_id!r})",
         f"  head model: {names['head']}",
         f"  LED uncertainty: {names['sigma_source']}",
+        "  LEDs: "
+        + (
+            "points"
+            if map_k is None
+            else f"non-point (map coefficients k, median {1e3 * np.median(map_k):.3f} mm)"
+        ),
         f"  poses: {len(pose_ids)}, solved {int(ok.sum())}, failed {int((~ok).sum())} "
         f"({t_solve:.1f} s); normalized residual RMS median "
         f"{np.nanmedian(solved.rms) if ok.any() else float('nan'):.2f}",
@@ -202,6 +211,9 @@ def validate_map(
         "kind": ds.kind,
         "ceiling": names["map"],
         "head": names["head"],
+        "led_model": None
+        if map_k is None
+        else {"median_k_m": float(np.median(map_k)), "max_abs_k_m": float(np.max(np.abs(map_k)))},
         "truth": names["truth"] if truth is not None else None,
         "n_poses": len(pose_ids),
         "n_solved": int(ok.sum()),

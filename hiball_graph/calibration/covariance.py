@@ -77,12 +77,23 @@ class LedInformation:
     offsets: dict[int, tuple[int, int]] = field(default_factory=dict)
 
     def marginals(self) -> np.ndarray:
-        """(m, 3, 3) marginal covariance of every LED of ``seen``."""
-        M = self.W @ self.Sigma_pp  # dense (3m, n_p)
+        """(m, 3, 3) marginal covariance of every LED of ``seen``: C_j⁻¹ + W_j Σ_pp W_jᵀ, each
+        W_j restricted to the few columns (its poses, and whatever else its sightings touch)
+        where it is not zero."""
+        W = self.W.tocsr()
+        W.sort_indices()
         out = self.C_inv.copy()
-        for a in range(3):
-            for b in range(3):
-                out[:, a, b] += np.asarray(self.W[b::3].multiply(M[a::3]).sum(axis=1)).ravel()
+        indptr, indices, data = W.indptr, W.indices, W.data
+        for b in range(len(self.seen)):
+            lo, hi = indptr[3 * b], indptr[3 * b + 3]
+            if hi == lo:
+                continue
+            cols = np.unique(indices[lo:hi])
+            Wb = np.zeros((3, len(cols)))
+            for r in range(3):
+                a, z = indptr[3 * b + r], indptr[3 * b + r + 1]
+                Wb[r, np.searchsorted(cols, indices[a:z])] = data[a:z]
+            out[b] += Wb @ self.Sigma_pp[np.ix_(cols, cols)] @ Wb.T
         return 0.5 * (out + np.swapaxes(out, 1, 2))
 
     def solve(self, rhs: np.ndarray) -> np.ndarray:
@@ -96,6 +107,16 @@ class LedInformation:
         cr = np.einsum("bij,bjk->bik", self.C_inv, r_l.reshape(m, 3, -1)).reshape(3 * m, -1)
         x_p = -self.Sigma_pp @ (self.W.T @ r_l)
         return cr - self.W @ x_p
+
+    def solve_full(self, r_l: np.ndarray, r_p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """H^-1 r for one right-hand side on every variable: r_l (3m,) on the LEDs (order of
+        ``seen``), r_p (n_p,) on the others (order of ``Sigma_pp``); returns (x_l, x_p).
+        With H = [[C, B], [Bᵀ, D]]: x_p = Σ_pp (r_p - Wᵀ r_l), x_l = C⁻¹ r_l - W x_p."""
+        r_l = np.asarray(r_l, dtype=float).reshape(-1)
+        m = len(self.seen)
+        x_p = self.Sigma_pp @ (np.asarray(r_p, dtype=float) - self.W.T @ r_l)
+        cr = np.einsum("bij,bj->bi", self.C_inv, r_l.reshape(m, 3)).reshape(-1)
+        return cr - self.W @ x_p, x_p
 
     def led_cross_pose_functional(self, g: np.ndarray) -> tuple[np.ndarray, float]:
         """For a scalar s = gᵀ δx_p, linear in the non-LED variables (``g`` (n_p,) in the
@@ -135,9 +156,7 @@ def led_information(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> 
     S = H[other_cols][:, other_cols].toarray() - (Hpl @ W).toarray()
     S = 0.5 * (S + S.T)
     Sigma_pp = scipy.linalg.cho_solve(scipy.linalg.cho_factor(S), np.eye(S.shape[0]))
-    return LedInformation(
-        np.array(seen, dtype=np.int64), C_inv, W, Sigma_pp, pose_offsets, offsets
-    )
+    return LedInformation(np.array(seen, dtype=np.int64), C_inv, W, Sigma_pp, pose_offsets, offsets)
 
 
 def led_covariances_schur(

@@ -15,12 +15,13 @@ a group whose LEDs are seen from too narrow a cone of directions determined.
 
 Two tests say whether the data show non-point LEDs (``docs/led_model.md``):
 
-- ``residual_pattern``: after any fit, the residual displacement of each sighting at its LED
-  (W, m; the measured ray against the ray to the estimated, apparent, LED) is regressed on the
-  in-plane viewing direction, centred per LED (the LED's own position absorbs the mean) and both
-  taken perpendicular to the ray: one slope beta (m) over all used sightings, weighted by the
-  sightings' sigmas at the LED's distance. Under point LEDs (or a right model) beta = 0; an
-  unmodelled coefficient k shows up as beta ~ k. z = beta / sigma_beta, two-sided p-value.
+- ``score_test``: after a point-LED fit (head held), the score test of one shared coefficient:
+  the whitened residuals' component along d uv / d k, once the LEDs and the poses have absorbed
+  what they can (a shared k is mostly an LED depth bias, k cos(angle off axis), that moves the
+  poses; what is left is its variation with the viewing angle). It needs one pass over the
+  sightings and two solves with the Schur information the covariances already computed, and
+  gives the one-step estimate of k with its sigma. The figure plots, against sin(angle off
+  axis), the residual along d uv / d k (binned) beside what k_hat would leave.
 - ``likelihood_ratio``: with a non-point model fitted, the same used sightings are solved again
   with point LEDs (warm start); LR = 2 (cost_point - cost_model) is chi-square with q degrees of
   freedom (q = number of coefficients) under point LEDs. The statistic is divided by the model
@@ -37,20 +38,22 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import stats as sps
 
-from hiball_graph.calibration.metrics import residual_vectors_world
 from hiball_graph.calibration.problem import CampaignData
 from hiball_graph.ceiling import CeilingLayout
-from hiball_graph.emission import LED_AXIS_W, apparent_points, in_plane_direction
+from hiball_graph.emission import apparent_points, in_plane_direction
 from hiball_graph.head import HeadModel, project
 
 __all__ = [
     "LED_MODELS",
     "LikelihoodRatio",
-    "ResidualPattern",
+    "NonPointResiduals",
+    "ScoreTest",
     "apparent_sighting_points",
     "led_groups",
     "likelihood_ratio",
-    "residual_pattern",
+    "model_residuals",
+    "nonpoint_residuals",
+    "score_test",
     "sighting_lens_centres",
 ]
 
@@ -114,20 +117,78 @@ def model_residuals(
 
 
 @dataclass(frozen=True)
-class ResidualPattern:
-    """The residual-pattern test (module docstring): slope beta (m) of the residual at the LED
-    against the centred in-plane viewing direction, its 1-sigma, z, two-sided p-value, whether
-    it fires at ``alpha``; per used sighting (for the figure): x = |centred in-plane direction|
-    (perpendicular to the ray) and y = the residual's component along it (m)."""
+class NonPointResiduals:
+    """Per used sighting (for the test and the figure): sin of the angle off the LED's axis
+    (|P d|, the in-plane viewing direction's length) and the whitened residual's component
+    along the direction a non-point coefficient would move the sighting on the sensor
+    (d uv / d k, whitened), plus the quantities the score test needs."""
 
-    beta_m: float
+    index: np.ndarray  # (m,) rows of the used sightings (in front of their lens)
+    sin_off_axis: np.ndarray  # (m,)
+    along: np.ndarray  # (m,) whitened residual . unit(d uv / d k)
+    e: np.ndarray  # (m, 2) whitened residuals
+    J: dict  # whitened per-sighting Jacobians: 'k' (m, 2), 'p' (m, 2, 3), 'pose' (m, 2, 6), ...
+
+
+def nonpoint_residuals(
+    data: CampaignData,
+    head: HeadModel,
+    R: np.ndarray,
+    t: np.ndarray,
+    leds: np.ndarray,
+    used: np.ndarray,
+    led_k: np.ndarray | None = None,
+) -> NonPointResiduals:
+    """Whitened residuals and Jacobians (``factors.nonpoint.led_sightings_error``) of the used
+    sightings at a solution, with one more coefficient on top of ``led_k`` (module docstring)."""
+    from hiball_graph.factors.nonpoint import led_sightings_error
+
+    idx = np.flatnonzero(used)
+    v = data.view[idx]
+    cal = np.stack([head.fx, head.fy, head.skew, head.u0, head.v0], axis=1)[v]
+    k = 0.0 if led_k is None else led_k[data.led_id[idx]]
+    Ri, ti = R[data.pose_index[idx]], t[data.pose_index[idx]]
+    p = leds[data.led_id[idx]]
+    if np.ndim(k):
+        # a per-LED coefficient: evaluate at the apparent points, the extra k on top of it
+        c_W = np.einsum("nij,nj->ni", Ri, head.view_centres[v]) + ti
+        p = apparent_points(p, k, c_W).a
+    err, depth, J = led_sightings_error(
+        data.uv[idx],
+        p,
+        Ri,
+        ti,
+        head.view_centres[v],
+        head.view_rotations[v],
+        cal,
+        0.0,
+        jacobians=True,
+    )
+    front = depth > 0
+    inv = 1.0 / data.sigma[idx][front]
+    e = err[front] * inv
+    Jw = {name: Jb[front] * inv[:, :, None] for name, Jb in J.items()}
+    Jw["k"] = Jw["k"][:, :, 0]
+    norm = np.linalg.norm(Jw["k"], axis=1)
+    along = np.einsum("ni,ni->n", e, Jw["k"]) / np.maximum(norm, 1e-300)
+    c_W = np.einsum("nij,nj->ni", Ri[front], head.view_centres[v[front]]) + ti[front]
+    sin = np.linalg.norm(in_plane_direction(leds[data.led_id[idx[front]]], c_W), axis=1)
+    return NonPointResiduals(idx[front], sin, along, e, Jw)
+
+
+@dataclass(frozen=True)
+class ScoreTest:
+    """The score test of one shared coefficient at a point-LED solution (module docstring):
+    the one-step estimate k_hat (m), its 1-sigma, z, the two-sided p-value, ``alpha``; and per
+    sighting the expected ``along`` residual if k_hat were true (for the figure)."""
+
+    k_m: float
     sigma_m: float
     z: float
     p_value: float
     alpha: float
     n: int
-    x: np.ndarray
-    y: np.ndarray
+    expected_along: np.ndarray
 
     @property
     def fires(self) -> bool:
@@ -135,8 +196,8 @@ class ResidualPattern:
 
     def to_dict(self) -> dict:
         return {
-            "slope_mm": 1e3 * self.beta_m,
-            "slope_sigma_mm": 1e3 * self.sigma_m,
+            "k_one_step_mm": 1e3 * self.k_m,
+            "k_sigma_mm": 1e3 * self.sigma_m,
             "z": self.z,
             "p_value": self.p_value,
             "alpha": self.alpha,
@@ -145,62 +206,54 @@ class ResidualPattern:
         }
 
 
-def residual_pattern(
+def score_test(
     data: CampaignData,
-    head: HeadModel,
-    R: np.ndarray,
-    t: np.ndarray,
-    leds: np.ndarray,
-    used: np.ndarray,
-    led_k: np.ndarray | None = None,
+    res: NonPointResiduals,
+    info,
     alpha: float = 1e-3,
-) -> ResidualPattern:
-    """The residual-pattern test of the solution (R, t, leds, led_k) on the ``used`` sightings."""
-    idx = np.flatnonzero(used)
-    if idx.size < 3:
-        return ResidualPattern(
-            np.nan, np.nan, np.nan, 1.0, alpha, int(idx.size), np.zeros(0), np.zeros(0)
-        )
-    a = apparent_sighting_points(data, head, R, t, leds, led_k)
-    r = residual_vectors_world(data, R, t, leds, used, points=a, head=head)
-    c = sighting_lens_centres(data, head, R, t)[idx]
-    p = leds[data.led_id[idx]]
-    dt = in_plane_direction(p, c, LED_AXIS_W)
-    lid = data.led_id[idx]
-    rng = np.linalg.norm(c - a[idx], axis=1)
-    # sigma of the residual at the LED (m): the sightings' angular sigma times the range
-    ang = np.sqrt(
-        0.5
-        * (
-            (data.sigma[idx, 0] / head.fx[data.view[idx]]) ** 2
-            + (data.sigma[idx, 1] / head.fy[data.view[idx]]) ** 2
-        )
-    )
-    w = 1.0 / (ang * rng) ** 2
-    # centre the in-plane direction per LED (weighted), then keep its part across the ray
-    sw = np.bincount(lid, weights=w, minlength=data.n_leds)
-    mean = (
-        np.stack(
-            [np.bincount(lid, weights=w * dt[:, k], minlength=data.n_leds) for k in range(3)],
-            axis=1,
-        )
-        / np.maximum(sw, 1e-300)[:, None]
-    )
-    x = dt - mean[lid]
-    u = (c - a[idx]) / rng[:, None]
-    x = x - np.einsum("ni,ni->n", x, u)[:, None] * u
-    sxx = float(np.sum(w * np.einsum("ni,ni->n", x, x)))
-    if not sxx > 0:
-        return ResidualPattern(
-            np.nan, np.nan, np.nan, 1.0, alpha, int(idx.size), np.zeros(0), np.zeros(0)
-        )
-    beta = float(np.sum(w * np.einsum("ni,ni->n", x, r)) / sxx)
-    sigma = 1.0 / np.sqrt(sxx)
-    z = beta / sigma
+) -> ScoreTest:
+    """Score (Lagrange-multiplier) test of a shared coefficient k at a point-LED solution whose
+    Schur information is ``info`` (``covariance.LedInformation`` of the solved graph, head
+    fixed): with the whitened residuals e and Jacobians J_k (sightings x 1) and J_theta (every
+    other variable), H the information of theta, h = J_thetaᵀ J_k, g = J_thetaᵀ e:
+        I_k = J_kᵀ J_k - hᵀ H⁻¹ h,   k_hat = -(J_kᵀ e - hᵀ H⁻¹ g) / I_k,   z = k_hat sqrt(I_k),
+    chi-square with one degree of freedom under point LEDs (asymptotically the likelihood
+    ratio of the shared model). It costs one pass over the sightings and two solves with H."""
+    idx = res.index
+    Jk, Jp, Jx = res.J["k"], res.J["p"], res.J["pose"]
+    pos = {int(j): b for b, j in enumerate(info.seen)}
+    blk = np.array([pos[int(j)] for j in data.led_id[idx]])
+    pose = data.pose_index[idx]
+    off = np.array([info.pose_offsets[int(i)] for i in pose])
+    n_l, n_p = len(info.seen), info.Sigma_pp.shape[0]
+
+    def rhs(vec: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        r_l = np.zeros((n_l, 3))
+        np.add.at(r_l, blk, np.einsum("nij,ni->nj", Jp, vec))
+        r_p = np.zeros(n_p)
+        contrib = np.einsum("nij,ni->nj", Jx, vec)
+        for a in range(6):
+            np.add.at(r_p, off + a, contrib[:, a])
+        return r_l.reshape(-1), r_p
+
+    h_l, h_p = rhs(Jk)
+    g_l, g_p = rhs(res.e)
+    xh_l, xh_p = info.solve_full(h_l, h_p)
+    xg_l, xg_p = info.solve_full(g_l, g_p)
+    I_k = float(np.sum(Jk * Jk) - (h_l @ xh_l + h_p @ xh_p))
+    if not I_k > 0:
+        return ScoreTest(np.nan, np.nan, np.nan, 1.0, alpha, len(idx), np.zeros(len(idx)))
+    k_hat = -float(np.sum(res.e * Jk) - (h_l @ xg_l + h_p @ xg_p)) / I_k
+    sigma = 1.0 / np.sqrt(I_k)
+    z = k_hat / sigma
+    # the part of J_k the other variables cannot absorb, per sighting: J_k - J_theta H^-1 h
+    xl = xh_l.reshape(n_l, 3)[blk]
+    xp = np.stack([xh_p[off + a] for a in range(6)], axis=1)
+    Jt = Jk - np.einsum("nij,nj->ni", Jp, xl) - np.einsum("nij,nj->ni", Jx, xp)
+    unit = Jk / np.maximum(np.linalg.norm(Jk, axis=1), 1e-300)[:, None]
+    expected = -k_hat * np.einsum("ni,ni->n", Jt, unit)
     p_value = float(2.0 * sps.norm.sf(abs(z)))
-    xn = np.linalg.norm(x, axis=1)
-    y = np.einsum("ni,ni->n", x, r) / np.maximum(xn, 1e-300)
-    return ResidualPattern(beta, float(sigma), float(z), p_value, alpha, int(idx.size), xn, y)
+    return ScoreTest(k_hat, float(sigma), float(z), p_value, alpha, len(idx), expected)
 
 
 @dataclass(frozen=True)

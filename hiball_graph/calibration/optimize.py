@@ -58,13 +58,28 @@ def _led_ok(key: int, seen: set[int]) -> bool:
     return kind != "led" or idx in seen
 
 
+# variables every sighting factor may share (the head's, the LED coefficients): ordered last
+_BORDER_KINDS = ("lens_centre", "sensor_rotation", "view_calibration", "led_coefficient")
+
+
+def _border_keys(graph: gtsam.NonlinearFactorGraph) -> list[int]:
+    return [k for k in graph.keyVector() if keys.parse(k)[0] in _BORDER_KINDS]
+
+
 def make_optimizer(graph, values, options: CalibrationOptions):
-    """GTSAM's Dog-Leg (Δ0 = ``delta_initial``) or Levenberg-Marquardt optimizer."""
+    """GTSAM's Dog-Leg (Δ0 = ``delta_initial``) or Levenberg-Marquardt optimizer. Variables
+    shared by every sighting (a refined head, non-point coefficients) are eliminated last
+    (constrained COLAMD): a dense border instead of fill-in everywhere."""
     if options.optimizer == "dogleg":
         params = gtsam.DoglegParams()
         params.setDeltaInitial(options.delta_initial)
     else:
         params = gtsam.LevenbergMarquardtParams()
+    border = _border_keys(graph)
+    if border:
+        params.setOrdering(
+            gtsam.Ordering.ColamdConstrainedLastNonlinearFactorGraph(graph, gtsam.KeyVector(border))
+        )
     params.setRelativeErrorTol(options.relative_tolerance)
     params.setAbsoluteErrorTol(options.absolute_tolerance)
     params.setMaxIterations(options.max_iterations)

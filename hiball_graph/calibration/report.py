@@ -16,6 +16,12 @@ from __future__ import annotations
 import numpy as np
 
 from hiball_graph.calibration.metrics import per_view_rms
+from hiball_graph.calibration.model_report import (
+    head_lines,
+    head_refinement_fields,
+    led_model_fields,
+    led_model_lines,
+)
 from hiball_graph.calibration.problem import CampaignData
 from hiball_graph.calibration.solve import CalibrationResult
 
@@ -149,6 +155,8 @@ def build_report(
         },
         "runtime_s": s.runtime_s,
     }
+    report["led_model"] = led_model_fields(result)
+    report["head_refinement"] = head_refinement_fields(result)
     if truth_comparison:
         report["truth"] = {k: v for k, v in truth_comparison.items() if not k.startswith("_")}
     return report
@@ -193,6 +201,9 @@ def human_summary(report: dict) -> str:
         lines.append(
             f"  bar scale factor sigma {1e6 * b['scale_sigma']:.0f} ppm (in the LED sigmas)"
         )
+    if report.get("led_model"):
+        lines += led_model_lines(report["led_model"])
+    lines += head_lines(report.get("head_refinement"))
     t = report.get("truth", {})
     if "leds_ceiling_frame" in t:
         c, sh = t["leds_ceiling_frame"], t["leds_shape"]

@@ -15,8 +15,11 @@ import numpy as np
 
 from hiball_graph.bar import BarMetric
 from hiball_graph.calibration.covariance import METHODS
+from hiball_graph.calibration.head_refinement import HeadChange
+from hiball_graph.calibration.led_model import LED_MODELS
 from hiball_graph.factors.priors import LED_PRIOR_SIGMA_M
 from hiball_graph.factors.projection import ROBUST_KINDS
+from hiball_graph.head import HeadModel
 
 __all__ = [
     "BAR_MODES",
@@ -61,6 +64,19 @@ class CalibrationOptions:
     min_poses_per_led: int = 2  # LEDs seen from fewer distinct poses are flagged
     flag_sigma_m: float = 0.5e-3  # LEDs with a larger 1-sigma (any axis) are flagged
     max_indeterminate_retries: int = 20
+    # beyond the thesis (docs/led_model.md, docs/head_refinement.md): LEDs that are not points
+    # ("point", "shared", "strip", "led"), the head's parameters refined with the ceiling
+    led_model: str = "point"
+    led_coefficient_prior_m: float = 0.01  # 1-sigma of each coefficient's prior, mean 0
+    led_test_alpha: float = 1e-3  # level of the non-point LED tests
+    refine_head: bool = False
+    head_prior_lens_m: float = 1e-4  # how much the head may have changed: lens centres (per axis)
+    head_prior_rotation_rad: float = 1e-3  # sensor rotations (per axis)
+    head_prior_focal_rel: float = 1e-4  # fx, fy (relative)
+    head_prior_skew: float = 1e-4  # skew (sensor units)
+    head_prior_principal: float = 1e-4  # u0, v0 (sensor units)
+    head_test_alpha: float = 0.01  # family-wise level of the head-change tests
+    head_bar_range_sigma_m: float = 3e-5  # refined head, free bar: the bar distances in the graph
 
     def __post_init__(self) -> None:
         checks = (
@@ -69,6 +85,7 @@ class CalibrationOptions:
             ("robust", ROBUST_KINDS),
             ("gauge", GAUGES),
             ("covariance", (*METHODS, "none")),
+            ("led_model", LED_MODELS),
         )
         for name, allowed in checks:
             if getattr(self, name) not in allowed:
@@ -84,6 +101,13 @@ class CalibrationOptions:
             "bar_sigma_trans_m",
             "delta_initial",
             "flag_sigma_m",
+            "led_coefficient_prior_m",
+            "head_prior_lens_m",
+            "head_prior_rotation_rad",
+            "head_prior_focal_rel",
+            "head_prior_skew",
+            "head_prior_principal",
+            "head_bar_range_sigma_m",
         )
         for name in positive:
             if not getattr(self, name) > 0:
@@ -92,6 +116,9 @@ class CalibrationOptions:
             raise ValueError("CalibrationOptions.reject_sigma must be >= 0 (0: no rejection)")
         if self.max_iterations < 1:
             raise ValueError("CalibrationOptions.max_iterations must be >= 1")
+        for name in ("led_test_alpha", "head_test_alpha"):
+            if not 0 < getattr(self, name) < 1:
+                raise ValueError(f"CalibrationOptions.{name} must be in (0, 1)")
 
 
 @dataclass(frozen=True)
@@ -174,6 +201,15 @@ class CalibrationResult:
     frame_cov: np.ndarray | None = None  # (6, 6) frame vs shape [origin m, axes rad] (frame.py)
     residuals_all: np.ndarray | None = None  # (N, 2) every sighting at the solution, used or not
     depth: np.ndarray | None = None  # (N,) m, each sighting's LED depth in its camera
+    # non-point LEDs (docs/led_model.md): each LED's coefficient (m, after the bar scale), its
+    # 1-sigma, its group (-1: point LEDs); the tests {"residual_pattern", "likelihood_ratio"}
+    led_k: np.ndarray | None = None
+    led_k_sigma: np.ndarray | None = None
+    led_groups: np.ndarray | None = None
+    led_tests: dict | None = None
+    # the head refined with the ceiling (docs/head_refinement.md); None when it was held
+    head: HeadModel | None = None
+    head_change: HeadChange | None = None
 
     @property
     def led_sigma_shape(self) -> np.ndarray:

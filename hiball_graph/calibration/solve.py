@@ -44,6 +44,7 @@ import numpy as np
 from hiball_graph import keys
 from hiball_graph.bar import BarMetric, bar_metric
 from hiball_graph.calibration import graph as G
+from hiball_graph.calibration import sighting_model as SM
 from hiball_graph.calibration.covariance import (
     LedInformation,
     led_covariances_gtsam,
@@ -58,7 +59,8 @@ from hiball_graph.calibration.frame import (
     rigid_aligned_cross,
     scaled_covariance,
 )
-from hiball_graph.calibration.metrics import sighting_residuals
+from hiball_graph.calibration.head_refinement import head_change, head_covariance
+from hiball_graph.calibration.led_model import likelihood_ratio, nonpoint_residuals, score_test
 from hiball_graph.calibration.optimize import PassResult, Recovery, solve_pass
 from hiball_graph.calibration.problem import CampaignData
 from hiball_graph.calibration.result import (
@@ -74,6 +76,7 @@ from hiball_graph.calibration.result import (
 )
 from hiball_graph.ceiling import ceiling_frame
 from hiball_graph.factors.projection import ViewCameras, view_cameras
+from hiball_graph.keys import E
 
 __all__ = [
     "BAR_MODES",
@@ -110,11 +113,20 @@ def build_graph(
     cameras: ViewCameras,
     used: np.ndarray,
     recovery: Recovery,
+    model: SM.SightingModel | None = None,
+    state: SM.ModelState | None = None,
 ) -> tuple[gtsam.NonlinearFactorGraph, np.ndarray]:
     """(graph, LED ids with a used sighting) of the sightings ``used`` (N,) (module docstring),
-    with the priors ``recovery`` added to indeterminate variables in earlier passes."""
+    with the priors ``recovery`` added to indeterminate variables in earlier passes. ``model``
+    (default: from ``options``) and ``state``: how sightings are modelled
+    (``sighting_model``: point LEDs through the fixed head unless asked otherwise)."""
     seen = np.unique(data.led_id[used])
-    g = G.sighting_factors(data, cameras, used, options.robust, options.robust_threshold)
+    model = model or SM.SightingModel.from_options(options)
+    state = state or SM.initial_state(data, model)
+    g = SM.sighting_factors(
+        data, model, state, cameras, used, options.robust, options.robust_threshold
+    )
+    g.push_back(SM.model_factors(data, model, state, seen))
     g.push_back(G.led_prior_factors(data, seen, options.led_prior_sigma_m))
     g.push_back(
         G.pose_prior_factors(
@@ -193,7 +205,9 @@ class BundleAdjustment:
     """The solution in the solver's gauge after the last pass: the graph (with any added
     priors) and values it was solved with, poses R (P, 3, 3), t (P, 3), LEDs (n, 3) (nominal
     where unseen), the LEDs seen, bar translations {(o, s): T}, per-sighting residuals (N, 2)
-    and depths (N,) at the solution, the used mask, the removals, every pass's record."""
+    and depths (N,) at the solution, the used mask, the removals, every pass's record, the
+    sighting model's state (coefficients, head) and the priors added to indeterminate
+    variables."""
 
     graph: gtsam.NonlinearFactorGraph
     values: gtsam.Values
@@ -208,6 +222,8 @@ class BundleAdjustment:
     removed: tuple[RemovedSighting, ...]
     passes: tuple[PassResult, ...]
     flags: dict[int, str]
+    state: SM.ModelState | None = None
+    recovery: Recovery | None = None
 
     @property
     def history(self) -> tuple[IterationRecord, ...]:
@@ -235,25 +251,37 @@ def bundle_adjust(
 ) -> BundleAdjustment:
     """Stages 1-3: build, solve, reject, solve again (timings into ``runtime``)."""
     cameras = view_cameras(data.head)
+    model = SM.SightingModel.from_options(options)
+    state = SM.initial_state(data, model)
     used = np.ones(data.n_sightings, dtype=bool)
     recovery = Recovery()
     R, t, leds = data.initial_R.copy(), data.initial_t.copy(), data.nominal_leds.copy()
     T_est = G.initial_bar_translations(data) if options.bar == "constrained" else {}
     passes: list[PassResult] = []
     removed: list[RemovedSighting] = []
+    if not model.is_default:  # a model beyond point LEDs starts from the point-LED solution
+        t0 = time.perf_counter()
+        warm = _point_pass(data, options, cameras, recovery, R, t, leds, T_est, t_start, progress)
+        passes.append(warm)
+        R, t, leds = _extract(warm.values, data, np.unique(data.led_id), R, t, leds)
+        T_est = {k: warm.values.atPoint3(keys.T(*k)) for k in T_est}
+        runtime["warm_start_point_leds"] = time.perf_counter() - t0
     for n_pass in range(2):  # the first solve, then at most one after rejection
         t0 = time.perf_counter()
-        graph, seen = build_graph(data, options, cameras, used, recovery)
+        graph, seen = build_graph(data, options, cameras, used, recovery, model, state)
         values = G.initial_values(data, seen, R, t, leds, T_est)
+        SM.insert_model_values(values, model, state, seen)
         runtime[f"build_{n_pass}"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        result = solve_pass(graph, values, data, options, n_pass, t_start, progress, recovery)
+        index = len(passes)
+        result = solve_pass(graph, values, data, options, index, t_start, progress, recovery)
         runtime[f"optimize_{n_pass}"] = time.perf_counter() - t0
         passes.append(result)
         values = result.values
         R, t, leds = _extract(values, data, seen, R, t, leds)
         T_est = {k: values.atPoint3(keys.T(*k)) for k in T_est}
-        res, depth = sighting_residuals(data, R, t, leds)
+        state = SM.read_model_state(values, model, state, seen, data.head)
+        res, depth = SM.state_residuals(data, state, R, t, leds)
         if not options.reject_sigma or n_pass >= 1:
             break
         rejection = reject_outliers(data, res, depth, used, options.reject_sigma)
@@ -275,7 +303,93 @@ def bundle_adjust(
         tuple(removed),
         tuple(passes),
         recovery.flags,
+        state,
+        recovery,
     )
+
+
+def _point_pass(data, options, cameras, recovery, R, t, leds, T_est, t_start, progress):
+    """One solve of every sighting with point LEDs through the fixed head (C++ factors), from
+    (R, t, leds, T_est): the warm start of the models beyond it."""
+    point = SM.SightingModel()
+    used = np.ones(data.n_sightings, dtype=bool)
+    graph, seen = build_graph(data, options, cameras, used, recovery, point)
+    values = G.initial_values(data, seen, R, t, leds, T_est)
+    return solve_pass(graph, values, data, options, 0, t_start, progress, recovery)
+
+
+def refit_point_leds(
+    data: CampaignData,
+    options: CalibrationOptions,
+    ba: BundleAdjustment,
+    t_start: float,
+    progress: Progress | None,
+) -> PassResult:
+    """The same used sightings solved again with point LEDs (the head refined or held as in
+    ``ba``), warm-started at ``ba``'s solution: the null model of the likelihood-ratio test
+    (``led_model``)."""
+    model = SM.SightingModel.from_options(options)
+    point = SM.SightingModel(
+        "point", model.coefficient_prior_m, model.refine_head, model.head_prior
+    )
+    recovery = ba.recovery or Recovery()
+    graph, seen = build_graph(
+        data, options, view_cameras(data.head), ba.used, recovery, point, ba.state
+    )
+    values = G.initial_values(data, seen, ba.R, ba.t, ba.leds, ba.bar_translations)
+    SM.insert_model_values(values, point, ba.state, seen)
+    return solve_pass(graph, values, data, options, len(ba.passes), t_start, progress, recovery)
+
+
+def led_tests(
+    data: CampaignData,
+    options: CalibrationOptions,
+    ba: BundleAdjustment,
+    info: LedInformation | None,
+    t_start: float,
+    progress: Progress | None,
+) -> dict:
+    """The non-point LED tests (``led_model``): the residuals along the non-point direction
+    (for the figure); with point LEDs the score test of a shared coefficient (needs the Schur
+    information and a held head); with a non-point model the likelihood ratio against point
+    LEDs on the same sightings."""
+    state = ba.state
+    res = nonpoint_residuals(data, state.head, ba.R, ba.t, ba.leds, ba.used, state.led_k)
+    out = {"residuals": res, "score": None, "likelihood_ratio": None}
+    if not np.any(ba.used):
+        return out
+    if options.led_model == "point":
+        if info is not None and not options.refine_head and options.robust == "none":
+            out["score"] = score_test(data, res, info, options.led_test_alpha)
+        return out
+    null = refit_point_leds(data, options, ba, t_start, progress)
+    w = ba.residuals[ba.used] / data.sigma[ba.used]
+    q = len(np.unique(state.groups[ba.seen][state.groups[ba.seen] >= 0]))
+    n_par = 3 * len(ba.seen) + 6 * data.n_poses + q + (166 if options.refine_head else 0)
+    out["likelihood_ratio"] = likelihood_ratio(
+        options.led_model,
+        float(null.records[-1].error),
+        float(ba.passes[-1].records[-1].error),
+        q,
+        float(np.sum(w**2)),
+        int(w.size),
+        n_par,
+        options.led_test_alpha,
+    )
+    return out
+
+
+def _coefficient_sigmas(state: SM.ModelState, info) -> np.ndarray | None:
+    """(n_groups,) 1-sigma of each group's coefficient from the Schur information (NaN for a
+    group without a seen LED; None without information or coefficients)."""
+    if info is None or len(state.coefficients) == 0:
+        return None
+    out = np.full(len(state.coefficients), np.nan)
+    for g in range(len(out)):
+        hit = info.offsets.get(E(g))
+        if hit is not None:
+            out[g] = math.sqrt(max(info.Sigma_pp[hit[0], hit[0]], 0.0))
+    return out
 
 
 # -- 4. covariances and flags ---------------------------------------------------------------------
@@ -538,6 +652,17 @@ def calibrate(
     runtime["frame_covariance"] = time.perf_counter() - t0
     final = scaled.framed
     bar_final = _bar_metric(data, final.R, final.t)
+    t0 = time.perf_counter()
+    tests = led_tests(data, options, ba, covs.info, t_start, progress)
+    runtime["led_tests"] = time.perf_counter() - t0
+    state = ba.state.scaled(scaled.scale)
+    k_sigma = _coefficient_sigmas(ba.state, covs.info)
+    change = None
+    if options.refine_head:
+        prior = SM.SightingModel.from_options(options).head_prior
+        change = head_change(
+            data.head, state.head, head_covariance(covs.info), prior, options.head_test_alpha
+        )
     runtime["total"] = time.perf_counter() - t_start
 
     eta = scaled.bar_before.scale_factor()
@@ -578,4 +703,13 @@ def calibrate(
         frame_cov=final.frame_cov,
         residuals_all=ba.residuals,
         depth=ba.depth,
+        led_k=state.led_k,
+        led_k_sigma=None
+        if k_sigma is None
+        else np.where(state.groups >= 0, k_sigma[np.maximum(state.groups, 0)], np.nan)
+        * scaled.scale,
+        led_groups=state.groups if options.led_model != "point" else None,
+        led_tests=tests,
+        head=state.head if options.refine_head else None,
+        head_change=change,
     )

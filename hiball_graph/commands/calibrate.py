@@ -3,7 +3,9 @@
 Reads a campaign dataset (DATASET or DATASET/measurements), checks it for plausibility
 (``hiball_graph.plausibility``: pose guesses in the room and consistent with their sightings,
 bar lengths, sigmas, enough bar positions; refused before solving, exit 2), calibrates, and
-writes into DIR: ceiling.csv (led_id,x,y,z,sx,sy,sz in m, ceiling frame),
+writes into DIR: ceiling.csv (led_id,x,y,z,sx,sy,sz in m, ceiling frame; with ``--led-model``
+other than point, the non-point coefficients k, sk too), with ``--refine-head`` the refined
+head.json,
 ceiling_shape_sigma.csv (same map, sigma of the shape after a rigid fit), report.json
 (docs/calibration_report.md), PNG plots, calibration.rrd (rerun, with its review layout) and
 ceiling.ply (LED ids and sigmas as vertex properties). ``--spawn`` / ``--connect [URL]`` stream
@@ -85,6 +87,37 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="head-model JSON to use (default: the dataset's head.json)",
     )
     p.add_argument(
+        "--led-model",
+        choices=("point", "shared", "strip", "led"),
+        default="point",
+        help="LEDs that are not points (docs/led_model.md): a coefficient k (m) per group moves "
+        "each LED's apparent point toward the viewer; one shared by all LEDs, one per strip, one "
+        "per LED, or none (point LEDs). The map then carries k, sk columns",
+    )
+    p.add_argument(
+        "--led-prior-m",
+        type=float,
+        default=0.01,
+        help="1-sigma (m) of each non-point coefficient's prior, mean 0",
+    )
+    p.add_argument(
+        "--refine-head",
+        action="store_true",
+        help="refine the head's lens centres, sensor rotations and per-view intrinsics with the "
+        "ceiling (correction tables held), the head given as a prior; writes the refined "
+        "head.json and the change of each parameter (docs/head_refinement.md)",
+    )
+    p.add_argument(
+        "--head-prior",
+        nargs=5,
+        type=float,
+        metavar=("LENS_M", "ROT_RAD", "FOCAL_REL", "SKEW", "PRINCIPAL"),
+        default=(1e-4, 1e-3, 1e-4, 1e-4, 1e-4),
+        help="--refine-head: 1-sigma of how much the head may have changed since it was "
+        "calibrated: lens centres (m), sensor rotations (rad), focal lengths (relative), skew "
+        "and principal point (sensor units)",
+    )
+    p.add_argument(
         "--truth", help="truth dataset to compare with (default: DATASET/../truth if present)"
     )
     p.add_argument("--no-plots", action="store_true", help="do not write PNG plots")
@@ -92,10 +125,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_live_arguments(p)
 
 
-def _write_ceiling_csv(path: Path, leds: np.ndarray, sigma: np.ndarray) -> None:
+def _write_ceiling_csv(path: Path, leds: np.ndarray, sigma: np.ndarray, result=None) -> None:
+    """A map file; with a non-point LED model (``result.led_k``) its k, sk columns too."""
     from hiball_graph.dataset import write_ceiling_csv
 
-    write_ceiling_csv(path, np.arange(len(leds)), leds, np.maximum(sigma, 1e-15))
+    k = sk = None
+    if result is not None and result.led_k is not None and result.led_groups is not None:
+        k = result.led_k
+        prior = result.options.led_coefficient_prior_m
+        sk = prior if result.led_k_sigma is None else result.led_k_sigma
+        sk = np.where(np.isfinite(sk), np.maximum(sk, 1e-15), prior)
+        sk = np.broadcast_to(sk, k.shape)
+    write_ceiling_csv(path, np.arange(len(leds)), leds, np.maximum(sigma, 1e-15), k, sk)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -127,10 +168,19 @@ def run(args: argparse.Namespace) -> int:
         gauge=args.gauge,
         covariance=args.covariance,
         max_iterations=args.max_iterations,
+        led_model=args.led_model,
+        led_coefficient_prior_m=args.led_prior_m,
+        refine_head=args.refine_head,
+        head_prior_lens_m=args.head_prior[0],
+        head_prior_rotation_rad=args.head_prior[1],
+        head_prior_focal_rel=args.head_prior[2],
+        head_prior_skew=args.head_prior[3],
+        head_prior_principal=args.head_prior[4],
     )
     say(
         f"calibrate: {mdir}: {data.n_poses} poses, {data.n_sightings} sightings, "
-        f"{data.n_leds} LEDs; bar {args.bar}, {args.optimizer}"
+        f"{data.n_leds} LEDs; bar {args.bar}, {args.optimizer}; LEDs {args.led_model}"
+        + ("; head refined" if args.refine_head else "")
     )
     detail = progress_printer(args, detail=True)
     last = {"stage": None}
@@ -220,8 +270,14 @@ def _write(
         recorder.result(data, result, rv)
     say(f"writing {target.path}")
     with writing(target, inputs) as tmp:
-        _write_ceiling_csv(tmp / "ceiling.csv", result.leds, result.led_sigma)
-        _write_ceiling_csv(tmp / "ceiling_shape_sigma.csv", result.leds, result.led_sigma_shape)
+        _write_ceiling_csv(tmp / "ceiling.csv", result.leds, result.led_sigma, result)
+        _write_ceiling_csv(
+            tmp / "ceiling_shape_sigma.csv", result.leds, result.led_sigma_shape, result
+        )
+        if result.head is not None:
+            from hiball_graph.head import save_head
+
+            save_head(result.head, tmp / "head.json")
         from hiball_graph.viz import calibration as vc
 
         vc.write_ply(
@@ -250,6 +306,10 @@ def _write(
             vc.plot_cost(
                 [(r.solve_pass, r.iteration, r.error) for r in result.history], tmp / "cost.png"
             )
+            if result.led_tests is not None:
+                from hiball_graph.viz.led_model import plot_nonpoint_residuals
+
+                plot_nonpoint_residuals(result.led_tests, tmp / "led_model_residuals.png")
             if comparison and "_aligned_errors_m" in comparison:
                 seen = result.led_seen & np.all(
                     np.isfinite(comparison["_aligned_errors_m"]), axis=1
@@ -302,7 +362,8 @@ def _finish(args, target, result, report: dict) -> int:
     print(human_summary(report))
     print(
         f"  written to {target.path}/ (ceiling.csv, ceiling_shape_sigma.csv, report.json, "
-        f"ceiling.ply{'' if args.no_plots else ', *.png'}"
+        f"ceiling.ply{', head.json' if result.head is not None else ''}"
+        f"{'' if args.no_plots else ', *.png'}"
         f"{'' if args.no_rrd else ', calibration.rrd'})"
     )
     if not result.summary.usable:

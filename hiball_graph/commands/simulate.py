@@ -46,6 +46,38 @@ def _add_layout_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--strips", type=int, default=10, help="strips of 8 LEDs per row")
 
 
+def _add_emission_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("LEDs that are not points (docs/led_model.md; off by default)")
+    g.add_argument(
+        "--led-k",
+        type=float,
+        default=0.0,
+        metavar="M",
+        help="each LED is seen at p + k (in-plane part of the unit direction to the lens): the "
+        "shared coefficient k, m (e.g. 0.0012)",
+    )
+    g.add_argument(
+        "--led-k-spread",
+        type=float,
+        default=0.0,
+        metavar="M",
+        help="per-LED spread of k, m (1-sigma)",
+    )
+    g.add_argument(
+        "--led-normal",
+        type=float,
+        default=0.0,
+        metavar="M",
+        help="offset along the LED's axis, times (1 - cos of the angle off the axis), m",
+    )
+
+
+def _emission(args: argparse.Namespace):
+    from hiball_graph.simulate.led_emission import LedEmission
+
+    return LedEmission(args.led_k, args.led_k_spread, args.led_normal)
+
+
 def _add_static_arguments(p: argparse.ArgumentParser, kind: str) -> None:
     _add_common(p, 0)
     p.add_argument("--readings", type=int, default=100, help="DLD readings averaged per sighting")
@@ -75,6 +107,22 @@ def _add_static_arguments(p: argparse.ArgumentParser, kind: str) -> None:
         help="switch off the bar imperfections of thesis tables 5.3-5.4 (on by default)",
     )
     p.add_argument("--bar-spacing", type=float, default=0.25, help="bar station spacing, m")
+    p.add_argument(
+        "--head-change",
+        type=float,
+        nargs=2,
+        metavar=("LENS_M", "ROT_RAD"),
+        help="the true head changed after its goniometer calibration: every lens centre moved "
+        "by LENS_M and every sensor turned by ROT_RAD (RMS, random directions, rigid part "
+        "removed; docs/head_refinement.md) (default: unchanged)",
+    )
+    p.add_argument(
+        "--head-change-seed",
+        type=int,
+        default=0,
+        help="seed of the change's directions (the same for a campaign and its validation set)",
+    )
+    _add_emission_arguments(p)
     if kind == "campaign":
         p.add_argument(
             "--positions",
@@ -127,6 +175,7 @@ def _add_trajectory_arguments(p: argparse.ArgumentParser) -> None:
         "--raw-dld", action="store_true", help="simulate and store the raw DLD phases of readings"
     )
     p.add_argument("--stationary", action="store_true", help="the head does not move")
+    _add_emission_arguments(p)
 
 
 def _add_goniometer_arguments(p: argparse.ArgumentParser) -> None:
@@ -151,6 +200,7 @@ def _add_goniometer_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="literal step x step grid (many more readings near the pole)",
     )
+    _add_emission_arguments(p)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -176,6 +226,14 @@ def _prepare(args: argparse.Namespace, inputs=()):
     return prepare_output(args.out, "simulate", overwrite=args.overwrite, inputs=inputs)
 
 
+def _head_change(args: argparse.Namespace):
+    from hiball_graph.simulate.head_change import HeadChange
+
+    if not args.head_change:
+        return HeadChange()
+    return HeadChange(args.head_change[0], args.head_change[1], args.head_change_seed)
+
+
 def _run_static(args: argparse.Namespace) -> int:
     from hiball_graph.ceiling import CeilingLayout
     from hiball_graph.simulate.static import (
@@ -197,6 +255,8 @@ def _run_static(args: argparse.Namespace) -> int:
         "seed": args.seed,
         "user_head_path": args.head,
         "true_head_path": args.head_truth_from,
+        "emission": _emission(args),
+        "head_change": _head_change(args),
     }
     if args.head:
         from hiball_graph.inputs import read_head
@@ -254,6 +314,7 @@ def _run_trajectory(args: argparse.Namespace) -> int:
         occlusion=tuple(args.occlusion) if args.occlusion else None,
         raw_dld=args.raw_dld,
         stationary=args.stationary,
+        emission=_emission(args),
     )
     say = progress_printer(args)
     say(f"simulating {options.duration_s:g} s at {options.rate_hz:g} sightings/s")
@@ -290,6 +351,7 @@ def _run_goniometer(args: argparse.Namespace) -> int:
         lepd="full" if args.full_lepd else "direct",
         thin_azimuth=not args.no_thin_azimuth,
         seed=args.seed,
+        emission=_emission(args),
     )
     say = progress_printer(args)
     start = time.perf_counter()

@@ -134,9 +134,15 @@ def run(args: argparse.Namespace) -> int:
     if not (args.dataset and args.ceiling and args.out):
         raise ValueError("a DATASET needs --ceiling and -o DIR (or track live: --device, --replay)")
     from hiball_graph import plausibility as pl
-    from hiball_graph.dataset import load_dataset, resolve_dataset, truth_dataset, write_ceiling_csv
+    from hiball_graph.dataset import (
+        load_dataset,
+        read_ceiling_coefficients,
+        resolve_dataset,
+        truth_dataset,
+        write_ceiling_csv,
+    )
     from hiball_graph.fileio import atomic_write_text
-    from hiball_graph.inputs import head_for, read_map
+    from hiball_graph.inputs import head_for, read_map, read_map_coefficients
     from hiball_graph.output import prepare_output, writing
     from hiball_graph.tracking.common import LedMap
     from hiball_graph.tracking.evaluate import TruthTrajectory
@@ -161,7 +167,8 @@ def run(args: argparse.Namespace) -> int:
     ds = load_dataset(meas_dir, expected_kind="trajectory")
     model, head_src = head_for(args.head, ds)
     ids, xyz, sig = read_map(args.ceiling)
-    leds = LedMap.from_ids(ids, xyz, sig)
+    # a map of non-point LEDs (k, sk columns, docs/led_model.md): the trackers use its model
+    leds = LedMap.from_ids(ids, xyz, sig, read_map_coefficients(args.ceiling, ids))
     tab = ds.table("trajectory_sightings")
     stream_file = str(meas_dir / ds.manifest["tables"]["trajectory_sightings"]["file"])
     if int(tab["led_id"].max()) >= len(leds.positions):
@@ -227,11 +234,18 @@ def run(args: argparse.Namespace) -> int:
             if extra:
                 atomic_write_text(out / "map_changes.csv", _map_changes_csv(tracker.map_changes))
                 ref = tracker.refined_map()
+                k = read_ceiling_coefficients(args.ceiling)  # kept as they were
+                ksig = None
+                if k is not None:
+                    ksig = np.empty(len(ref.positions))
+                    ksig[k[0]] = k[2]
                 write_ceiling_csv(
                     out / "ceiling_refined.csv",
                     np.arange(len(ref.positions)),
                     ref.positions,
                     ref.sigma,
+                    ref.k,
+                    ksig,
                 )
             plot_latency(
                 out / "latency.png", result.latency_s, f"{args.method}: latency per sighting"

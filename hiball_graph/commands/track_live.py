@@ -141,8 +141,12 @@ def run_session(
     rig = controller = None
     map_data = None
     head_src = args.head
+    map_k = None  # non-point LED coefficients of the map (docs/led_model.md)
     if args.ceiling:
+        from hiball_graph.inputs import read_map_coefficients
+
         map_data = read_ceiling_csv(args.ceiling)
+        map_k = read_map_coefficients(args.ceiling, map_data[0])
     if replay:
         from hiball_graph.tracking.sources import ReplaySource
 
@@ -190,7 +194,7 @@ def run_session(
         controller = connect(args, spec, rig)
         origin = f"{controller.transport.description} ({spec})"
     ids, xyz, sig = map_data
-    leds = LedMap.from_ids(ids, xyz, sig)
+    leds = LedMap.from_ids(ids, xyz, sig, map_k)
     if len(leds.positions) != layout.n_leds:
         raise ValueError(
             f"the map has {len(leds.positions)} LEDs but the layout {layout.n_leds} "

@@ -57,7 +57,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from hiball_graph import plausibility as pl
     from hiball_graph.dataset import load_dataset, resolve_dataset, truth_dataset
-    from hiball_graph.inputs import head_for, read_map, read_map_sigma
+    from hiball_graph.inputs import head_for, read_map, read_map_coefficients, read_map_sigma
     from hiball_graph.output import prepare_output, writing
     from hiball_graph.validation_report import validate_map
 
@@ -80,6 +80,7 @@ def run(args: argparse.Namespace) -> int:
     ds = load_dataset(meas_dir, expected_kind=("campaign", "validation"))
     model, head_source = head_for(args.head, ds)
     map_ids, map_xyz, _ = read_map(args.ceiling)
+    map_k = read_map_coefficients(args.ceiling, map_ids)
     map_sigma, sigma_source = read_map_sigma(args.led_sigma, args.ceiling, map_ids)
     warnings = print_warnings("validate", pl.refuse_or_warnings(_input_findings(ds, meas_dir)))
     truth = truth_dataset(truth_dir, ds)
@@ -90,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
         "truth": str(truth_dir),
     }
     result = validate_map(
-        ds, model, map_ids, map_xyz, map_sigma, truth, args.reject_k, names, warnings, say
+        ds, model, map_ids, map_xyz, map_sigma, truth, args.reject_k, names, warnings, say, map_k
     )
     lines = list(result.lines)
     report = result.report

@@ -25,7 +25,9 @@ from __future__ import annotations
 
 from hiball_graph.dataset.maps import (
     main,
+    parse_ceiling_coefficients,
     parse_ceiling_csv,
+    read_ceiling_coefficients,
     read_ceiling_csv,
     resolve_dataset,
     schema_markdown,
@@ -73,7 +75,9 @@ __all__ = [
     "check_truth",
     "load_dataset",
     "main",
+    "parse_ceiling_coefficients",
     "parse_ceiling_csv",
+    "read_ceiling_coefficients",
     "read_ceiling_csv",
     "resolve_dataset",
     "schema_markdown",

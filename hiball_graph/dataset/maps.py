@@ -64,10 +64,35 @@ def parse_ceiling_csv(
     return ids, xyz, sigma
 
 
+def parse_ceiling_coefficients(
+    data: bytes, display: str
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """The non-point LED coefficients of a map file's bytes: (ids (N,), k (N,) m, sk (N,) m) in
+    file order, or None when the map has no ``k, sk`` columns (point LEDs)."""
+    cols = _parse_table(SCHEMAS["ceiling_map"], _split_lines(data, display), display)
+    if "k" not in cols:
+        return None
+    return cols["led_id"].copy(), cols["k"].copy(), cols["sk"].copy()
+
+
+def read_ceiling_coefficients(
+    path: str | os.PathLike[str],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """``parse_ceiling_coefficients`` of a map file (docs/led_model.md)."""
+    p = Path(path)
+    return parse_ceiling_coefficients(_read(p, "ceiling map"), str(p))
+
+
 def write_ceiling_csv(
-    path: str | os.PathLike[str], ids: Any, xyz: Any, sigma: Any | None = None
+    path: str | os.PathLike[str],
+    ids: Any,
+    xyz: Any,
+    sigma: Any | None = None,
+    k: Any | None = None,
+    k_sigma: Any | None = None,
 ) -> None:
-    """Write a ceiling map atomically (format of ``read_ceiling_csv``; floats repr-exact)."""
+    """Write a ceiling map atomically (format of ``read_ceiling_csv``; floats repr-exact); with
+    ``k`` and ``k_sigma`` (N,) the non-point LED coefficients and their 1-sigma (m)."""
     display = str(path)
     ids = np.asarray(ids)
     xyz = np.asarray(xyz)
@@ -79,6 +104,13 @@ def write_ceiling_csv(
         if sigma.shape != xyz.shape:
             _fail(display, f"sigma {sigma.shape}: expected {xyz.shape} like xyz")
         columns.update(sx=sigma[:, 0], sy=sigma[:, 1], sz=sigma[:, 2])
+    if (k is None) != (k_sigma is None):
+        _fail(display, "k and k_sigma go together")
+    if k is not None:
+        k, k_sigma = np.asarray(k, dtype=float), np.asarray(k_sigma, dtype=float)
+        if k.shape != ids.shape or k_sigma.shape != ids.shape:
+            _fail(display, f"k {k.shape} and k_sigma {k_sigma.shape}: expected {ids.shape}")
+        columns.update(k=k, sk=k_sigma)
     data, _ = _format_table(SCHEMAS["ceiling_map"], columns, display)
     atomic_write_bytes(path, data)
 

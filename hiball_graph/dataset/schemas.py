@@ -442,7 +442,7 @@ SCHEMAS: dict[str, TableSchema] = {
         TableSchema(
             "ceiling_map",
             "Standalone ceiling map file (docs/system.md: ceiling), read by `read_ceiling_csv`; not a dataset "
-            "table. Calibrated maps add the 1-σ columns.",
+            "table. Calibrated maps add the 1-σ columns; maps of non-point LEDs add `k`, `sk`.",
             (
                 _c(
                     "led_id", "int", "-", "LED address (chain position), unique", min=0, unique=True
@@ -452,8 +452,17 @@ SCHEMAS: dict[str, TableSchema] = {
                     _c(f"s{a}", "float", "m", f"1-σ uncertainty of {a}", gt=0.0, optional=True)
                     for a in "xyz"
                 ),
+                _c(
+                    "k",
+                    "float",
+                    "m",
+                    "non-point LED coefficient: the LED is seen at p + k·(in-plane part of the "
+                    "unit direction toward the lens) (docs/led_model.md); 0 for a point LED",
+                    optional=True,
+                ),
+                _c("sk", "float", "m", "1-σ uncertainty of k", gt=0.0, optional=True),
             ),
-            optional_groups=(("sx", "sy", "sz"),),
+            optional_groups=(("sx", "sy", "sz"), ("k", "sk")),
         ),
     )
 }

@@ -40,7 +40,7 @@ from __future__ import annotations
 import json
 import math
 import sys
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -50,6 +50,7 @@ from hiball_graph.dataset import DatasetWriter
 from hiball_graph.geometry import rot_y, rot_z
 from hiball_graph.head import (
     N_VIEWS,
+    VIEW_LENS,
     HeadGeometry,
     backproject,
     head_to_dict,
@@ -59,6 +60,7 @@ from hiball_graph.head import (
 from hiball_graph.lepd import LepdConfig, measure_sightings, reading_sigma, signal_level
 from hiball_graph.output import new_run_id
 from hiball_graph.simulate.head_truth import TrueHead, nominal_true_head, perturbed_head
+from hiball_graph.simulate.led_emission import LedEmission, apparent_truth
 from hiball_graph.simulate.output import MEASUREMENTS, TRUTH, simulation_output
 
 __all__ = [
@@ -91,6 +93,7 @@ class GoniometerOptions:
     views: tuple[int, ...] | None = None
     distortion_level: float = 1.0
     noise: bool = True
+    emission: LedEmission = field(default_factory=LedEmission)  # a non-point LED (off)
 
     def __post_init__(self) -> None:
         if not 0 < self.step_deg <= 5:
@@ -223,7 +226,8 @@ def _lepd_intensity(distance_m: np.ndarray, cfg: LepdConfig) -> np.ndarray:
 def simulate_goniometer(options: GoniometerOptions, progress=None) -> GoniometerSimulation:
     """Simulate a goniometer campaign (truth, then noise)."""
     seq = np.random.SeedSequence(options.seed)
-    rng_head, rng_noise = (np.random.default_rng(s) for s in seq.spawn(2))
+    rng_head, rng_noise, rng_emission = (np.random.default_rng(s) for s in seq.spawn(3))
+    led_k = float(options.emission.coefficients(1, rng_emission)[0])
     true_head = (
         perturbed_head(rng_head, distortion_level=options.distortion_level)
         if options.head == "perturbed"
@@ -250,6 +254,12 @@ def simulate_goniometer(options: GoniometerOptions, progress=None) -> Goniometer
         )
         for d in options.distances_m:
             p_H = led_in_head(theta, phi, d, delta)
+            if options.emission.active:  # the LED faces the head: its axis is -z of G
+                axis = -np.stack(
+                    [np.sin(phi) * np.cos(theta), np.sin(phi) * np.sin(theta), np.cos(phi)], 1
+                )
+                lens = true_head.geometry.lens_centres[VIEW_LENS[v]]
+                p_H = apparent_truth(p_H, lens, axis, led_k, options.emission.normal_m)
             uv = true_head.measure(np.full(len(theta), v), p_H)
             ok = np.all(np.isfinite(uv), axis=1) & np.all(np.abs(uv) <= limit, axis=1)
             parts.append((np.full(ok.sum(), v), theta[ok], phi[ok], np.full(ok.sum(), d), uv[ok]))
@@ -295,7 +305,8 @@ def write_goniometer_datasets(
     measurements' id is ``dataset_id`` plus a run nonce."""
     opts = sim.options
     created_by = f"hiball simulate goniometer (hiball-graph {__version__})"
-    public = {k: v for k, v in asdict(opts).items() if k not in ("axis_offset_m", "head", "seed")}
+    hidden = ("axis_offset_m", "head", "seed", "emission")  # truth: in the truth dataset only
+    public = {k: v for k, v in asdict(opts).items() if k not in hidden}
     dataset_id = new_run_id(dataset_id)
     with simulation_output(out, overwrite=overwrite) as tmp:
         with DatasetWriter(tmp / MEASUREMENTS, "goniometer", dataset_id, created_by) as w:
@@ -349,6 +360,7 @@ def write_goniometer_datasets(
             w.set_metadata(
                 goniometer_truth={
                     "axis_offset_m": opts.axis_offset_m,
+                    "led_emission": opts.emission.to_dict() if opts.emission.active else None,
                     "truth_ceiling": "the fixed LED in the lab frame G per distance (led_id = index)",
                     "led_distances_m": list(opts.distances_m),
                 },

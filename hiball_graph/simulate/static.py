@@ -48,10 +48,12 @@ from hiball_graph.simulate.bar import (
     thesis_positions,
 )
 from hiball_graph.simulate.ceiling_truth import simulated_real_ceiling
+from hiball_graph.simulate.head_change import HeadChange, changed_head
+from hiball_graph.simulate.led_emission import LedEmission, apparent_truth
 from hiball_graph.simulate.output import MEASUREMENTS, TRUTH, simulation_output
-from hiball_graph.visibility import visible_sightings_batch
+from hiball_graph.visibility import Sightings, visible_sightings_batch
 
-STREAMS = ("ceiling", "head", "bar", "placement", "poses", "lepd")
+STREAMS = ("ceiling", "head", "bar", "placement", "poses", "lepd", "emission")
 
 
 @dataclass(frozen=True)
@@ -77,6 +79,10 @@ class StaticOptions:
     # true head = that of a goniometer simulation (its truth dir); overrides `head` (docs/system.md: intrinsics)
     true_head_path: str | None = None
     lepd_config: lepd.LepdConfig = field(default_factory=lepd.LepdConfig)
+    # beyond the thesis (docs/led_model.md, docs/head_refinement.md): LEDs that are not points,
+    # and a head that changed after its goniometer calibration (both off by default)
+    emission: LedEmission = field(default_factory=LedEmission)
+    head_change: HeadChange = field(default_factory=HeadChange)
 
     def __post_init__(self) -> None:
         if self.kind not in ("campaign", "validation"):
@@ -128,22 +134,80 @@ class StaticSimulation:
     true_t: np.ndarray  # (P, 3)
     bar: Bar | None
     dropped_sightings: int  # rejected by the LEPD (too dark, saturated)
+    true_pinhole: HeadModel | None = None  # after the head change, when there is one
+    true_led_k: np.ndarray | None = None  # (n,) non-point coefficients (m), when active
 
 
 def _true_head(options: StaticOptions, rng: np.random.Generator):
-    """(geometry, measure function) of the true head."""
+    """(geometry, true pinhole model, measure function) of the true head, after the change
+    ``options.head_change`` when there is one (``simulate.head_change``)."""
+    distortion = None
     if options.true_head_path is not None:
         from hiball_graph.simulate.head_truth import load_goniometer_truth
 
         gonio = load_goniometer_truth(options.true_head_path)
-        return gonio.geometry, gonio.measure
-    if options.head == "perturbed":
+        geometry, measure, distortion = gonio.geometry, gonio.measure, gonio.distortion
+    elif options.head == "perturbed":
         from hiball_graph.simulate.head_truth import perturbed_head
 
         true_head = perturbed_head(rng)
-        return true_head.geometry, true_head.measure
-    geometry = nominal_geometry()
-    return geometry, lambda views, p_H: ray_plane_measurement(geometry, views, p_H)
+        geometry, measure = true_head.geometry, true_head.measure
+        distortion = true_head.distortion
+    else:
+        geometry = nominal_geometry()
+
+        def measure(views, p_H):
+            return ray_plane_measurement(geometry, views, p_H)
+
+    pinhole = model_from_geometry(geometry, description="true head pinhole model (simulation)")
+    if not options.head_change.active:
+        return geometry, pinhole, measure
+    from hiball_graph.head import project_head
+
+    pinhole = changed_head(
+        pinhole, options.head_change, "true head pinhole model, changed after the goniometer"
+    )
+
+    def changed_measure(views, p_H):
+        uv = project_head(pinhole, views, p_H).uv
+        if distortion is None or distortion.is_identity:
+            return uv
+        return distortion.apply(views, uv)
+
+    return geometry, pinhole, changed_measure
+
+
+def _apparent_sightings(
+    options: StaticOptions,
+    pinhole: HeadModel,
+    R: np.ndarray,
+    t: np.ndarray,
+    leds: np.ndarray,
+    led_k: np.ndarray,
+) -> tuple[Sightings, np.ndarray]:
+    """Visibility and the points seen when LEDs are not points (``simulate.led_emission``):
+    candidates from the physical positions with a margin on the usable square, then every
+    candidate's apparent point projected and held to the usable square. Returns the sightings
+    (uv, depth of the apparent points) and the apparent points (N, 3)."""
+    emission = options.emission
+    lim = pinhole.usable_limit
+    margin = 4.0 * float(np.max(pinhole.fx)) * emission.max_offset_m(led_k) / 0.5
+    cand = visible_sightings_batch(pinhole, R, t, leds, options.layout, limit=lim + margin)
+    Ri, ti = R[cand.pose_index], t[cand.pose_index]
+    lens_W = np.einsum("nij,nj->ni", Ri, pinhole.view_centres[cand.views]) + ti
+    a = apparent_truth(
+        leds[cand.led_ids],
+        lens_W,
+        np.array([0.0, 0.0, -1.0]),
+        led_k[cand.led_ids],
+        emission.normal_m,
+    )
+    from hiball_graph.head import project
+
+    pr = project(pinhole, cand.views, Ri, ti, a)
+    ok = (pr.depth > 0) & np.all(np.abs(pr.uv) <= lim, axis=1)
+    seen = Sightings(cand.pose_index[ok], cand.led_ids[ok], cand.views[ok], pr.uv[ok], pr.depth[ok])
+    return seen, a[ok]
 
 
 def _true_poses(
@@ -213,6 +277,7 @@ class StaticTruth:
     seen: object  # visibility.Sightings on the true ceiling, sorted by pose, view, LED
     uv_true: np.ndarray  # (N, 2) what the LEPD would measure without noise
     distance: np.ndarray  # (N,) LED to lens centre, m
+    led_k: np.ndarray | None = None  # (n,) true non-point coefficients (m), when active
 
 
 def static_truth(options: StaticOptions, progress=None) -> StaticTruth:
@@ -224,8 +289,8 @@ def static_truth(options: StaticOptions, progress=None) -> StaticTruth:
 
     say("truth: ceiling, head, bar, poses")
     true_leds = simulated_real_ceiling(layout, rngs["ceiling"])
-    geometry, measure = _true_head(options, rngs["head"])
-    true_pinhole = model_from_geometry(geometry, description="true head pinhole model (simulation)")
+    geometry, true_pinhole, measure = _true_head(options, rngs["head"])
+    led_k = options.emission.coefficients(layout.n_leds, rngs["emission"])
     head_model = load_head(options.user_head_path) if options.user_head_path else true_pinhole
     bar = None
     if options.kind == "campaign" or options.validation == "bar" or options.placements:
@@ -234,12 +299,15 @@ def static_truth(options: StaticOptions, progress=None) -> StaticTruth:
     true_R, true_t, bar_pos, station, orient = _true_poses(options, bar, rngs, head_model)
 
     say(f"visibility: {len(true_t)} poses x 26 views")
-    seen = visible_sightings_batch(true_pinhole, true_R, true_t, true_leds, layout)
-    p_W = true_leds[seen.led_ids]
+    if options.emission.active:
+        seen, p_W = _apparent_sightings(options, true_pinhole, true_R, true_t, true_leds, led_k)
+    else:
+        seen = visible_sightings_batch(true_pinhole, true_R, true_t, true_leds, layout)
+        p_W = true_leds[seen.led_ids]
     R = true_R[seen.pose_index]
     p_H = np.einsum("nji,nj->ni", R, p_W - true_t[seen.pose_index])
     uv_true = measure(seen.views, p_H)
-    distance = np.linalg.norm(p_H - geometry.lens_centres[VIEW_LENS[seen.views]], axis=1)
+    distance = np.linalg.norm(p_H - true_pinhole.lens_centres[VIEW_LENS[seen.views]], axis=1)
     return StaticTruth(
         options,
         rngs,
@@ -257,6 +325,7 @@ def static_truth(options: StaticOptions, progress=None) -> StaticTruth:
         seen,
         uv_true,
         distance,
+        led_k if options.emission.active else None,
     )
 
 
@@ -314,6 +383,8 @@ def simulate_static(options: StaticOptions, progress=None) -> StaticSimulation:
         true_t=true_t,
         bar=bar,
         dropped_sightings=int(np.count_nonzero(~keep)),
+        true_pinhole=truth.true_pinhole,
+        true_led_k=truth.led_k,
     )
 
 
@@ -454,6 +525,8 @@ def write_static_datasets(
             sim.true_leds,
             sim.true_geometry,
             sim.bar,
+            true_model=sim.true_pinhole if opts.head_change.active else None,
+            led_k=sim.true_led_k,
         )
     return Path(out)
 
@@ -470,8 +543,12 @@ def write_static_truth(
     bar: Bar | None,
     pose_ids: np.ndarray | None = None,
     overwrite: bool = False,
+    true_model: HeadModel | None = None,
+    led_k: np.ndarray | None = None,
 ) -> None:
-    """The truth dataset of a static campaign (poses ``pose_ids``, default all) at ``path``."""
+    """The truth dataset of a static campaign (poses ``pose_ids``, default all) at ``path``;
+    ``true_model`` the true pinhole model when it is not that of ``true_geometry`` (a head
+    changed after the goniometer), ``led_k`` the true non-point coefficients (metadata)."""
     from hiball_graph.dataset import DatasetWriter
 
     pose_ids = np.arange(len(true_t)) if pose_ids is None else np.asarray(pose_ids)
@@ -482,6 +559,10 @@ def write_static_truth(
     }
     if opts.true_head_path is not None:
         truth_meta["true_head_source"] = str(opts.true_head_path)
+    if opts.emission.active:
+        truth_meta["led_emission"] = opts.emission.to_dict(led_k)
+    if opts.head_change.active:
+        truth_meta["head_change"] = opts.head_change.to_dict(model_from_geometry(true_geometry))
     if bar is not None:
         truth_meta["bar"] = {
             "station_x_m": bar.station_x_m.tolist(),
@@ -511,7 +592,8 @@ def write_static_truth(
                 "z": true_leds[:, 2],
             },
         )
-        true_model = model_from_geometry(true_geometry, description="true head (simulation)")
+        if true_model is None:
+            true_model = model_from_geometry(true_geometry, description="true head (simulation)")
         w.add_file(
             "head_truth",
             json.dumps(head_to_dict(true_model), indent=1).encode(),

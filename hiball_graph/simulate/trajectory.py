@@ -43,6 +43,7 @@ from hiball_graph import lepd
 from hiball_graph.ceiling import CeilingLayout, nominal_map
 from hiball_graph.geometry import quat_from_rotation, so3_exp, so3_log
 from hiball_graph.head import HeadModel, head_to_dict, nominal_head
+from hiball_graph.simulate.led_emission import LedEmission, apparent_truth
 from hiball_graph.visibility import Sightings, build_index, visible_sightings_batch
 
 __all__ = [
@@ -57,7 +58,7 @@ __all__ = [
     "write_trajectory_datasets",
 ]
 
-STREAMS = ("ceiling", "motion", "selection", "noise", "map")
+STREAMS = ("ceiling", "motion", "selection", "noise", "map", "emission")
 CREATED_BY = "hiball simulate trajectory 0.1"
 # A selector picks one of the (view, LED) pairs seen at time t: it gets t, the visible set at that
 # pose and the selection stream, and returns an index into the set (or -1 for no sighting).
@@ -85,6 +86,10 @@ class TrajectoryOptions:
     truth_rate_hz: float = 500.0
     stationary: bool = False  # the head does not move (tests)
     lepd_config: lepd.LepdConfig = field(default_factory=lepd.LepdConfig)
+    # LEDs that are not points (docs/led_model.md; off): the stream sees their apparent points
+    # and the attached map carries their coefficients (k, sk columns)
+    emission: LedEmission = field(default_factory=LedEmission)
+    map_k_sigma_m: float = 1.5e-5  # calibration-level noise of the map's coefficients
 
     def __post_init__(self) -> None:
         if not self.duration_s > 0 or not self.rate_hz > 0 or not self.truth_rate_hz > 0:
@@ -246,8 +251,12 @@ def simulate_stream(
     options: TrajectoryOptions,
     selector: Selector | None = None,
     progress: bool = False,
+    led_k: np.ndarray | None = None,
 ) -> SightingStream:
-    """Sightings at ``times`` on the true map through the true head (module docstring, 2-3)."""
+    """Sightings at ``times`` on the true map through the true head (module docstring, 2-3).
+    ``led_k`` (n,): non-point LEDs (``simulate.led_emission``, ``options.emission``): each
+    chosen sighting sees its LED's apparent point (chosen on the physical point, whose
+    projection differs from it by ~k / range)."""
     index = build_index(leds_true, layout)
     chunk = 1000
     sel_t, sel_led, sel_view, sel_uv, sel_dist = [], [], [], [], []
@@ -284,7 +293,19 @@ def simulate_stream(
         sel_t.append(tc[ok])
         sel_led.append(vis.led_ids[idx])
         sel_view.append(vis.views[idx])
-        sel_uv.append(vis.uv[idx])
+        uv_sel = vis.uv[idx]
+        if led_k is not None and len(idx):
+            from hiball_graph.head import project
+
+            a = apparent_truth(
+                leds_true[vis.led_ids[idx]],
+                lens_W,
+                np.array([0.0, 0.0, -1.0]),
+                led_k[vis.led_ids[idx]],
+                options.emission.normal_m,
+            )
+            uv_sel = project(model, vis.views[idx], R[pi], p[pi], a).uv
+        sel_uv.append(uv_sel)
         sel_dist.append(np.linalg.norm(leds_true[vis.led_ids[idx]] - lens_W, axis=1))
         if bar is not None:
             bar.update(len(tc))
@@ -332,6 +353,8 @@ class TrajectorySimulation:
     motion: Motion
     truth_t: np.ndarray  # (M,) truth sample times
     seeds: dict = field(default_factory=dict)
+    calibrated_k: np.ndarray | None = None  # (n,) the user's map's non-point coefficients
+    true_k: np.ndarray | None = None  # (n,) the true ones (truth)
 
     def truth_samples(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(R, p, v, omega) at ``truth_t``."""
@@ -368,6 +391,9 @@ def simulate_trajectory(
     leds_true = np.asarray(leds_true, dtype=float)
     motion = make_motion(options, layout, rngs["motion"])
     times = sighting_times(options)
+    led_k = None
+    if options.emission.active:
+        led_k = options.emission.coefficients(layout.n_leds, rngs["emission"])
     stream = simulate_stream(
         model,
         layout,
@@ -379,8 +405,12 @@ def simulate_trajectory(
         options,
         selector,
         progress,
+        led_k,
     )
     cal = leds_true + options.map_sigma_m * rngs["map"].standard_normal(leds_true.shape)
+    cal_k = None
+    if led_k is not None:
+        cal_k = led_k + options.map_k_sigma_m * rngs["map"].standard_normal(len(led_k))
     cal_sigma = np.full(leds_true.shape, max(options.map_sigma_m, 1e-9))
     truth_t = np.arange(math.floor(options.duration_s * options.truth_rate_hz) + 1)
     truth_t = truth_t / options.truth_rate_hz
@@ -395,6 +425,8 @@ def simulate_trajectory(
         motion,
         truth_t,
         {"seed": options.seed, "streams": list(STREAMS)},
+        cal_k,
+        led_k,
     )
 
 
@@ -434,7 +466,12 @@ def write_trajectory_datasets(
     ids = np.arange(layout.n_leds)
     with simulation_output(out, overwrite) as tmp, tempfile.TemporaryDirectory() as scratch:
         ceiling_path = Path(scratch) / "ceiling.csv"
-        write_ceiling_csv(ceiling_path, ids, sim.calibrated_map, sim.calibrated_sigma)
+        k_sigma = None
+        if sim.calibrated_k is not None:
+            k_sigma = np.full(len(ids), max(o.map_k_sigma_m, 1e-9))
+        write_ceiling_csv(
+            ceiling_path, ids, sim.calibrated_map, sim.calibrated_sigma, sim.calibrated_k, k_sigma
+        )
         with DatasetWriter(tmp / MEASUREMENTS, "trajectory", ds_id, CREATED_BY) as w:
             w.add_table(
                 "trajectory_sightings",
@@ -525,4 +562,5 @@ def _write_trajectory_truth(sim: TrajectorySimulation, path: Path, ds_id: str, i
             n_leds=layout.n_leds,
             options=_options_metadata(o),
             seeds=sim.seeds,
+            led_emission=o.emission.to_dict(sim.true_k) if o.emission.active else None,
         )

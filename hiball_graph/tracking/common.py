@@ -56,10 +56,12 @@ class PoseEstimate(NamedTuple):
 @dataclass(frozen=True)
 class LedMap:
     """The map the tracker uses: positions (n, 3) m in W indexed by chain address, and their
-    1-sigma (n, 3) m (None if the map file has none)."""
+    1-sigma (n, 3) m (None if the map file has none); ``k`` (n,) m the LEDs' non-point
+    coefficients (None: point LEDs; ``kernels.apparent_one``, docs/led_model.md)."""
 
     positions: np.ndarray
     sigma: np.ndarray | None = None
+    k: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         pos = np.asarray(self.positions, dtype=float)
@@ -71,10 +73,17 @@ class LedMap:
             if sig.shape != pos.shape or not np.all(sig > 0):
                 raise ValueError("LedMap.sigma: expected positive values shaped like positions")
             object.__setattr__(self, "sigma", sig)
+        if self.k is not None:
+            k = np.asarray(self.k, dtype=float)
+            if k.shape != pos.shape[:1] or not np.all(np.isfinite(k)):
+                raise ValueError("LedMap.k: expected finite (n,) coefficients")
+            object.__setattr__(self, "k", k)
 
     @classmethod
-    def from_ids(cls, ids: np.ndarray, xyz: np.ndarray, sigma: np.ndarray | None) -> LedMap:
-        """From a map file's rows (ids 0..n-1 in any order)."""
+    def from_ids(
+        cls, ids: np.ndarray, xyz: np.ndarray, sigma: np.ndarray | None, k: np.ndarray | None = None
+    ) -> LedMap:
+        """From a map file's rows (ids 0..n-1 in any order; ``k`` its non-point coefficients)."""
         ids = np.asarray(ids, dtype=np.int64)
         n = int(ids.max()) + 1
         if len(ids) != n or len(np.unique(ids)) != n:
@@ -85,7 +94,11 @@ class LedMap:
         if sigma is not None:
             sig = np.empty((n, 3))
             sig[ids] = sigma
-        return cls(pos, sig)
+        kk = None
+        if k is not None:
+            kk = np.empty(n)
+            kk[ids] = k
+        return cls(pos, sig, kk)
 
 
 def iter_sightings(

@@ -57,7 +57,7 @@ from hiball_graph.factors.interpolation import projection_factor_interp
 from hiball_graph.factors.motion import constant_velocity_factor_world
 from hiball_graph.factors.tracking_projection import projection_factor_world
 from hiball_graph.head import HeadModel
-from hiball_graph.kernels import ViewConstants, project_one, quat_exp_mul
+from hiball_graph.kernels import ViewConstants, apparent_one, project_one, quat_exp_mul
 from hiball_graph.tracking.common import CHI2_2DOF_999, LedMap, PoseEstimate, Sighting
 from hiball_graph.tracking.initialization import BurstInitializer, BurstPose
 from hiball_graph.tracking.refinement import MapChange, MapRefinement
@@ -228,6 +228,7 @@ class Isam2Tracker:
         self.options = o = options or Isam2Options()
         self.leds = leds.positions.copy()
         self._leds = self.leds.tolist()
+        self._led_k = None if leds.k is None else leds.k.tolist()  # non-point LEDs
         self.views_c = ViewConstants(model)
         self.q = np.array([o.q_omega] * 3 + [o.q_v] * 3)
         self._q_gate = np.diag([o.q_v] * 3 + [o.q_omega] * 3)  # [p_W, theta] order
@@ -355,7 +356,10 @@ class Isam2Tracker:
         p = self._g_p
         q = quat_exp_mul(self._g_q, tau * w0, tau * w1, tau * w2) if tau else self._g_q
         x = [p[0] + tau * v0, p[1] + tau * v1, p[2] + tau * v2]
-        (pu, pv), depth, Hl = project_one(self.views_c, s.view, q, x, self._leds[s.led_id])
+        d = self._leds[s.led_id]
+        if self._led_k is not None:  # a non-point LED: the point this view sees of it
+            d = apparent_one(self.views_c, s.view, q, x, d, self._led_k[s.led_id])
+        (pu, pv), depth, Hl = project_one(self.views_c, s.view, q, x, d)
         u, v = s.u, s.v
         if self.model.tables:
             u, v = self.model.ideal_from_measured(np.array([s.view]), np.array([[u, v]]))[0]
@@ -394,6 +398,21 @@ class Isam2Tracker:
             self.n_late += len(ok)
 
     # -- adding a state -------------------------------------------------------------------
+    def _led_points(self, sightings: list[Sighting]) -> np.ndarray:
+        """(N, 3) the points the sightings see: their LEDs, or on a non-point map the apparent
+        points from the latest state (``kernels.apparent_one``; they move by ~k / range per
+        radian of the pose, so the window's corrections leave them unchanged)."""
+        pts = self.leds[[s.led_id for s in sightings]]
+        if self._led_k is None:
+            return pts
+        q, p = self._g_q, self._g_p
+        return np.array(
+            [
+                apparent_one(self.views_c, s.view, q, p, pts[n].tolist(), self._led_k[s.led_id])
+                for n, s in enumerate(sightings)
+            ]
+        )
+
     def _ideal_uv(self, sightings: list[Sighting]) -> np.ndarray:
         """Measured (u, v) of the sightings through the head's correction tables (N, 2)."""
         uv = np.array([[s.u, s.v] for s in sightings])
@@ -406,7 +425,7 @@ class Isam2Tracker:
         belong to; clears the list."""
         g = gtsam.NonlinearFactorGraph()
         for late, li, lj, t_i, ldt in self.late:
-            leds = self.leds[[x.led_id for x in late]]
+            leds = self._led_points(late)
             g.push_back(
                 interpolated_graph(
                     self.views_c,
@@ -430,7 +449,7 @@ class Isam2Tracker:
         sightings, the re-accepted late sightings; and the refinement's leaving LEDs."""
         o = self.options
         t_new = batch[-1].t
-        leds = self.leds[[s.led_id for s in batch]]
+        leds = self._led_points(batch)
         uv = self._ideal_uv(batch)
         g = motion_graph(i, j, dt, self.q)
         leaving: dict = {}
@@ -523,7 +542,11 @@ class Isam2Tracker:
 
     def refined_map(self) -> LedMap:
         """The LED map after online refinement (the input map if it is off)."""
-        return LedMap(self.leds.copy(), self.led_sigma.copy())
+        return LedMap(
+            self.leds.copy(),
+            self.led_sigma.copy(),
+            None if self._led_k is None else np.array(self._led_k),
+        )
 
     # -- public ---------------------------------------------------------------------------
     def process(self, s: Sighting) -> PoseEstimate | None:

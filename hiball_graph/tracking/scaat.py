@@ -54,7 +54,13 @@ import numpy as np
 
 from hiball_graph.geometry import quat_from_rotation
 from hiball_graph.head import HeadModel
-from hiball_graph.kernels import ViewConstants, project_one, quat_exp_mul, rot_from_quat
+from hiball_graph.kernels import (
+    ViewConstants,
+    apparent_one,
+    project_one,
+    quat_exp_mul,
+    rot_from_quat,
+)
 from hiball_graph.tracking.common import CHI2_2DOF_999, LedMap, PoseEstimate, Sighting
 from hiball_graph.tracking.initialization import BurstInitializer, BurstPose
 
@@ -147,6 +153,7 @@ class ScaatTracker:
         self.views = ViewConstants(model)
         self.leds = leds.positions.copy()
         self._leds = self.leds.tolist()  # per-LED [x, y, z]: scalar access without numpy
+        self._led_k = None if leds.k is None else leds.k.tolist()  # non-point LEDs
         o = self.options
         base = leds.sigma if leds.sigma is not None else np.full(self.leds.shape, o.led_sigma_m)
         self.led_cov = np.zeros((len(self.leds), 3, 3)) if o.autocalibrate else None
@@ -262,7 +269,10 @@ class ScaatTracker:
         led = s.led_id
         view = s.view
         x = self._x
-        uv, depth, Hl = project_one(self.views, view, self._q, x, self._leds[led])
+        d = self._leds[led]
+        if self._led_k is not None:  # a non-point LED: the point this view sees of it
+            d = apparent_one(self.views, view, self._q, x, d, self._led_k[led])
+        uv, depth, Hl = project_one(self.views, view, self._q, x, d)
         # H on internal columns 0..5 ([p, dtheta]): [J_t | J_theta], J_t = -J_p
         u, v = s.u, s.v
         if self.model.tables:
@@ -377,7 +387,7 @@ class ScaatTracker:
         sig = None
         if self.led_cov is not None:
             sig = np.sqrt(np.maximum(np.diagonal(self.led_cov, axis1=1, axis2=2), 1e-30))
-        return LedMap(self.leds.copy(), sig)
+        return LedMap(self.leds.copy(), sig, None if self._led_k is None else np.array(self._led_k))
 
     def summary(self) -> ScaatSummary:
         usable = self.n_accepted > 0 and self.ok
