@@ -16,6 +16,7 @@ LAYERS = {
     "osc": 1,
     "head": 2,
     "kernels": 2,
+    "emission": 2,
     "ceiling": 2,
     "bar": 2,
     "lepd": 2,
