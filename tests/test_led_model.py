@@ -107,3 +107,36 @@ def test_point_leds_score_test_does_not_fire():
     sim = simulate_static(StaticOptions(layout=SMALL, n_bar_positions=14, seed=22))
     score = calibrate(campaign_data(sim)).led_tests["score"]
     assert not score.fires and abs(score.z) < 3.3
+
+
+@pytest.mark.parametrize("method", ["scaat", "isam2"])
+def test_trackers_use_the_maps_coefficients(method):
+    """A 2 s stream of a moving head under LEDs with k = 2 mm: with the map's coefficients
+    (what a non-point calibration writes) both trackers are as accurate as on point LEDs
+    (documented 0.45-0.48 mm RMS); without them they are not."""
+    from hiball_graph.simulate.trajectory import TrajectoryOptions, simulate_trajectory
+    from hiball_graph.tracking.common import LedMap, iter_sightings
+    from hiball_graph.tracking.evaluate import TruthTrajectory, pose_errors
+    from hiball_graph.tracking.isam2 import Isam2Options, Isam2Tracker
+    from hiball_graph.tracking.runner import run_tracker
+    from hiball_graph.tracking.scaat import ScaatOptions, ScaatTracker
+
+    sim = simulate_trajectory(
+        TrajectoryOptions(duration_s=2.0, seed=14, emission=LedEmission(2e-3))
+    )
+    assert sim.calibrated_k is not None
+    R, p, v, _ = sim.truth_samples()
+    truth = TruthTrajectory(sim.truth_t, R, p, v)
+    s = sim.stream
+    rms = {}
+    for label, k in (("model", sim.calibrated_k), ("points", None)):
+        leds = LedMap(sim.calibrated_map, sim.calibrated_sigma, k)
+        if method == "scaat":
+            tracker = ScaatTracker(sim.head_model, leds, ScaatOptions())
+        else:
+            tracker = Isam2Tracker(sim.head_model, leds, Isam2Options())
+        run = run_tracker(tracker, iter_sightings(s.t, s.led_id, s.view, s.uv, s.sigma))
+        ep, _ = pose_errors(truth, run.t, run.R, run.p)
+        late = run.t > 0.5
+        rms[label] = float(np.sqrt(np.nanmean(ep[late] ** 2)))
+    assert rms["model"] < 0.6e-3 < rms["points"]
