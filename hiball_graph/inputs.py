@@ -22,8 +22,8 @@ from hiball_graph.plausibility import check_head, check_map, refuse_or_warnings
 
 HEAD_ATTACHMENTS = ("head", "head_truth")
 """Attachments that hold a head model."""
-MAP_ATTACHMENTS = ("ceiling",)
-"""Attachments that hold a ceiling map."""
+MAP_ATTACHMENTS = ("ceiling", "reference_ceiling")
+"""Attachments that hold a ceiling map (``reference_ceiling``: a truth dataset's reference map)."""
 
 
 def _checked(model: HeadModel, source: str) -> HeadModel:

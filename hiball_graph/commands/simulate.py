@@ -5,7 +5,9 @@ reports read it), both or neither: they are written into a temporary sibling and
 together (``hiball_graph.output``); the measurements' dataset id carries a random run nonce that
 the truth names, so ``hiball check`` can tell runs apart. Every random stream is seeded from
 ``--seed``. The true head is chosen with ``--head-truth``; ``--head FILE`` is, as everywhere, a
-head-model file (here the model the user has, written with the measurements).
+head-model file (here the model the user has, written with the measurements). ``--scene OUT``
+(campaign, validation, trajectory) simulates under the true ceiling and true head of an earlier
+simulation, read from its truth (``hiball_graph.simulate.scene``), with its layout and head model.
 """
 
 from __future__ import annotations
@@ -40,10 +42,51 @@ def _add_common(p: argparse.ArgumentParser, seed: int) -> None:
     p.add_argument("--seed", type=int, default=seed, help="seed of every random stream")
 
 
+DEFAULT_ROWS = 35
+DEFAULT_STRIPS = 10
+
+
 def _add_layout_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("ceiling layout")
-    g.add_argument("--rows", type=int, default=35, help="LED rows")
-    g.add_argument("--strips", type=int, default=10, help="strips of 8 LEDs per row")
+    g.add_argument(
+        "--rows", type=int, help=f"LED rows (default: {DEFAULT_ROWS}, with --scene the scene's)"
+    )
+    g.add_argument(
+        "--strips",
+        type=int,
+        help=f"strips of 8 LEDs per row (default: {DEFAULT_STRIPS}, with --scene the scene's)",
+    )
+    g.add_argument(
+        "--scene",
+        metavar="SIM_OUT",
+        help="simulate under the true ceiling and true head of an earlier `hiball simulate` "
+        "output (read from SIM_OUT/truth; its layout and head model too), e.g. a campaign's, so "
+        "that its calibrated map fits this dataset (default: a ceiling and head of this seed)",
+    )
+
+
+def _layout_and_scene(args: argparse.Namespace):
+    """(layout, scene or None): the scene's layout, refused if --rows/--strips differ."""
+    from hiball_graph.ceiling import CeilingLayout
+
+    asked = args.rows is not None or args.strips is not None
+    if args.scene is None:
+        rows = DEFAULT_ROWS if args.rows is None else args.rows
+        strips = DEFAULT_STRIPS if args.strips is None else args.strips
+        return CeilingLayout(n_rows=rows, strips_per_row=strips), None
+    from hiball_graph.simulate.scene import load_scene
+
+    scene = load_scene(args.scene)
+    if asked:
+        rows = scene.layout.n_rows if args.rows is None else args.rows
+        strips = scene.layout.strips_per_row if args.strips is None else args.strips
+        scene.check_layout(CeilingLayout(n_rows=rows, strips_per_row=strips))
+    if getattr(args, "head_truth_from", None) or getattr(args, "head_truth", "nominal") not in (
+        None,
+        "nominal",
+    ):
+        raise ValueError("--scene fixes the true head: leave out --head-truth / --head-truth-from")
+    return scene.layout, scene
 
 
 def _add_static_arguments(p: argparse.ArgumentParser, kind: str) -> None:
@@ -52,8 +95,8 @@ def _add_static_arguments(p: argparse.ArgumentParser, kind: str) -> None:
     p.add_argument(
         "--head-truth",
         choices=("nominal", "perturbed"),
-        default="nominal",
-        help="true head: the nominal design, or one with machining errors and distortion",
+        help="true head: the nominal design, or one with machining errors and distortion "
+        "(default: nominal, with --scene the scene's)",
     )
     p.add_argument(
         "--head-truth-from",
@@ -127,6 +170,7 @@ def _add_trajectory_arguments(p: argparse.ArgumentParser) -> None:
         "--raw-dld", action="store_true", help="simulate and store the raw DLD phases of readings"
     )
     p.add_argument("--stationary", action="store_true", help="the head does not move")
+    _add_layout_arguments(p)
 
 
 def _add_goniometer_arguments(p: argparse.ArgumentParser) -> None:
@@ -177,7 +221,6 @@ def _prepare(args: argparse.Namespace, inputs=()):
 
 
 def _run_static(args: argparse.Namespace) -> int:
-    from hiball_graph.ceiling import CeilingLayout
     from hiball_graph.simulate.static import (
         StaticOptions,
         expected_leds_per_pose,
@@ -185,13 +228,14 @@ def _run_static(args: argparse.Namespace) -> int:
         write_static_datasets,
     )
 
-    _prepare(args, (args.head, args.head_truth_from, getattr(args, "plan", None)))
-    layout = CeilingLayout(n_rows=args.rows, strips_per_row=args.strips)
+    _prepare(args, (args.head, args.head_truth_from, getattr(args, "plan", None), args.scene))
+    layout, scene = _layout_and_scene(args)
     common = {
         "layout": layout,
+        "scene": scene,
         "kind": args.kind,
         "n_readings": args.readings,
-        "head": args.head_truth,
+        "head": args.head_truth or "nominal",
         "bar_imperfect": not args.perfect_bar,
         "bar_spacing_m": args.bar_spacing,
         "seed": args.seed,
@@ -245,7 +289,8 @@ def _run_trajectory(args: argparse.Namespace) -> int:
         write_trajectory_datasets,
     )
 
-    _prepare(args)
+    _prepare(args, (args.scene,))
+    layout, scene = _layout_and_scene(args)
     options = TrajectoryOptions(
         duration_s=args.duration,
         rate_hz=args.rate,
@@ -257,7 +302,10 @@ def _run_trajectory(args: argparse.Namespace) -> int:
     )
     say = progress_printer(args)
     say(f"simulating {options.duration_s:g} s at {options.rate_hz:g} sightings/s")
-    sim = simulate_trajectory(options, progress=show_bars(args))
+    if scene is None:
+        sim = simulate_trajectory(options, layout=layout, progress=show_bars(args))
+    else:
+        sim = simulate_trajectory(options, scene=scene, progress=show_bars(args))
     say(f"writing {args.out}")
     meas, truth = write_trajectory_datasets(sim, args.out, overwrite=args.overwrite)
     _R, _p, v, w = sim.truth_samples()

@@ -50,7 +50,6 @@ from hiball_graph.dataset import DatasetWriter
 from hiball_graph.geometry import rot_y, rot_z
 from hiball_graph.head import (
     N_VIEWS,
-    HeadGeometry,
     backproject,
     head_to_dict,
     model_from_geometry,
@@ -58,7 +57,12 @@ from hiball_graph.head import (
 )
 from hiball_graph.lepd import LepdConfig, measure_sightings, reading_sigma, signal_level
 from hiball_graph.output import new_run_id
-from hiball_graph.simulate.head_truth import TrueHead, nominal_true_head, perturbed_head
+from hiball_graph.simulate.head_truth import (
+    TrueHead,
+    nominal_true_head,
+    perturbed_head,
+    true_head_metadata,
+)
 from hiball_graph.simulate.output import MEASUREMENTS, TRUTH, simulation_output
 
 __all__ = [
@@ -279,15 +283,6 @@ def simulate_goniometer(options: GoniometerOptions, progress=None) -> Goniometer
     )
 
 
-def _geometry_dict(g: HeadGeometry) -> dict:
-    return {
-        "lens_centres_m": g.lens_centres.tolist(),
-        "sensor_centres_m": g.sensor_centres.tolist(),
-        "sensor_u_axes_m": g.sensor_u_axes.tolist(),
-        "sensor_v_axes_m": g.sensor_v_axes.tolist(),
-    }
-
-
 def write_goniometer_datasets(
     sim: GoniometerSimulation, out: str | Path, dataset_id: str, overwrite: bool = False
 ) -> Path:
@@ -353,8 +348,7 @@ def write_goniometer_datasets(
                     "led_distances_m": list(opts.distances_m),
                 },
                 true_head=opts.head,
-                true_geometry=_geometry_dict(sim.true_head.geometry),
-                distortion=sim.true_head.distortion.to_dict(),
+                **true_head_metadata(sim.true_head),
                 seeds={"seed": opts.seed, "streams": ["head", "noise"]},
                 rejected_sightings=sim.rejected,
             )

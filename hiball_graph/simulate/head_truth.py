@@ -61,9 +61,13 @@ __all__ = [
     "Distortion",
     "GoniometerTruthHead",
     "TrueHead",
+    "geometry_from_dict",
+    "geometry_to_dict",
     "load_goniometer_truth",
     "nominal_true_head",
     "perturbed_head",
+    "true_head_from_metadata",
+    "true_head_metadata",
 ]
 
 K1_SIGMA = 5e-3
@@ -186,6 +190,55 @@ class TrueHead:
         return self.distortion.apply(views, uv)
 
 
+def geometry_to_dict(g: HeadGeometry) -> dict:
+    """JSON-ready physical geometry (m, head frame H), as truth datasets store it."""
+    return {
+        "lens_centres_m": g.lens_centres.tolist(),
+        "sensor_centres_m": g.sensor_centres.tolist(),
+        "sensor_u_axes_m": g.sensor_u_axes.tolist(),
+        "sensor_v_axes_m": g.sensor_v_axes.tolist(),
+        "usable_limit": g.usable_limit,
+    }
+
+
+def geometry_from_dict(data: dict, usable_limit: float | None = None) -> HeadGeometry:
+    """Inverse of ``geometry_to_dict`` (``usable_limit`` overrides the stored one)."""
+    limit = usable_limit if usable_limit is not None else data.get("usable_limit")
+    extra = {} if limit is None else {"usable_limit": float(limit)}
+    return HeadGeometry(
+        np.array(data["lens_centres_m"], float),
+        np.array(data["sensor_centres_m"], float),
+        np.array(data["sensor_u_axes_m"], float),
+        np.array(data["sensor_v_axes_m"], float),
+        **extra,
+    )
+
+
+def true_head_metadata(head: TrueHead) -> dict:
+    """What a truth dataset's metadata records of its true head (``true_head_from_metadata``)."""
+    return {
+        "true_geometry": geometry_to_dict(head.geometry),
+        "distortion": head.distortion.to_dict(),
+    }
+
+
+def true_head_from_metadata(meta: dict, source: str) -> TrueHead:
+    """The true head recorded in a truth dataset's metadata; ``ValueError`` naming ``source``
+    when it is not there (truths written before heads were recorded)."""
+    missing = [k for k in ("true_geometry", "distortion") if k not in meta]
+    if missing:
+        raise ValueError(
+            f"{source}: the truth records no true head (no metadata.{missing[0]}): simulate it "
+            "again with this version"
+        )
+    try:
+        return TrueHead(
+            geometry_from_dict(meta["true_geometry"]), Distortion.from_dict(meta["distortion"])
+        )
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"{source}: metadata.true_geometry / distortion: {e}") from None
+
+
 def nominal_true_head() -> TrueHead:
     """The nominal mechanical design without distortion."""
     return TrueHead(nominal_geometry(), Distortion.none())
@@ -288,15 +341,8 @@ def load_goniometer_truth(path: str | os.PathLike[str]) -> GoniometerTruthHead:
             + ([] if ds.has_file("head_truth") else ["head_truth.json"])
         )
         raise ValueError(f"{root}: not the truth of a goniometer simulation (no {what})")
-    g = meta["true_geometry"]
     pinhole = load_head(ds.file_path("head_truth"))
-    geometry = HeadGeometry(
-        np.array(g["lens_centres_m"], float),
-        np.array(g["sensor_centres_m"], float),
-        np.array(g["sensor_u_axes_m"], float),
-        np.array(g["sensor_v_axes_m"], float),
-        pinhole.usable_limit,
-    )
+    geometry = geometry_from_dict(meta["true_geometry"], pinhole.usable_limit)
     if pinhole.tables:
         raise ValueError(f"{root}: head_truth.json must be a pinhole model without tables")
     geometric = model_from_geometry(geometry)

@@ -31,8 +31,6 @@ from hiball_graph.head import (
     head_to_dict,
     load_head,
     model_from_geometry,
-    nominal_geometry,
-    ray_plane_measurement,
 )
 from hiball_graph.output import new_run_id
 from hiball_graph.resection import resect
@@ -48,7 +46,14 @@ from hiball_graph.simulate.bar import (
     thesis_positions,
 )
 from hiball_graph.simulate.ceiling_truth import simulated_real_ceiling
+from hiball_graph.simulate.head_truth import (
+    Distortion,
+    TrueHead,
+    nominal_true_head,
+    true_head_metadata,
+)
 from hiball_graph.simulate.output import MEASUREMENTS, TRUTH, simulation_output
+from hiball_graph.simulate.scene import Scene
 from hiball_graph.visibility import visible_sightings_batch
 
 STREAMS = ("ceiling", "head", "bar", "placement", "poses", "lepd")
@@ -77,6 +82,9 @@ class StaticOptions:
     # true head = that of a goniometer simulation (its truth dir); overrides `head` (docs/system.md: intrinsics)
     true_head_path: str | None = None
     lepd_config: lepd.LepdConfig = field(default_factory=lepd.LepdConfig)
+    # the world of an earlier simulation (``simulate.scene``): its true ceiling, true head and
+    # user head model replace the ones this seed would draw; the layout must be the scene's
+    scene: Scene | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in ("campaign", "validation"):
@@ -99,6 +107,12 @@ class StaticOptions:
             raise ValueError(
                 "true_head_path (--head-truth-from) replaces head (--head-truth): leave it nominal"
             )
+        if self.scene is not None:
+            self.scene.check_layout(self.layout)
+            if self.true_head_path is not None or self.head != "nominal":
+                raise ValueError(
+                    "the scene fixes the true head: leave out --head-truth / --head-truth-from"
+                )
 
 
 @dataclass(frozen=True)
@@ -128,22 +142,30 @@ class StaticSimulation:
     true_t: np.ndarray  # (P, 3)
     bar: Bar | None
     dropped_sightings: int  # rejected by the LEPD (too dark, saturated)
+    true_distortion: Distortion = field(default_factory=Distortion.none)
 
 
-def _true_head(options: StaticOptions, rng: np.random.Generator):
-    """(geometry, measure function) of the true head."""
+def _true_head(options: StaticOptions, rng: np.random.Generator) -> TrueHead:
+    """The true head: the scene's, a goniometer simulation's, perturbed, or nominal."""
+    if options.scene is not None:
+        return options.scene.true_head
     if options.true_head_path is not None:
         from hiball_graph.simulate.head_truth import load_goniometer_truth
 
         gonio = load_goniometer_truth(options.true_head_path)
-        return gonio.geometry, gonio.measure
+        return TrueHead(gonio.geometry, gonio.distortion)
     if options.head == "perturbed":
         from hiball_graph.simulate.head_truth import perturbed_head
 
-        true_head = perturbed_head(rng)
-        return true_head.geometry, true_head.measure
-    geometry = nominal_geometry()
-    return geometry, lambda views, p_H: ray_plane_measurement(geometry, views, p_H)
+        return perturbed_head(rng)
+    return nominal_true_head()
+
+
+def _true_ceiling(options: StaticOptions, rng: np.random.Generator) -> np.ndarray:
+    """True LED positions: the scene's, or drawn from the 'ceiling' stream."""
+    if options.scene is not None:
+        return options.scene.true_leds
+    return simulated_real_ceiling(options.layout, rng)
 
 
 def _true_poses(
@@ -198,10 +220,13 @@ def simulate_static(options: StaticOptions, progress=None) -> StaticSimulation:
     layout = options.layout
 
     say("truth: ceiling, head, bar, poses")
-    true_leds = simulated_real_ceiling(layout, rngs["ceiling"])
-    geometry, measure = _true_head(options, rngs["head"])
+    true_leds = _true_ceiling(options, rngs["ceiling"])
+    true_head = _true_head(options, rngs["head"])
+    geometry, measure = true_head.geometry, true_head.measure
     true_pinhole = model_from_geometry(geometry, description="true head pinhole model (simulation)")
     head_model = load_head(options.user_head_path) if options.user_head_path else true_pinhole
+    if options.scene is not None and not options.user_head_path:
+        head_model = options.scene.user_head
     bar = None
     if options.kind == "campaign" or options.validation == "bar" or options.placements:
         imperfections = BarImperfections() if options.bar_imperfect else BarImperfections.perfect()
@@ -260,6 +285,7 @@ def simulate_static(options: StaticOptions, progress=None) -> StaticSimulation:
         true_t=true_t,
         bar=bar,
         dropped_sightings=int(np.count_nonzero(~keep)),
+        true_distortion=true_head.distortion,
     )
 
 
@@ -393,9 +419,13 @@ def write_static_datasets(
         truth_meta = {
             "true_head": opts.head if opts.true_head_path is None else "goniometer truth",
             "bar_imperfect": opts.bar_imperfect,
+            **true_head_metadata(TrueHead(sim.true_geometry, sim.true_distortion)),
         }
         if opts.true_head_path is not None:
             truth_meta["true_head_source"] = str(opts.true_head_path)
+        if opts.scene is not None:
+            truth_meta["true_head"] = "scene"
+            truth_meta["scene"] = opts.scene.metadata()
         if sim.bar is not None:
             truth_meta["bar"] = {
                 "station_x_m": sim.bar.station_x_m.tolist(),

@@ -2,8 +2,9 @@
 
 Truth first, then measurements, one seeded random stream per source (``SeedSequence.spawn``,
 ``STREAMS``):
-1. truth: the real ceiling (``ceiling_truth.simulated_real_ceiling`` unless the caller passes one)
-   and a smooth motion of a hand-held scanner (``Motion``): position and orientation are sums of
+1. truth: the real ceiling (``ceiling_truth.simulated_real_ceiling`` unless the caller passes one
+   or a ``scene``, ``simulate.scene``: the ceiling and head of an earlier simulation) and a smooth
+   motion of a hand-held scanner (``Motion``): position and orientation are sums of
    sinusoids (3 per axis, 0.05-0.35 Hz, random phases) around the middle of the ceiling, 1.5 m
    below it by default; orientation R(t) = Rz(yaw(t)) Exp([a(t), b(t), 0]) so the tilt from
    vertical is |(a, b)|. Amplitudes are scaled down until speed <= ``max_speed_mps``, body rate
@@ -18,11 +19,15 @@ Truth first, then measurements, one seeded random stream per source (``SeedSeque
 3. noise: one DLD reading per sighting, sigma = ``lepd.reading_sigma(distance, intensity)``
    (distance LED-lens centre, docs/system.md: LEPD), Gaussian on (u, v); with ``raw_dld`` the reading is
    simulated as raw 16-bit DLD phases (``lepd.simulate_dld_readings``) and (u, v) is their
-   centroid, and the phases are stored. If the head has correction tables, the measurement is
-   the ideal point mapped back through them (what the LEPD reports).
-4. the map the user has: the true map plus calibration-level noise (``map_sigma_m`` = 0.05 mm per
-   axis), "calibrated map (simulated)", attached to the measurements as ``ceiling.csv`` with its
-   sigma columns. The true map goes only to the truth dataset.
+   centroid, and the phases are stored. A true head with distortion (a scene's) distorts the
+   ideal point; else, if the head model has correction tables, the measurement is the ideal
+   point mapped back through them (what the LEPD reports).
+4. a reference map for benchmarks: the true map plus independent noise (``map_sigma_m`` = 0.05 mm
+   per axis). It is made from the truth, so it goes to the truth dataset
+   (``reference_ceiling.csv``), never to the measurements: a user tracks on a map that
+   ``hiball calibrate`` made (``hiball track --ceiling``). Its errors are independent per LED,
+   a calibrated map's are correlated (shape, frame): the difference is the cost of the map
+   (docs/tracking.md).
 
 Frames and units: W the ceiling frame (z up, head below at z < 0), poses world_from_head,
 velocities: v of the head origin in W (m/s), omega the body rate in H (rad/s, R' = R Exp(w dt)).
@@ -43,6 +48,13 @@ from hiball_graph import lepd
 from hiball_graph.ceiling import CeilingLayout, nominal_map
 from hiball_graph.geometry import quat_from_rotation, so3_exp, so3_log
 from hiball_graph.head import HeadModel, head_to_dict, nominal_head
+from hiball_graph.simulate.head_truth import (
+    Distortion,
+    TrueHead,
+    nominal_true_head,
+    true_head_metadata,
+)
+from hiball_graph.simulate.scene import Scene
 from hiball_graph.visibility import Sightings, build_index, visible_sightings_batch
 
 __all__ = [
@@ -81,7 +93,7 @@ class TrajectoryOptions:
     occlusion: tuple[float, float] | None = None  # (start s, duration s): no sightings
     raw_dld: bool = False
     intensity: float = 1.0
-    map_sigma_m: float = 5e-5  # calibration-level noise of the user's map
+    map_sigma_m: float = 5e-5  # noise of the reference map (truth dataset), per axis
     truth_rate_hz: float = 500.0
     stationary: bool = False  # the head does not move (tests)
     lepd_config: lepd.LepdConfig = field(default_factory=lepd.LepdConfig)
@@ -246,8 +258,11 @@ def simulate_stream(
     options: TrajectoryOptions,
     selector: Selector | None = None,
     progress: bool = False,
+    distortion: Distortion | None = None,
 ) -> SightingStream:
-    """Sightings at ``times`` on the true map through the true head (module docstring, 2-3)."""
+    """Sightings at ``times`` on the true map through the true head (module docstring, 2-3):
+    ``model`` is the true head's pinhole model, ``distortion`` its distortion (None: none; then
+    the model's correction tables, if any, map ideal to measured)."""
     index = build_index(leds_true, layout)
     chunk = 1000
     sel_t, sel_led, sel_view, sel_uv, sel_dist = [], [], [], [], []
@@ -295,7 +310,12 @@ def simulate_stream(
     view = np.concatenate(sel_view).astype(np.int64) if sel_view else np.zeros(0, np.int64)
     uv_ideal = np.concatenate(sel_uv).reshape(-1, 2) if sel_uv else np.zeros((0, 2))
     dist = np.concatenate(sel_dist) if sel_dist else np.zeros(0)
-    uv_true = model.measured_from_ideal(view, uv_ideal, dist) if model.tables else uv_ideal
+    if distortion is not None and not distortion.is_identity:
+        uv_true = distortion.apply(view, uv_ideal) if len(view) else uv_ideal
+    elif model.tables:
+        uv_true = model.measured_from_ideal(view, uv_ideal, dist)
+    else:
+        uv_true = uv_ideal
     cfg = options.lepd_config
     sigma = lepd.reading_sigma(dist, options.intensity, cfg)
     dld = None
@@ -325,13 +345,15 @@ class TrajectorySimulation:
     layout: CeilingLayout
     head_model: HeadModel  # written with the measurements (the head the tracker uses)
     stream: SightingStream
-    calibrated_map: np.ndarray  # (n_leds, 3) the user's map
-    calibrated_sigma: np.ndarray  # (n_leds, 3) its 1-sigma
     # truth
+    reference_map: np.ndarray  # (n_leds, 3) true map + N(0, map_sigma_m): benchmarks only
+    reference_sigma: np.ndarray  # (n_leds, 3) its 1-sigma
     leds_true: np.ndarray
     motion: Motion
     truth_t: np.ndarray  # (M,) truth sample times
     seeds: dict = field(default_factory=dict)
+    true_head: TrueHead | None = None  # None: the truth is ``head_model`` itself (tests)
+    scene: dict | None = None  # ``Scene.metadata()`` when simulated in a scene
 
     def truth_samples(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(R, p, v, omega) at ``truth_t``."""
@@ -354,11 +376,28 @@ def simulate_trajectory(
     leds_true: np.ndarray | None = None,
     selector: Selector | None = None,
     progress: bool = False,
+    scene: Scene | None = None,
 ) -> TrajectorySimulation:
     """Simulate truth, then the stream (module docstring). ``leds_true`` None: a simulated real
-    ceiling of ``layout`` (default layout) from the 'ceiling' stream."""
+    ceiling of ``layout`` (default layout) from the 'ceiling' stream. ``head_model`` given: it is
+    both the true head and the one written (tests); None: the nominal head. ``scene``: the true
+    ceiling, true head and user head model of an earlier simulation (``layout`` must be None or
+    the scene's; ``head_model`` and ``leds_true`` must be None)."""
+    true_head = None
+    user_model = head_model
+    if scene is not None:
+        if head_model is not None or leds_true is not None:
+            raise ValueError("a scene fixes the head and the ceiling: pass neither")
+        layout = scene.check_layout(layout)
+        leds_true = scene.true_leds
+        true_head, user_model = scene.true_head, scene.user_head
+    elif head_model is None:
+        true_head = nominal_true_head()
     layout = layout or CeilingLayout()
-    model = head_model or nominal_head()
+    model = head_model
+    if true_head is not None:
+        model = scene.true_pinhole if scene is not None else nominal_head()
+        user_model = user_model or model
     seqs = np.random.SeedSequence(options.seed).spawn(len(STREAMS))
     rngs = {name: np.random.default_rng(s) for name, s in zip(STREAMS, seqs)}
     if leds_true is None:
@@ -379,6 +418,7 @@ def simulate_trajectory(
         options,
         selector,
         progress,
+        None if true_head is None else true_head.distortion,
     )
     cal = leds_true + options.map_sigma_m * rngs["map"].standard_normal(leds_true.shape)
     cal_sigma = np.full(leds_true.shape, max(options.map_sigma_m, 1e-9))
@@ -387,7 +427,7 @@ def simulate_trajectory(
     return TrajectorySimulation(
         options,
         layout,
-        model,
+        user_model,
         stream,
         cal,
         cal_sigma,
@@ -395,6 +435,8 @@ def simulate_trajectory(
         motion,
         truth_t,
         {"seed": options.seed, "streams": list(STREAMS)},
+        true_head,
+        None if scene is None else scene.metadata(),
     )
 
 
@@ -420,7 +462,7 @@ def write_trajectory_datasets(
 ) -> tuple[Path, Path]:
     """Write OUT/measurements (kind 'trajectory') and OUT/truth (kind 'truth'), both or neither
     (``simulation_output``; the id carries a run nonce); returns both paths."""
-    from hiball_graph.dataset import DatasetWriter, write_ceiling_csv
+    from hiball_graph.dataset import DatasetWriter
     from hiball_graph.output import new_run_id
     from hiball_graph.simulate.output import MEASUREMENTS, TRUTH, simulation_output
 
@@ -432,9 +474,7 @@ def write_trajectory_datasets(
     layout = sim.layout
     nominal = nominal_map(layout)
     ids = np.arange(layout.n_leds)
-    with simulation_output(out, overwrite) as tmp, tempfile.TemporaryDirectory() as scratch:
-        ceiling_path = Path(scratch) / "ceiling.csv"
-        write_ceiling_csv(ceiling_path, ids, sim.calibrated_map, sim.calibrated_sigma)
+    with simulation_output(out, overwrite) as tmp:
         with DatasetWriter(tmp / MEASUREMENTS, "trajectory", ds_id, CREATED_BY) as w:
             w.add_table(
                 "trajectory_sightings",
@@ -470,28 +510,38 @@ def write_trajectory_datasets(
                 (json.dumps(head_to_dict(sim.head_model), indent=1) + "\n").encode(),
                 "head.json",
             )
-            w.add_file("ceiling", ceiling_path, "ceiling.csv")
             w.set_metadata(
                 layout=layout.to_dict(),
                 n_leds=layout.n_leds,
                 options=_options_metadata(o),
-                ceiling_csv="calibrated map (simulated): true map + N(0, map_sigma_m) per axis",
                 raw_dld_available=s.dld is not None,
             )
         _write_trajectory_truth(sim, tmp / TRUTH, ds_id, ids)
     return out / MEASUREMENTS, out / TRUTH
 
 
+REFERENCE_MAP_NOTE = (
+    "reference map for benchmarks, made from the truth: the true map + N(0, map_sigma_m) per "
+    "axis, independent per LED (not a measurement; a user tracks on a calibrated map)"
+)
+
+
 def _write_trajectory_truth(sim: TrajectorySimulation, path: Path, ds_id: str, ids) -> None:
-    from hiball_graph.dataset import DatasetWriter
+    from hiball_graph.dataset import DatasetWriter, write_ceiling_csv
 
     o = sim.options
     layout = sim.layout
     R, p, v, w_body = sim.truth_samples()
     q = quat_from_rotation(R)
-    with DatasetWriter(
-        path, "truth", ds_id + "-truth", CREATED_BY, measurement_dataset_id=ds_id
-    ) as w:
+    with (
+        tempfile.TemporaryDirectory() as scratch,
+        DatasetWriter(
+            path, "truth", ds_id + "-truth", CREATED_BY, measurement_dataset_id=ds_id
+        ) as w,
+    ):
+        reference = Path(scratch) / "reference_ceiling.csv"
+        write_ceiling_csv(reference, ids, sim.reference_map, sim.reference_sigma)
+        w.add_file("reference_ceiling", reference, "reference_ceiling.csv")
         w.add_table(
             "truth_trajectory",
             {
@@ -520,9 +570,14 @@ def _write_trajectory_truth(sim: TrajectorySimulation, path: Path, ds_id: str, i
                 "z": sim.leds_true[:, 2],
             },
         )
+        extra = {} if sim.true_head is None else true_head_metadata(sim.true_head)
+        if sim.scene is not None:
+            extra["scene"] = sim.scene
         w.set_metadata(
             layout=layout.to_dict(),
             n_leds=layout.n_leds,
             options=_options_metadata(o),
             seeds=sim.seeds,
+            reference_ceiling=REFERENCE_MAP_NOTE,
+            **extra,
         )
