@@ -171,7 +171,7 @@ def test_a_short_stream_prints_no_nan(tmp_path, capsys):
     """0.3 s of tracking ends before the settling time: no 'RMS nan mm', a plain sentence."""
     sim = tmp_path / "traj"
     assert main(["simulate", "trajectory", "-o", str(sim), "--duration", "0.3", "-q"]) == 0
-    ceiling = sim / "measurements" / "ceiling.csv"
+    ceiling = sim / "truth" / "reference_ceiling.csv"
     argv = ["track", str(sim), "--ceiling", str(ceiling), "--method", "scaat", "--no-rrd"]
     rc = main([*argv, "-o", str(tmp_path / "t"), "-q"])
     out = capsys.readouterr().out

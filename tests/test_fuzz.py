@@ -412,7 +412,7 @@ def _prepare(case: Case, bases: dict[str, Path], tmp: Path) -> tuple[Path, list[
     map_src = (
         base / "truth" / "truth_ceiling.csv"
         if case.kind == "validation"
-        else base / "measurements" / "ceiling.csv"
+        else base / "truth" / "reference_ceiling.csv"
     )
     if case.kind in ("validation", "trajectory"):
         shutil.copy(map_src, d / "map.csv")

@@ -101,9 +101,8 @@ def test_true_head_option_reproduces_goniometer_measurements_exactly(gonio_dir):
     out, sim = gonio_dir
     p_H = led_in_head(sim.azimuth, sim.elevation, sim.distance, sim.options.axis_offset_m)
     for path in (out, out / "truth"):  # OUT or OUT/truth
-        geometry, measure = _true_head(
-            StaticOptions(true_head_path=str(path)), np.random.default_rng(0)
-        )
+        head = _true_head(StaticOptions(true_head_path=str(path)), np.random.default_rng(0))
+        geometry, measure = head.geometry, head.measure
         np.testing.assert_array_equal(geometry.lens_centres, sim.true_head.geometry.lens_centres)
         uv = measure(sim.view, p_H)
         assert len(uv) > 300

@@ -116,9 +116,9 @@ def test_simulate_overwrite_refuses_an_unrelated_directory(tmp_path):
 
 
 def test_track_never_mixes_two_runs_in_one_directory(traj, tmp_path, capsys):
-    meas = traj / "measurements"
+    ref = traj / "truth" / "reference_ceiling.csv"
     out = tmp_path / "track"
-    args = ["track", str(traj), "--ceiling", str(meas / "ceiling.csv"), "-o", str(out), "--no-rrd"]
+    args = ["track", str(traj), "--ceiling", str(ref), "-o", str(out), "--no-rrd"]
     assert main([*args, "--refine-map"]) == 0
     assert (out / "map_changes.csv").exists()
     first = _tree(out)
@@ -197,7 +197,7 @@ def test_ctrl_c_leaves_nothing_and_says_so(command, traj, tmp_path, monkeypatch,
         import hiball_graph.viz.tracking as viz
 
         monkeypatch.setattr(viz, "plot_latency", _interrupt)
-        ceiling = traj / "measurements" / "ceiling.csv"
+        ceiling = traj / "truth" / "reference_ceiling.csv"
         argv = ["track", str(traj), "--ceiling", str(ceiling), "--method", "scaat", "--no-rrd"]
     else:
         import hiball_graph.viz.intrinsics as viz

@@ -16,8 +16,10 @@ from hiball_graph.simulate.trajectory import (
 
 def test_track_command_writes_poses_summary_plots_and_rrd(tmp_path):
     sim = simulate_trajectory(TrajectoryOptions(duration_s=1.0, seed=21))
-    meas, _truth = write_trajectory_datasets(sim, tmp_path / "sim")
-    assert (meas / "ceiling.csv").exists() and (meas / "head.json").exists()
+    meas, truth = write_trajectory_datasets(sim, tmp_path / "sim")
+    # the truth-noise map is a benchmark reference in the truth, never part of the measurements
+    assert (meas / "head.json").exists() and not (meas / "ceiling.csv").exists()
+    ref = truth / "reference_ceiling.csv"
     for method in ("isam2", "scaat"):
         out = tmp_path / f"track_{method}"
         rc = main(
@@ -25,7 +27,7 @@ def test_track_command_writes_poses_summary_plots_and_rrd(tmp_path):
                 "track",
                 str(tmp_path / "sim"),
                 "--ceiling",
-                str(meas / "ceiling.csv"),
+                str(ref),
                 "--method",
                 method,
                 "-o",
@@ -48,14 +50,15 @@ def test_track_command_writes_poses_summary_plots_and_rrd(tmp_path):
 
 def test_track_command_refine_map_writes_the_change_log(tmp_path, capsys):
     sim = simulate_trajectory(TrajectoryOptions(duration_s=0.6, seed=22))
-    meas, _truth = write_trajectory_datasets(sim, tmp_path / "sim")
+    _meas, truth = write_trajectory_datasets(sim, tmp_path / "sim")
+    ref = truth / "reference_ceiling.csv"
     out = tmp_path / "track_refine"
-    args = ["track", str(tmp_path / "sim"), "--ceiling", str(meas / "ceiling.csv"), "-o", str(out)]
+    args = ["track", str(tmp_path / "sim"), "--ceiling", str(ref), "-o", str(out)]
     assert main([*args, "--refine-map", "--no-rrd"]) == 0
     lines = (out / "map_changes.csv").read_text().splitlines()
     assert lines[0].startswith("t,led_id,x_before") and len(lines) > 10
     row = lines[1].split(",")
-    assert 0 <= int(row[1]) < len(sim.calibrated_map) and int(row[-1]) >= 1
+    assert 0 <= int(row[1]) < len(sim.reference_map) and int(row[-1]) >= 1
     summary = json.loads((out / "summary.json").read_text())
     assert summary["map_refinement"]["changes"] == len(lines) - 1
     assert (out / "ceiling_refined.csv").stat().st_size > 1000

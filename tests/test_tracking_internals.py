@@ -107,7 +107,7 @@ def test_isam2_second_gate_test_keeps_outliers_out():
     rng = np.random.default_rng(5)
     bad = rng.choice(np.arange(200, len(s)), 30, replace=False)  # after initialization
     uv[bad, 0] += 0.05
-    tr = Isam2Tracker(sim.head_model, LedMap(sim.calibrated_map, sim.calibrated_sigma))
+    tr = Isam2Tracker(sim.head_model, LedMap(sim.reference_map, sim.reference_sigma))
     back = []
     orig = tr._regate
 
@@ -144,7 +144,7 @@ def test_isam2_late_update_uses_only_past_sightings_and_sequential_sync_on_refre
     opts = Isam2Options(
         sequential_gate=True, sequential_sync="covariance", late_update=True, settle_states=16
     )
-    tr = Isam2Tracker(sim.head_model, LedMap(sim.calibrated_map, sim.calibrated_sigma), opts)
+    tr = Isam2Tracker(sim.head_model, LedMap(sim.reference_map, sim.reference_sigma), opts)
     used, restarts = [], []
     orig_late, orig_gs = tr._late_now, tr._gate_state
 

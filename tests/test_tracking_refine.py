@@ -17,7 +17,7 @@ def test_refine_map_pulls_a_displaced_led_toward_the_truth_and_logs_every_change
     s = sim.stream
     ids, counts = np.unique(s.led_id, return_counts=True)
     j = int(ids[np.argmax(counts)])  # the most sighted LED (48 sightings)
-    pos, sig = sim.calibrated_map.copy(), sim.calibrated_sigma.copy()
+    pos, sig = sim.reference_map.copy(), sim.reference_sigma.copy()
     pos[j] += np.array([0.002, 0.0, 0.0])
     sig[j] = 0.002
     tr = Isam2Tracker(
@@ -48,9 +48,9 @@ def test_refine_map_pulls_a_displaced_led_toward_the_truth_and_logs_every_change
 def test_refine_map_is_off_by_default_and_leaves_the_map_alone():
     sim = simulate_trajectory(TrajectoryOptions(duration_s=1.0, seed=32))
     s = sim.stream
-    leds = LedMap(sim.calibrated_map, sim.calibrated_sigma)
+    leds = LedMap(sim.reference_map, sim.reference_sigma)
     tr = Isam2Tracker(sim.head_model, leds, Isam2Options(q_v=0.03, q_omega=0.05))
     run_tracker(tr, iter_sightings(s.t, s.led_id, s.view, s.uv, s.sigma), total=len(s))
-    assert tr.map_changes == [] and np.array_equal(tr.leds, sim.calibrated_map)
+    assert tr.map_changes == [] and np.array_equal(tr.leds, sim.reference_map)
     # fixed map: the window holds only poses and twists, at most lag * states/s * 2 + slack
     assert 0 < tr.summary().max_window_variables <= 2 * (0.05 * 2000 / 4 + 2)

@@ -38,7 +38,7 @@ def _track(sim, tracker):
 
 
 def _make(method, sim, initial_pose=None, **kw):
-    leds = LedMap(sim.calibrated_map, sim.calibrated_sigma)
+    leds = LedMap(sim.reference_map, sim.reference_sigma)
     if method == "scaat":
         return ScaatTracker(sim.head_model, leds, ScaatOptions(**kw), initial_pose)
     return Isam2Tracker(sim.head_model, leds, Isam2Options(**kw), initial_pose)

@@ -76,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     R, p, v, _ = sim.truth_samples()
     truth = TruthTrajectory(sim.truth_t, R, p, v)
-    leds = LedMap(sim.calibrated_map, sim.calibrated_sigma)
+    leds = LedMap(sim.reference_map, sim.reference_sigma)
     s = sim.stream
     common = {"q_v": args.q_v, "q_omega": args.q_omega}
     isam = {**common, "sightings_per_state": args.sightings_per_state, "lag_s": args.lag}

@@ -334,7 +334,7 @@ def load_goniometer_truth(path: str | os.PathLike[str]) -> GoniometerTruthHead:
         root = root / "truth"
     ds = load_dataset(root, expected_kind="truth")
     meta = ds.metadata
-    missing = [k for k in ("true_geometry", "distortion") if k not in meta]
+    missing = [k for k in ("goniometer_truth", "true_geometry", "distortion") if k not in meta]
     if missing or not ds.has_file("head_truth"):
         what = ", ".join(
             [f"metadata.{k}" for k in missing]
