@@ -19,6 +19,7 @@ import time
 import numpy as np
 
 from hiball_graph.commands.common import add_output_arguments, print_warnings, progress_printer
+from hiball_graph.intrinsics import DEFAULT_MODEL, MODELS
 
 HELP = "intrinsic calibration of the head from goniometer readings (thesis §3.3, §5.3)"
 
@@ -30,8 +31,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--model",
-        choices=("unc", "revised", "revised+axis"),
-        default="revised+axis",
+        choices=MODELS,
+        default=DEFAULT_MODEL,
         help="head model to fit: the UNC model, the revised model, or revised with the "
         "goniometer's axis offset",
     )
@@ -109,6 +110,20 @@ def _truth_section(result, data, truth) -> tuple[str, dict, float]:
     return "\n".join(lines) + "\n", out, true_floor
 
 
+def _true_measure(truth):
+    """The simulation's true measurement (views, p_H) -> (u, v), for reports; None without truth."""
+    if truth is None:
+        return None
+    from hiball_graph.head import project_head
+    from hiball_graph.inputs import dataset_head
+    from hiball_graph.simulate.head_truth import Distortion
+
+    true_model = dataset_head(truth, "head_truth")
+    meta = truth.metadata
+    dist = Distortion.from_dict(meta["distortion"]) if "distortion" in meta else Distortion.none()
+    return lambda views, p_H: dist.apply(views, project_head(true_model, views, p_H).uv)
+
+
 def run(args: argparse.Namespace) -> int:
     from hiball_graph import plausibility as pl
     from hiball_graph.dataset import check_truth, load_dataset, resolve_dataset
@@ -176,6 +191,14 @@ def run(args: argparse.Namespace) -> int:
     truth_md, truth_json, true_floor = "", {}, None
     if truth is not None:
         truth_md, truth_json, true_floor = _truth_section(result, data, truth)
+    from hiball_graph.intrinsics.downstream import (
+        compare_at_tracking_distances,
+        tracking_distance_markdown,
+    )
+    from hiball_graph.intrinsics.report import MODEL_LABELS
+
+    heads = {m: r.head for m, r in results.items()}
+    downstream = compare_at_tracking_distances(heads, args.model, _true_measure(truth))
 
     md = [
         f"# Intrinsic calibration report: {meas_dir}",
@@ -190,6 +213,7 @@ def run(args: argparse.Namespace) -> int:
         "## Per view (1e-4 sensor units, without / with tables)",
         "",
         per_view_markdown(results),
+        tracking_distance_markdown(downstream, args.model, MODEL_LABELS),
         truth_md,
     ]
     if result.axis_offset_m is not None and truth is None:
@@ -213,6 +237,9 @@ def run(args: argparse.Namespace) -> int:
                 "distance_holdout": None if holdouts.get(m) is None else holdouts[m].__dict__,
             }
             for m, r in results.items()
+        },
+        "tracking_distances": {
+            g: {m: d.to_dict() for m, d in x.items()} for g, x in downstream.items()
         },
         "truth": truth_json or None,
         "input_warnings": warnings,

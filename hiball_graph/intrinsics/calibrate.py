@@ -43,11 +43,13 @@ from hiball_graph.head import (
     HeadModel,
     project_head,
 )
+from hiball_graph.intrinsics import DEFAULT_MODEL, MODELS
 from hiball_graph.intrinsics.dlt import DltCamera, dlt, nearest_rotation
 from hiball_graph.intrinsics.rig import led_in_head_affine
 from hiball_graph.intrinsics.tables import fit_table
 
 __all__ = [
+    "DEFAULT_MODEL",
     "MODELS",
     "GoniometerData",
     "IntrinsicsOptions",
@@ -61,8 +63,6 @@ __all__ = [
     "residual_stats",
     "view_dlts",
 ]
-
-MODELS = ("unc", "revised", "revised+axis")
 
 
 @dataclass(frozen=True)
@@ -157,7 +157,7 @@ class IntrinsicsOptions:
     max_iterations, relative_error_tol: Levenberg-Marquardt stopping rules.
     """
 
-    model: str = "revised"
+    model: str = DEFAULT_MODEL
     tables: bool = True
     table_size: int = 25
     table_smoothing: float = 0.05

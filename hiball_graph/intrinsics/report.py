@@ -29,6 +29,7 @@ from hiball_graph.intrinsics.calibrate import (
 )
 
 __all__ = [
+    "MODEL_LABELS",
     "HoldoutResult",
     "compare_models",
     "distance_holdout",
@@ -36,7 +37,7 @@ __all__ = [
     "table57_markdown",
 ]
 
-_LABELS = {
+MODEL_LABELS = {
     "unc": "UNC K Rθ Rcap Tcp (eq. 3.17)",
     "revised": "revised K' R'cap T'cp (eq. 5.11)",
     "revised+axis": "revised + goniometer axis offset",
@@ -121,7 +122,7 @@ def table57_markdown(
             "—" if with_t is None else f"{with_t / floor:.3f}"
         )
         lines.append(
-            f"| {_LABELS.get(m, m)} | {_f(r.stats_no_tables.rms)} | {_f(with_t)} | {_f(hold)} | "
+            f"| {MODEL_LABELS.get(m, m)} | {_f(r.stats_no_tables.rms)} | {_f(with_t)} | {_f(hold)} | "
             f"{hd_txt} | {ratio} |"
         )
     note = (
@@ -136,7 +137,7 @@ def table57_markdown(
 def per_view_markdown(results: dict[str, IntrinsicsResult]) -> str:
     """Per-view RMS (1e-4 sensor units) without / with tables for each model."""
     names = list(results)
-    head = "| view (lens→sensor) | " + " | ".join(f"{_LABELS.get(m, m)}" for m in names) + " |"
+    head = "| view (lens→sensor) | " + " | ".join(f"{MODEL_LABELS.get(m, m)}" for m in names) + " |"
     lines = [head, "|---|" + "---|" * len(names)]
     for v in range(N_VIEWS):
         cells = []
