@@ -61,15 +61,17 @@ def tracking_points(
     distances_m: tuple[float, ...] = TRACKING_DISTANCES_M,
     grid: int = 5,
     half_width: float = 0.7,
+    views: tuple[int, ...] | None = None,
 ) -> TrackingPoints:
-    """A grid x grid square of sensor points within +-``half_width`` of every view, back-projected
-    through ``reference`` to each distance from the lens centre."""
+    """A grid x grid square of sensor points within +-``half_width`` of every view (or of
+    ``views``), back-projected through ``reference`` to each distance from the lens centre."""
     if grid < 2 or not 0 < half_width <= 1 or not distances_m or min(distances_m) <= 0:
         raise ValueError("tracking_points: grid >= 2, 0 < half_width <= 1, distances > 0")
     g = np.linspace(-half_width, half_width, grid)
     uv = np.stack(np.meshgrid(g, g), axis=-1).reshape(-1, 2)
-    views = np.repeat(np.arange(N_VIEWS), len(uv))
-    origins, dirs = backproject(reference, views, np.tile(uv, (N_VIEWS, 1)))
+    chosen = np.arange(N_VIEWS) if views is None else np.asarray(views, dtype=np.int64)
+    views = np.repeat(chosen, len(uv))
+    origins, dirs = backproject(reference, views, np.tile(uv, (len(chosen), 1)))
     d = np.asarray(distances_m, dtype=float)
     p = origins[None] + d[:, None, None] * dirs[None]
     return TrackingPoints(np.tile(views, len(d)), p.reshape(-1, 3), np.repeat(d, len(views)))
