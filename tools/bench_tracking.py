@@ -3,8 +3,9 @@
     taskset -c 0 .venv/bin/python tools/bench_tracking.py [--duration 60] [--rate 2000] [--seed 1]
 
 Simulates one stream (truth first, then noise; ``hiball_graph.simulate.trajectory``), runs SCAAT
-and iSAM2 on it in this process, one after the other, single-threaded, and prints a side-by-side
-table:
+and iSAM2 on it in this process, one after the other, single-threaded, on the truth-noise
+reference map (the true map + 0.05 mm independent noise per axis: the stream's
+``reference_map``, not a calibrated map), and prints a side-by-side table:
 - throughput (sightings/s) in wall time and in thread CPU time (targets: iSAM2 >= 2,000 and
   real-time factor >= 1, SCAAT >= 20,000). On a shared machine the wall figures include the time
   other processes held the core; the CPU figures are what a core of its own gives;
@@ -24,6 +25,9 @@ exactly iSAM2's estimate times next to iSAM2's. Each method's own RMS uses its o
 times (SCAAT every 4th processed sighting, iSAM2 every 4th accepted): that sampling alone moves
 an RMS by up to ~0.2 %, more than the difference between the methods.
 ``--json PATH`` also writes the figures.
+``--maps``: instead, the cost of the map: iSAM2 on maps that ``hiball calibrate`` produced for the
+same world (thesis and planned designs) beside the reference map (``tools/bench_world.py``,
+world seed ``--seed``, stream ``--duration``).
 """
 
 from __future__ import annotations
@@ -57,8 +61,19 @@ def main(argv: list[str] | None = None) -> int:
         help="also iSAM2 with the sequential gate (synced at covariance refreshes) + late_update",
     )
     ap.add_argument("--json", help="write the figures to this JSON file")
+    ap.add_argument(
+        "--maps",
+        action="store_true",
+        help="the cost of the map: tracking on calibrated maps of one world (tools/bench_world.py)",
+    )
     args = ap.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    if args.maps:
+        sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+        import bench_world
+
+        world = ["--world", str(args.seed), "--duration", str(args.duration)]
+        return bench_world.main(world + (["--json", args.json] if args.json else []))
 
     from hiball_graph.simulate.trajectory import TrajectoryOptions, simulate_trajectory
     from hiball_graph.tracking.common import LedMap, iter_sightings
