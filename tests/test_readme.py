@@ -136,7 +136,7 @@ def test_readme_sequence_end_to_end_in_a_clean_clone(tmp_path):
             "import hiball_graph, hiball_graph.factors.projection as p; "
             "print(hiball_graph.__file__); print(p.__file__)",
         ],
-        clone,
+        tmp_path,  # as the `hiball` script sees it (not the clone's sources through the cwd)
         env,
     )
     assert all(line.startswith(str(site)) for line in where.split()), where
