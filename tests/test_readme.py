@@ -124,7 +124,14 @@ def test_readme_sequence_end_to_end_in_a_clean_clone(tmp_path):
     head = _run(["git", "rev-parse", "HEAD"], ROOT).strip()
     _run(["git", "checkout", "-q", head], clone)
     site = tmp_path / "site"
-    pip = [sys.executable, "-m", "pip", "install", "-q", "--no-deps"]  # builds with setuptools >= 77
+    pip = [
+        sys.executable,
+        "-m",
+        "pip",
+        "install",
+        "-q",
+        "--no-deps",
+    ]  # builds with setuptools >= 77
     _run([*pip, "--target", str(site), str(clone)], tmp_path)
     (clone / ".venv").symlink_to(sys.prefix)
     env = {k: v for k, v in os.environ.items() if k != "VIRTUAL_ENV"}
