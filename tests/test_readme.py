@@ -3,8 +3,8 @@
 - ``test_readme_sequence_at_reduced_sizes`` (default suite): the block's commands, parsed from
   README.md itself, run in order through ``hiball_graph.cli.main`` in a temporary directory, with
   size options substituted (``REDUCED``: a 14 x 5 ceiling, 40 validation poses, a 2 s stream, a
-  1.5 deg goniometer step, intrinsics without the model comparison, which
-  tests/test_intrinsics_cli.py covers). Every command must exit 0, and the stream tracked on the
+  1.5 deg goniometer step, intrinsics without the model comparison, the recording and the
+  distortion rounds, which tests/test_intrinsics_cli.py covers). Every command must exit 0, and the stream tracked on the
   map calibrated from the campaign must stay close to the truth.
 - ``test_readme_sequence_end_to_end_in_a_clean_clone`` (slow): ``git clone`` of this repository
   (its committed state), the package built and installed from the clone (``pip install --target``,
@@ -37,7 +37,7 @@ REDUCED: dict[str, dict[str, str | None]] = {
     "simulate validation": {"--poses": "40", "--readings": "20"},
     "simulate trajectory": {"--duration": "2"},
     "simulate goniometer": {"--step-deg": "1.5"},
-    "intrinsics": {"--no-compare": None},
+    "intrinsics": {"--no-compare": None, "--no-rrd": None, "--distortion-iterations": "0"},
 }
 
 
