@@ -81,10 +81,7 @@ def _layout_and_scene(args: argparse.Namespace):
         rows = scene.layout.n_rows if args.rows is None else args.rows
         strips = scene.layout.strips_per_row if args.strips is None else args.strips
         scene.check_layout(CeilingLayout(n_rows=rows, strips_per_row=strips))
-    if getattr(args, "head_truth_from", None) or getattr(args, "head_truth", "nominal") not in (
-        None,
-        "nominal",
-    ):
+    if getattr(args, "head_truth_from", None) or getattr(args, "head_truth", None) is not None:
         raise ValueError("--scene fixes the true head: leave out --head-truth / --head-truth-from")
     return scene.layout, scene
 
