@@ -217,6 +217,10 @@ def _prepare(args: argparse.Namespace, inputs=()):
     return prepare_output(args.out, "simulate", overwrite=args.overwrite, inputs=inputs)
 
 
+def _in_scene(scene) -> str:
+    return "" if scene is None else f"; in the scene of {scene.source} (its ceiling and head)"
+
+
 def _run_static(args: argparse.Namespace) -> int:
     from hiball_graph.simulate.static import (
         StaticOptions,
@@ -274,7 +278,7 @@ def _run_static(args: argparse.Namespace) -> int:
         f"({sim.dropped_sightings} rejected by the LEPD), LEDs per pose "
         f"min/median/max {per_pose.min()}/{int(np.median(per_pose))}/{per_pose.max()}; "
         f"written to {args.out}/measurements and {args.out}/truth "
-        f"in {time.perf_counter() - start:.1f} s"
+        f"in {time.perf_counter() - start:.1f} s" + _in_scene(scene)
     )
     return 0
 
@@ -311,7 +315,7 @@ def _run_trajectory(args: argparse.Namespace) -> int:
         f"({len(sim.stream) / options.duration_s:.0f}/s); peak speed "
         f"{np.linalg.norm(v, axis=1).max():.2f} m/s, peak rate "
         f"{math.degrees(np.linalg.norm(w, axis=1).max()):.0f} deg/s, max tilt "
-        f"{math.degrees(sim.motion.tilt(sim.truth_t).max()):.1f} deg"
+        f"{math.degrees(sim.motion.tilt(sim.truth_t).max()):.1f} deg" + _in_scene(scene)
     )
     print(f"wrote {meas} and {truth}")
     return 0
