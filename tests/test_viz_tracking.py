@@ -30,7 +30,7 @@ def occluded(tmp_path_factory):
 def test_track_review(occluded, method, tmp_path):
     import rerun as rr
 
-    root, meas = occluded
+    root, _meas = occluded
     out = tmp_path / "t"
     ref = root / "sim" / "truth" / "reference_ceiling.csv"
     argv = ["track", str(root / "sim"), "--ceiling", str(ref), "-o", str(out)]
