@@ -383,21 +383,19 @@ def simulate_trajectory(
     both the true head and the one written (tests); None: the nominal head. ``scene``: the true
     ceiling, true head and user head model of an earlier simulation (``layout`` must be None or
     the scene's; ``head_model`` and ``leds_true`` must be None)."""
-    true_head = None
-    user_model = head_model
+    # true head (None: ``model`` is the truth), its pinhole model, the model the user has
     if scene is not None:
         if head_model is not None or leds_true is not None:
             raise ValueError("a scene fixes the head and the ceiling: pass neither")
         layout = scene.check_layout(layout)
         leds_true = scene.true_leds
-        true_head, user_model = scene.true_head, scene.user_head
+        true_head, model, user_model = scene.true_head, scene.true_pinhole, scene.user_head
     elif head_model is None:
-        true_head = nominal_true_head()
+        true_head, model = nominal_true_head(), nominal_head()
+        user_model = model
+    else:
+        true_head, model, user_model = None, head_model, head_model
     layout = layout or CeilingLayout()
-    model = head_model
-    if true_head is not None:
-        model = scene.true_pinhole if scene is not None else nominal_head()
-        user_model = user_model or model
     seqs = np.random.SeedSequence(options.seed).spawn(len(STREAMS))
     rngs = {name: np.random.default_rng(s) for name, s in zip(STREAMS, seqs)}
     if leds_true is None:
@@ -420,8 +418,8 @@ def simulate_trajectory(
         progress,
         None if true_head is None else true_head.distortion,
     )
-    cal = leds_true + options.map_sigma_m * rngs["map"].standard_normal(leds_true.shape)
-    cal_sigma = np.full(leds_true.shape, max(options.map_sigma_m, 1e-9))
+    ref = leds_true + options.map_sigma_m * rngs["map"].standard_normal(leds_true.shape)
+    ref_sigma = np.full(leds_true.shape, max(options.map_sigma_m, 1e-9))
     truth_t = np.arange(math.floor(options.duration_s * options.truth_rate_hz) + 1)
     truth_t = truth_t / options.truth_rate_hz
     return TrajectorySimulation(
@@ -429,8 +427,8 @@ def simulate_trajectory(
         layout,
         user_model,
         stream,
-        cal,
-        cal_sigma,
+        ref,
+        ref_sigma,
         leds_true,
         motion,
         truth_t,
