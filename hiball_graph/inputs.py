@@ -4,7 +4,8 @@
   file, JSON, the head-model format (docs/head_model.md) and a valid camera for every view
   (``plausibility.check_head``).
 - Ceiling maps: ``read_map(path)``: the map format (datasets/README.md) and
-  ``plausibility.check_map``.
+  ``plausibility.check_map``; ``read_map_sigma(choice, ceiling, map_ids)``: the per-LED sigma
+  to weight sightings with (``ceiling_shape_sigma.csv`` beside the map, or a named file).
 - A dataset's attachments: ``check_attachments(ds)`` validates each by its own schema.
 
 Every error is a ``ValueError`` subclass with a one-line message naming the file and the field.
@@ -60,6 +61,33 @@ def read_map(
     ids, xyz, sigma = read_ceiling_csv(path, require_contiguous=require_contiguous)
     refuse_or_warnings(check_map(xyz, sigma, str(path)))
     return ids, xyz, sigma
+
+
+def read_map_sigma(
+    choice: str, ceiling: str | os.PathLike[str], map_ids: np.ndarray
+) -> tuple[np.ndarray | None, str]:
+    """(per-LED sigma (M, 3) m aligned with ``map_ids``, or None; a line saying where it came
+    from). ``choice``: 'none', 'auto' (``ceiling_shape_sigma.csv`` beside the map ``ceiling``,
+    if present) or a map CSV path with sx, sy, sz columns (read and checked by ``read_map``)."""
+    if choice == "none":
+        return None, "not used (--led-sigma none)"
+    if choice == "auto":
+        candidate = Path(ceiling).with_name("ceiling_shape_sigma.csv")
+        if not candidate.exists():
+            return None, "not used (no ceiling_shape_sigma.csv beside the map)"
+        choice = str(candidate)
+    ids, _, sigma = read_map(choice)
+    if sigma is None:
+        raise ValueError(f"{choice}: has no sx, sy, sz columns to weight sightings with")
+    pos = {int(i): k for k, i in enumerate(ids)}
+    missing = [int(i) for i in map_ids if int(i) not in pos]
+    if missing:
+        raise ValueError(
+            f"{choice}: {len(missing)} LEDs of the map are missing (e.g. {missing[0]})"
+        )
+    return sigma[
+        [pos[int(i)] for i in map_ids]
+    ], f"sightings weighted by the LED shape sigma of {choice}"
 
 
 def check_attachments(ds) -> list[str]:

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from contextlib import ExitStack
 
@@ -115,14 +114,13 @@ def _map_changes_csv(changes) -> str:
 
 def run(args: argparse.Namespace) -> int:
     from hiball_graph import plausibility as pl
-    from hiball_graph.dataset import check_truth, load_dataset, resolve_dataset, write_ceiling_csv
+    from hiball_graph.dataset import load_dataset, resolve_dataset, truth_dataset, write_ceiling_csv
     from hiball_graph.fileio import atomic_write_text
     from hiball_graph.inputs import head_for, read_map
     from hiball_graph.output import prepare_output, writing
-    from hiball_graph.tracking.common import LedMap, iter_sightings
+    from hiball_graph.tracking.common import LedMap
     from hiball_graph.tracking.evaluate import TruthTrajectory
-    from hiball_graph.tracking.pipeline import make_tracker, summarize_run
-    from hiball_graph.tracking.runner import run_tracker
+    from hiball_graph.tracking.pipeline import track_stream, tracker_options
     from hiball_graph.viz.tracking import plot_errors, plot_innovation, plot_latency
 
     say = progress_printer(args)
@@ -130,8 +128,16 @@ def run(args: argparse.Namespace) -> int:
     inputs = [meas_dir, truth_dir, args.ceiling, args.head]
     target = prepare_output(args.out, "track", overwrite=args.overwrite, inputs=inputs)
     live = live_viewer(args)
-    if args.method == "scaat" and args.refine_map:
-        raise ValueError("--refine-map is an iSAM2 option (SCAAT has --autocalibrate)")
+    opts = tracker_options(
+        args.method,
+        args.q_v,
+        args.q_omega,
+        args.sightings_per_state,
+        args.lag,
+        refine_map=args.refine_map,
+        relinearize=args.relinearize,
+        autocalibrate=args.autocalibrate,
+    )
     ds = load_dataset(meas_dir, expected_kind="trajectory")
     model, head_src = head_for(args.head, ds)
     ids, xyz, sig = read_map(args.ceiling)
@@ -148,24 +154,15 @@ def run(args: argparse.Namespace) -> int:
     findings += pl.check_sigmas(tab["sigma"], stream_file, ("sigma",))
     warnings = print_warnings("track", pl.refuse_or_warnings(findings))
     truth = None
-    if truth_dir is not None:
-        tds = load_dataset(truth_dir, expected_kind="truth")
-        check_truth(tds, ds)
-        if tds.has_table("truth_trajectory"):
-            truth = TruthTrajectory.from_table(tds.table("truth_trajectory"))
-    opts = {"q_v": args.q_v, "q_omega": args.q_omega}
-    if args.method == "isam2":
-        opts.update(sightings_per_state=args.sightings_per_state, lag_s=args.lag)
-        if args.refine_map:
-            opts.update(refine_map=True)
-        if args.relinearize:
-            opts.update(relinearize=True)
-    elif args.autocalibrate:
-        opts.update(autocalibrate=True)
-    tracker = make_tracker(args.method, model, leds, **opts)
-    uv = np.column_stack([tab["u"], tab["v"]])
-    say(f"track: {meas_dir}: {len(uv)} sightings, method {args.method}")
-    gate = float(getattr(tracker.options, "gate_chi2", float("nan")))
+    tds = truth_dataset(truth_dir, ds)
+    if tds is not None and tds.has_table("truth_trajectory"):
+        truth = TruthTrajectory.from_table(tds.table("truth_trajectory"))
+    names = {
+        "dataset": str(meas_dir),
+        "ceiling": str(args.ceiling),
+        "head": head_src,
+        "truth": str(truth_dir) if truth is not None else None,
+    }
     with ExitStack() as stack:
         recorder = None
         if live is not None or not args.no_rrd:
@@ -179,51 +176,29 @@ def run(args: argparse.Namespace) -> int:
             recorder.start(leds.positions, model)
             if live is not None:
                 say(f"streaming to the rerun viewer at {live.url}")
-        result = run_tracker(
-            tracker,
-            iter_sightings(tab["t"], tab["led_id"], tab["view"], uv, tab["sigma"]),
-            progress=show_bars(args),
-            total=len(uv),
-            decisions=True,
+        report = track_stream(
+            args.method,
+            model,
+            leds,
+            tab,
+            opts,
+            truth,
+            names,
+            show_bars(args),
+            warnings,
+            say,
             observer=None if live is None else recorder.observe,
         )
-        duration = float(tab["t"][-1] - tab["t"][0]) if len(uv) else 0.0
-        summary, errors = summarize_run(result, duration, truth)
-        summary = {
-            "method": args.method,
-            "dataset": str(meas_dir),
-            "ceiling": str(args.ceiling),
-            "head": head_src,
-            "truth": str(truth_dir) if truth is not None else None,
-            "options": opts,
-            "tracker": dict(tracker.summary().__dict__),
-            "input_warnings": warnings,
-            **summary,
-            "decisions": {
-                **result.decisions.counts(),
-                "events": [e.__dict__ for e in result.decisions.events],
-            },
-        }
-        extra = []
-        if args.method == "isam2" and args.refine_map:
-            extra = ["map_changes.csv", "ceiling_refined.csv"]
-            summary["map_refinement"] = {
-                "changes": len(tracker.map_changes),
-                "leds_moved": summary["tracker"]["leds_refined"],
-                "max_move_mm": max(
-                    (float(np.linalg.norm(c.delta)) * 1e3 for c in tracker.map_changes),
-                    default=0.0,
-                ),
-            }
+        result, errors, summary, tracker = report.run, report.errors, report.summary, report.tracker
+        extra = ["map_changes.csv", "ceiling_refined.csv"] if "map_refinement" in summary else []
         if recorder is not None:
-            tp = truth.at(result.t)[1] if truth is not None and len(result.t) else None
             recorder.finish(
                 result,
                 leds.positions,
-                tp,
+                report.truth_positions,
                 None if errors is None else np.nan_to_num(errors[0]),
                 None if errors is None else np.nan_to_num(errors[1]),
-                gate,
+                report.gate,
             )
         say(f"writing {target.path}")
         with writing(target, inputs) as out:
@@ -241,7 +216,7 @@ def run(args: argparse.Namespace) -> int:
             plot_latency(
                 out / "latency.png", result.latency_s, f"{args.method}: latency per sighting"
             )
-            plot_innovation(out / "innovation.png", result.decisions, gate, args.method)
+            plot_innovation(out / "innovation.png", result.decisions, report.gate, args.method)
             if errors is not None:
                 plot_errors(
                     out / "errors.png",
@@ -253,31 +228,14 @@ def run(args: argparse.Namespace) -> int:
                 )
             if not args.no_rrd:
                 recording.save(out / "track.rrd")
-    lat = summary["latency"]
-    print(
-        f"{args.method}: {summary['sightings']} sightings in {result.wall_s:.1f} s = "
-        f"{result.throughput:.0f} sightings/s (real-time x{summary['real_time_factor']:.2f}); "
-        f"latency p50 {lat['p50_ms']:.3f} / p99 {lat['p99_ms']:.3f} / max {lat['max_ms']:.2f} ms; "
-        f"memory {summary['memory_mb']['start']:.0f} -> {summary['memory_mb']['end']:.0f} MB"
-    )
-    ts = summary["tracker"]
-    print(
-        f"accepted {ts['accepted']}, gated {ts['gated']}, initializations {ts['initializations']}"
-    )
-    e = summary.get("errors_vs_truth")
-    if e and math.isfinite(e["rms_pos_mm"]):
-        print(
-            f"vs truth: position RMS {e['rms_pos_mm']:.3f} mm (max {e['max_pos_mm']:.3f}), "
-            f"orientation RMS {e['rms_rot_deg']:.4f} deg (max {e['max_rot_deg']:.4f})"
-        )
-    elif truth is not None:
-        print("vs truth: no estimate after the settling time to compare")
+    print("\n".join(report.lines()))
     print(
         f"wrote {target.path}/poses.csv, summary.json, latency.png, innovation.png"
         + (", errors.png" if errors is not None else "")
         + ("" if args.no_rrd else ", track.rrd")
         + "".join(f", {x}" for x in extra)
     )
+    ts = summary["tracker"]
     if not ts["usable"]:
         print(
             f"hiball track: not usable: {ts.get('message') or 'see summary.json'}",

@@ -49,6 +49,7 @@ from hiball_graph.dataset.schemas import (
     KindRule,
     TableSchema,
 )
+from hiball_graph.dataset.truth import truth_ceiling, truth_dataset, truth_poses
 from hiball_graph.dataset.writer import (
     DatasetWriter,
 )
@@ -76,6 +77,9 @@ __all__ = [
     "read_ceiling_csv",
     "resolve_dataset",
     "schema_markdown",
+    "truth_ceiling",
+    "truth_dataset",
+    "truth_poses",
     "validate_dataset",
     "write_ceiling_csv",
 ]
