@@ -40,6 +40,8 @@ SUBCOMMANDS: dict[str, str] = {
     "intrinsics": "intrinsics",
     "check": "check_dataset",
     "plan": "plan",
+    "capture": "capture",
+    "record": "record",
 }
 
 _INPUT_ATTRIBUTES = ("dataset", "a", "b", "ceiling", "head", "dirs")

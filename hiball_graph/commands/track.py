@@ -33,13 +33,19 @@ from hiball_graph.commands.common import (
 )
 from hiball_graph.fileio import json_safe
 
-HELP = "track a trajectory dataset online (iSAM2 fixed-lag or SCAAT) and report"
+HELP = (
+    "track a trajectory dataset online (iSAM2 fixed-lag or SCAAT) and report; "
+    "or live: --device DEVICE, --replay DATASET [--realtime] (docs/live_tracking.md)"
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("dataset", help="trajectory dataset (OUT or OUT/measurements)")
+    parser.add_argument("dataset", nargs="?", help="trajectory dataset (OUT or OUT/measurements)")
     parser.add_argument(
-        "--ceiling", required=True, help="ceiling map CSV (led_id,x,y,z[,sx,sy,sz])"
+        "--ceiling",
+        metavar="FILE",
+        help="ceiling map CSV (led_id,x,y,z[,sx,sy,sz]); required with a DATASET (default live: "
+        "the recording's or the simulated rig's map)",
     )
     parser.add_argument(
         "--head", metavar="FILE", help="head model JSON (default: the dataset's head.json)"
@@ -48,7 +54,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--method", choices=("isam2", "scaat"), default="isam2", help="tracker (docs/tracking.md)"
     )
     add_output_arguments(
-        parser, "poses.csv, summary.json, latency.png, errors.png, track.rrd (+ map refinement)"
+        parser,
+        "poses.csv, summary.json, latency.png, errors.png, track.rrd (+ map refinement); "
+        "required with a DATASET",
+        required=False,
     )
     parser.add_argument(
         "--truth", help="truth dataset (default: OUT/truth beside the dataset, if present)"
@@ -71,6 +80,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--relinearize", action="store_true", help="iSAM2: enable relinearization")
     parser.add_argument("--no-rrd", action="store_true", help="do not write track.rrd")
     add_live_arguments(parser)
+    from hiball_graph.commands.track_live import add_device_live_arguments
+
+    add_device_live_arguments(parser)
 
 
 def _poses_csv(run) -> str:
@@ -113,6 +125,14 @@ def _map_changes_csv(changes) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.device or args.replay:  # live: hiball_graph/commands/track_live.py
+        from hiball_graph.commands.track_live import run_session
+
+        if args.dataset:
+            raise ValueError("give a DATASET, --device or --replay, not several")
+        return run_session(args, args.record, args.out)
+    if not (args.dataset and args.ceiling and args.out):
+        raise ValueError("a DATASET needs --ceiling and -o DIR (or track live: --device, --replay)")
     from hiball_graph import plausibility as pl
     from hiball_graph.dataset import load_dataset, resolve_dataset, truth_dataset, write_ceiling_csv
     from hiball_graph.fileio import atomic_write_text
