@@ -124,13 +124,13 @@ def test_trackers_use_the_maps_coefficients(method):
     sim = simulate_trajectory(
         TrajectoryOptions(duration_s=2.0, seed=14, emission=LedEmission(2e-3))
     )
-    assert sim.calibrated_k is not None
+    assert sim.reference_k is not None
     R, p, v, _ = sim.truth_samples()
     truth = TruthTrajectory(sim.truth_t, R, p, v)
     s = sim.stream
     rms = {}
-    for label, k in (("model", sim.calibrated_k), ("points", None)):
-        leds = LedMap(sim.calibrated_map, sim.calibrated_sigma, k)
+    for label, k in (("model", sim.reference_k), ("points", None)):
+        leds = LedMap(sim.reference_map, sim.reference_sigma, k)
         if method == "scaat":
             tracker = ScaatTracker(sim.head_model, leds, ScaatOptions())
         else:

@@ -30,9 +30,10 @@ def occluded(tmp_path_factory):
 def test_track_review(occluded, method, tmp_path):
     import rerun as rr
 
-    root, meas = occluded
+    root, _meas = occluded
     out = tmp_path / "t"
-    argv = ["track", str(root / "sim"), "--ceiling", str(meas / "ceiling.csv"), "-o", str(out)]
+    ref = root / "sim" / "truth" / "reference_ceiling.csv"
+    argv = ["track", str(root / "sim"), "--ceiling", str(ref), "-o", str(out)]
     assert main([*argv, "--method", method, "-q"]) == 0
     dec = json.loads((out / "summary.json").read_text())["decisions"]
     kinds = [e["kind"] for e in dec["events"]]
@@ -108,7 +109,7 @@ def test_live_observer_logs_each_tested_sighting_once(occluded, tmp_path):
     _, meas = occluded
     ds = load_dataset(meas)
     tab = ds.table("trajectory_sightings")
-    ids, xyz, sig = read_map(meas / "ceiling.csv")
+    ids, xyz, sig = read_map(meas.parent / "truth" / "reference_ceiling.csv")
     leds = LedMap.from_ids(ids, xyz, sig)
     from hiball_graph.head import load_head
 

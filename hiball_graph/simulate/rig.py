@@ -90,6 +90,7 @@ class SimRig:
                 t.geometry,
                 t.bar,
                 pose_ids=pose_ids,
+                true_distortion=t.distortion,
             )
             return
         _write_motion_truth(self, path, dataset_id, t_span)

@@ -31,8 +31,6 @@ from hiball_graph.head import (
     head_to_dict,
     load_head,
     model_from_geometry,
-    nominal_geometry,
-    ray_plane_measurement,
 )
 from hiball_graph.output import new_run_id
 from hiball_graph.resection import resect
@@ -49,8 +47,15 @@ from hiball_graph.simulate.bar import (
 )
 from hiball_graph.simulate.ceiling_truth import simulated_real_ceiling
 from hiball_graph.simulate.head_change import HeadChange, changed_head
+from hiball_graph.simulate.head_truth import (
+    Distortion,
+    TrueHead,
+    nominal_true_head,
+    true_head_metadata,
+)
 from hiball_graph.simulate.led_emission import LedEmission, apparent_truth
 from hiball_graph.simulate.output import MEASUREMENTS, TRUTH, simulation_output
+from hiball_graph.simulate.scene import Scene
 from hiball_graph.visibility import Sightings, visible_sightings_batch
 
 STREAMS = ("ceiling", "head", "bar", "placement", "poses", "lepd", "emission")
@@ -79,6 +84,9 @@ class StaticOptions:
     # true head = that of a goniometer simulation (its truth dir); overrides `head` (docs/system.md: intrinsics)
     true_head_path: str | None = None
     lepd_config: lepd.LepdConfig = field(default_factory=lepd.LepdConfig)
+    # the world of an earlier simulation (``simulate.scene``): its true ceiling, true head and
+    # user head model replace the ones this seed would draw; the layout must be the scene's
+    scene: Scene | None = None
     # beyond the thesis (docs/led_model.md, docs/head_refinement.md): LEDs that are not points,
     # and a head that changed after its goniometer calibration (both off by default)
     emission: LedEmission = field(default_factory=LedEmission)
@@ -105,6 +113,12 @@ class StaticOptions:
             raise ValueError(
                 "true_head_path (--head-truth-from) replaces head (--head-truth): leave it nominal"
             )
+        if self.scene is not None:
+            self.scene.check_layout(self.layout)
+            if self.true_head_path is not None or self.head != "nominal":
+                raise ValueError(
+                    "the scene fixes the true head: leave out --head-truth / --head-truth-from"
+                )
 
 
 @dataclass(frozen=True)
@@ -134,47 +148,24 @@ class StaticSimulation:
     true_t: np.ndarray  # (P, 3)
     bar: Bar | None
     dropped_sightings: int  # rejected by the LEPD (too dark, saturated)
+    true_distortion: Distortion = field(default_factory=Distortion.none)
     true_pinhole: HeadModel | None = None  # after the head change, when there is one
     true_led_k: np.ndarray | None = None  # (n,) non-point coefficients (m), when active
 
 
-def _true_head(options: StaticOptions, rng: np.random.Generator):
-    """(geometry, true pinhole model, measure function) of the true head, after the change
-    ``options.head_change`` when there is one (``simulate.head_change``)."""
-    distortion = None
-    if options.true_head_path is not None:
-        from hiball_graph.simulate.head_truth import load_goniometer_truth
-
-        gonio = load_goniometer_truth(options.true_head_path)
-        geometry, measure, distortion = gonio.geometry, gonio.measure, gonio.distortion
-    elif options.head == "perturbed":
-        from hiball_graph.simulate.head_truth import perturbed_head
-
-        true_head = perturbed_head(rng)
-        geometry, measure = true_head.geometry, true_head.measure
-        distortion = true_head.distortion
-    else:
-        geometry = nominal_geometry()
-
-        def measure(views, p_H):
-            return ray_plane_measurement(geometry, views, p_H)
-
-    pinhole = model_from_geometry(geometry, description="true head pinhole model (simulation)")
-    if not options.head_change.active:
-        return geometry, pinhole, measure
+def _changed(pinhole: HeadModel, distortion: Distortion, change: HeadChange):
+    """(changed pinhole model, measure function) of a true head after ``change``
+    (``simulate.head_change``): its lens centres and sensor rotations changed, its
+    calibrations and its distortion (a function of the ideal sensor point) kept."""
     from hiball_graph.head import project_head
 
-    pinhole = changed_head(
-        pinhole, options.head_change, "true head pinhole model, changed after the goniometer"
-    )
+    changed = changed_head(pinhole, change, "true head pinhole model, changed after the goniometer")
 
-    def changed_measure(views, p_H):
-        uv = project_head(pinhole, views, p_H).uv
-        if distortion is None or distortion.is_identity:
-            return uv
-        return distortion.apply(views, uv)
+    def measure(views, p_H):
+        uv = project_head(changed, views, p_H).uv
+        return uv if distortion.is_identity else distortion.apply(views, uv)
 
-    return geometry, pinhole, changed_measure
+    return changed, measure
 
 
 def _apparent_sightings(
@@ -189,25 +180,43 @@ def _apparent_sightings(
     candidates from the physical positions with a margin on the usable square, then every
     candidate's apparent point projected and held to the usable square. Returns the sightings
     (uv, depth of the apparent points) and the apparent points (N, 3)."""
+    from hiball_graph.head import project
+
     emission = options.emission
     lim = pinhole.usable_limit
     margin = 4.0 * float(np.max(pinhole.fx)) * emission.max_offset_m(led_k) / 0.5
     cand = visible_sightings_batch(pinhole, R, t, leds, options.layout, limit=lim + margin)
     Ri, ti = R[cand.pose_index], t[cand.pose_index]
     lens_W = np.einsum("nij,nj->ni", Ri, pinhole.view_centres[cand.views]) + ti
-    a = apparent_truth(
-        leds[cand.led_ids],
-        lens_W,
-        np.array([0.0, 0.0, -1.0]),
-        led_k[cand.led_ids],
-        emission.normal_m,
-    )
-    from hiball_graph.head import project
-
+    axis = np.array([0.0, 0.0, -1.0])
+    a = apparent_truth(leds[cand.led_ids], lens_W, axis, led_k[cand.led_ids], emission.normal_m)
     pr = project(pinhole, cand.views, Ri, ti, a)
     ok = (pr.depth > 0) & np.all(np.abs(pr.uv) <= lim, axis=1)
     seen = Sightings(cand.pose_index[ok], cand.led_ids[ok], cand.views[ok], pr.uv[ok], pr.depth[ok])
     return seen, a[ok]
+
+
+def _true_head(options: StaticOptions, rng: np.random.Generator) -> TrueHead:
+    """The true head: the scene's, a goniometer simulation's, perturbed, or nominal."""
+    if options.scene is not None:
+        return options.scene.true_head
+    if options.true_head_path is not None:
+        from hiball_graph.simulate.head_truth import load_goniometer_truth
+
+        gonio = load_goniometer_truth(options.true_head_path)
+        return TrueHead(gonio.geometry, gonio.distortion)
+    if options.head == "perturbed":
+        from hiball_graph.simulate.head_truth import perturbed_head
+
+        return perturbed_head(rng)
+    return nominal_true_head()
+
+
+def _true_ceiling(options: StaticOptions, rng: np.random.Generator) -> np.ndarray:
+    """True LED positions: the scene's, or drawn from the 'ceiling' stream."""
+    if options.scene is not None:
+        return options.scene.true_leds
+    return simulated_real_ceiling(options.layout, rng)
 
 
 def _true_poses(
@@ -277,6 +286,7 @@ class StaticTruth:
     seen: object  # visibility.Sightings on the true ceiling, sorted by pose, view, LED
     uv_true: np.ndarray  # (N, 2) what the LEPD would measure without noise
     distance: np.ndarray  # (N,) LED to lens centre, m
+    distortion: Distortion = field(default_factory=Distortion.none)  # of the true head
     led_k: np.ndarray | None = None  # (n,) true non-point coefficients (m), when active
 
 
@@ -288,10 +298,16 @@ def static_truth(options: StaticOptions, progress=None) -> StaticTruth:
     layout = options.layout
 
     say("truth: ceiling, head, bar, poses")
-    true_leds = simulated_real_ceiling(layout, rngs["ceiling"])
-    geometry, true_pinhole, measure = _true_head(options, rngs["head"])
+    true_leds = _true_ceiling(options, rngs["ceiling"])
+    true_head = _true_head(options, rngs["head"])
+    geometry, measure = true_head.geometry, true_head.measure
+    true_pinhole = model_from_geometry(geometry, description="true head pinhole model (simulation)")
+    if options.head_change.active:
+        true_pinhole, measure = _changed(true_pinhole, true_head.distortion, options.head_change)
     led_k = options.emission.coefficients(layout.n_leds, rngs["emission"])
     head_model = load_head(options.user_head_path) if options.user_head_path else true_pinhole
+    if options.scene is not None and not options.user_head_path:
+        head_model = options.scene.user_head
     bar = None
     if options.kind == "campaign" or options.validation == "bar" or options.placements:
         imperfections = BarImperfections() if options.bar_imperfect else BarImperfections.perfect()
@@ -325,6 +341,7 @@ def static_truth(options: StaticOptions, progress=None) -> StaticTruth:
         seen,
         uv_true,
         distance,
+        true_head.distortion,
         led_k if options.emission.active else None,
     )
 
@@ -383,6 +400,7 @@ def simulate_static(options: StaticOptions, progress=None) -> StaticSimulation:
         true_t=true_t,
         bar=bar,
         dropped_sightings=int(np.count_nonzero(~keep)),
+        true_distortion=truth.distortion,
         true_pinhole=truth.true_pinhole,
         true_led_k=truth.led_k,
     )
@@ -525,6 +543,7 @@ def write_static_datasets(
             sim.true_leds,
             sim.true_geometry,
             sim.bar,
+            true_distortion=sim.true_distortion,
             true_model=sim.true_pinhole if opts.head_change.active else None,
             led_k=sim.true_led_k,
         )
@@ -543,12 +562,16 @@ def write_static_truth(
     bar: Bar | None,
     pose_ids: np.ndarray | None = None,
     overwrite: bool = False,
+    true_distortion: Distortion | None = None,
     true_model: HeadModel | None = None,
     led_k: np.ndarray | None = None,
 ) -> None:
-    """The truth dataset of a static campaign (poses ``pose_ids``, default all) at ``path``;
-    ``true_model`` the true pinhole model when it is not that of ``true_geometry`` (a head
-    changed after the goniometer), ``led_k`` the true non-point coefficients (metadata)."""
+    """The truth dataset of a static campaign (poses ``pose_ids``, default all) at ``path``.
+    With ``true_distortion`` the true head (geometry and distortion) is recorded, so that the
+    output can be a scene (``simulate.scene``); without it, it cannot. ``true_model``: the true
+    pinhole model when it is not that of ``true_geometry`` (a head changed after the goniometer;
+    the recorded geometry is the head before the change, which ``head_change`` reproduces);
+    ``led_k``: the true non-point coefficients (metadata)."""
     from hiball_graph.dataset import DatasetWriter
 
     pose_ids = np.arange(len(true_t)) if pose_ids is None else np.asarray(pose_ids)
@@ -559,6 +582,11 @@ def write_static_truth(
     }
     if opts.true_head_path is not None:
         truth_meta["true_head_source"] = str(opts.true_head_path)
+    if true_distortion is not None:
+        truth_meta.update(true_head_metadata(TrueHead(true_geometry, true_distortion)))
+    if opts.scene is not None:
+        truth_meta["true_head"] = "scene"
+        truth_meta["scene"] = opts.scene.metadata()
     if opts.emission.active:
         truth_meta["led_emission"] = opts.emission.to_dict(led_k)
     if opts.head_change.active:
