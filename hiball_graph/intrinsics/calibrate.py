@@ -32,6 +32,7 @@ import gtsam
 import numpy as np
 
 from hiball_graph import keys
+from hiball_graph.factors.head_params import head_from_parameters
 from hiball_graph.factors.intrinsics import SightingBatch, revised_factor, unc_factor
 from hiball_graph.geometry import rot_z
 from hiball_graph.head import (
@@ -383,27 +384,6 @@ def _linear_calibration(p: np.ndarray, uv: np.ndarray, c: np.ndarray, R: np.ndar
     return np.array([fx, fy, s, u0, v0])
 
 
-def _model_from_variables(
-    centres: np.ndarray, rotations: np.ndarray, cals: np.ndarray, start: HeadModel, description: str
-) -> HeadModel:
-    fx, fy, s, u0, v0 = cals.T
-    gamma = np.arctan2(fy, s)
-    beta = fy * np.sin(gamma)
-    return HeadModel(
-        centres,
-        rotations,
-        fx,
-        beta,
-        gamma,
-        u0,
-        v0,
-        np.zeros(N_VIEWS),
-        model="revised",
-        usable_limit=start.usable_limit,
-        description=description,
-    )
-
-
 def fit_revised(
     data: GoniometerData,
     start: HeadModel,
@@ -492,7 +472,7 @@ def fit_revised(
     desc = "revised model (thesis eq. 5.11) from goniometer readings" + (
         f"; goniometer axis offset {delta * 1e3:.4f} mm estimated" if with_axis else ""
     )
-    model = _model_from_variables(centres, rotations, cals, start, desc)
+    model = head_from_parameters(centres, rotations, cals, start, desc)
     return model, delta, graph, result, (iters, e0, e1)
 
 
