@@ -34,6 +34,7 @@ The estimator reads only ``CampaignData``: never the simulator, never truth.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -328,10 +329,7 @@ def refit_point_leds(
     """The same used sightings solved again with point LEDs (the head refined or held as in
     ``ba``), warm-started at ``ba``'s solution: the null model of the likelihood-ratio test
     (``led_model``)."""
-    model = SM.SightingModel.from_options(options)
-    point = SM.SightingModel(
-        "point", model.coefficient_prior_m, model.refine_head, model.head_prior
-    )
+    point = dataclasses.replace(SM.SightingModel.from_options(options), led_model="point")
     recovery = ba.recovery or Recovery()
     graph, seen = build_graph(
         data, options, view_cameras(data.head), ba.used, recovery, point, ba.state

@@ -155,6 +155,11 @@ def run(args: argparse.Namespace) -> int:
     live = live_viewer(args)
     dataset = load_dataset(mdir, expected_kind=("campaign", "validation"))
     head, head_source = head_for(args.head, dataset)
+    if args.refine_head and (head.model != "revised" or np.any(head.roll != 0.0)):
+        raise ValueError(
+            f"{head_source}, field 'model': --refine-head refines a revised-model head (no "
+            f"per-view roll); this one is {head.model!r}"
+        )
     data = campaign_from_dataset(dataset, head=head)
     warnings = print_warnings(
         "calibrate", refuse_or_warnings(campaign_findings(data, bar=args.bar != "off"))
