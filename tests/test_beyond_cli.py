@@ -149,25 +149,9 @@ def test_refine_head_refuses_a_head_that_is_not_a_revised_model(tmp_path, capsys
         model="unc",
     )
     save_head(unc, tmp_path / "unc.json")
-    camp = tmp_path / "camp"
-    assert (
-        main(
-            [
-                "simulate",
-                "campaign",
-                "-o",
-                str(camp),
-                "--rows",
-                "8",
-                "--strips",
-                "2",
-                "--positions",
-                "14",
-                "-q",
-            ]
-        )
-        == 0
-    )
+    from pathlib import Path
+
+    camp = Path(__file__).resolve().parents[1] / "datasets" / "demo"
     rc = main(
         [
             "calibrate",
