@@ -109,7 +109,7 @@ def test_point_leds_score_test_does_not_fire():
     assert not score.fires and abs(score.z) < 3.3
 
 
-@pytest.mark.parametrize("method", ["scaat", "isam2"])
+@pytest.mark.parametrize("method", ["scaat", pytest.param("isam2", marks=pytest.mark.slow)])
 def test_trackers_use_the_maps_coefficients(method):
     """A 2 s stream of a moving head under LEDs with k = 2 mm: with the map's coefficients
     (what a non-point calibration writes) both trackers are as accurate as on point LEDs
