@@ -203,9 +203,10 @@ def led_sightings_factor(
         lenses, slot_l = _slots(VIEW_LENS[view])
         sensors, slot_s = _slots(VIEW_SENSOR[view])
         views, slot_v = _slots(view)
-        key_list += [keys.lens_centre(x) for x in lenses]
-        key_list += [keys.sensor_rotation(x) for x in sensors]
-        key_list += [keys.view_calibration(x) for x in views]
+        lens_keys = [keys.lens_centre(x) for x in lenses]
+        sensor_keys = [keys.sensor_rotation(x) for x in sensors]
+        view_keys = [keys.view_calibration(x) for x in views]
+        key_list += lens_keys + sensor_keys + view_keys
     else:
         c_const = head.view_centres[view].copy()
         R_const = head.view_rotations[view].copy()
@@ -230,11 +231,9 @@ def led_sightings_factor(
             Rp[i] = pose.rotation().matrix()
             tp[i] = pose.translation()
         if head_variables:
-            c = np.array([values.atPoint3(keys.lens_centre(x)) for x in lenses])[slot_l]
-            Rs = np.array([values.atRot3(keys.sensor_rotation(x)).matrix() for x in sensors])
-            Rs = Rs[slot_s]
-            cal = np.array([values.atCal3_S2(keys.view_calibration(x)).vector() for x in views])
-            cal = cal[slot_v]
+            c = np.array([values.atPoint3(key) for key in lens_keys])[slot_l]
+            Rs = np.array([values.atRot3(key).matrix() for key in sensor_keys])[slot_s]
+            cal = np.array([values.atCal3_S2(key).vector() for key in view_keys])[slot_v]
         else:
             c, Rs, cal = c_const, R_const, cal_const
         k = None if coefficient_key is None else float(values.atVector(coefficient_key)[0])
