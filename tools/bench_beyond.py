@@ -39,6 +39,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import scipy.stats as sps
 
 from hiball_graph.calibration.head_refinement import tangent_change
 from hiball_graph.calibration.problem import CampaignData
@@ -132,6 +133,7 @@ def summary(result) -> dict:
         "score": None if score is None else score.to_dict(),
         "likelihood_ratio": None if lr is None else lr.to_dict(),
         "runtime_s": s.runtime_s.get("total"),
+        "runtime_stages_s": dict(s.runtime_s),
     }
 
 
@@ -186,7 +188,10 @@ def part_a(args) -> dict:
             "val_pos_max": ratio(name, "validation", "raw", "pos_max_mm"),
             "val_pos_rms": ratio(name, "validation", "raw", "pos_rms_mm"),
             "val_rot_max": ratio(name, "validation", "raw", "rot_max_deg"),
+            "val_pos_max_aligned": ratio(name, "validation", "aligned", "pos_max_mm"),
             "val_pos_rms_aligned": ratio(name, "validation", "aligned", "pos_rms_mm"),
+            "val_rot_max_aligned": ratio(name, "validation", "aligned", "rot_max_deg"),
+            "val_rot_rms_aligned": ratio(name, "validation", "aligned", "rot_rms_deg"),
         }
     return {"rows": rows, "ratios_to_point_baseline": checks}
 
@@ -214,6 +219,59 @@ def part_b(args) -> dict:
     out["lr_mean"] = float(np.mean(lrs))  # 1 if the likelihood ratio is chi-square(1)
     out["fraction_above_chi2_1_90"] = float(np.mean(lrs > 2.706))  # 0.10 expected
     return out
+
+
+def rigid_basis(lens_centres: np.ndarray) -> np.ndarray:
+    """(166, 6) tangent change of a rigid motion (w, tau) of the whole head: every lens centre
+    c -> c + w x c + tau, every sensor rotation R -> R Exp(-w), K' unchanged. The poses absorb
+    it exactly, only the prior holds it."""
+    G = np.zeros((166, 6))
+    for k, c in enumerate(lens_centres):
+        G[3 * k : 3 * k + 3, :3] = -np.array(
+            [[0.0, -c[2], c[1]], [c[2], 0.0, -c[0]], [-c[1], c[0], 0.0]]
+        )
+        G[3 * k : 3 * k + 3, 3:] = np.eye(3)
+    for s in range(6):
+        G[18 + 3 * s : 21 + 3 * s, :3] = -np.eye(3)
+    return G
+
+
+def gauge_free_recovery(hc, truth_delta: np.ndarray, lens_centres: np.ndarray) -> dict:
+    """Recovery error of the refined head with the rigid head motion projected out (in the
+    prior's metric), judged against the covariance of that projection: the raw marginal sigmas
+    are dominated by the rigid motion's prior (1/sqrt(6) of the per-lens prior), which no
+    ceiling campaign can see, so error/sigma against them is a weak check."""
+    G = rigid_basis(lens_centres)
+    W = np.diag(1.0 / hc.prior_sigma**2)
+    Pi = np.eye(166) - G @ np.linalg.solve(G.T @ W @ G, G.T @ W)
+    e = Pi @ (hc.change - truth_delta)
+    d = Pi @ truth_delta
+    C = Pi @ hc.covariance @ Pi.T
+    sig = np.sqrt(np.maximum(np.diag(C), 0.0))
+    z = e / sig
+    lam, U = np.linalg.eigh(0.5 * (C + C.T))
+    keep = lam > 1e-9 * lam.max()
+    chi2 = float(np.sum((U[:, keep].T @ e) ** 2 / lam[keep]))
+    dof = int(keep.sum())
+
+    def norm(v, sl):
+        return float(np.linalg.norm(v[sl]))
+
+    lens, rot = slice(0, 18), slice(18, 36)
+    return {
+        "max_abs_z": float(np.max(np.abs(z))),
+        "n_above_3_sigma": int(np.sum(np.abs(z) > 3)),
+        "chi2": chi2,
+        "dof": dof,
+        "p_value": float(sps.chi2.sf(chi2, dof)),
+        "lens_error_max_um": 1e6 * float(np.max(np.abs(e[lens]))),
+        "lens_sigma_median_um": 1e6 * float(np.median(sig[lens])),
+        "lens_sigma_max_um": 1e6 * float(np.max(sig[lens])),
+        "rotation_error_max_mrad": 1e3 * float(np.max(np.abs(e[rot]))),
+        "rotation_sigma_median_mrad": 1e3 * float(np.median(sig[rot])),
+        "lens_unrecovered_fraction": norm(e, lens) / norm(d, lens) if norm(d, lens) else None,
+        "rotation_unrecovered_fraction": norm(e, rot) / norm(d, rot) if norm(d, rot) else None,
+    }
 
 
 def part_c(args) -> dict:
@@ -284,6 +342,9 @@ def part_c(args) -> dict:
                     "rotation_posterior_sigma_median_mrad": 1e3
                     * float(np.median(hc.posterior_sigma[18:36])),
                 }
+                row["recovery_gauge_free"] = gauge_free_recovery(
+                    hc, truth_delta, gonio_head.lens_centres
+                )
                 row["significance"] = {k: v for k, v in hc.to_dict().items() if k != "parameters"}
             rows[name] = row
         ref = rows[heads[0][0]]["validation"]

@@ -94,6 +94,7 @@ class HeadChange:
     dof: int | None
     p_value: float | None
     alpha: float
+    covariance: np.ndarray | None = None  # (166, 166) marginal covariance P, tangent units
 
     @property
     def significant(self) -> np.ndarray:
@@ -190,4 +191,5 @@ def head_change(
         dof,
         p_value,
         alpha,
+        P,
     )
