@@ -93,3 +93,27 @@ def test_an_unchanged_head_changes_nothing_significantly():
     _, _, r = _refine(HeadChange(), 32)
     hc = r.head_change
     assert not hc.changed and not hc.significant.any()
+
+
+def test_a_changed_head_carries_over_to_a_scene(tmp_path):
+    """A validation set simulated in the scene of a campaign whose head changed sees the changed
+    head (the scene reads the change back from the truth); a second change is refused."""
+    from hiball_graph.simulate.scene import load_scene
+    from hiball_graph.simulate.static import write_static_datasets
+
+    camp = simulate_static(
+        StaticOptions(layout=SMALL, seed=3, n_bar_positions=14, head_change=CHANGE)
+    )
+    write_static_datasets(camp, tmp_path / "camp", "scene-change-test")
+    scene = load_scene(tmp_path / "camp")
+    assert scene.head_change == CHANGE
+    np.testing.assert_allclose(scene.true_pinhole.lens_centres, camp.true_pinhole.lens_centres)
+    np.testing.assert_allclose(
+        scene.true_pinhole.sensor_rotations, camp.true_pinhole.sensor_rotations, atol=1e-15
+    )
+    val = simulate_static(
+        StaticOptions(kind="validation", layout=SMALL, seed=4, n_random_poses=5, scene=scene)
+    )
+    np.testing.assert_allclose(val.true_pinhole.lens_centres, camp.true_pinhole.lens_centres)
+    with pytest.raises(ValueError, match="changed already"):
+        StaticOptions(kind="validation", layout=SMALL, scene=scene, head_change=CHANGE)

@@ -68,7 +68,12 @@ def say(msg: str) -> None:
 
 
 def campaign_data(sim, head=None) -> CampaignData:
+    """The campaign as ``hiball calibrate`` reads it: measured (u, v) through the head's
+    correction tables at each LED's distance from its pose's initial position."""
     head = sim.head_model if head is None else head
+    dist = np.linalg.norm(
+        sim.nominal_leds[sim.sighting_led] - sim.initial_t[sim.sighting_pose], axis=1
+    )
     return CampaignData(
         head=head,
         layout=sim.options.layout,
@@ -83,7 +88,7 @@ def campaign_data(sim, head=None) -> CampaignData:
         pose_index=sim.sighting_pose,
         led_id=sim.sighting_led,
         view=sim.sighting_view,
-        uv=head.ideal_from_measured(sim.sighting_view, sim.uv),
+        uv=head.ideal_from_measured(sim.sighting_view, sim.uv, dist),
         sigma=sim.sem,
     )
 

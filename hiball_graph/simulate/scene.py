@@ -2,8 +2,9 @@
 
 A scene is the world of one ``hiball simulate`` output ``OUT``: the installed (true) LED
 positions of ``OUT/truth`` (table ``truth_ceiling``), the true head recorded in its metadata
-(physical geometry and distortion, ``head_truth.true_head_metadata``), the ceiling layout and
-the head model the user has (``OUT/measurements``: ``metadata.layout`` and ``head.json``).
+(physical geometry and distortion, ``head_truth.true_head_metadata``; and, when the head
+changed after its goniometer calibration, that change: ``simulate.head_change``, recorded as
+metadata ``head_change``), the ceiling layout and the head model the user has (``OUT/measurements``: ``metadata.layout`` and ``head.json``).
 ``hiball simulate campaign|validation|trajectory --scene OUT`` reads them from there, so a
 validation set or a tracking stream lives under the ceiling a campaign calibrates, whatever the
 seeds (the seeds still drive everything else: poses, motion, noise).
@@ -14,13 +15,14 @@ Only simulators use this module: it reads truth.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from hiball_graph.ceiling import CeilingLayout
 from hiball_graph.head import HeadModel, model_from_geometry
+from hiball_graph.simulate.head_change import HeadChange, changed_head
 from hiball_graph.simulate.head_truth import TrueHead, true_head_from_metadata
 
 __all__ = ["Scene", "load_scene"]
@@ -38,6 +40,9 @@ class Scene:
     source: str
     measurement_id: str
     truth_id: str
+    # the true head's change after its goniometer calibration (inactive: none); the recorded
+    # geometry is the head before the change
+    head_change: HeadChange = field(default_factory=HeadChange)
 
     def __post_init__(self) -> None:
         leds = np.asarray(self.true_leds, dtype=float)
@@ -50,8 +55,12 @@ class Scene:
 
     @property
     def true_pinhole(self) -> HeadModel:
-        """Pinhole model of the true geometry (its projection is the ray-plane measurement)."""
-        return model_from_geometry(self.true_head.geometry, description="true head (scene)")
+        """Pinhole model of the true geometry (its projection is the ray-plane measurement),
+        after the scene's head change when there is one."""
+        model = model_from_geometry(self.true_head.geometry, description="true head (scene)")
+        if not self.head_change.active:
+            return model
+        return changed_head(model, self.head_change, "true head (scene), changed")
 
     def metadata(self) -> dict:
         """What a truth dataset simulated in this scene records of it."""
@@ -110,6 +119,20 @@ def load_scene(path: str | os.PathLike[str]) -> Scene:
     leds = np.empty((layout.n_leds, 3))
     leds[ids] = np.column_stack([tab["x"], tab["y"], tab["z"]])
     true_head = true_head_from_metadata(tds.metadata, f"{tds.path}/manifest.json")
+    change = HeadChange()
+    hc = tds.metadata.get("head_change")
+    if hc is not None:
+        try:
+            change = HeadChange(
+                float(hc["lens_shift_m"]),
+                float(hc["sensor_rotation_rad"]),
+                int(hc["seed"]),
+                bool(hc.get("remove_rigid", True)),
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(
+                f"{tds.path}/manifest.json, field 'metadata.head_change': {exc}"
+            ) from None
     return Scene(
         layout=layout,
         true_leds=leds,
@@ -118,4 +141,5 @@ def load_scene(path: str | os.PathLike[str]) -> Scene:
         source=str(Path(meas_dir).parent if Path(meas_dir).name == "measurements" else meas_dir),
         measurement_id=ds.dataset_id,
         truth_id=tds.dataset_id,
+        head_change=change,
     )

@@ -119,6 +119,18 @@ class StaticOptions:
                 raise ValueError(
                     "the scene fixes the true head: leave out --head-truth / --head-truth-from"
                 )
+            if self.head_change.active and self.scene.head_change.active:
+                raise ValueError(
+                    "the scene's true head changed already (its truth's head_change): leave out "
+                    "--head-change"
+                )
+
+    @property
+    def true_head_change(self) -> HeadChange:
+        """The true head's change: this simulation's, else its scene's (inactive: none)."""
+        if self.head_change.active or self.scene is None:
+            return self.head_change
+        return self.scene.head_change
 
 
 @dataclass(frozen=True)
@@ -302,8 +314,9 @@ def static_truth(options: StaticOptions, progress=None) -> StaticTruth:
     true_head = _true_head(options, rngs["head"])
     geometry, measure = true_head.geometry, true_head.measure
     true_pinhole = model_from_geometry(geometry, description="true head pinhole model (simulation)")
-    if options.head_change.active:
-        true_pinhole, measure = _changed(true_pinhole, true_head.distortion, options.head_change)
+    change = options.true_head_change
+    if change.active:
+        true_pinhole, measure = _changed(true_pinhole, true_head.distortion, change)
     led_k = options.emission.coefficients(layout.n_leds, rngs["emission"])
     head_model = load_head(options.user_head_path) if options.user_head_path else true_pinhole
     if options.scene is not None and not options.user_head_path:
@@ -544,7 +557,7 @@ def write_static_datasets(
             sim.true_geometry,
             sim.bar,
             true_distortion=sim.true_distortion,
-            true_model=sim.true_pinhole if opts.head_change.active else None,
+            true_model=sim.true_pinhole if opts.true_head_change.active else None,
             led_k=sim.true_led_k,
         )
     return Path(out)
@@ -589,8 +602,10 @@ def write_static_truth(
         truth_meta["scene"] = opts.scene.metadata()
     if opts.emission.active:
         truth_meta["led_emission"] = opts.emission.to_dict(led_k)
-    if opts.head_change.active:
-        truth_meta["head_change"] = opts.head_change.to_dict(model_from_geometry(true_geometry))
+    if opts.true_head_change.active:
+        truth_meta["head_change"] = opts.true_head_change.to_dict(
+            model_from_geometry(true_geometry)
+        )
     if bar is not None:
         truth_meta["bar"] = {
             "station_x_m": bar.station_x_m.tolist(),
