@@ -127,6 +127,22 @@ def _add_trajectory_arguments(p: argparse.ArgumentParser) -> None:
         "--raw-dld", action="store_true", help="simulate and store the raw DLD phases of readings"
     )
     p.add_argument("--stationary", action="store_true", help="the head does not move")
+    p.add_argument(
+        "--motion",
+        choices=("handheld", "agile", "jerk"),
+        default="handheld",
+        help="motion profile: slow sinusoids, fast sinusoids reaching the limits, or "
+        "piecewise-constant jerk",
+    )
+    p.add_argument("--max-speed", type=float, default=1.0, help="speed limit of the head, m/s")
+    p.add_argument("--max-rate", type=float, default=180.0, help="body rate limit, deg/s")
+    p.add_argument(
+        "--reflections", type=float, default=0.0, help="share of sightings that are reflections"
+    )
+    p.add_argument(
+        "--moved-leds", type=int, default=0, help="LEDs moved after the map was made (truth only)"
+    )
+    p.add_argument("--moved-mm", type=float, default=5.0, help="how far they moved, mm")
 
 
 def _add_goniometer_arguments(p: argparse.ArgumentParser) -> None:
@@ -254,6 +270,12 @@ def _run_trajectory(args: argparse.Namespace) -> int:
         occlusion=tuple(args.occlusion) if args.occlusion else None,
         raw_dld=args.raw_dld,
         stationary=args.stationary,
+        motion=args.motion,
+        max_speed_mps=args.max_speed,
+        max_rate_rad_s=math.radians(args.max_rate),
+        reflections=args.reflections,
+        moved_leds=args.moved_leds,
+        moved_displacement_m=args.moved_mm * 1e-3,
     )
     say = progress_printer(args)
     say(f"simulating {options.duration_s:g} s at {options.rate_hz:g} sightings/s")

@@ -43,6 +43,7 @@ from hiball_graph import lepd
 from hiball_graph.ceiling import CeilingLayout, nominal_map
 from hiball_graph.geometry import quat_from_rotation, so3_exp, so3_log
 from hiball_graph.head import HeadModel, head_to_dict, nominal_head
+from hiball_graph.simulate.jerk_motion import JerkMotion, make_jerk_motion
 from hiball_graph.visibility import Sightings, build_index, visible_sightings_batch
 
 __all__ = [
@@ -57,7 +58,8 @@ __all__ = [
     "write_trajectory_datasets",
 ]
 
-STREAMS = ("ceiling", "motion", "selection", "noise", "map")
+STREAMS = ("ceiling", "motion", "selection", "noise", "map", "conditions")
+MOTIONS = ("handheld", "agile", "jerk")
 CREATED_BY = "hiball simulate trajectory 0.1"
 # A selector picks one of the (view, LED) pairs seen at time t: it gets t, the visible set at that
 # pose and the selection stream, and returns an index into the set (or -1 for no sighting).
@@ -85,8 +87,21 @@ class TrajectoryOptions:
     truth_rate_hz: float = 500.0
     stationary: bool = False  # the head does not move (tests)
     lepd_config: lepd.LepdConfig = field(default_factory=lepd.LepdConfig)
+    # motion profile: "handheld" (sinusoids 0.05-0.35 Hz), "agile" (0.2-1.2 Hz, reaching the
+    # speed and rate limits), "jerk" (``jerk_motion``: piecewise-constant jerk, another build)
+    motion: str = "handheld"
+    reflections: float = 0.0  # share of sightings replaced by a reflection (module docstring)
+    reflections_first_burst: int = 0  # at least this many among the first 30 sightings
+    moved_leds: int = 0  # LEDs moved after the map was made (the map keeps their old place)
+    moved_displacement_m: float = 0.005
 
     def __post_init__(self) -> None:
+        if self.motion not in MOTIONS:
+            raise ValueError(f"motion {self.motion!r} is not one of {', '.join(MOTIONS)}")
+        if not 0.0 <= self.reflections < 0.5 or not 0 <= self.reflections_first_burst <= 30:
+            raise ValueError("reflections must be in [0, 0.5) and reflections_first_burst 0..30")
+        if self.moved_leds < 0 or not self.moved_displacement_m >= 0:
+            raise ValueError("moved_leds and moved_displacement_m must be >= 0")
         if not self.duration_s > 0 or not self.rate_hz > 0 or not self.truth_rate_hz > 0:
             raise ValueError("duration_s, rate_hz and truth_rate_hz must be > 0")
         if self.duration_s * self.rate_hz > 5e7:
@@ -159,8 +174,20 @@ def make_motion(
     K = 3
     ex, ey = layout.extent_m()
     centre = np.array([ex / 2, ey / 2, -options.depth_m])
-    pos_freq = rng.uniform(0.05, 0.35, (3, K))
-    rot_freq = rng.uniform(0.05, 0.35, (3, K))
+    if options.motion == "jerk" and not options.stationary:
+        return make_jerk_motion(
+            options.duration_s,
+            centre,
+            options.xy_amplitude_m,
+            options.depth_amplitude_m,
+            options.max_speed_mps,
+            options.max_rate_rad_s,
+            options.max_tilt_rad,
+            rng,
+        )
+    f_lo, f_hi = (0.2, 1.2) if options.motion == "agile" else (0.05, 0.35)
+    pos_freq = rng.uniform(f_lo, f_hi, (3, K))
+    rot_freq = rng.uniform(f_lo, f_hi, (3, K))
     pos_phase = rng.uniform(0, 2 * np.pi, (3, K))
     rot_phase = rng.uniform(0, 2 * np.pi, (3, K))
     wts = rng.uniform(0.5, 1.0, (3, K))
@@ -170,9 +197,8 @@ def make_motion(
     )
     wts = rng.uniform(0.5, 1.0, (3, K))
     wts /= wts.sum(axis=1, keepdims=True)
-    rot_amp = wts * np.array(
-        [[options.max_tilt_rad / math.sqrt(2)]] * 2 + [[options.yaw_amplitude_rad]]
-    )
+    yaw_amp = options.yaw_amplitude_rad * (2.0 if options.motion == "agile" else 1.0)
+    rot_amp = wts * np.array([[options.max_tilt_rad / math.sqrt(2)]] * 2 + [[yaw_amp]])
     yaw0 = float(rng.uniform(-np.pi, np.pi))
     if options.stationary:
         pos_amp = np.zeros_like(pos_amp)
@@ -239,7 +265,7 @@ def simulate_stream(
     model: HeadModel,
     layout: CeilingLayout,
     leds_true: np.ndarray,
-    motion: Motion,
+    motion: Motion | JerkMotion,
     times: np.ndarray,
     rng_select: np.random.Generator,
     rng_noise: np.random.Generator,
@@ -328,10 +354,13 @@ class TrajectorySimulation:
     calibrated_map: np.ndarray  # (n_leds, 3) the user's map
     calibrated_sigma: np.ndarray  # (n_leds, 3) its 1-sigma
     # truth
-    leds_true: np.ndarray
-    motion: Motion
+    leds_true: np.ndarray  # (n_leds, 3) the ceiling as it is during the stream
+    motion: Motion | JerkMotion
     truth_t: np.ndarray  # (M,) truth sample times
     seeds: dict = field(default_factory=dict)
+    moved_leds: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # ids
+    moved_from: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # where they were
+    reflected: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))  # (N,) per sighting
 
     def truth_samples(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(R, p, v, omega) at ``truth_t``."""
@@ -345,6 +374,45 @@ def sighting_times(options: TrajectoryOptions) -> np.ndarray:
         a, d = options.occlusion
         t = t[(t < a) | (t >= a + d)]
     return t
+
+
+def move_leds(
+    leds: np.ndarray, centre_xy: np.ndarray, n: int, displacement_m: float, rng
+) -> tuple[np.ndarray, np.ndarray]:
+    """(positions with ``n`` LEDs moved, their ids): LEDs drawn among the 4 n nearest (in x, y)
+    to ``centre_xy`` (the middle of the motion, so they are sighted), each moved by
+    ``displacement_m`` in a uniformly random direction."""
+    if n == 0:
+        return leds, np.zeros(0, np.int64)
+    near = np.argsort(np.linalg.norm(leds[:, :2] - centre_xy, axis=1))[: 4 * n]
+    ids = np.sort(rng.choice(near, n, replace=False))
+    d = rng.standard_normal((n, 3))
+    out = leds.copy()
+    out[ids] += displacement_m * d / np.linalg.norm(d, axis=1, keepdims=True)
+    return out, ids
+
+
+def add_reflections(
+    stream: SightingStream, share: float, first_burst: int, rng
+) -> tuple[SightingStream, np.ndarray]:
+    """Replace a share of the sightings by reflections: the LED seen at a wrong place, offset
+    from the true (u, v) by a log-uniform 4 sigma .. 0.3 (normalized units) in a random
+    direction; at least ``first_burst`` of them among the first 30 sightings. Returns the
+    stream and the mask (N,) of reflected sightings."""
+    n = len(stream)
+    mask = rng.random(n) < share
+    k = min(first_burst, n, 30)
+    if k > int(mask[:30].sum()):
+        mask[rng.choice(min(n, 30), k, replace=False)] = True
+    idx = np.flatnonzero(mask)
+    if len(idx) == 0:
+        return stream, mask
+    lo = np.log(4 * stream.sigma[idx])
+    size = np.exp(lo + rng.random(len(idx)) * (np.log(0.3) - lo))
+    ang = rng.uniform(0, 2 * np.pi, len(idx))
+    uv = stream.uv.copy()
+    uv[idx] = np.clip(uv[idx] + size[:, None] * np.column_stack([np.cos(ang), np.sin(ang)]), -1, 1)
+    return SightingStream(stream.t, stream.led_id, stream.view, uv, stream.sigma, stream.dld), mask
 
 
 def simulate_trajectory(
@@ -368,6 +436,15 @@ def simulate_trajectory(
     leds_true = np.asarray(leds_true, dtype=float)
     motion = make_motion(options, layout, rngs["motion"])
     times = sighting_times(options)
+    # the map is made before any LED moved; the stream sees the ceiling as it is now
+    leds_before = leds_true
+    leds_true, moved = move_leds(
+        leds_before,
+        motion.position(np.linspace(0.0, options.duration_s, 200))[0][:, :2].mean(axis=0),
+        options.moved_leds,
+        options.moved_displacement_m,
+        rngs["conditions"],
+    )
     stream = simulate_stream(
         model,
         layout,
@@ -380,7 +457,10 @@ def simulate_trajectory(
         selector,
         progress,
     )
-    cal = leds_true + options.map_sigma_m * rngs["map"].standard_normal(leds_true.shape)
+    stream, reflected = add_reflections(
+        stream, options.reflections, options.reflections_first_burst, rngs["conditions"]
+    )
+    cal = leds_before + options.map_sigma_m * rngs["map"].standard_normal(leds_true.shape)
     cal_sigma = np.full(leds_true.shape, max(options.map_sigma_m, 1e-9))
     truth_t = np.arange(math.floor(options.duration_s * options.truth_rate_hz) + 1)
     truth_t = truth_t / options.truth_rate_hz
@@ -395,6 +475,9 @@ def simulate_trajectory(
         motion,
         truth_t,
         {"seed": options.seed, "streams": list(STREAMS)},
+        moved,
+        leds_before[moved],
+        reflected,
     )
 
 
@@ -412,6 +495,11 @@ def _options_metadata(o: TrajectoryOptions) -> dict:
         "intensity": o.intensity,
         "map_sigma_m": o.map_sigma_m,
         "stationary": o.stationary,
+        "motion": o.motion,
+        "reflections": o.reflections,
+        "reflections_first_burst": o.reflections_first_burst,
+        "moved_leds": o.moved_leds,
+        "moved_displacement_m": o.moved_displacement_m,
     }
 
 
@@ -525,4 +613,6 @@ def _write_trajectory_truth(sim: TrajectorySimulation, path: Path, ds_id: str, i
             n_leds=layout.n_leds,
             options=_options_metadata(o),
             seeds=sim.seeds,
+            moved_leds=[int(j) for j in sim.moved_leds],
+            reflected_sightings=int(np.sum(sim.reflected)),
         )
