@@ -13,9 +13,12 @@ Graph (keys from ``hiball_graph.keys``; factors in ``factors.motion``, ``factors
   interpolation, ``projection_factor_interp``), on the FIXED calibrated map; the first interval
   of a (re)start and the map refinement extrapolate from the later state instead
   (``projection_factor_world``);
-- ``refine_map``: LED variables L(j) with priors N(map, map covariance) join for the sightings
-  of LEDs in the window and are read back into the map as they leave it (``refinement``);
-- the first state of a (re)start gets priors from a burst resection (``initialization``).
+- ``refine_map``: the LEDs under re-estimation (flagged by the LED health test, or with a map
+  sigma above ``suspect_sigma_m``) are variables L(j), read back as they leave the window and
+  put back into the map once their sigma is small (``refinement``); every other LED is fixed;
+- the first state of a (re)start, at the burst's mean time, gets priors on its pose and twist
+  from the robust burst fit (``initialization``); the burst is not replayed.
+- the motion factors' densities are scaled by the learnt factor lam (``adaptive.MotionNoise``).
 
 Fixed lag: ``gtsam.IncrementalFixedLagSmoother`` (``lag_s``, default 0.05 s) marginalizes the
 variables older than the lag, so time per update and memory stay flat (``window_variables``:
@@ -34,9 +37,13 @@ then every ``covariance_every``), is chi-square gated (``gate_chi2``, 13.8 = 99.
 ``regate`` (default): a gated sighting is tested once more against the next state, which holds
 the sightings around it; if it passes it joins the next update as an interpolated factor on the
 interval it belongs to (a filter has no past state left to attach it to; outliers stay out,
-tested). ``max_rejects`` consecutive rejections, a gap longer than ``max_gap_s``, or a GTSAM
-failure (an indeterminate system raises ``RuntimeError``; the smoother is then rebuilt) start a
-re-initialization from a fresh burst.
+tested). ``max_rejects`` consecutive rejections, a gap longer than ``max_gap_s``, a start its
+innovations refuse (``adaptive.StartupCheck``: the track is ``initializing`` until they confirm
+it), or a GTSAM failure (an indeterminate system raises ``RuntimeError``; the smoother is then
+rebuilt) start a re-initialization from a fresh burst. The LED health test (``health``) sees
+every tested sighting; a flagged LED's sightings are recorded but not used (without
+``refine_map``) or it becomes a variable (with it). Every decision is visible (``decisions``:
+``last_reason``, ``last_d2``, ``last_whitened``, ``events``, ``revisions``).
 
 Output: one ``PoseEstimate`` per state, the filtered estimate at the state's time, which uses
 only sightings up to that time. (Measured and dropped, docs/tracking.md: a sequential SCAAT
@@ -47,7 +54,7 @@ a full intra-state noise covariance; the lagged output is a benchmark extra in t
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
@@ -57,8 +64,11 @@ from hiball_graph.factors.interpolation import projection_factor_interp
 from hiball_graph.factors.motion import constant_velocity_factor_world
 from hiball_graph.factors.tracking_projection import projection_factor_world
 from hiball_graph.head import HeadModel
-from hiball_graph.kernels import ViewConstants, project_one, quat_exp_mul
+from hiball_graph.kernels import ViewConstants, project_one, quat_exp_mul, rot_from_quat
+from hiball_graph.tracking.adaptive import AdaptiveOptions, MotionNoise, StartupCheck
 from hiball_graph.tracking.common import CHI2_2DOF_999, LedMap, PoseEstimate, Sighting
+from hiball_graph.tracking.decisions import Reason, TrackEvent
+from hiball_graph.tracking.health import HealthOptions, LedHealth
 from hiball_graph.tracking.initialization import BurstInitializer, BurstPose
 from hiball_graph.tracking.refinement import MapChange, MapRefinement
 
@@ -66,6 +76,7 @@ __all__ = ["Isam2Options", "Isam2Summary", "Isam2Tracker", "MapChange"]
 
 RELINEARIZE_THRESHOLD = 0.01  # ISAM2Params when ``relinearize`` is on
 RELINEARIZE_SKIP = 10
+NAN = math.nan
 
 
 @dataclass(frozen=True)
@@ -84,13 +95,18 @@ class Isam2Options:
     factorization: str = "CHOLESKY"  # or "QR"
     covariance_every: int = 8  # gate covariance refresh (states) once settled
     settle_states: int = 64  # after a (re)start the covariance is refreshed at every state
-    refine_map: bool = False  # LED variables with priors from the map's sigma (``refinement``)
-    led_sigma_m: float = 5e-4  # LED prior sigma when the map has none
+    refine_map: bool = False  # re-estimate flagged and suspect LEDs (``refinement``)
+    led_sigma_m: float = 5e-4  # map sigma when the map has none
+    released_sigma_m: float = 0.01  # prior of a flagged LED when its re-estimation starts
+    suspect_sigma_m: float = 5e-4  # LEDs whose map sigma exceeds this are re-estimated
+    heal_sigma_m: float = 1.5e-4  # re-estimated LEDs go back to the map at this sigma
     regate: bool = True  # a gated sighting gets one more test against the next state
     robust_k: float | None = None  # Huber on the projection factors (in sigmas), off by default
-    initial_velocity_sigma: tuple[float, float] = (1.0, math.pi)  # m/s, rad/s
-    max_speed_mps: float = 1.0
-    max_rate_rad_s: float = math.pi
+    initial_velocity_sigma: tuple[float, float] = (1.0, math.pi)  # m/s, rad/s (initial_pose)
+    max_speed_mps: float = 3.0  # the burst fit's twist prior (1-sigma; not a limit)
+    max_rate_rad_s: float = 6 * math.pi
+    adaptive: AdaptiveOptions = field(default_factory=AdaptiveOptions)
+    health: HealthOptions = field(default_factory=HealthOptions)
 
     def __post_init__(self) -> None:
         if self.sightings_per_state < 1 or self.covariance_every < 1:
@@ -118,20 +134,26 @@ class Isam2Summary:
     message: str
     max_window_variables: int = 0  # most variables held by the smoother at once (bounded)
     regated: int = 0  # gated sightings accepted at their second test (``regate``)
-    leds_refined: int = 0  # distinct LEDs moved by the map refinement
+    leds_refined: int = 0  # distinct LEDs re-estimated and put back into the map
     map_changes: int = 0
+    losses: int = 0
+    leds_flagged: int = 0
+    leds_ever_flagged: int = 0
+    lam_peak: float = 1.0
 
 
 # -- graph pieces ---------------------------------------------------------------------------
 def start_graph(
-    i: int, X: gtsam.Pose3, cov_X: np.ndarray, cov_V: np.ndarray
+    i: int, X: gtsam.Pose3, cov_X: np.ndarray, V: np.ndarray, cov_V: np.ndarray
 ) -> gtsam.NonlinearFactorGraph:
     """Priors of the first state of a (re)start: X(i) ~ N(X, cov_X) [omega, v] tangent, V(i) ~
-    N(0, cov_V)."""
+    N(V, cov_V)."""
     g = gtsam.NonlinearFactorGraph()
     g.add(gtsam.PriorFactorPose3(keys.X(i), X, gtsam.noiseModel.Gaussian.Covariance(cov_X)))
     g.add(
-        gtsam.PriorFactorVector(keys.V(i), np.zeros(6), gtsam.noiseModel.Gaussian.Covariance(cov_V))
+        gtsam.PriorFactorVector(
+            keys.V(i), np.asarray(V, float), gtsam.noiseModel.Gaussian.Covariance(cov_V)
+        )
     )
     return g
 
@@ -215,7 +237,9 @@ def predict_pose(X: gtsam.Pose3, V: np.ndarray, dt: float) -> gtsam.Pose3:
 
 class Isam2Tracker:
     """Fixed-lag iSAM2 tracker; feed sightings with ``process`` (returns a PoseEstimate when a
-    new state is solved, None otherwise)."""
+    new state is solved, None otherwise). Pending and held sightings are kept as (sighting,
+    ideal u, ideal v, serial): the ideal (u, v) through the correction tables at the LED's
+    distance at the gate's prediction."""
 
     def __init__(
         self,
@@ -229,16 +253,34 @@ class Isam2Tracker:
         self.leds = leds.positions.copy()
         self._leds = self.leds.tolist()
         self.views_c = ViewConstants(model)
+        self._centres = [list(map(float, c)) for c in model.view_centres]
         self.q = np.array([o.q_omega] * 3 + [o.q_v] * 3)
         self._q_gate = np.diag([o.q_v] * 3 + [o.q_omega] * 3)  # [p_W, theta] order
         self.init = BurstInitializer(
-            model, leds, o.burst, max_speed_mps=o.max_speed_mps, max_rate_rad_s=o.max_rate_rad_s
+            model,
+            self.leds,
+            o.burst,
+            max_speed_mps=o.max_speed_mps,
+            max_rate_rad_s=o.max_rate_rad_s,
+            max_gap_s=o.max_gap_s,
         )
         sig = leds.sigma if leds.sigma is not None else np.full(self.leds.shape, o.led_sigma_m)
         self.led_sigma = sig.copy()  # current 1-sigma per axis (refined when refine_map)
         self.refinement = (
-            MapRefinement(self.leds, self._leds, self.led_sigma) if o.refine_map else None
+            MapRefinement(
+                self.leds,
+                self._leds,
+                self.led_sigma,
+                o.released_sigma_m,
+                o.suspect_sigma_m,
+                o.heal_sigma_m,
+            )
+            if o.refine_map
+            else None
         )
+        self.health = LedHealth(len(self.leds), o.health)
+        self.noise = MotionNoise(o.adaptive)
+        self.check = StartupCheck()
         self.ok = False
         self.smoother: gtsam.IncrementalFixedLagSmoother | None = None
         self.i = 0  # index of the latest state
@@ -249,28 +291,37 @@ class Isam2Tracker:
         self.cov_X = np.eye(6)
         self.cov_V = np.eye(6)
         self.cov_XV = np.zeros((6, 6))
-        self.pending: list[Sighting] = []
-        self.held: list[Sighting] = []  # gated, waiting for their second test
-        self.late: list[tuple] = []  # (sightings, i, j, t_i, dt) re-accepted, for the next update
+        self.pending: list[tuple] = []
+        self.held: list[tuple] = []  # gated, waiting for their second test
+        self.late: list[tuple] = []  # (entries, i, j, t_i, dt) re-accepted, for the next update
         self.n_late = 0
         self.rejects = 0
         self.states_since_cov = 0
         self.states_since_start = 0
         self.n_processed = self.n_accepted = self.n_gated = self.n_init = self.n_wait = 0
-        self.n_states = self.n_failures = 0
+        self.n_states = self.n_failures = self.n_lost = 0
         self.max_window = 0
-        self.last_innovation = (math.nan, math.nan)
-        self.last_d2 = math.nan
+        self.last_innovation = (NAN, NAN)
+        self.last_d2 = NAN
+        self.last_whitened = (NAN, NAN)
+        self.last_reason: Reason | None = None
         self.last_error = ""
-        self.status = "init"
+        self.events: list[TrackEvent] = []
+        self.revisions: list[tuple[int, int, float]] = []
+        self.keep_revisions = False
+        self.status = "initializing"
         self._gate_state()
         if initial_pose is not None:
             cov = np.diag([1e-6] * 3 + [1e-6] * 3)
-            self._start(initial_pose[0], initial_pose[1], cov, None)
+            cov_V = np.diag(
+                [o.initial_velocity_sigma[1] ** 2] * 3 + [o.initial_velocity_sigma[0] ** 2] * 3
+            )
+            self._start(initial_pose[0], initial_pose[1], np.zeros(6), cov, cov_V, None)
 
     @property
     def map_changes(self) -> list[MapChange]:
-        """Every LED update of the map refinement, in time order (empty when it is off)."""
+        """Every LED re-estimated and put back into the map, in time order (empty when the
+        refinement is off)."""
         return [] if self.refinement is None else self.refinement.changes
 
     # -- smoother lifecycle ---------------------------------------------------------------
@@ -286,44 +337,71 @@ class Isam2Tracker:
         return gtsam.IncrementalFixedLagSmoother(o.lag_s, params)
 
     def _commit_leds(self) -> None:
-        """Map refinement: read back, log and drop every LED variable (end, restart, loss)."""
+        """Map refinement: read back and drop every LED variable (end, restart, loss)."""
         if self.refinement is not None:
-            self.refinement.commit(self.smoother, self.t_state)
+            self._reestimated(self.refinement.commit(self.smoother, self.t_state))
 
-    def _start(self, R, p, cov6, t0) -> None:
-        o = self.options
+    def _start(self, R, p, V, cov_X, cov_V, t0) -> None:
         self._commit_leds()  # a restart drops the window: keep what it learnt
         self.smoother = self._new_smoother()
         i = self.next_index
         self.next_index += 1
         X = gtsam.Pose3(gtsam.Rot3(np.asarray(R)), np.asarray(p, dtype=float))
-        cov_V = np.diag(
-            [o.initial_velocity_sigma[1] ** 2] * 3 + [o.initial_velocity_sigma[0] ** 2] * 3
-        )
+        V = np.asarray(V, dtype=float)
         vals = gtsam.Values()
         vals.insert(keys.X(i), X)
-        vals.insert(keys.V(i), np.zeros(6))
+        vals.insert(keys.V(i), V)
         ts = 0.0 if t0 is None else float(t0)
-        self.smoother.update(start_graph(i, X, cov6, cov_V), vals, {keys.X(i): ts, keys.V(i): ts})
-        self.i, self.X, self.V = i, X, np.zeros(6)
+        self.smoother.update(
+            start_graph(i, X, cov_X, V, cov_V), vals, {keys.X(i): ts, keys.V(i): ts}
+        )
+        self.i, self.X, self.V = i, X, V.copy()
         self.t_state = -math.inf if t0 is None else float(t0)
-        self.cov_X, self.cov_V = np.array(cov6, dtype=float), cov_V
+        self.cov_X, self.cov_V = np.array(cov_X, dtype=float), np.array(cov_V, dtype=float)
         self.cov_XV = np.zeros((6, 6))
         self._gate_state()
-        self.pending = []
+        self.pending, self.held, self.late = [], [], []
         self.rejects = 0
         self.states_since_start = 0
         self.ok = True
         self.n_init += 1
-        self.status = "init"
+        self.status = "initializing"
+        self.check.reset()
+        self.noise.restart()
 
-    def _lost(self) -> None:
-        self.held, self.late = [], []
+    def _event(self, t: float, kind: str, cause: str, led: int = -1, data=None) -> None:
+        self.events.append(TrackEvent(t, self.n_processed - 1, kind, cause, led, data or {}))
+
+    def _lost(self, t: float, cause: str) -> None:
         self._commit_leds()
+        self.held, self.late = [], []
         self.ok = False
         self.smoother = None
         self.pending = []
         self.init.reset()
+        self.n_lost += 1
+        self._event(t, "lost", cause)
+
+    def _initialize(self, s: Sighting) -> None:
+        self.n_wait += 1
+        bp: BurstPose | None = self.init.add(s, self.n_processed)
+        if self.init.last_refusal:
+            self._event(s.t, "burst_refused", self.init.last_refusal)
+        if bp is None:
+            return
+        self._start(bp.R, bp.p, np.concatenate([bp.omega, bp.v]), bp.cov_X, bp.cov_V, bp.t_ref)
+        n_out = int((~bp.inliers).sum())
+        if self.keep_revisions:
+            for k, serial in enumerate(bp.serials):
+                r = Reason.BURST if bp.inliers[k] else Reason.BURST_OUTLIER
+                self.revisions.append((serial, int(r), float(bp.d2[k])))
+        self._event(
+            s.t,
+            "initialized" if self.n_init == 1 else "reinitialized",
+            f"burst of {len(bp.sightings)} sightings solved with its motion: {n_out} outside "
+            f"the consensus, chi-square per dof {bp.chi2_dof:.2f}",
+            data={"outliers": n_out, "chi2_dof": bp.chi2_dof, "t_ref": bp.t_ref},
+        )
 
     # -- gating ---------------------------------------------------------------------------
     def _gate_state(self) -> None:
@@ -347,36 +425,85 @@ class Isam2Tracker:
         self._g_C1 = X_V + X_V.T  # times tau: the pose-twist cross-covariance
         self._g_C2 = Tv @ self.cov_V @ Tv.T
 
-    def _gate(self, s: Sighting) -> bool:
-        """True if the sighting's innovation passes the chi-square gate (module docstring)."""
+    def _innovation(self, s: Sighting):
+        """The sighting against the prediction from the latest state: None if not evaluable,
+        else (ideal u, ideal v, d2, e0, e1, H (12 floats), l00, l10, l11) with e = L^-1 dz the
+        whitened innovation, S = L L^T = H C(tau) H^T (+ J P_d J^T for an LED under
+        re-estimation) + sigma^2 I (module docstring)."""
         tau = s.t - self.t_state if self.t_state > -math.inf else 0.0
         w0, w1, w2 = self._g_w
         v0, v1, v2 = self._g_v
         p = self._g_p
         q = quat_exp_mul(self._g_q, tau * w0, tau * w1, tau * w2) if tau else self._g_q
         x = [p[0] + tau * v0, p[1] + tau * v1, p[2] + tau * v2]
-        (pu, pv), depth, Hl = project_one(self.views_c, s.view, q, x, self._leds[s.led_id])
+        d = self._leds[s.led_id]
+        (pu, pv), depth, Hl = project_one(self.views_c, s.view, q, x, d)
         u, v = s.u, s.v
-        if self.model.tables:
-            u, v = self.model.ideal_from_measured(np.array([s.view]), np.array([[u, v]]))[0]
+        if self.model.tables:  # the tables at the LED's distance from the lens
+            r = rot_from_quat(*q)
+            c = self._centres[s.view]
+            dist = math.sqrt(
+                sum(
+                    (d[k] - (r[3 * k] * c[0] + r[3 * k + 1] * c[1] + r[3 * k + 2] * c[2] + x[k]))
+                    ** 2
+                    for k in range(3)
+                )
+            )
+            ideal = self.model.ideal_from_measured(np.array([s.view]), np.array([[u, v]]), dist)
+            u, v = float(ideal[0, 0]), float(ideal[0, 1])
         du, dv = u - pu, v - pv
         if not (depth > 0 and math.isfinite(du) and math.isfinite(dv)):
-            return False
+            return None
         H = np.array(Hl).reshape(2, 6)
         C = self._g_C0
         if tau:
-            C = C + tau * self._g_C1 + (tau * tau) * self._g_C2 + (abs(tau) ** 3 / 3) * self._q_gate
-        (s00, s01), (_, s11) = (H @ C @ H.T).tolist()
+            lam = self.noise.lam
+            C = C + tau * self._g_C1 + (tau * tau) * self._g_C2
+            C = C + (lam * abs(tau) ** 3 / 3) * self._q_gate
+        S = H @ C @ H.T
+        ref = self.refinement
+        if ref is not None and s.led_id in ref.active:
+            Jd = H[:, 0:3]
+            S = S + Jd @ ref.cov[s.led_id] @ Jd.T
+        (s00, s01), (_, s11) = S.tolist()
         r2 = s.sigma * s.sigma
         s00 += r2
         s11 += r2
-        det = s00 * s11 - s01 * s01
-        if not det > 0:
-            return False
-        d2 = (s11 * du * du - 2.0 * s01 * du * dv + s00 * dv * dv) / det
+        if not s00 > 0:
+            return None
+        l00 = math.sqrt(s00)
+        l10 = s01 / l00
+        m = s11 - l10 * l10
+        if not m > 0:
+            return None
+        l11 = math.sqrt(m)
+        e0 = du / l00
+        e1 = (dv - l10 * e0) / l11
         self.last_innovation = (du, dv)
+        return u, v, e0 * e0 + e1 * e1, e0, e1, Hl, l00, l10, l11
+
+    def _test(self, s: Sighting) -> tuple[Reason, tuple | None]:
+        """Gate one sighting, feed the LED health test and the process-noise adaptation;
+        (reason, pending entry or None)."""
+        inn = self._innovation(s)
+        if inn is None:
+            return Reason.INVALID, None
+        u, v, d2, e0, e1, Hl, l00, l10, l11 = inn
         self.last_d2 = d2
-        return d2 <= self.options.gate_chi2
+        self.last_whitened = (e0, e1)
+        gated = d2 > self.options.gate_chi2
+        led = s.led_id
+        ref = self.refinement
+        if ref is None or led not in ref.active:
+            flagged = self.health.flagged[led]
+            verdict = self.health.observe(led, gated, e0, e1, Hl, l00, l10, l11, s.t)
+            if verdict is not None:
+                self._led_verdict(led, verdict, s.t)
+            if flagged or (verdict == "flagged" and ref is None):
+                return Reason.LED_FLAGGED, None
+        self.noise.update(d2, s.t)
+        entry = (s, u, v, self.n_processed)
+        return (Reason.GATED if gated else Reason.ACCEPTED), entry
 
     def _regate(self, i: int, j: int, t_i: float, dt: float) -> None:
         """Second and last test of the sightings gated since the previous state, against the
@@ -385,37 +512,75 @@ class Isam2Tracker:
         pass join the next update as interpolated factors on the interval (i, j) they belong
         to; their times are all before the new state's, so no estimate uses a future sighting.
         A filter cannot do this: it has no past states left to attach the sighting to."""
-        keep_inn, keep_d2 = self.last_innovation, self.last_d2
-        ok = [s for s in self.held if t_i < s.t and self._gate(s)]
-        self.last_innovation, self.last_d2 = keep_inn, keep_d2
+        keep = self.last_innovation
+        ok = []
+        for e in self.held:
+            if t_i < e[0].t and (
+                self.refinement is None or e[0].led_id not in self.refinement.active
+            ):
+                inn = self._innovation(e[0])
+                if inn is not None and inn[2] <= self.options.gate_chi2:
+                    ok.append(e)
+                    if self.keep_revisions:
+                        self.revisions.append((e[3], int(Reason.REACCEPTED), inn[2]))
+        self.last_innovation = keep
         self.held = []
-        if ok and self.refinement is None:
+        if ok:
             self.late.append((ok, i, j, t_i, dt))
             self.n_late += len(ok)
 
-    # -- adding a state -------------------------------------------------------------------
-    def _ideal_uv(self, sightings: list[Sighting]) -> np.ndarray:
-        """Measured (u, v) of the sightings through the head's correction tables (N, 2)."""
-        uv = np.array([[s.u, s.v] for s in sightings])
-        if self.model.tables:
-            uv = self.model.ideal_from_measured(np.array([s.view for s in sightings]), uv)
-        return uv
+    # -- LED health and re-estimation -----------------------------------------------------
+    def _led_verdict(self, led: int, verdict: str, t: float) -> None:
+        ev = self.health.evidence(led)
+        if verdict == "healed":
+            self._event(
+                t, "led_healed", f"LED {led}: its sightings fit again (T {ev['T']:.1f})", led, ev
+            )
+            return
+        d = np.array(ev.get("displacement_m", [NAN] * 3)) * 1e3
+        text = (
+            f"LED {led}: {ev.get('record_rejected', 0)} of its last "
+            f"{ev.get('record_sightings', 0)} sightings rejected, consistent displacement test "
+            f"T {ev['T']:.1f} > {ev['flag_chi2']:g} (3 dof); displacement about "
+            f"({d[0]:.2f}, {d[1]:.2f}, {d[2]:.2f}) mm"
+        )
+        if self.refinement is not None:
+            self.refinement.activate(led, t)
+            text += (
+                f"; re-estimating it (prior released to {self.options.released_sigma_m * 1e3:g} mm)"
+            )
+        self._event(t, "led_flagged", text, led, ev)
 
+    def _reestimated(self, changes: list[MapChange]) -> None:
+        for c in changes:
+            self.health.flagged[c.led_id] = False
+            self.health.reset(c.led_id)
+            self._event(
+                c.t,
+                "led_reestimated",
+                f"LED {c.led_id} re-estimated from {c.n_sightings} sightings: moved "
+                f"{np.linalg.norm(c.delta) * 1e3:.2f} mm, sigma ({c.sigma[0] * 1e3:.3f}, "
+                f"{c.sigma[1] * 1e3:.3f}, {c.sigma[2] * 1e3:.3f}) mm",
+                c.led_id,
+                {"before": c.before.tolist(), "after": c.after.tolist(), "sigma": c.sigma.tolist()},
+            )
+
+    # -- adding a state -------------------------------------------------------------------
     def _late_graph(self) -> gtsam.NonlinearFactorGraph:
         """The re-accepted sightings (``late``) as interpolated factors on the intervals they
         belong to; clears the list."""
         g = gtsam.NonlinearFactorGraph()
         for late, li, lj, t_i, ldt in self.late:
-            leds = self.leds[[x.led_id for x in late]]
+            ss = [e[0] for e in late]
             g.push_back(
                 interpolated_graph(
                     self.views_c,
-                    late,
-                    leds,
-                    self._ideal_uv(late),
+                    ss,
+                    self.leds[[x.led_id for x in ss]],
+                    np.array([[e[1], e[2]] for e in late]),
                     li,
                     lj,
-                    np.maximum(np.array([x.t for x in late]) - t_i, 1e-9),
+                    np.maximum(np.array([x.t for x in ss]) - t_i, 1e-9),
                     ldt,
                     self.options.robust_k,
                 )
@@ -424,32 +589,43 @@ class Isam2Tracker:
         return g
 
     def _state_graph(
-        self, batch: list[Sighting], i: int, j: int, dt: float, values: gtsam.Values, stamps: dict
+        self, batch: list[tuple], i: int, j: int, dt: float, values: gtsam.Values, stamps: dict
     ) -> tuple[gtsam.NonlinearFactorGraph, dict]:
-        """Factors of a new state j after i: motion, (map refinement: LED priors), the batch's
-        sightings, the re-accepted late sightings; and the refinement's leaving LEDs."""
+        """Factors of a new state j after i: motion (densities times lam), the batch's
+        sightings of fixed LEDs (interpolated), of LEDs under re-estimation (extrapolated, LED
+        variables with their priors), the re-accepted late sightings; and the refinement's
+        leaving LEDs."""
         o = self.options
-        t_new = batch[-1].t
-        leds = self.leds[[s.led_id for s in batch]]
-        uv = self._ideal_uv(batch)
-        g = motion_graph(i, j, dt, self.q)
+        t_new = batch[-1][0].t
+        ref = self.refinement
+        act = [e for e in batch if ref is not None and e[0].led_id in ref.active]
+        fixed = [e for e in batch if ref is None or e[0].led_id not in ref.active]
+        g = motion_graph(i, j, dt, self.q * self.noise.lam)
+        if fixed:
+            ss = [e[0] for e in fixed]
+            leds = self.leds[[s.led_id for s in ss]]
+            uv = np.array([[e[1], e[2]] for e in fixed])
+            if self.t_state < t_new:
+                offsets = np.maximum(np.array([s.t - t_new for s in ss]) + dt, 1e-9)
+                g.push_back(
+                    interpolated_graph(self.views_c, ss, leds, uv, i, j, offsets, dt, o.robust_k)
+                )
+            else:
+                g.push_back(
+                    extrapolated_graph(self.views_c, ss, leds, uv, j, t_new, None, o.robust_k)
+                )
         leaving: dict = {}
-        if self.refinement is not None:
-            leaving = self.refinement.leaving(self.smoother, batch, t_new, o.lag_s)
-            priors, led_keys = self.refinement.led_terms(batch, t_new, values, stamps)
-            g.push_back(priors)
-            g.push_back(
-                extrapolated_graph(self.views_c, batch, leds, uv, j, t_new, led_keys, o.robust_k)
-            )
-        elif self.t_state < t_new:
-            offsets = np.maximum(np.array([s.t - t_new for s in batch]) + dt, 1e-9)
-            g.push_back(
-                interpolated_graph(self.views_c, batch, leds, uv, i, j, offsets, dt, o.robust_k)
-            )
-        else:
-            g.push_back(
-                extrapolated_graph(self.views_c, batch, leds, uv, j, t_new, None, o.robust_k)
-            )
+        if ref is not None:
+            ss = [e[0] for e in act]
+            leaving = ref.leaving(self.smoother, ss, t_new, o.lag_s)
+            if act:
+                priors, led_keys = ref.led_terms(ss, t_new, values, stamps)
+                g.push_back(priors)
+                uv = np.array([[e[1], e[2]] for e in act])
+                leds = self.leds[[s.led_id for s in ss]]
+                g.push_back(
+                    extrapolated_graph(self.views_c, ss, leds, uv, j, t_new, led_keys, o.robust_k)
+                )
         g.push_back(self._late_graph())
         return g, leaving
 
@@ -460,7 +636,7 @@ class Isam2Tracker:
         try:
             self.smoother.update(g, values, stamps)
             if self.refinement is not None:
-                self.refinement.apply_gone(self.smoother, leaving, self.t_state)
+                self._reestimated(self.refinement.apply_gone(self.smoother, leaving, self.t_state))
             X = self.smoother.calculateEstimatePose3(keys.X(j))
             V = self.smoother.calculateEstimateVector(keys.V(j))
             self.states_since_cov += 1
@@ -478,16 +654,17 @@ class Isam2Tracker:
             self.n_failures += 1
             if self.refinement is not None:
                 self.refinement.window.clear()  # the smoother is gone: nothing to read back
-            self._lost()
+            self.smoother = None
+            self._lost(self.t_state, f"smoother failure: {exc}".splitlines()[0][:200])
             return None
         return X, V
 
     def _add_state(self) -> PoseEstimate | None:
         batch = self.pending
         self.pending = []
-        t_new = batch[-1].t
+        t_new = batch[-1][0].t
         if self.t_state == -math.inf:
-            self.t_state = batch[0].t
+            self.t_state = batch[0][0].t
         dt = max(t_new - self.t_state, 1e-6)
         i, j = self.i, self.next_index
         self.next_index += 1
@@ -502,7 +679,7 @@ class Isam2Tracker:
             return None
         X, V = solved
         if not (np.all(np.isfinite(X.translation())) and np.all(np.isfinite(V))):
-            self._lost()
+            self._lost(t_new, "non-finite state")
             return None
         self.i, self.X, self.V, self.t_state = j, X, np.asarray(V), t_new
         self._gate_state()
@@ -518,8 +695,11 @@ class Isam2Tracker:
         return 0 if self.smoother is None else len(self.smoother.timestamps())
 
     def finish(self) -> None:
-        """End of stream: commit the LEDs still in the window (map refinement)."""
+        """End of stream: read back the LEDs still in the window; the LEDs still under
+        re-estimation are logged as "unfinished" changes (map refinement)."""
         self._commit_leds()
+        if self.refinement is not None:
+            self.refinement.changes.extend(self.refinement.unfinished(self.t_state))
 
     def refined_map(self) -> LedMap:
         """The LED map after online refinement (the input map if it is off)."""
@@ -530,39 +710,49 @@ class Isam2Tracker:
         """Consume one sighting (in time order)."""
         self.n_processed += 1
         o = self.options
+        self.last_d2 = NAN
+        self.last_whitened = (NAN, NAN)
         if self.ok and self.t_state > -math.inf and s.t - self.t_state > o.max_gap_s:
-            self._lost()
+            gap = s.t - self.t_state
+            self._lost(s.t, f"gap in the stream of {gap:.3f} s (over {o.max_gap_s:g} s)")
+            self.last_reason = Reason.GAP
+            self._initialize(s)
+            return None
         if not self.ok:
-            self.n_wait += 1
-            bp: BurstPose | None = self.init.add(s)
-            if bp is None:
+            self.last_reason = Reason.WAITING
+            self._initialize(s)
+            return None
+        reason, entry = self._test(s)
+        self.last_reason = reason
+        if reason == Reason.LED_FLAGGED:
+            return None
+        rejected = reason != Reason.ACCEPTED
+        if self.status != "tracking" and reason != Reason.INVALID:
+            verdict = self.check.add(self.last_d2, rejected)
+            if verdict == "confirmed":
+                self.status = "tracking"
+                self._event(s.t, "confirmed", "start-up confirmed: " + self.check.summary())
+            elif verdict == "refused":
+                self.last_reason = Reason.LOST
+                self._lost(s.t, "start-up not confirmed: " + self.check.summary())
                 return None
-            self._start(bp.R, bp.p, bp.covariance, bp.sightings[0].t)
-            out = None
-            for old in bp.sightings:  # replay the burst, ungated
-                self.n_accepted += 1
-                self.pending.append(old)
-                if len(self.pending) >= o.sightings_per_state:
-                    out = self._add_state() or out
-                    if not self.ok:
-                        return None
-            return out
-        if not self._gate(s):
+        if rejected:
             self.n_gated += 1
             self.rejects += 1
-            if o.regate and self.t_state > -math.inf:
-                self.held.append(s)
+            if o.regate and entry is not None and self.t_state > -math.inf:
+                self.held.append(entry)
             if self.rejects >= o.max_rejects:
-                self._lost()
+                self.last_reason = Reason.LOST
+                self._lost(s.t, f"{o.max_rejects} consecutive sightings rejected")
             return None
         self.rejects = 0
         self.n_accepted += 1
-        self.pending.append(s)
+        self.pending.append(entry)
         if len(self.pending) < o.sightings_per_state:
             return None
         est = self._add_state()
-        if est is not None:
-            self.status = "tracking"
+        if est is None and not self.ok:
+            self.last_reason = Reason.LOST
         return est
 
     def estimate(self) -> PoseEstimate:
@@ -588,6 +778,7 @@ class Isam2Tracker:
         usable = self.n_states > 0 and self.ok
         msg = "" if usable else ("never initialized" if self.n_init == 0 else "track lost at end")
         ref = self.refinement
+        flags = self.health.counts()
         return Isam2Summary(
             self.n_processed,
             self.n_accepted,
@@ -602,4 +793,8 @@ class Isam2Tracker:
             self.n_late,
             0 if ref is None else ref.leds_refined,
             0 if ref is None else len(ref.changes),
+            self.n_lost,
+            int(flags["flagged"].sum()),
+            int((flags["times_flagged"] > 0).sum()),
+            self.noise.lam_peak,
         )

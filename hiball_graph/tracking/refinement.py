@@ -1,11 +1,19 @@
-"""Online map refinement of the iSAM2 tracker (``Isam2Options.refine_map``, off by default).
+"""Re-estimation of suspect LEDs by the iSAM2 tracker (``Isam2Options.refine_map``, off by
+default; docs/tracking.md: LED health).
 
-The LEDs sighted in the smoother's window are ``L(j)`` Point3 variables (W, m) with a prior
-N(map, map covariance). An LED's smoother timestamp is refreshed at each sighting; when the
-smoother is about to marginalize it (last seen more than the lag ago), its estimate and marginal
-covariance are read back into the map (the next time it is seen it re-enters with that as its
-prior: the LED-pose correlation is dropped then, as SCAAT's auto-calibration does) and the change
-is logged (``MapChange``). Docs: docs/tracking.md, "Online map refinement".
+Only LEDs under re-estimation become variables: those the LED health test flagged (their prior
+released to ``released_sigma_m``) and those whose map sigma exceeds ``suspect_sigma_m`` (their
+prior the map's). Every other LED stays a fixed point of the map, so the smoother holds a few
+LED variables at most and runs at the fixed-map rate. An LED under re-estimation is a ``L(j)``
+Point3 variable (W, m) while it is sighted within the smoother's window: with a prior
+N(current estimate, current covariance) when it enters, its timestamp refreshed at each
+sighting; when the smoother is about to marginalize it (last seen more than the lag ago) its
+estimate and marginal covariance are read back (the next time it is seen it re-enters with that
+as its prior: the LED-pose correlation is dropped then, as SCAAT's auto-calibration does). Once
+its sigma is at most ``heal_sigma_m`` (after at least ``min_sightings``) it goes back to the map
+as a fixed point with its new position and sigma, logged as a ``MapChange`` (before, after,
+sigma). Its sightings are gated with S including its covariance: a gate as wide as its
+uncertainty.
 """
 
 from __future__ import annotations
@@ -22,9 +30,11 @@ __all__ = ["MapChange", "MapRefinement"]
 
 
 class MapChange(NamedTuple):
-    """One logged LED update of the online map refinement: at time t (s, the stream's clock)
-    LED ``led_id`` moved by ``delta`` (3,) m from ``before`` to ``after`` (W), ``sigma`` (3,) m
-    its 1-sigma after the update, from ``n_sightings`` sightings while it was in the window."""
+    """One LED re-estimated and put back into the map: at time t (s, the stream's clock) LED
+    ``led_id`` moved by ``delta`` (3,) m from ``before`` (where the map had it when its
+    re-estimation started) to ``after`` (W), ``sigma`` (3,) m its 1-sigma after, from
+    ``n_sightings`` sightings; ``kind`` "reestimated", or "unfinished" for an LED still above
+    its target sigma when the stream ended (its current estimate)."""
 
     t: float
     led_id: int
@@ -33,23 +43,45 @@ class MapChange(NamedTuple):
     delta: np.ndarray
     sigma: np.ndarray
     n_sightings: int
+    kind: str = "reestimated"
 
 
 class MapRefinement:
-    """The LED variables of the window and the log of every change.
+    """The LEDs under re-estimation, their variables in the window and the log of changes.
 
     ``positions`` (n, 3) and ``positions_list`` (the same as Python lists, for the scalar gate)
     and ``sigma`` (n, 3) are the tracker's own map arrays, updated in place.
     """
 
-    def __init__(self, positions: np.ndarray, positions_list: list, sigma: np.ndarray) -> None:
+    def __init__(
+        self,
+        positions: np.ndarray,
+        positions_list: list,
+        sigma: np.ndarray,
+        released_sigma_m: float = 0.01,
+        suspect_sigma_m: float = 5e-4,
+        heal_sigma_m: float = 1.5e-4,
+        min_sightings: int = 10,
+    ) -> None:
         self.positions = positions
         self.positions_list = positions_list
         self.sigma = sigma
+        self.released_sigma_m = released_sigma_m
+        self.heal_sigma_m = heal_sigma_m
+        self.min_sightings = min_sightings
         self.cov = np.zeros((len(positions), 3, 3))
         self.cov[:, [0, 1, 2], [0, 1, 2]] = sigma**2
+        self.active: dict[int, list] = {}  # LED -> [before (3,), start time, sightings]
+        for j in np.flatnonzero(np.max(sigma, axis=1) > suspect_sigma_m):
+            self.active[int(j)] = [positions[j].copy(), 0.0, 0]
         self.window: dict[int, list] = {}  # LED -> [last time seen, sightings] (in window)
         self.changes: list[MapChange] = []
+
+    def activate(self, led: int, t: float) -> None:
+        """Start re-estimating ``led`` (flagged): its prior released."""
+        if led not in self.active:
+            self.active[led] = [self.positions[led].copy(), t, 0]
+            self.cov[led] = np.eye(3) * self.released_sigma_m**2
 
     def led_terms(
         self, batch: list[Sighting], t_new: float, values: gtsam.Values, stamps: dict
@@ -80,6 +112,8 @@ class MapRefinement:
     def leaving(self, smoother, batch: list[Sighting], t_new: float, lag_s: float) -> dict:
         """Estimates of the LEDs the smoother may marginalize in this update (last seen more than
         the lag ago and not sighted again now), read before the update."""
+        if not self.window:
+            return {}
         cutoff = t_new - lag_s + 1e-6
         again = {s.led_id for s in batch}
         return self.read(
@@ -101,33 +135,57 @@ class MapRefinement:
                 pass
         return out
 
-    def apply(self, estimates: dict, t: float) -> None:
-        """Write LED estimates into the map, log each change, drop them from the window."""
+    def apply(self, estimates: dict, t: float) -> list[MapChange]:
+        """Write LED estimates into the map, drop them from the window; returns the changes of
+        the LEDs that reached their target sigma (back into the map, no longer variables)."""
+        done = []
         for j, (after, cov) in estimates.items():
             n_seen = self.window.pop(j)[1]
-            before = self.positions[j].copy()
             self.positions[j] = after
             self.positions_list[j] = after.tolist()
             self.cov[j] = cov
             sig = np.sqrt(np.maximum(np.diag(cov), 0.0))
             self.sigma[j] = sig
-            self.changes.append(MapChange(t, j, before, after, after - before, sig, n_seen))
+            act = self.active.get(j)
+            if act is None:
+                continue
+            act[2] += n_seen
+            if act[2] >= self.min_sightings and sig.max() <= self.heal_sigma_m:
+                before = act[0]
+                change = MapChange(t, j, before, after.copy(), after - before, sig, act[2])
+                self.changes.append(change)
+                done.append(change)
+                del self.active[j]
+        return done
 
-    def apply_gone(self, smoother, estimates: dict, t: float) -> None:
+    def apply_gone(self, smoother, estimates: dict, t: float) -> list[MapChange]:
         """``apply`` the estimates (from ``leaving``) of the LEDs the update did marginalize."""
-        if estimates:
-            held = smoother.timestamps()
-            self.apply({k: e for k, e in estimates.items() if keys.L(k) not in held}, t)
+        if not estimates:
+            return []
+        held = smoother.timestamps()
+        return self.apply({k: e for k, e in estimates.items() if keys.L(k) not in held}, t)
 
-    def commit(self, smoother, t: float) -> None:
-        """Read back, log and drop from the window every LED variable (end of stream, restart);
+    def commit(self, smoother, t: float) -> list[MapChange]:
+        """Read back and drop from the window every LED variable (end of stream, restart);
         without a smoother (it failed) the window is only dropped."""
         if smoother is None:
             self.window.clear()
-            return
-        self.apply(self.read(smoother, list(self.window)), t)
+            return []
+        return self.apply(self.read(smoother, list(self.window)), t)
+
+    def unfinished(self, t: float) -> list[MapChange]:
+        """End of stream: the LEDs still under re-estimation, as "unfinished" changes."""
+        out = []
+        for j, (before, _t0, n) in sorted(self.active.items()):
+            after = self.positions[j].copy()
+            out.append(
+                MapChange(
+                    t, j, before, after, after - before, self.sigma[j].copy(), n, "unfinished"
+                )
+            )
+        return out
 
     @property
     def leds_refined(self) -> int:
-        """Distinct LEDs that moved."""
-        return len({c.led_id for c in self.changes if np.any(c.delta != 0)})
+        """Distinct LEDs re-estimated and put back."""
+        return len({c.led_id for c in self.changes})

@@ -62,7 +62,7 @@ class TrackRun:
         return len(self.latency_s) / self.wall_s if self.wall_s > 0 else float("nan")
 
 
-_STATUS = ("init", "tracking")
+_STATUS = ("initializing", "tracking")
 
 
 def _grow(a: np.ndarray, n: int) -> np.ndarray:
@@ -164,7 +164,7 @@ def run_tracker(
             )
         tracker.last_d2 = nan
         if drec is not None:
-            state = drec.before()
+            drec.before()
         if cpu_lat is not None:
             c0 = cpu()
             t0 = clock()
@@ -187,7 +187,7 @@ def run_tracker(
         d2[n] = tracker.last_d2
         inn[n] = tracker.last_innovation
         if drec is not None:
-            drec.after(s, state)
+            drec.after(s)
         n += 1
         if observer is not None and n % observe_every == 0:
             observer(partial(n, m))

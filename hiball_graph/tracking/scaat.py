@@ -24,9 +24,18 @@ Step for a sighting at time t (eq. 2.14-2.24):
 4. gain G = P H^T S^-1 (eq. 2.19), x <- x + G dz (eq. 2.20), P <- (I - G H) P (eq. 2.21);
 5. quaternion reset: R <- R Exp(dtheta), dtheta <- 0 (eq. 2.22-2.24).
 
-LED auto-calibration (eq. 2.25-2.28, optional): the sighted LED's position d and its 3x3
-covariance P_d join the state for the step (A_d = I, Q_d ~ 0), H gains the block d h / d d, and
-d, P_d are written back afterwards. Each LED starts with P_d = diag(map sigma^2).
+LED auto-calibration (eq. 2.25-2.28, ``autocalibrate``): the sighted LED's position d and its
+3x3 covariance P_d join the state for the step (A_d = I, Q_d ~ 0), H gains the block d h / d d,
+and d, P_d are written back afterwards. Only LEDs under re-estimation take part (docs/tracking.md:
+LED health): those flagged by the LED health test (``health``; P_d released to
+``released_sigma_m``) and those whose map sigma exceeds ``suspect_sigma_m`` (P_d = their map
+sigma^2); the gate of their sightings includes P_d, so it is as wide as their uncertainty. An LED
+is committed back to the map (logged as a ``MapChange``: before, after, sigma) once its sigma is
+at most ``heal_sigma_m``; the others stay fixed. Without ``autocalibrate`` a flagged LED's
+sightings are tested and recorded but not used, until the test says it is healed.
+
+Process noise: Q(dt) is scaled by the factor lam of ``adaptive.MotionNoise``, learnt from the
+innovations (lam = 1 is the tuned q_v, q_omega; fast motion raises it, slow motion brings it back).
 
 Implementation (for speed: ~40,000 sightings/s on one core, docs/tracking.md): the state is held
 internally in the order [p, dtheta, v, omega], so that H is non-zero on the first 6 columns only
@@ -38,25 +47,33 @@ x += W (L^-1 dz), P -= W W^T (exactly symmetric); P is re-symmetrized every 16 p
 (A P A^T is symmetric only up to rounding). ``x``, ``R`` and ``covariance()`` give the state in
 the thesis's order.
 
-Initialization (§2.4.3): the thesis searches by brute force; here a burst of sightings is
-resected (``initialization``), the filter starts at the burst's first sighting with zero
-velocities and the resection covariance (blur included), then replays the burst. Lost track:
-``max_rejects`` consecutive gated sightings, a non-finite state or a gap in the stream longer
-than ``max_gap_s`` restart the initialization.
+Initialization (§2.4.3): the thesis searches by brute force; here a burst of sightings is solved
+robustly with its motion (``initialization``: consensus over the burst, constant-velocity fit);
+the filter starts at the burst's mean time with its pose, twist and covariance (the burst is not
+replayed: its information is in that start). The track is reported ``initializing`` until its
+own innovations confirm it (``adaptive.StartupCheck``), then ``tracking``. Lost track:
+``max_rejects`` consecutive rejected sightings, a non-finite state, a gap in the stream longer
+than ``max_gap_s`` or a start its innovations refuse restart the initialization. Every decision
+is visible (``decisions``): ``last_reason``, ``last_d2``, ``last_whitened`` after each
+``process``, ``events`` and (when ``keep_revisions``) ``revisions``.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from hiball_graph.geometry import quat_from_rotation
 from hiball_graph.head import HeadModel
 from hiball_graph.kernels import ViewConstants, project_one, quat_exp_mul, rot_from_quat
+from hiball_graph.tracking.adaptive import AdaptiveOptions, MotionNoise, StartupCheck
 from hiball_graph.tracking.common import CHI2_2DOF_999, LedMap, PoseEstimate, Sighting
+from hiball_graph.tracking.decisions import Reason, TrackEvent
+from hiball_graph.tracking.health import HealthOptions, LedHealth
 from hiball_graph.tracking.initialization import BurstInitializer, BurstPose
+from hiball_graph.tracking.refinement import MapChange
 
 __all__ = ["ScaatOptions", "ScaatSummary", "ScaatTracker", "scaat_A", "scaat_Q"]
 
@@ -65,6 +82,7 @@ __all__ = ["ScaatOptions", "ScaatSummary", "ScaatTracker", "scaat_A", "scaat_Q"]
 # A(dt) = [[I6, dt I6], [0, I6]].
 _PERM = np.array([0, 1, 2, 6, 7, 8, 3, 4, 5, 9, 10, 11])
 _SYMMETRIZE_EVERY = 16  # steps between explicit symmetrizations of P (rounding only)
+NAN = math.nan
 
 
 @dataclass(frozen=True)
@@ -78,11 +96,16 @@ class ScaatOptions:
     max_gap_s: float = 0.1
     burst: int = 30
     output_every: int = 4  # one PoseEstimate per this many processed sightings
-    autocalibrate: bool = False
-    led_sigma_m: float = 5e-4  # P_d start when the map has no sigma
-    initial_velocity_sigma: tuple[float, float] = (1.0, math.pi)  # m/s, rad/s
-    max_speed_mps: float = 1.0
-    max_rate_rad_s: float = math.pi
+    autocalibrate: bool = False  # re-estimate flagged and suspect LEDs (module docstring)
+    led_sigma_m: float = 5e-4  # map sigma when the map has none
+    released_sigma_m: float = 0.01  # P_d of a flagged LED when its re-estimation starts
+    suspect_sigma_m: float = 5e-4  # LEDs whose map sigma exceeds this are re-estimated
+    heal_sigma_m: float = 1.5e-4  # re-estimated LEDs go back to the map at this sigma
+    initial_velocity_sigma: tuple[float, float] = (1.0, math.pi)  # m/s, rad/s (initial_pose)
+    max_speed_mps: float = 3.0  # the burst fit's twist prior (1-sigma; not a limit)
+    max_rate_rad_s: float = 6 * math.pi
+    adaptive: AdaptiveOptions = field(default_factory=AdaptiveOptions)
+    health: HealthOptions = field(default_factory=HealthOptions)
 
     def __post_init__(self) -> None:
         if not (self.q_v > 0 and self.q_omega > 0 and self.gate_chi2 > 0):
@@ -93,8 +116,9 @@ class ScaatOptions:
 
 @dataclass(frozen=True)
 class ScaatSummary:
-    """Counts of a run: processed, accepted, gated sightings; initializations (first included);
-    sightings spent waiting for initialization; LEDs updated by auto-calibration."""
+    """Counts of a run: processed, accepted, gated (rejected) sightings; initializations (first
+    included); sightings spent waiting for initialization; LEDs re-estimated; losses; LEDs
+    flagged now and ever; the largest process-noise factor."""
 
     processed: int
     accepted: int
@@ -104,6 +128,11 @@ class ScaatSummary:
     leds_calibrated: int
     usable: bool
     message: str
+    losses: int = 0
+    leds_flagged: int = 0
+    leds_ever_flagged: int = 0
+    map_changes: int = 0
+    lam_peak: float = 1.0
 
 
 def scaat_A(dt: float) -> np.ndarray:
@@ -126,9 +155,24 @@ def scaat_Q(dt: float, q_v: float, q_omega: float) -> np.ndarray:
     return Q
 
 
+def state_covariance(R: np.ndarray, cov_X: np.ndarray, cov_V: np.ndarray) -> np.ndarray:
+    """SCAAT's internal P (12, 12) [p_W, theta, v_W, omega] from a pose covariance in the Pose3
+    tangent [theta, t_body] and a twist covariance [omega, v_W] (no cross terms)."""
+    P = np.zeros((12, 12))
+    P[0:3, 0:3] = R @ cov_X[3:, 3:] @ R.T
+    P[3:6, 3:6] = cov_X[:3, :3]
+    P[0:3, 3:6] = R @ cov_X[3:, :3]
+    P[3:6, 0:3] = P[0:3, 3:6].T
+    P[6:9, 6:9] = cov_V[3:, 3:]
+    P[9:12, 9:12] = cov_V[:3, :3]
+    P[6:9, 9:12] = cov_V[3:, :3]
+    P[9:12, 6:9] = P[6:9, 9:12].T
+    return P
+
+
 class ScaatTracker:
     """SCAAT filter; feed sightings with ``process`` (returns a PoseEstimate every
-    ``output_every`` processed sightings, None otherwise).
+    ``output_every`` processed sightings while a track is up, None otherwise).
 
     Internals, for speed (module docstring, "Implementation"): the state is held in the order
     [p, dtheta, v, omega] (``_PERM`` maps it to the thesis's), the orientation as a unit
@@ -143,35 +187,56 @@ class ScaatTracker:
         initial_pose: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> None:
         self.model = model
-        self.options = options or ScaatOptions()
+        self.options = o = options or ScaatOptions()
         self.views = ViewConstants(model)
+        self._centres = [list(map(float, c)) for c in model.view_centres]
         self.leds = leds.positions.copy()
         self._leds = self.leds.tolist()  # per-LED [x, y, z]: scalar access without numpy
-        o = self.options
         base = leds.sigma if leds.sigma is not None else np.full(self.leds.shape, o.led_sigma_m)
-        self.led_cov = np.zeros((len(self.leds), 3, 3)) if o.autocalibrate else None
-        if self.led_cov is not None:
-            self.led_cov[:, [0, 1, 2], [0, 1, 2]] = base**2
+        self.led_sigma = base.copy()
+        self.active: dict[int, list] = {}  # LED under re-estimation -> [P_d, before, t0, n]
+        self.changes: list[MapChange] = []
+        if o.autocalibrate:
+            for j in np.flatnonzero(np.max(base, axis=1) > o.suspect_sigma_m):
+                self.active[int(j)] = [np.diag(base[j] ** 2), self.leds[j].copy(), 0.0, 0]
         self.led_touched = np.zeros(len(self.leds), dtype=bool)
+        self.health = LedHealth(len(self.leds), o.health)
+        self.noise = MotionNoise(o.adaptive)
+        self.check = StartupCheck()
         self.init = BurstInitializer(
-            model, leds, o.burst, max_speed_mps=o.max_speed_mps, max_rate_rad_s=o.max_rate_rad_s
+            model,
+            self.leds,
+            o.burst,
+            max_speed_mps=o.max_speed_mps,
+            max_rate_rad_s=o.max_rate_rad_s,
+            max_gap_s=o.max_gap_s,
         )
         self._x = [0.0] * 12  # internal order [p, dtheta (always 0 between steps), v, omega]
         self._q = (1.0, 0.0, 0.0, 0.0)  # world_from_head, (w, x, y, z)
         self.P = np.eye(12)  # internal order
-        self._dt = math.nan  # dt of the cached A, A^T, Q
+        self._dt = math.nan  # dt of the cached A, A^T, Q (Q for lam = 1)
         self._A = self._AT = self._Q = None
         self._since_sym = 0
         self.t = -math.inf
         self.ok = False
         self.rejects = 0
         self.n_processed = self.n_accepted = self.n_gated = self.n_init = self.n_wait = 0
+        self.n_lost = 0
         self.since_output = 0
-        self.last_innovation = (math.nan, math.nan)
-        self.last_d2 = math.nan
-        self.status = "init"
+        self.last_innovation = (NAN, NAN)
+        self.last_d2 = NAN
+        self.last_whitened = (NAN, NAN)
+        self.last_reason: Reason | None = None
+        self.events: list[TrackEvent] = []
+        self.revisions: list[tuple[int, int, float]] = []
+        self.keep_revisions = False
+        self.status = "initializing"
         if initial_pose is not None:
-            self._start(initial_pose[0], initial_pose[1], np.diag([1e-6] * 3 + [1e-6] * 3), None)
+            R = np.asarray(initial_pose[0], dtype=float)
+            P = state_covariance(R, np.eye(6) * 1e-6, np.eye(6))
+            P[6:9, 6:9] = np.eye(3) * o.initial_velocity_sigma[0] ** 2
+            P[9:12, 9:12] = np.eye(3) * o.initial_velocity_sigma[1] ** 2
+            self._start_state(R, initial_pose[1], np.zeros(3), np.zeros(3), P, -math.inf)
 
     # -- state in the thesis's order (eq. 2.6) -----------------------------------------------
     @property
@@ -188,39 +253,62 @@ class ScaatTracker:
         """P (12, 12) in the thesis's order."""
         return self.P[np.ix_(_PERM, _PERM)]
 
+    @property
+    def map_changes(self) -> list[MapChange]:
+        """Every LED committed back to the map by the re-estimation, in time order."""
+        return self.changes
+
     # -- state handling --------------------------------------------------------------------
-    def _start(self, R, p, cov6, t0) -> None:
-        """Start at pose (R, p) with Pose3-tangent covariance cov6 ([omega, v_body])."""
-        o = self.options
-        Rm = np.array(R, dtype=float)
-        self._q = tuple(quat_from_rotation(Rm).tolist())
-        self._x = [float(p[0]), float(p[1]), float(p[2])] + [0.0] * 9
-        P = np.zeros((12, 12))
-        P[0:3, 0:3] = Rm @ cov6[3:, 3:] @ Rm.T  # body translation tangent -> W position
-        P[3:6, 3:6] = cov6[:3, :3]
-        P[0:3, 3:6] = Rm @ cov6[3:, :3]
-        P[3:6, 0:3] = P[0:3, 3:6].T
-        P[6:9, 6:9] = np.eye(3) * o.initial_velocity_sigma[0] ** 2
-        P[9:12, 9:12] = np.eye(3) * o.initial_velocity_sigma[1] ** 2
-        self.P = P
-        self.t = -math.inf if t0 is None else t0
+    def _start_state(self, R, p, v, omega, P, t0) -> None:
+        self._q = tuple(quat_from_rotation(np.asarray(R, dtype=float)).tolist())
+        self._x = [float(p[0]), float(p[1]), float(p[2]), 0.0, 0.0, 0.0]
+        self._x += [float(v[0]), float(v[1]), float(v[2])]
+        self._x += [float(omega[0]), float(omega[1]), float(omega[2])]
+        self.P = np.array(P, dtype=float)
+        self.t = t0
         self.ok = True
         self.rejects = 0
         self.n_init += 1
-        self.status = "init"
+        self.status = "initializing"
+        self.check.reset()
+        self.noise.restart()
 
-    def _lost(self) -> None:
+    def _event(self, t: float, kind: str, cause: str, led: int = -1, data=None) -> None:
+        self.events.append(TrackEvent(t, self.n_processed - 1, kind, cause, led, data or {}))
+
+    def _lost(self, t: float, cause: str) -> None:
         self.ok = False
+        self.n_lost += 1
         self.init.reset()
+        self._event(t, "lost", cause)
 
     def _initialize(self, s: Sighting) -> None:
         self.n_wait += 1
-        bp: BurstPose | None = self.init.add(s)
+        bp: BurstPose | None = self.init.add(s, self.n_processed)
+        if self.init.last_refusal:
+            self._event(s.t, "burst_refused", self.init.last_refusal)
         if bp is None:
             return
-        self._start(bp.R, bp.p, bp.covariance, bp.sightings[0].t)
-        for old in bp.sightings:
-            self._step(old, gate=False)
+        self._start_state(
+            bp.R, bp.p, bp.v, bp.omega, state_covariance(bp.R, bp.cov_X, bp.cov_V), bp.t_ref
+        )
+        self._burst_decisions(bp)
+
+    def _burst_decisions(self, bp: BurstPose) -> None:
+        """Revise the burst's sightings (used or not) and say how the track started."""
+        n_out = int((~bp.inliers).sum())
+        if self.keep_revisions:
+            for k, serial in enumerate(bp.serials):
+                r = Reason.BURST if bp.inliers[k] else Reason.BURST_OUTLIER
+                self.revisions.append((serial, int(r), float(bp.d2[k])))
+        kind = "initialized" if self.n_init == 1 else "reinitialized"
+        self._event(
+            bp.sightings[-1].t,
+            kind,
+            f"burst of {len(bp.sightings)} sightings solved with its motion: {n_out} outside "
+            f"the consensus, chi-square per dof {bp.chi2_dof:.2f}",
+            data={"outliers": n_out, "chi2_dof": bp.chi2_dof, "t_ref": bp.t_ref},
+        )
 
     # -- one filter step ------------------------------------------------------------------
     def _predict(self, dt: float) -> None:
@@ -238,7 +326,11 @@ class ScaatTracker:
             Q[i6 + 6, i6 + 6] = dt * qd
             self._dt, self._A, self._AT, self._Q = dt, A, np.ascontiguousarray(A.T), Q
         P = self._A @ self.P @ self._AT
-        P += self._Q
+        lam = self.noise.lam
+        if lam == 1.0:
+            P += self._Q
+        else:
+            P += lam * self._Q
         self._since_sym += 1
         if self._since_sym >= _SYMMETRIZE_EVERY:  # A P A^T is symmetric only up to rounding
             P += P.T
@@ -252,7 +344,25 @@ class ScaatTracker:
         # fold the predicted increment dtheta = omega dt into the quaternion at once
         self._q = quat_exp_mul(self._q, dt * x[9], dt * x[10], dt * x[11])
 
-    def _step(self, s: Sighting, gate: bool = True) -> bool:
+    def _ideal(self, s: Sighting) -> tuple[float, float]:
+        """The measured (u, v) through the head's correction tables at the LED's distance from
+        the lens at the predicted pose."""
+        if not self.model.tables:
+            return s.u, s.v
+        r = rot_from_quat(*self._q)
+        c = self._centres[s.view]
+        x, d = self._x, self._leds[s.led_id]
+        dist = math.sqrt(
+            sum(
+                (d[i] - (r[3 * i] * c[0] + r[3 * i + 1] * c[1] + r[3 * i + 2] * c[2] + x[i])) ** 2
+                for i in range(3)
+            )
+        )
+        uv = self.model.ideal_from_measured(np.array([s.view]), np.array([[s.u, s.v]]), dist)
+        return float(uv[0, 0]), float(uv[0, 1])
+
+    def _step(self, s: Sighting) -> Reason:
+        """Predict to the sighting, test it, update with it if accepted; returns its reason."""
         if self.t > -math.inf:
             dt = s.t - self.t
             if dt > 0:
@@ -264,17 +374,15 @@ class ScaatTracker:
         x = self._x
         uv, depth, Hl = project_one(self.views, view, self._q, x, self._leds[led])
         # H on internal columns 0..5 ([p, dtheta]): [J_t | J_theta], J_t = -J_p
-        u, v = s.u, s.v
-        if self.model.tables:
-            u, v = self.model.ideal_from_measured(np.array([view]), np.array([[u, v]]))[0]
+        u, v = self._ideal(s)
         du = u - uv[0]
         dv = v - uv[1]
         H = np.array(Hl).reshape(2, 6)
         PHt = self.P[:, 0:6] @ H.T  # (12, 2)
-        auto = self.led_cov is not None
-        if auto:
+        act = self.active.get(led)
+        if act is not None:
             Jd = -H[:, 0:3]
-            Pd = self.led_cov[led]
+            Pd = act[0]
             S = H @ PHt[0:6] + Jd @ Pd @ Jd.T
         else:
             S = H @ PHt[0:6]
@@ -284,20 +392,30 @@ class ScaatTracker:
         s11 += r2
         # S = L L^T (2 x 2 Cholesky); e = L^-1 dz is the whitened innovation, d2 = |e|^2
         if not (depth > 0 and s00 > 0 and math.isfinite(du) and math.isfinite(dv)):
-            return self._reject()
+            return self._reject(Reason.INVALID)
         l00 = math.sqrt(s00)
         l10 = s01 / l00
         m = s11 - l10 * l10
         if not m > 0:
-            return self._reject()
+            return self._reject(Reason.INVALID)
         l11 = math.sqrt(m)
         e0 = du / l00
         e1 = (dv - l10 * e0) / l11
         d2 = e0 * e0 + e1 * e1
         self.last_innovation = (du, dv)
         self.last_d2 = d2
-        if gate and d2 > self.options.gate_chi2:
-            return self._reject()
+        self.last_whitened = (e0, e1)
+        gated = d2 > self.options.gate_chi2
+        if act is None:
+            flagged = self.health.flagged[led]
+            verdict = self.health.observe(led, gated, e0, e1, Hl, l00, l10, l11, s.t)
+            if verdict is not None:
+                self._led_verdict(led, verdict, s.t)
+            if flagged or (verdict == "flagged" and not self.options.autocalibrate):
+                return Reason.LED_FLAGGED
+        self.noise.update(d2, s.t)
+        if gated:
+            return self._reject(Reason.GATED)
         self.rejects = 0
         # W = P H^T L^-T: gain G = W L^-1, x += W e, P -= W W^T (= G S G^T, symmetric)
         i00 = 1.0 / l00
@@ -307,51 +425,114 @@ class ScaatTracker:
         dx = (W @ (e0, e1)).tolist()
         P = self.P
         P -= W @ W.T
-        if auto:
+        if act is not None:
             PdH = Pd @ Jd.T  # (3, 2)
             Si = np.linalg.inv(np.array([[s00, s01], [s01, s11]]))
             Gd = PdH @ Si
             d_new = self.leds[led] + Gd @ np.array([du, dv])
             self.leds[led] = d_new
             self._leds[led] = d_new.tolist()
-            self.led_cov[led] = Pd - Gd @ PdH.T
+            act[0] = Pd - Gd @ PdH.T
+            act[3] += 1
             self.led_touched[led] = True
+            self._maybe_commit(led, s.t)
         for k in range(12):
             x[k] += dx[k]
         # quaternion reset (eq. 2.22-2.24)
         self._q = quat_exp_mul(self._q, x[3], x[4], x[5])
         x[3] = x[4] = x[5] = 0.0
         self.n_accepted += 1
-        return True
+        return Reason.ACCEPTED
 
-    def _reject(self) -> bool:
+    def _reject(self, reason: Reason) -> Reason:
         self.n_gated += 1
         self.rejects += 1
-        return False
+        return reason
+
+    # -- LED health and re-estimation -----------------------------------------------------
+    def _led_verdict(self, led: int, verdict: str, t: float) -> None:
+        ev = self.health.evidence(led)
+        if verdict == "healed":
+            self._event(
+                t, "led_healed", f"LED {led}: its sightings fit again (T {ev['T']:.1f})", led, ev
+            )
+            return
+        d = np.array(ev.get("displacement_m", [NAN] * 3)) * 1e3
+        text = (
+            f"LED {led}: {ev.get('record_rejected', 0)} of its last "
+            f"{ev.get('record_sightings', 0)} sightings rejected, consistent displacement test "
+            f"T {ev['T']:.1f} > {ev['flag_chi2']:g} (3 dof); displacement about "
+            f"({d[0]:.2f}, {d[1]:.2f}, {d[2]:.2f}) mm"
+        )
+        if self.options.autocalibrate:
+            o = self.options
+            self.active[led] = [np.eye(3) * o.released_sigma_m**2, self.leds[led].copy(), t, 0]
+            text += f"; re-estimating it (prior released to {o.released_sigma_m * 1e3:g} mm)"
+        self._event(t, "led_flagged", text, led, ev)
+
+    def _maybe_commit(self, led: int, t: float) -> None:
+        """A re-estimated LED whose sigma is at most heal_sigma_m goes back to the map."""
+        act = self.active[led]
+        sig = np.sqrt(np.maximum(np.diag(act[0]), 0.0))
+        if act[3] < 10 or sig.max() > self.options.heal_sigma_m:
+            return
+        before = act[1]
+        after = self.leds[led].copy()
+        self.changes.append(MapChange(t, led, before, after, after - before, sig, act[3]))
+        self.led_sigma[led] = sig
+        del self.active[led]
+        self.health.flagged[led] = False
+        self.health.reset(led)
+        self._event(
+            t,
+            "led_reestimated",
+            f"LED {led} re-estimated from {act[3]} sightings: moved "
+            f"{np.linalg.norm(after - before) * 1e3:.2f} mm, sigma "
+            f"({sig[0] * 1e3:.3f}, {sig[1] * 1e3:.3f}, {sig[2] * 1e3:.3f}) mm",
+            led,
+            {"before": before.tolist(), "after": after.tolist(), "sigma": sig.tolist()},
+        )
 
     # -- public ---------------------------------------------------------------------------
     def process(self, s: Sighting) -> PoseEstimate | None:
         """Consume one sighting (in time order)."""
         self.n_processed += 1
         o = self.options
+        self.last_d2 = NAN
+        self.last_whitened = (NAN, NAN)
         if self.ok and self.t > -math.inf and s.t - self.t > o.max_gap_s:
-            self._lost()
-        if not self.ok:
+            self._lost(s.t, f"gap in the stream of {s.t - self.t:.3f} s (over {o.max_gap_s:g} s)")
+            self.last_reason = Reason.GAP
             self._initialize(s)
-            if not self.ok:
-                return None
-        else:
-            self._step(s)
-            if self.rejects >= o.max_rejects or not math.isfinite(sum(self._x)):
-                self._lost()
+            return None
+        if not self.ok:
+            self.last_reason = Reason.WAITING
+            self._initialize(s)
+            return None
+        reason = self._step(s)
+        self.last_reason = reason
+        if self.rejects >= o.max_rejects:
+            self.last_reason = Reason.LOST
+            self._lost(s.t, f"{o.max_rejects} consecutive sightings rejected")
+            return None
+        if not math.isfinite(sum(self._x)):
+            self.last_reason = Reason.LOST
+            self._lost(s.t, "non-finite state")
+            return None
+        if self.status != "tracking" and reason != Reason.LED_FLAGGED and reason != Reason.INVALID:
+            verdict = self.check.add(self.last_d2, reason == Reason.GATED)
+            if verdict == "confirmed":
+                self.status = "tracking"
+                self._event(s.t, "confirmed", "start-up confirmed: " + self.check.summary())
+            elif verdict == "refused":
+                self.last_reason = Reason.LOST
+                self._lost(s.t, "start-up not confirmed: " + self.check.summary())
                 return None
         self.since_output += 1
         if self.since_output < o.output_every:
             return None
         self.since_output = 0
-        est = self.estimate()
-        self.status = "tracking"
-        return est
+        return self.estimate()
 
     def estimate(self) -> PoseEstimate:
         """Current state as a PoseEstimate (at the latest sighting's time)."""
@@ -372,16 +553,27 @@ class ScaatTracker:
     def tracking(self) -> bool:
         return self.ok
 
+    def finish(self) -> None:
+        """End of stream: the LEDs still under re-estimation are logged as "unfinished"."""
+        for j, (Pd, before, _t0, n) in sorted(self.active.items()):
+            after = self.leds[j].copy()
+            sig = np.sqrt(np.maximum(np.diag(Pd), 0.0))
+            self.changes.append(
+                MapChange(self.t, j, before, after, after - before, sig, n, "unfinished")
+            )
+
     def refined_map(self) -> LedMap:
-        """The LED map after auto-calibration (the input map if it is off)."""
-        sig = None
-        if self.led_cov is not None:
-            sig = np.sqrt(np.maximum(np.diagonal(self.led_cov, axis1=1, axis2=2), 1e-30))
+        """The LED map with the re-estimated LEDs (those still under way at their current
+        estimate and sigma); the input map if nothing was re-estimated."""
+        sig = self.led_sigma.copy()
+        for j, act in self.active.items():
+            sig[j] = np.sqrt(np.maximum(np.diag(act[0]), 1e-30))
         return LedMap(self.leds.copy(), sig)
 
     def summary(self) -> ScaatSummary:
         usable = self.n_accepted > 0 and self.ok
         msg = "" if usable else ("never initialized" if self.n_init == 0 else "track lost at end")
+        flags = self.health.counts()
         return ScaatSummary(
             self.n_processed,
             self.n_accepted,
@@ -391,4 +583,9 @@ class ScaatTracker:
             int(self.led_touched.sum()),
             usable,
             msg,
+            self.n_lost,
+            int(flags["flagged"].sum()),
+            int((flags["times_flagged"] > 0).sum()),
+            len(self.changes),
+            self.noise.lam_peak,
         )

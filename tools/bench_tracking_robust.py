@@ -1,0 +1,276 @@
+"""Robustness benchmark of both trackers: start-up with reflections, agile motion, hand-held
+motion, moved LEDs (with and without map refinement).
+
+    taskset -c 0 .venv/bin/python tools/bench_tracking_robust.py --case startup --seeds 101-120
+    taskset -c 0 .venv/bin/python tools/bench_tracking_robust.py --case agile --seeds 201-204
+    ... --case handheld | moved | moved-refine   [--generator sinusoid|jerk] [--duration S]
+
+Streams come from ``simulate.trajectory`` with conditions the trackers were not tuned on: pick
+report seeds apart from the tuning seeds (docs/tracking.md names both), and ``--generator jerk``
+uses the second, differently built motion generator (``simulate.jerk_motion``) so the figures do
+not depend on the simulator the process noise was tuned on. Every case runs SCAAT and iSAM2 on
+the same stream, in this process, one after the other (CPU = thread time; the machine may be
+shared: compare the two columns of one run, not runs).
+
+Figures (position errors in W against the truth; "sigma" the tracker's reported 1-sigma per axis):
+- ``startup`` (3 % reflections, 2 of them in the first burst; ``--duration`` 3 s): per seed the
+  time the track is declared tracking, the worst error norm within 1 s of it (target <= 1 mm),
+  and the number of estimates declared tracking whose error norm exceeds 3 times the norm of the
+  reported sigma (target: none);
+- ``agile`` (2.5 m/s, 5 pi rad/s) and ``handheld`` (1 m/s, pi rad/s): losses, RMS and max
+  position error after 0.5 s, orientation RMS, the share of estimates with
+  sum_k (e_k / sigma_k)^2 <= 9 (inside the 3-sigma ellipsoid of the diagonal covariance: 97.1 %
+  for an honest Gaussian; target 95-99.5 %) and per axis |e_k| <= 3 sigma_k (99.73 %);
+- ``moved`` / ``moved-refine`` (20 LEDs moved 5 mm after the map was made): per moved LED the
+  delay from its first sighting to its flag (target <= 10 s), the other LEDs flagged (target:
+  none); with refinement (``moved-refine``) the distance of each moved LED from its new place at
+  the end (target <= 0.5 mm within 60 s) and the CPU throughput (target >= 2,000 sightings/s).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+
+import numpy as np
+
+CASES = ("startup", "agile", "handheld", "moved", "moved-refine")
+
+
+def _seeds(text: str) -> list[int]:
+    out = []
+    for part in text.split(","):
+        a, _, b = part.partition("-")
+        out += list(range(int(a), int(b) + 1)) if b else [int(a)]
+    return out
+
+
+def case_options(case: str, seed: int, duration: float, generator: str):
+    from hiball_graph.simulate.trajectory import TrajectoryOptions
+
+    motion = "jerk" if generator == "jerk" else "handheld"
+    kw: dict = {"duration_s": duration, "seed": seed}
+    if case == "startup":
+        kw.update(reflections=0.03, reflections_first_burst=2)
+    elif case == "agile":
+        kw.update(max_speed_mps=2.5 / 0.98, max_rate_rad_s=5 * math.pi / 0.98)
+        motion = "jerk" if generator == "jerk" else "agile"
+    elif case in ("moved", "moved-refine"):
+        kw.update(moved_leds=20, moved_displacement_m=0.005)
+    return TrajectoryOptions(motion=motion, **kw)
+
+
+def run_case(case: str, seed: int, duration: float, generator: str, methods: list[str]) -> dict:
+    from hiball_graph.simulate.trajectory import simulate_trajectory
+    from hiball_graph.tracking.common import LedMap, iter_sightings
+    from hiball_graph.tracking.evaluate import TruthTrajectory
+    from hiball_graph.tracking.pipeline import make_tracker
+    from hiball_graph.tracking.runner import run_tracker
+
+    sim = simulate_trajectory(case_options(case, seed, duration, generator))
+    R, p, v, w = sim.truth_samples()
+    truth = TruthTrajectory(sim.truth_t, R, p, v)
+    leds = LedMap(_ref_map(sim), _ref_sigma(sim))
+    s = sim.stream
+    out = {
+        "seed": seed,
+        "sightings": len(s),
+        "peak_speed_mps": float(np.linalg.norm(v, axis=1).max()),
+        "peak_rate_rad_s": float(np.linalg.norm(w, axis=1).max()),
+        "reflections": int(np.sum(sim.reflected)),
+        "reflections_first_30": int(np.sum(sim.reflected[:30])),
+    }
+    for method in methods:
+        opts = {"refine_map": True} if case == "moved-refine" else {}
+        tracker = make_tracker(method, sim.head_model, leds, **opts)
+        c0 = time.thread_time()
+        run = run_tracker(
+            tracker, iter_sightings(s.t, s.led_id, s.view, s.uv, s.sigma), total=len(s)
+        )
+        cpu = time.thread_time() - c0
+        r = {"cpu_s": cpu, "cpu_sightings_per_s": len(s) / cpu if cpu > 0 else float("nan")}
+        r.update(_pose_figures(run, truth))
+        summ = tracker.summary()
+        r["initializations"] = summ.initializations
+        r["losses"] = int(getattr(summ, "losses", max(summ.initializations - 1, 0)))
+        if case in ("moved", "moved-refine"):
+            r.update(_led_figures(tracker, sim, case == "moved-refine"))
+        out[method] = r
+    return out
+
+
+def _ref_map(sim):
+    return (
+        getattr(sim, "reference_map", None) if hasattr(sim, "reference_map") else sim.calibrated_map
+    )
+
+
+def _ref_sigma(sim):
+    return (
+        getattr(sim, "reference_sigma", None)
+        if hasattr(sim, "reference_sigma")
+        else sim.calibrated_sigma
+    )
+
+
+def _pose_figures(run, truth) -> dict:
+    """Errors of the estimates against the truth (module docstring)."""
+    inside = (run.t >= truth.t[0]) & (run.t <= truth.t[-1])
+    t, P, sig = run.t[inside], run.p[inside], run.sigma_p[inside]
+    st = run.status[inside]
+    Rt, pt = truth.at(t)
+    from hiball_graph.geometry import angle_between_rotations
+
+    e = P - pt
+    en = np.linalg.norm(e, axis=1)
+    er = angle_between_rotations(Rt, run.R[inside])
+    trk = st == "tracking"
+    out: dict = {"estimates": int(len(t)), "estimates_tracking": int(trk.sum())}
+    if trk.any():
+        t0 = t[trk][0]
+        first = trk & (t <= t0 + 1.0)
+        out["t_declared_s"] = float(t0)
+        out["startup_max_err_mm"] = float(en[first].max() * 1e3)
+        out["startup_err_at_declared_mm"] = float(en[trk][0] * 1e3)
+        sn = np.linalg.norm(sig, axis=1)
+        out["over_3sigma_norm"] = int(np.sum(trk & (en > 3 * sn)))
+    late = trk & (t >= t[0] + 0.5) if len(t) else trk
+    if late.any():
+        z2 = np.sum((e[late] / sig[late]) ** 2, axis=1)
+        out.update(
+            rms_pos_mm=float(np.sqrt(np.mean(en[late] ** 2)) * 1e3),
+            max_pos_mm=float(en[late].max() * 1e3),
+            rms_rot_deg=float(np.degrees(np.sqrt(np.mean(er[late] ** 2)))),
+            inside_3sigma_3d=float(np.mean(z2 <= 9.0)),
+            inside_3sigma_axis=float(np.mean(np.abs(e[late]) <= 3 * sig[late])),
+            n_late=int(late.sum()),
+        )
+    # time without an estimate (lost / initializing), beyond 20 ms gaps between estimates
+    gaps = np.diff(np.concatenate([[truth.t[0]], run.t, [truth.t[-1]]]))
+    out["no_output_s"] = float(np.sum(gaps[gaps > 0.02]))
+    return out
+
+
+def _led_figures(tracker, sim, refine: bool) -> dict:
+    """Flag delays of the moved LEDs, false flags, and (refine) their final distance."""
+    health = getattr(tracker, "health", None)
+    s = sim.stream
+    moved = [int(j) for j in sim.moved_leds]
+    out: dict = {"moved": len(moved)}
+    if health is None:
+        out["flagging"] = "tracker has no LED health"
+        return out
+    flags = health.first_flag_times()  # {led: t}
+    first_seen = {}
+    for j in moved:
+        k = np.flatnonzero(s.led_id == j)
+        first_seen[j] = float(s.t[k[0]]) if len(k) else math.nan
+    delays = [flags[j] - first_seen[j] for j in moved if j in flags]
+    out["moved_flagged"] = len(delays)
+    out["moved_not_sighted"] = int(sum(math.isnan(first_seen[j]) for j in moved))
+    out["flag_delay_max_s"] = float(max(delays)) if delays else math.nan
+    out["flag_delay_median_s"] = float(np.median(delays)) if delays else math.nan
+    out["false_flags"] = int(len([j for j in flags if j not in moved]))
+    if refine:
+        ref = tracker.refined_map()
+        d = np.linalg.norm(ref.positions[moved] - sim.leds_true[moved], axis=1)
+        out["moved_final_err_mm"] = [float(x * 1e3) for x in d]
+        out["moved_final_err_max_mm"] = float(d.max() * 1e3)
+        others = np.setdiff1d(np.arange(len(sim.leds_true)), moved)
+        dm = np.linalg.norm(ref.positions[others] - _ref_map(sim)[others], axis=1)
+        out["others_moved_max_mm"] = float(dm.max() * 1e3)
+    return out
+
+
+def _print(case: str, rows: list[dict], methods: list[str]) -> None:
+    keys = {
+        "startup": [
+            "t_declared_s",
+            "startup_err_at_declared_mm",
+            "startup_max_err_mm",
+            "over_3sigma_norm",
+            "losses",
+        ],
+        "agile": [
+            "losses",
+            "no_output_s",
+            "rms_pos_mm",
+            "max_pos_mm",
+            "rms_rot_deg",
+            "inside_3sigma_3d",
+            "inside_3sigma_axis",
+            "cpu_sightings_per_s",
+        ],
+        "moved": ["moved_flagged", "flag_delay_max_s", "false_flags", "rms_pos_mm", "losses"],
+        "moved-refine": [
+            "moved_flagged",
+            "flag_delay_max_s",
+            "false_flags",
+            "moved_final_err_max_mm",
+            "others_moved_max_mm",
+            "rms_pos_mm",
+            "cpu_sightings_per_s",
+        ],
+    }.get(case)
+    if keys is None:
+        keys = ["losses", "rms_pos_mm", "max_pos_mm", "rms_rot_deg", "inside_3sigma_3d"]
+        keys.append("cpu_sightings_per_s")
+    w = 12
+    print(f"\ncase {case}: one row per seed; columns per method ({' | '.join(methods)})")
+    print(f"{'seed':>5s} " + " ".join(f"{k[:w]:>{w}s}" * 1 for k in keys for _ in methods))
+    for r in rows:
+        cells = []
+        for k in keys:
+            for m in methods:
+                x = r.get(m, {}).get(k, float("nan"))
+                cells.append(f"{x:>{w}.4g}" if isinstance(x, (int, float)) else f"{x!s:>{w}s}")
+        print(f"{r['seed']:>5d} " + " ".join(cells))
+    for m in methods:
+        vals = {
+            k: [r[m].get(k) for r in rows if isinstance(r[m].get(k), (int, float))] for k in keys
+        }
+        agg = ", ".join(
+            f"{k} {('max' if k.startswith(('max', 'startup', 'over', 'flag', 'false', 'moved_final', 'others', 'losses', 'no_output')) else 'mean')} "
+            f"{(max(v) if k.startswith(('max', 'startup', 'over', 'flag', 'false', 'moved_final', 'others', 'losses', 'no_output')) else float(np.mean(v))):.4g}"
+            for k, v in vals.items()
+            if v
+        )
+        print(f"  {m}: {agg}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--case", choices=CASES, required=True)
+    ap.add_argument("--seeds", default="101-104", help="e.g. 101-120 or 1,3,5")
+    ap.add_argument("--duration", type=float, help="s (default: startup 3, moved 60, else 30)")
+    ap.add_argument("--generator", choices=("sinusoid", "jerk"), default="sinusoid")
+    ap.add_argument("--methods", default="scaat,isam2")
+    ap.add_argument("--json", help="write the figures to this JSON file")
+    args = ap.parse_args(argv)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    duration = args.duration or {"startup": 3.0, "moved": 60.0, "moved-refine": 60.0}.get(
+        args.case, 30.0
+    )
+    methods = args.methods.split(",")
+    print(
+        f"case {args.case}, generator {args.generator}, {duration:g} s, seeds {args.seeds}, pid "
+        f"{os.getpid()} on CPUs {sorted(os.sched_getaffinity(0))}",
+        flush=True,
+    )
+    rows = []
+    for seed in _seeds(args.seeds):
+        rows.append(run_case(args.case, seed, duration, args.generator, methods))
+        print(f"  seed {seed} done", file=sys.stderr, flush=True)
+    _print(args.case, rows, methods)
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(rows, fh, indent=1, default=float)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
