@@ -85,7 +85,9 @@ def run_case(case: str, seed: int, duration: float, generator: str, methods: lis
         "reflections_first_30": int(np.sum(sim.reflected[:30])),
     }
     for method in methods:
-        opts = {"refine_map": True} if case == "moved-refine" else {}
+        opts = {}
+        if case == "moved-refine":
+            opts = {"refine_map": True} if method == "isam2" else {"autocalibrate": True}
         tracker = make_tracker(method, sim.head_model, leds, **opts)
         c0 = time.thread_time()
         run = run_tracker(

@@ -87,8 +87,9 @@ def tracker_options(
     relinearize: bool = False,
     autocalibrate: bool = False,
 ) -> dict:
-    """The options of ``make_tracker(method, ...)`` from the command's settings; ValueError for
-    an option the method does not have (``refine_map``: iSAM2; ``autocalibrate``: SCAAT)."""
+    """The options of ``make_tracker(method, ...)`` from the command's settings. The map
+    refinement (re-estimation of flagged and suspect LEDs) is ``refine_map`` for iSAM2 and
+    ``autocalibrate`` for SCAAT; either flag turns it on for either method."""
     opts: dict = {"q_v": q_v, "q_omega": q_omega}
     if method == "isam2":
         opts.update(sightings_per_state=sightings_per_state, lag_s=lag_s)
@@ -97,9 +98,7 @@ def tracker_options(
         if relinearize:
             opts.update(relinearize=True)
     else:
-        if refine_map:
-            raise ValueError("--refine-map is an iSAM2 option (SCAAT has --autocalibrate)")
-        if autocalibrate:
+        if refine_map or autocalibrate:  # SCAAT's form of the map refinement
             opts.update(autocalibrate=True)
     return opts
 
