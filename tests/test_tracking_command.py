@@ -46,19 +46,29 @@ def test_track_command_writes_poses_summary_plots_and_rrd(tmp_path):
             assert (out / name).stat().st_size > 1000
 
 
-def test_track_command_refine_map_writes_the_change_log(tmp_path, capsys):
+def test_track_command_refine_map_writes_the_change_log(tmp_path):
+    """Both methods: an LED with a large map sigma is re-estimated; its change is logged and the
+    refined map written; per-LED counts and per-sighting decisions are written."""
+    from hiball_graph.dataset import write_ceiling_csv
+
     sim = simulate_trajectory(TrajectoryOptions(duration_s=0.6, seed=22))
-    meas, _truth = write_trajectory_datasets(sim, tmp_path / "sim")
-    out = tmp_path / "track_refine"
-    args = ["track", str(tmp_path / "sim"), "--ceiling", str(meas / "ceiling.csv"), "-o", str(out)]
-    assert main([*args, "--refine-map", "--no-rrd"]) == 0
-    lines = (out / "map_changes.csv").read_text().splitlines()
-    assert lines[0].startswith("t,led_id,x_before") and len(lines) > 10
-    row = lines[1].split(",")
-    assert 0 <= int(row[1]) < len(sim.calibrated_map) and int(row[-1]) >= 1
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["map_refinement"]["changes"] == len(lines) - 1
-    assert (out / "ceiling_refined.csv").stat().st_size > 1000
-    # SCAAT has its own auto-calibration: the iSAM2 option is refused there
-    rc = main([*args[:-2], "--method", "scaat", "--refine-map", "-o", str(tmp_path / "x")])
-    assert rc != 0 and "iSAM2 option" in capsys.readouterr().err
+    _meas, _truth = write_trajectory_datasets(sim, tmp_path / "sim")
+    pos, sig = sim.calibrated_map.copy(), sim.calibrated_sigma.copy()
+    j = int(np.bincount(sim.stream.led_id).argmax())
+    pos[j, 0] += 0.002
+    sig[j] = 0.002
+    write_ceiling_csv(tmp_path / "map.csv", np.arange(len(pos)), pos, sig)
+    for method in ("isam2", "scaat"):
+        out = tmp_path / f"track_refine_{method}"
+        args = ["track", str(tmp_path / "sim"), "--ceiling", str(tmp_path / "map.csv")]
+        assert main([*args, "--method", method, "-o", str(out), "--refine-map", "--no-rrd"]) == 0
+        lines = (out / "map_changes.csv").read_text().splitlines()
+        assert lines[0].startswith("t,led_id,x_before") and lines[0].endswith("n_sightings,kind")
+        assert len(lines) == 2 and int(lines[1].split(",")[1]) == j
+        assert lines[1].split(",")[-1] in ("reestimated", "unfinished")
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["map_refinement"]["changes"] == 1
+        assert (out / "ceiling_refined.csv").stat().st_size > 1000
+        leds = (out / "leds.csv").read_text().splitlines()
+        assert len(leds) == 1 + len(pos) and leds[0].startswith("led_id,sightings,tested")
+        assert int(leds[1 + j].split(",")[1]) == int(np.sum(sim.stream.led_id == j))

@@ -87,7 +87,7 @@ def test_isam2_second_gate_test_keeps_outliers_out():
         n = len(tr.late)
         orig(*a)
         for late in tr.late[n:]:
-            back.extend(x.t for x in late[0])
+            back.extend(x[0].t for x in late[0])
 
     tr._regate = spy
     run_tracker(tr, iter_sightings(s.t, s.led_id, s.view, uv, s.sigma), total=len(s))

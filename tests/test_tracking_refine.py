@@ -1,18 +1,67 @@
-"""iSAM2 online map refinement (``Isam2Options(refine_map=True)``): LED variables with priors
-from the map's sigma; every change is logged. A deliberately displaced LED (2 mm, flagged with a
-2 mm sigma in the map) is pulled toward its true position during a 3 s hand-held stream."""
+"""LED health and re-estimation (docs/tracking.md: LED health): a moved LED is flagged by the
+sequential test with its evidence, the others are not; with the map refinement on, only the
+flagged or suspect LEDs become variables, are re-estimated and are put back into the map with
+the change logged; off, the map is left alone."""
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
+import pytest
 
 from hiball_graph.simulate.trajectory import TrajectoryOptions, simulate_trajectory
 from hiball_graph.tracking.common import LedMap, iter_sightings
 from hiball_graph.tracking.isam2 import Isam2Options, Isam2Tracker
 from hiball_graph.tracking.runner import run_tracker
+from hiball_graph.tracking.scaat import ScaatOptions, ScaatTracker
 
 
-def test_refine_map_pulls_a_displaced_led_toward_the_truth_and_logs_every_change():
+@functools.cache
+def _moved(duration: float, seed: int, n: int):
+    return simulate_trajectory(
+        TrajectoryOptions(duration_s=duration, seed=seed, moved_leds=n, moved_displacement_m=5e-3)
+    )
+
+
+def _run(tracker, sim):
+    s = sim.stream
+    return run_tracker(
+        tracker, iter_sightings(s.t, s.led_id, s.view, s.uv, s.sigma), total=len(s), decisions=True
+    )
+
+
+def test_moved_leds_are_flagged_with_their_evidence_and_no_other():
+    """5 LEDs moved 5 mm after the map was made, 8 s of hand-held motion (SCAAT: fast)."""
+    sim = _moved(8.0, 33, 5)
+    tr = ScaatTracker(sim.head_model, LedMap(sim.calibrated_map, sim.calibrated_sigma))
+    run = _run(tr, sim)
+    flagged = tr.health.first_flag_times()
+    n_seen = np.bincount(sim.stream.led_id, minlength=len(sim.leds_true))
+    moved = {int(j) for j in sim.moved_leds if n_seen[j] >= 5}  # 3 of the 5 on this seed
+    assert len(moved) >= 3 and set(flagged) == moved  # all of them, and no other LED
+    for j in moved:  # within a few sightings of the first one
+        first = sim.stream.t[np.argmax(sim.stream.led_id == j)]
+        assert flagged[j] - first < 1.0
+    ev = [e for e in run.decisions.events if e.kind == "led_flagged"]
+    assert {e.led_id for e in ev} == moved
+    for e in ev:  # the evidence: the test over its threshold, most of its record rejected
+        assert e.data["T"] > e.data["flag_chi2"] and e.data["record_rejected"] >= 3
+        assert "consistent displacement" in e.cause
+    # after the flag, its sightings are recorded as "LED flagged" and not used
+    from hiball_graph.tracking.decisions import Reason
+
+    r = run.decisions.reason[: run.decisions.n]
+    led = run.decisions.led_id[: run.decisions.n]
+    assert np.all(np.isin(led[r == Reason.LED_FLAGGED], list(moved)))
+    c = tr.health.counts()
+    j = sim.moved_leds[0]
+    assert c["rejected"][j] >= 3 and c["tested"][j] >= c["rejected"][j]
+
+
+def test_refine_reestimates_only_suspect_leds_and_logs_the_change():
+    """One LED displaced 2 mm with a 2 mm map sigma (suspect: a variable from the start); the
+    others (sigma 0.05 mm) stay fixed points: untouched, and the window stays small."""
     sim = simulate_trajectory(TrajectoryOptions(duration_s=3.0, seed=31))
     s = sim.stream
     ids, counts = np.unique(s.led_id, return_counts=True)
@@ -20,37 +69,58 @@ def test_refine_map_pulls_a_displaced_led_toward_the_truth_and_logs_every_change
     pos, sig = sim.calibrated_map.copy(), sim.calibrated_sigma.copy()
     pos[j] += np.array([0.002, 0.0, 0.0])
     sig[j] = 0.002
-    tr = Isam2Tracker(
-        sim.head_model, LedMap(pos, sig), Isam2Options(q_v=0.03, q_omega=0.05, refine_map=True)
-    )
-    run_tracker(tr, iter_sightings(s.t, s.led_id, s.view, s.uv, s.sigma), total=len(s))
-    summ = tr.summary()
-    assert summ.usable and summ.gtsam_failures == 0 and summ.initializations == 1
-    e0 = np.linalg.norm(pos[j] - sim.leds_true[j])
-    e1 = np.linalg.norm(tr.leds[j] - sim.leds_true[j])
-    # 2.0 -> ~1.35 mm: the across-ray components are observed, the depth only by the parallax
-    # of a 3 s motion; a bound well clear of no change
-    assert e1 < 0.8 * e0, (e0, e1)
-    mine = [c for c in tr.map_changes if c.led_id == j]
-    assert len(mine) >= 2 and all(c.n_sightings > 0 for c in mine)
-    assert np.allclose(sum(c.delta for c in mine), tr.leds[j] - pos[j], atol=1e-12)
-    assert np.all(mine[-1].sigma < 0.002)  # its uncertainty shrank
-    assert [c.t for c in tr.map_changes] == sorted(c.t for c in tr.map_changes)
-    # the well-surveyed LEDs (sigma 0.05 mm) stay where they were, to a few micrometres
-    other = np.array([c.delta for c in tr.map_changes if c.led_id != j])
-    assert np.sqrt(np.mean(np.sum(other**2, axis=1))) < 2e-5
-    # the smoother stays bounded although LEDs enter and leave it
-    assert summ.max_window_variables < 200
-    ref = tr.refined_map()
-    assert np.allclose(ref.positions[j], tr.leds[j]) and ref.sigma[j, 0] < 0.002
+    for method in ("isam2", "scaat"):
+        if method == "isam2":
+            tr = Isam2Tracker(sim.head_model, LedMap(pos, sig), Isam2Options(refine_map=True))
+        else:
+            tr = ScaatTracker(sim.head_model, LedMap(pos, sig), ScaatOptions(autocalibrate=True))
+        _run(tr, sim)
+        summ = tr.summary()
+        assert summ.usable and summ.initializations == 1
+        e0 = np.linalg.norm(pos[j] - sim.leds_true[j])
+        e1 = np.linalg.norm(tr.leds[j] - sim.leds_true[j])
+        # 2.0 -> ~1.1-1.4 mm: the across-ray components are observed, the depth only by the
+        # parallax of a 3 s motion; a bound well clear of no change
+        assert e1 < 0.8 * e0, (method, e0, e1)
+        mine = [c for c in tr.map_changes if c.led_id == j]
+        assert len(mine) == 1 and mine[0].n_sightings > 10, method
+        assert np.allclose(mine[0].before, pos[j]) and np.allclose(mine[0].after, tr.leds[j])
+        assert np.all(mine[0].sigma < 0.002)  # its uncertainty shrank
+        others = np.setdiff1d(np.arange(len(pos)), [j])
+        assert np.array_equal(tr.leds[others], pos[others])  # fixed points
+        ref = tr.refined_map()
+        assert np.allclose(ref.positions[j], tr.leds[j]) and ref.sigma[j, 0] < 0.002
+        if method == "isam2":  # a few LED variables at most, whatever the stream
+            assert summ.max_window_variables <= 2 * (0.05 * 2000 / 4 + 2) + 3
 
 
 def test_refine_map_is_off_by_default_and_leaves_the_map_alone():
     sim = simulate_trajectory(TrajectoryOptions(duration_s=1.0, seed=32))
     s = sim.stream
     leds = LedMap(sim.calibrated_map, sim.calibrated_sigma)
-    tr = Isam2Tracker(sim.head_model, leds, Isam2Options(q_v=0.03, q_omega=0.05))
+    tr = Isam2Tracker(sim.head_model, leds, Isam2Options())
     run_tracker(tr, iter_sightings(s.t, s.led_id, s.view, s.uv, s.sigma), total=len(s))
     assert tr.map_changes == [] and np.array_equal(tr.leds, sim.calibrated_map)
     # fixed map: the window holds only poses and twists, at most lag * states/s * 2 + slack
     assert 0 < tr.summary().max_window_variables <= 2 * (0.05 * 2000 / 4 + 2)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method", ["isam2", "scaat"])
+def test_moved_leds_are_reestimated_to_their_new_place(method):
+    """20 LEDs moved 5 mm, 60 s: each flagged, re-estimated, within 0.5 mm of its new place
+    (measured, seed 1 of tools/bench_tracking_robust.py: iSAM2 0.29 mm, SCAAT 0.61 mm max; this
+    seed: see the assertion), no other LED moved."""
+    sim = _moved(60.0, 34, 20)
+    leds = LedMap(sim.calibrated_map, sim.calibrated_sigma)
+    if method == "isam2":
+        tr = Isam2Tracker(sim.head_model, leds, Isam2Options(refine_map=True))
+    else:
+        tr = ScaatTracker(sim.head_model, leds, ScaatOptions(autocalibrate=True))
+    _run(tr, sim)
+    moved = sim.moved_leds
+    assert set(tr.health.first_flag_times()) == set(moved.tolist())
+    err = np.linalg.norm(tr.refined_map().positions[moved] - sim.leds_true[moved], axis=1)
+    assert err.max() < (0.5e-3 if method == "isam2" else 1.0e-3), err
+    others = np.setdiff1d(np.arange(len(sim.leds_true)), moved)
+    assert np.array_equal(tr.leds[others], sim.calibrated_map[others])

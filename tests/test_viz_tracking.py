@@ -34,13 +34,24 @@ def test_track_review(occluded, method, tmp_path):
     out = tmp_path / "t"
     argv = ["track", str(root / "sim"), "--ceiling", str(meas / "ceiling.csv"), "-o", str(out)]
     assert main([*argv, "--method", method, "-q"]) == 0
-    dec = json.loads((out / "summary.json").read_text())["decisions"]
-    kinds = [e["kind"] for e in dec["events"]]
-    assert kinds == ["initialized", "lost", "reinitialized"]
-    lost = dec["events"][1]
+    summary = json.loads((out / "summary.json").read_text())
+    dec = summary["decisions"]
+    kinds = [e["kind"] for e in dec["events"] if e["kind"] != "burst_refused"]
+    assert kinds == ["initialized", "confirmed", "lost", "reinitialized", "confirmed"]
+    lost = next(e for e in dec["events"] if e["kind"] == "lost")
     assert "gap" in lost["cause"] and 0.69 < lost["t"] < 0.75
-    assert dec["waiting"] > 0 and dec["burst"] == 2  # two bursts, their sightings untested
-    tested = dec["accepted"] + dec["gated"] + dec["invalid"] + dec["lost"]
+    # two bursts of 30: each of their sightings used or refused by the burst's consensus
+    assert dec["burst"] + dec["burst_outlier"] == 60  # (the gap sighting starts the 2nd)
+    tested = sum(dec[k] for k in ("burst", "accepted", "gated", "invalid", "lost"))
+    tested += dec["burst_outlier"] + dec["led_flagged"] + dec["reaccepted"]
+    diag = summary["diagnosis"]
+    assert diag["losses"] == 1 and not diag["map_does_not_fit"]
+    assert len(diag["no_track_periods_s"]) == 2 and 0.2 < diag["no_track_s"] < 0.3
+    rows_csv = (out / "decisions.csv").read_text().splitlines()
+    assert len(rows_csv) == 1 + summary["sightings"] and rows_csv[0].startswith("t,view,led_id")
+    poses = (out / "poses.csv").read_text().splitlines()
+    status = [r.rsplit(",", 1)[1] for r in poses[1:]]
+    assert status.count("lost") == 1 and status[0] == "initializing" and status[-1] == "tracking"
 
     reader = rr.chunk.RrdReader(str(out / "track.rrd"))
     assert len(reader.blueprints()) == 1
@@ -62,13 +73,15 @@ def test_track_review(occluded, method, tmp_path):
         ]
     )
     assert np.all(np.isfinite(values)) and np.all(values > 0)
-    assert rows.get("/plots/gated", 0) == dec["gated"] + dec["lost"]
-    assert rows["/events"] == 3
+    rejected = dec["gated"] + dec["lost"] + dec["invalid"] + dec["burst_outlier"]
+    assert rows.get("/plots/gated", 0) == rejected
+    assert rows["/events"] == len(dec["events"])
     assert any(e.startswith("/stats/view/rms_whitened/view_") for e in rows)
     assert rows["/world/head"] > 100 and rows["/world/head_sigma"] == rows["/world/head"]
     assert "/world/trajectory/true" in batches and "/world/trajectory/estimated" in batches
     assert "/review/summary" in batches and "/world/events" in batches
     led = [b for b in batches["/world/leds"] if "Led:n_tested" in b.schema.names]
+    assert "Led:n_flagged_not_used" in led[0].schema.names
     assert len(led) == 1
     led = led[0]
     assert sum(led.column("Led:n_tested").to_pylist()[0]) == tested

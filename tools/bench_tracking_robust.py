@@ -131,7 +131,7 @@ def _pose_figures(run, truth) -> dict:
     en = np.linalg.norm(e, axis=1)
     er = angle_between_rotations(Rt, run.R[inside])
     trk = st == "tracking"
-    out: dict = {"estimates": int(len(t)), "estimates_tracking": int(trk.sum())}
+    out: dict = {"estimates": len(t), "estimates_tracking": int(trk.sum())}
     if trk.any():
         t0 = t[trk][0]
         first = trk & (t <= t0 + 1.0)
@@ -176,7 +176,7 @@ def _led_figures(tracker, sim, refine: bool) -> dict:
     out["moved_not_sighted"] = int(sum(math.isnan(first_seen[j]) for j in moved))
     out["flag_delay_max_s"] = float(max(delays)) if delays else math.nan
     out["flag_delay_median_s"] = float(np.median(delays)) if delays else math.nan
-    out["false_flags"] = int(len([j for j in flags if j not in moved]))
+    out["false_flags"] = len([j for j in flags if j not in moved])
     if refine:
         ref = tracker.refined_map()
         d = np.linalg.norm(ref.positions[moved] - sim.leds_true[moved], axis=1)

@@ -1,15 +1,19 @@
 """``hiball track DATASET --ceiling MAP.csv [--head FILE] --method isam2|scaat -o DIR [--truth T]``.
 
 Runs an online tracker over a trajectory dataset's sightings and writes DIR/poses.csv
-(t, x, y, z, qw, qx, qy, qz, sigma_x..z (m, W), sigma_rx..rz (rad, body)), DIR/summary.json
-(throughput, latency per sighting, memory, errors vs truth when a truth dataset is found:
-OUT/truth beside OUT/measurements, or --truth; the counts of the per-sighting decisions and the
-losses and re-initializations), DIR/errors.png, DIR/latency.png, DIR/innovation.png,
-DIR/track.rrd (rerun, with its review layout; ``--spawn`` / ``--connect [URL]`` stream it to a
-viewer while the tracker runs).
-With ``--refine-map`` (iSAM2, off by default) the LEDs are variables with priors from the map's
-sigma: DIR/map_changes.csv logs every change (t, LED, before, after, delta, sigma, sightings)
-and DIR/ceiling_refined.csv is the refined map. DIR is written whole at the end; the stream is
+(t, x, y, z, qw, qx, qy, qz, sigma_x..z (m, W), sigma_rx..rz (rad, body), status: initializing,
+tracking, or a "lost" row (no pose) at each loss), DIR/summary.json (throughput, latency per
+sighting, memory, errors vs truth when a truth dataset is found: OUT/truth beside
+OUT/measurements, or --truth; the counts of the per-sighting decisions, every event with its
+cause, the diagnosis: periods without a track, share rejected, median whitened innovation
+against its expected value, "the map does not fit"; the LEDs flagged with their evidence),
+DIR/decisions.csv (one row per sighting: what the tracker decided and why), DIR/leds.csv
+(per LED: sightings, tested, used, rejected, flagged), DIR/errors.png, DIR/latency.png,
+DIR/innovation.png, DIR/track.rrd (rerun, with its review layout; ``--spawn`` / ``--connect
+[URL]`` stream it to a viewer while the tracker runs).
+With ``--refine-map`` (either method; off by default) the LEDs the tracker flags, and those
+with a large map sigma, are re-estimated: DIR/map_changes.csv logs each (t, LED, before, after,
+delta, sigma, sightings, kind) and DIR/ceiling_refined.csv is the refined map. DIR is written whole at the end; the stream is
 checked first (enough sightings, increasing time stamps, sigmas; ``hiball_graph.plausibility``).
 Methods and options: docs/tracking.md.
 """
@@ -61,12 +65,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--sightings-per-state", type=int, default=4, help="iSAM2: sightings per pose state"
     )
     parser.add_argument("--lag", type=float, default=0.05, help="iSAM2 smoother lag, s")
-    parser.add_argument("--autocalibrate", action="store_true", help="SCAAT LED auto-calibration")
     parser.add_argument(
         "--refine-map",
+        "--autocalibrate",
+        dest="refine_map",
         action="store_true",
-        help="iSAM2 online map refinement: LED variables with priors from the map's sigma, "
-        "every change logged to DIR/map_changes.csv",
+        help="re-estimate the LEDs the tracker flags (and those with a map sigma over 0.5 mm); "
+        "each change logged to DIR/map_changes.csv, the map to DIR/ceiling_refined.csv",
     )
     parser.add_argument("--relinearize", action="store_true", help="iSAM2: enable relinearization")
     parser.add_argument("--no-rrd", action="store_true", help="do not write track.rrd")
@@ -74,6 +79,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _poses_csv(run) -> str:
+    """Estimates and, at each loss, a "lost" row without a pose, in time order."""
     q = run.quaternions
     cols = [
         "t",
@@ -93,21 +99,61 @@ def _poses_csv(run) -> str:
         "status",
     ]
     lines = [",".join(cols)]
+    lost = [e.t for e in run.decisions.events if e.kind == "lost"] if run.decisions else []
+    k = 0
+    blank = ",".join(["nan"] * 13)
     for i in range(len(run.t)):
+        while k < len(lost) and lost[k] <= run.t[i]:
+            lines.append(f"{lost[k]!r},{blank},lost")
+            k += 1
         vals = [run.t[i], *run.p[i], *q[i], *run.sigma_p[i], *run.sigma_r[i]]
         lines.append(",".join(repr(float(v)) for v in vals) + f",{run.status[i]}")
+    lines += [f"{t!r},{blank},lost" for t in lost[k:]]
+    return "\n".join(lines) + "\n"
+
+
+def _decisions_csv(log) -> str:
+    """One row per sighting: t, view, led_id, tested, d2, wu, wv, used, reason code and name."""
+    from hiball_graph.tracking.decisions import Reason
+
+    n = log.n
+    names = np.array([r.name.lower() for r in Reason])[log.reason[:n].astype(np.int64)]
+    cols = [
+        np.char.mod("%.9g", log.t[:n]),
+        log.view[:n].astype(str),
+        log.led_id[:n].astype(str),
+        log.tested.astype(int).astype(str),
+        np.char.mod("%.6g", log.d2[:n]),
+        np.char.mod("%.6g", log.wu[:n]),
+        np.char.mod("%.6g", log.wv[:n]),
+        log.accepted.astype(int).astype(str),
+        log.reason[:n].astype(str),
+        names,
+    ]
+    head = "t,view,led_id,tested,d2,wu,wv,used,reason,reason_name"
+    rows = [",".join(r) for r in zip(*cols, strict=True)]
+    return "\n".join([head, *rows]) + "\n"
+
+
+def _leds_csv(table: dict) -> str:
+    cols = list(table)
+    lines = [",".join(cols)]
+    for row in zip(*(table[c].tolist() for c in cols), strict=True):
+        lines.append(",".join(f"{v:.6g}" if isinstance(v, float) else str(v) for v in row))
     return "\n".join(lines) + "\n"
 
 
 def _map_changes_csv(changes) -> str:
     """One row per logged LED update of the map refinement (m, s)."""
     cols = "t,led_id,x_before,y_before,z_before,x_after,y_after,z_after,dx,dy,dz,moved_m,"
-    cols += "sigma_x,sigma_y,sigma_z,n_sightings"
+    cols += "sigma_x,sigma_y,sigma_z,n_sightings,kind"
     lines = [cols]
     for c in changes:
         vals = [*c.before, *c.after, *c.delta, float(np.linalg.norm(c.delta)), *c.sigma]
         lines.append(
-            f"{c.t!r},{c.led_id}," + ",".join(repr(float(v)) for v in vals) + f",{c.n_sightings}"
+            f"{c.t!r},{c.led_id},"
+            + ",".join(repr(float(v)) for v in vals)
+            + f",{c.n_sightings},{c.kind}"
         )
     return "\n".join(lines) + "\n"
 
@@ -119,6 +165,7 @@ def run(args: argparse.Namespace) -> int:
     from hiball_graph.inputs import head_for, read_map
     from hiball_graph.output import prepare_output, writing
     from hiball_graph.tracking.common import LedMap
+    from hiball_graph.tracking.diagnosis import led_table
     from hiball_graph.tracking.evaluate import TruthTrajectory
     from hiball_graph.tracking.pipeline import track_stream, tracker_options
     from hiball_graph.viz.tracking import plot_errors, plot_innovation, plot_latency
@@ -136,7 +183,6 @@ def run(args: argparse.Namespace) -> int:
         args.lag,
         refine_map=args.refine_map,
         relinearize=args.relinearize,
-        autocalibrate=args.autocalibrate,
     )
     ds = load_dataset(meas_dir, expected_kind="trajectory")
     model, head_src = head_for(args.head, ds)
@@ -204,6 +250,11 @@ def run(args: argparse.Namespace) -> int:
         with writing(target, inputs) as out:
             atomic_write_text(out / "poses.csv", _poses_csv(result))
             atomic_write_text(out / "summary.json", json.dumps(json_safe(summary), indent=2) + "\n")
+            atomic_write_text(out / "decisions.csv", _decisions_csv(result.decisions))
+            atomic_write_text(
+                out / "leds.csv",
+                _leds_csv(led_table(result.decisions, tracker.health, len(leds.positions))),
+            )
             if extra:
                 atomic_write_text(out / "map_changes.csv", _map_changes_csv(tracker.map_changes))
                 ref = tracker.refined_map()
@@ -230,7 +281,8 @@ def run(args: argparse.Namespace) -> int:
                 recording.save(out / "track.rrd")
     print("\n".join(report.lines()))
     print(
-        f"wrote {target.path}/poses.csv, summary.json, latency.png, innovation.png"
+        f"wrote {target.path}/poses.csv, summary.json, decisions.csv, leds.csv, latency.png, "
+        "innovation.png"
         + (", errors.png" if errors is not None else "")
         + ("" if args.no_rrd else ", track.rrd")
         + "".join(f", {x}" for x in extra)

@@ -85,8 +85,11 @@ class MotionNoise:
         return lam
 
     def restart(self) -> None:
-        """A new start: the statistic starts over (lam is kept: the motion has not changed)."""
+        """A new start: the statistic and lam start over (the innovations that ended the last
+        track, e.g. a wrong start, say nothing about the motion)."""
         self.m = LOG_CHI2_2_MEAN
+        self.lam = 1.0
+        self.t = -math.inf
 
 
 class StartupCheck:

@@ -372,7 +372,7 @@ class Isam2Tracker:
     def _event(self, t: float, kind: str, cause: str, led: int = -1, data=None) -> None:
         self.events.append(TrackEvent(t, self.n_processed - 1, kind, cause, led, data or {}))
 
-    def _lost(self, t: float, cause: str) -> None:
+    def _lost(self, t: float, cause: str, since: float | None = None) -> None:
         self._commit_leds()
         self.held, self.late = [], []
         self.ok = False
@@ -380,7 +380,7 @@ class Isam2Tracker:
         self.pending = []
         self.init.reset()
         self.n_lost += 1
-        self._event(t, "lost", cause)
+        self._event(t, "lost", cause, data={"since": t if since is None else since})
 
     def _initialize(self, s: Sighting) -> None:
         self.n_wait += 1
@@ -714,7 +714,9 @@ class Isam2Tracker:
         self.last_whitened = (NAN, NAN)
         if self.ok and self.t_state > -math.inf and s.t - self.t_state > o.max_gap_s:
             gap = s.t - self.t_state
-            self._lost(s.t, f"gap in the stream of {gap:.3f} s (over {o.max_gap_s:g} s)")
+            self._lost(
+                s.t, f"gap in the stream of {gap:.3f} s (over {o.max_gap_s:g} s)", self.t_state
+            )
             self.last_reason = Reason.GAP
             self._initialize(s)
             return None

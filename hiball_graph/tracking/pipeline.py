@@ -17,6 +17,7 @@ import numpy as np
 
 from hiball_graph.head import HeadModel
 from hiball_graph.tracking.common import LedMap, iter_sightings
+from hiball_graph.tracking.diagnosis import diagnose
 from hiball_graph.tracking.evaluate import TruthTrajectory, error_stats, latency_stats, pose_errors
 from hiball_graph.tracking.isam2 import Isam2Options, Isam2Tracker
 from hiball_graph.tracking.runner import TrackRun, run_tracker
@@ -139,6 +140,16 @@ class TrackReport:
             )
         elif s.get("truth") is not None:
             out.append("vs truth: no estimate after the settling time to compare")
+        d = s.get("diagnosis")
+        if d:
+            out.append(
+                f"rejected {100 * d['rejected_share']:.2f} % of {d['tested']} tested; median "
+                f"whitened innovation {d['median_whitened']:.3f} (expected "
+                f"{d['expected_median_whitened']:.3f}); {d['losses']} losses, "
+                f"{d['no_track_s']:.3f} s without a confirmed track; "
+                f"{len(d['leds_flagged'])} LEDs flagged"
+            )
+            out += [f"why: {f}" for f in d["findings"]]
         return out
 
     @property
@@ -201,11 +212,22 @@ def track_stream(
             "events": [e.__dict__ for e in run.decisions.events],
         },
     }
-    changes = getattr(tracker, "map_changes", None)
-    if method == "isam2" and options.get("refine_map"):
+    diag = diagnose(run.decisions, float(table["t"][-1]) if len(uv) else 0.0)
+    summary["diagnosis"] = diag
+    summary["led_health"] = {
+        "flagged_now": [int(j) for j in np.flatnonzero(tracker.health.counts()["flagged"])],
+        "flags": [e.__dict__ for e in run.decisions.events if e.kind == "led_flagged"],
+    }
+    if diag["map_does_not_fit"]:
+        summary["tracker"]["usable"] = False
+        summary["tracker"]["message"] = diag["findings"][0]
+    if options.get("refine_map") or options.get("autocalibrate"):
+        changes = tracker.map_changes
+        done = [c for c in changes if c.kind == "reestimated"]
         summary["map_refinement"] = {
             "changes": len(changes),
-            "leds_moved": summary["tracker"]["leds_refined"],
+            "leds_reestimated": len(done),
+            "leds_unfinished": len(changes) - len(done),
             "max_move_mm": max(
                 (float(np.linalg.norm(c.delta)) * 1e3 for c in changes), default=0.0
             ),

@@ -276,11 +276,11 @@ class ScaatTracker:
     def _event(self, t: float, kind: str, cause: str, led: int = -1, data=None) -> None:
         self.events.append(TrackEvent(t, self.n_processed - 1, kind, cause, led, data or {}))
 
-    def _lost(self, t: float, cause: str) -> None:
+    def _lost(self, t: float, cause: str, since: float | None = None) -> None:
         self.ok = False
         self.n_lost += 1
         self.init.reset()
-        self._event(t, "lost", cause)
+        self._event(t, "lost", cause, data={"since": t if since is None else since})
 
     def _initialize(self, s: Sighting) -> None:
         self.n_wait += 1
@@ -501,7 +501,8 @@ class ScaatTracker:
         self.last_d2 = NAN
         self.last_whitened = (NAN, NAN)
         if self.ok and self.t > -math.inf and s.t - self.t > o.max_gap_s:
-            self._lost(s.t, f"gap in the stream of {s.t - self.t:.3f} s (over {o.max_gap_s:g} s)")
+            gap = f"gap in the stream of {s.t - self.t:.3f} s (over {o.max_gap_s:g} s)"
+            self._lost(s.t, gap, since=self.t)
             self.last_reason = Reason.GAP
             self._initialize(s)
             return None

@@ -90,6 +90,7 @@ WINDOW_S = 1.0  # statistics windows
 ELLIPSOID_SIGMAS = 3.0
 ELLIPSOID_MAGNIFY = 100.0
 N_WORST_LEDS = 10
+REVISION_LAG = 64  # sightings a tracker may still revise (> burst, > a state's second test)
 
 
 def plot_innovation(path: str | Path, decisions, gate_chi2: float, title: str = "") -> Path:
@@ -104,13 +105,24 @@ def plot_innovation(path: str | Path, decisions, gate_chi2: float, title: str = 
     r = d.reason[: d.n]
     fig = Figure(figsize=(10, 7), constrained_layout=True)
     ax1, ax2 = fig.subplots(2, 1, sharex=True)
-    acc = r == Reason.ACCEPTED
-    gated = (r == Reason.GATED) | (r == Reason.LOST)
-    ax1.plot(t[acc], w[acc], ",", color="C0", alpha=0.5, label=f"accepted ({acc.sum()})")
-    ax1.plot(t[gated], w[gated], "x", ms=3, color="tab:red", label=f"gated ({gated.sum()})")
+    acc = d.accepted
+    gated = d.rejected
+    flagged = r == Reason.LED_FLAGGED
+    ax1.plot(t[acc], w[acc], ",", color="C0", alpha=0.5, label=f"used ({acc.sum()})")
+    ax1.plot(t[gated], w[gated], "x", ms=3, color="tab:red", label=f"rejected ({gated.sum()})")
+    if flagged.any():
+        ax1.plot(
+            t[flagged],
+            w[flagged],
+            ".",
+            ms=2,
+            color="tab:purple",
+            label=f"LED flagged, not used ({flagged.sum()})",
+        )
     ax1.axhline(np.sqrt(gate_chi2), color="k", ls="--", lw=0.8, label=f"gate sqrt({gate_chi2:.3g})")
     for e in d.events:
-        ax1.axvline(e.t, color="tab:orange" if e.kind != "lost" else "tab:red", lw=0.8)
+        if e.kind in ("initialized", "reinitialized", "lost"):
+            ax1.axvline(e.t, color="tab:orange" if e.kind != "lost" else "tab:red", lw=0.8)
     ax1.set_yscale("log")
     ax1.set_ylabel("whitened innovation sqrt(d2) (sigma)")
     untested = int(np.sum(~d.tested))
@@ -214,14 +226,18 @@ class TrackRecorder:
             static=True,
         )
 
-    def observe(self, run) -> None:
+    def observe(self, run, final: bool = False) -> None:
         """Log the sightings and estimates of ``run`` not logged yet (a ``run_tracker``
-        observer)."""
+        observer). The last ``REVISION_LAG`` sightings wait until the next call (or the end,
+        ``final``): a tracker may still revise them (a burst uses them, a second test takes a
+        gated one back)."""
         import rerun as rr
 
         rec = self.rec
         d = run.decisions
         n, m = len(run.t_sighting), len(run.t)
+        if d is not None and not final:
+            n = max(self._n, n - REVISION_LAG)
         if d is not None and n > self._n:
             sl = slice(self._n, n)
             t = d.t[sl]
@@ -235,9 +251,7 @@ class TrackRecorder:
                     indexes=[rr.TimeColumn("time", duration=t[k])],
                     columns=rr.Scalars.columns(scalars=w[k]),
                 )
-            from hiball_graph.tracking.decisions import Reason
-
-            g = (d.reason[sl] == Reason.GATED) | (d.reason[sl] == Reason.LOST)
+            g = d.rejected[sl]
             if np.any(g):
                 rec.send_columns(
                     "plots/gated",
@@ -264,7 +278,7 @@ class TrackRecorder:
                     "events",
                     rr.TextLog(
                         f"{e.kind}: {e.cause} (sighting {e.index})",
-                        level="WARN" if e.kind == "lost" else "INFO",
+                        level="WARN" if e.kind in ("lost", "led_flagged") else "INFO",
                     ),
                 )
             self._events = len(d.events)
@@ -314,7 +328,7 @@ class TrackRecorder:
         from hiball_graph.viz.recording import markdown_table
         from hiball_graph.viz.scales import WHITENED_MAX, whitened_rgb
 
-        self.observe(run)
+        self.observe(run, final=True)
         rec = self.rec
         if len(run.p):
             rec.log(
@@ -349,17 +363,31 @@ class TrackRecorder:
             return
         # events in 3-D: at the last estimate before each
         ev_p = []
-        for e in d.events:
+        track_ev = [e for e in d.events if e.kind in ("initialized", "reinitialized", "lost")]
+        for e in track_ev:
             k = np.searchsorted(run.t, e.t, side="right") - 1
             ev_p.append(run.p[max(k, 0)] if len(run.p) else np.zeros(3))
-        if d.events:
+        if track_ev:
             rec.log(
                 "world/events",
                 rr.Points3D(
                     np.array(ev_p),
                     radii=0.03,
-                    colors=[[255, 0, 0] if e.kind == "lost" else [255, 160, 0] for e in d.events],
-                    labels=[f"{e.kind} at {e.t:.3f} s: {e.cause}" for e in d.events],
+                    colors=[[255, 0, 0] if e.kind == "lost" else [255, 160, 0] for e in track_ev],
+                    labels=[f"{e.kind} at {e.t:.3f} s: {e.cause}" for e in track_ev],
+                ),
+                static=True,
+            )
+        led_ev = [e for e in d.events if e.led_id >= 0 and e.led_id < len(leds_W)]
+        if led_ev:  # flagged (red), healed (green), re-estimated (blue), at the LED
+            col = {"led_flagged": [255, 0, 0], "led_healed": [0, 200, 0]}
+            rec.log(
+                "world/led_events",
+                rr.Points3D(
+                    np.array([leds_W[e.led_id] for e in led_ev]),
+                    radii=0.012,
+                    colors=[col.get(e.kind, [0, 120, 255]) for e in led_ev],
+                    labels=[f"{e.kind} at {e.t:.3f} s: {e.cause}" for e in led_ev],
                 ),
                 static=True,
             )
@@ -384,7 +412,8 @@ class TrackRecorder:
         n_leds = len(leds_W)
         led = d.led_id[: d.n].astype(np.int64)
         led_n = np.bincount(led[tested], minlength=n_leds)
-        led_g = np.bincount(led[d.reason[: d.n] == Reason.GATED], minlength=n_leds)
+        led_g = np.bincount(led[d.rejected], minlength=n_leds)
+        led_f = np.bincount(led[d.reason[: d.n] == Reason.LED_FLAGGED], minlength=n_leds)
         with np.errstate(invalid="ignore", divide="ignore"):
             led_rms = np.where(
                 led_n > 0,
@@ -393,7 +422,7 @@ class TrackRecorder:
             )
         view = d.view[: d.n].astype(np.int64)
         view_n = np.bincount(view[tested], minlength=N_VIEWS)
-        view_g = np.bincount(view[d.reason[: d.n] == Reason.GATED], minlength=N_VIEWS)
+        view_g = np.bincount(view[d.rejected], minlength=N_VIEWS)
         with np.errstate(invalid="ignore", divide="ignore"):
             view_rms = np.where(
                 view_n > 0,
@@ -411,6 +440,7 @@ class TrackRecorder:
                     "led_id": np.arange(n_leds),
                     "n_tested": led_n,
                     "n_gated": led_g,
+                    "n_flagged_not_used": led_f,
                     "rms_whitened": led_rms,
                 },
             ),
