@@ -20,7 +20,9 @@ if TYPE_CHECKING:
     from hiball_graph.head import HeadModel
 
 __all__ = [
+    "TableConstants",
     "ViewConstants",
+    "ideal_one",
     "project_one",
     "quat_exp_mul",
     "rot_from_quat",
@@ -167,3 +169,56 @@ def row_times_jr(r0, r1, r2, a, b, c):
     x0, x1, x2 = r1 * c - r2 * b, r2 * a - r0 * c, r0 * b - r1 * a
     y0, y1, y2 = x1 * c - x2 * b, x2 * a - x0 * c, x0 * b - x1 * a
     return r0 - k1 * x0 + k2 * y0, r1 - k1 * x1 + k2 * y1, r2 - k1 * x2 + k2 * y2
+
+
+class TableConstants:
+    """The head's correction tables as Python lists, per view: [(distance_m, n, du rows, dv
+    rows), ...] sorted by distance (``head.CorrectionTable``; views without tables: [])."""
+
+    def __init__(self, model: HeadModel) -> None:
+        self.views: list[list] = [[] for _ in range(len(model.fx))]
+        for tb in model.tables:  # sorted by (view, distance)
+            self.views[tb.view].append(
+                (float(tb.distance_m), tb.du.shape[0], tb.du.tolist(), tb.dv.tolist())
+            )
+
+
+def _table_offset(n: int, du: list, dv: list, u: float, v: float) -> tuple[float, float]:
+    gu = (min(max(u, -1.0), 1.0) + 1.0) * 0.5 * (n - 1)
+    gv = (min(max(v, -1.0), 1.0) + 1.0) * 0.5 * (n - 1)
+    iu = min(max(math.floor(gu), 0), n - 2)
+    iv = min(max(math.floor(gv), 0), n - 2)
+    fu, fv = gu - iu, gv - iv
+    w00, w01, w10, w11 = (1 - fu) * (1 - fv), fu * (1 - fv), (1 - fu) * fv, fu * fv
+    a, b = du[iv], du[iv + 1]
+    c, d = dv[iv], dv[iv + 1]
+    return (
+        a[iu] * w00 + a[iu + 1] * w01 + b[iu] * w10 + b[iu + 1] * w11,
+        c[iu] * w00 + c[iu + 1] * w01 + d[iu] * w10 + d[iu + 1] * w11,
+    )
+
+
+def ideal_one(tc: TableConstants, view: int, u: float, v: float, distance_m: float):
+    """Measured -> ideal (u, v) of one sighting through its view's tables, interpolated linearly
+    in distance (clamped to the calibrated range): ``HeadModel.ideal_from_measured`` for one
+    sighting (tested equal)."""
+    tables = tc.views[view]
+    if not tables:
+        return u, v
+    if len(tables) == 1 or distance_m <= tables[0][0]:
+        _, n, du, dv = tables[0]
+        ou, ov = _table_offset(n, du, dv, u, v)
+        return u + ou, v + ov
+    if distance_m >= tables[-1][0]:
+        _, n, du, dv = tables[-1]
+        ou, ov = _table_offset(n, du, dv, u, v)
+        return u + ou, v + ov
+    k = 0
+    while tables[k + 1][0] < distance_m:
+        k += 1
+    d0, n0, du0, dv0 = tables[k]
+    d1, n1, du1, dv1 = tables[k + 1]
+    w = (distance_m - d0) / (d1 - d0)
+    a0, b0 = _table_offset(n0, du0, dv0, u, v)
+    a1, b1 = _table_offset(n1, du1, dv1, u, v)
+    return u + (1 - w) * a0 + w * a1, v + (1 - w) * b0 + w * b1

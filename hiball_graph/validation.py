@@ -161,8 +161,8 @@ def solve_poses(
     uncertainty moves every LED together and is not independent per sighting.
 
     Measured (u, v) go through ``model.ideal_from_measured`` first; with correction tables at
-    several distances, the distance of each LED comes from a first solution and the pose is
-    solved again. ``pose_ids`` (default: every pose with sightings) fixes the order of the
+    several distances, a first solution uses the tables at the middle of their distances, then
+    the distance of each LED comes from the solution and the pose is solved again (twice). ``pose_ids`` (default: every pose with sightings) fixes the order of the
     result; poses without sightings fail with a message. ``huber_k``/``reject_k`` are passed to
     ``resection.resect`` (in σ). A failed resection is reported, never raised.
     """
@@ -184,7 +184,10 @@ def solve_poses(
         if pose_ids is None
         else np.asarray(list(pose_ids), dtype=np.int64)
     )
-    multi_distance = len({tb.distance_m for tb in model.tables}) > 1
+    table_distances = sorted({tb.distance_m for tb in model.tables})
+    multi_distance = len(table_distances) > 1
+    # first pass (no pose yet): the tables at the middle of their calibrated distances
+    mid_distance = float(np.median(table_distances)) if multi_distance else None
     P = len(ids)
     R = np.full((P, 3, 3), np.nan)
     t = np.full((P, 3), np.nan)
@@ -207,9 +210,11 @@ def solve_poses(
         views = sightings.view[idx]
         leds = leds_all[idx]
         sig = sightings.sigma[idx]
-        uv = model.ideal_from_measured(views, sightings.uv[idx])
+        uv = model.ideal_from_measured(views, sightings.uv[idx], mid_distance)
         res = resect(model, views, uv, sig, leds, huber_k=huber_k, reject_k=reject_k)
-        if res.converged and multi_distance:
+        for _ in range(2 if multi_distance else 0):  # the tables at each LED's distance
+            if not res.converged:
+                break
             dist = _view_distances(model, views, leds, res.R, res.t)
             uv = model.ideal_from_measured(views, sightings.uv[idx], dist)
             res = resect(model, views, uv, sig, leds, (res.R, res.t), huber_k, reject_k)

@@ -140,7 +140,11 @@ class BurstInitializer:
         uv_m = np.array([[x.u, x.v] for x in w])
         sig = np.array([x.sigma for x in w])
         pts = self.leds[leds]
-        uv = model.ideal_from_measured(views, uv_m) if model.tables else uv_m
+        if model.tables:  # no pose yet: the tables at the middle of their distances
+            d0 = float(np.median([tb.distance_m for tb in model.tables]))
+            uv = model.ideal_from_measured(views, uv_m, d0)
+        else:
+            uv = uv_m
         res = resect(model, views, uv, sig, pts, huber_k=2.0)
         if res.converged and np.isfinite(res.rms):
             R0, t0 = np.asarray(res.R), np.asarray(res.t)

@@ -64,7 +64,14 @@ from hiball_graph.factors.interpolation import projection_factor_interp
 from hiball_graph.factors.motion import constant_velocity_factor_world
 from hiball_graph.factors.tracking_projection import projection_factor_world
 from hiball_graph.head import HeadModel
-from hiball_graph.kernels import ViewConstants, project_one, quat_exp_mul, rot_from_quat
+from hiball_graph.kernels import (
+    TableConstants,
+    ViewConstants,
+    ideal_one,
+    project_one,
+    quat_exp_mul,
+    rot_from_quat,
+)
 from hiball_graph.tracking.adaptive import AdaptiveOptions, MotionNoise, StartupCheck
 from hiball_graph.tracking.common import CHI2_2DOF_999, LedMap, PoseEstimate, Sighting
 from hiball_graph.tracking.decisions import Reason, TrackEvent
@@ -254,6 +261,7 @@ class Isam2Tracker:
         self._leds = self.leds.tolist()
         self.views_c = ViewConstants(model)
         self._centres = [list(map(float, c)) for c in model.view_centres]
+        self._tables = TableConstants(model)
         self.q = np.array([o.q_omega] * 3 + [o.q_v] * 3)
         self._q_gate = np.diag([o.q_v] * 3 + [o.q_omega] * 3)  # [p_W, theta] order
         self.init = BurstInitializer(
@@ -449,8 +457,7 @@ class Isam2Tracker:
                     for k in range(3)
                 )
             )
-            ideal = self.model.ideal_from_measured(np.array([s.view]), np.array([[u, v]]), dist)
-            u, v = float(ideal[0, 0]), float(ideal[0, 1])
+            u, v = ideal_one(self._tables, s.view, u, v, dist)
         du, dv = u - pu, v - pv
         if not (depth > 0 and math.isfinite(du) and math.isfinite(dv)):
             return None

@@ -67,7 +67,14 @@ import numpy as np
 
 from hiball_graph.geometry import quat_from_rotation
 from hiball_graph.head import HeadModel
-from hiball_graph.kernels import ViewConstants, project_one, quat_exp_mul, rot_from_quat
+from hiball_graph.kernels import (
+    TableConstants,
+    ViewConstants,
+    ideal_one,
+    project_one,
+    quat_exp_mul,
+    rot_from_quat,
+)
 from hiball_graph.tracking.adaptive import AdaptiveOptions, MotionNoise, StartupCheck
 from hiball_graph.tracking.common import CHI2_2DOF_999, LedMap, PoseEstimate, Sighting
 from hiball_graph.tracking.decisions import Reason, TrackEvent
@@ -190,6 +197,7 @@ class ScaatTracker:
         self.options = o = options or ScaatOptions()
         self.views = ViewConstants(model)
         self._centres = [list(map(float, c)) for c in model.view_centres]
+        self._tables = TableConstants(model)
         self.leds = leds.positions.copy()
         self._leds = self.leds.tolist()  # per-LED [x, y, z]: scalar access without numpy
         base = leds.sigma if leds.sigma is not None else np.full(self.leds.shape, o.led_sigma_m)
@@ -358,8 +366,7 @@ class ScaatTracker:
                 for i in range(3)
             )
         )
-        uv = self.model.ideal_from_measured(np.array([s.view]), np.array([[s.u, s.v]]), dist)
-        return float(uv[0, 0]), float(uv[0, 1])
+        return ideal_one(self._tables, s.view, s.u, s.v, dist)
 
     def _step(self, s: Sighting) -> Reason:
         """Predict to the sighting, test it, update with it if accepted; returns its reason."""
