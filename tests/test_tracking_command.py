@@ -16,8 +16,10 @@ from hiball_graph.simulate.trajectory import (
 
 def test_track_command_writes_poses_summary_plots_and_rrd(tmp_path):
     sim = simulate_trajectory(TrajectoryOptions(duration_s=1.0, seed=21))
-    meas, _truth = write_trajectory_datasets(sim, tmp_path / "sim")
-    assert (meas / "ceiling.csv").exists() and (meas / "head.json").exists()
+    meas, truth = write_trajectory_datasets(sim, tmp_path / "sim")
+    # the truth-noise map is a benchmark reference in the truth, never part of the measurements
+    assert (meas / "head.json").exists() and not (meas / "ceiling.csv").exists()
+    ref = truth / "reference_ceiling.csv"
     for method in ("isam2", "scaat"):
         out = tmp_path / f"track_{method}"
         rc = main(
@@ -25,7 +27,7 @@ def test_track_command_writes_poses_summary_plots_and_rrd(tmp_path):
                 "track",
                 str(tmp_path / "sim"),
                 "--ceiling",
-                str(meas / "ceiling.csv"),
+                str(ref),
                 "--method",
                 method,
                 "-o",
@@ -53,7 +55,7 @@ def test_track_command_refine_map_writes_the_change_log(tmp_path):
 
     sim = simulate_trajectory(TrajectoryOptions(duration_s=0.6, seed=22))
     _meas, _truth = write_trajectory_datasets(sim, tmp_path / "sim")
-    pos, sig = sim.calibrated_map.copy(), sim.calibrated_sigma.copy()
+    pos, sig = sim.reference_map.copy(), sim.reference_sigma.copy()
     j = int(np.bincount(sim.stream.led_id).argmax())
     pos[j, 0] += 0.002
     sig[j] = 0.002

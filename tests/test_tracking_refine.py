@@ -34,7 +34,7 @@ def _run(tracker, sim):
 def test_moved_leds_are_flagged_with_their_evidence_and_no_other():
     """5 LEDs moved 5 mm after the map was made, 8 s of hand-held motion (SCAAT: fast)."""
     sim = _moved(8.0, 33, 5)
-    tr = ScaatTracker(sim.head_model, LedMap(sim.calibrated_map, sim.calibrated_sigma))
+    tr = ScaatTracker(sim.head_model, LedMap(sim.reference_map, sim.reference_sigma))
     run = _run(tr, sim)
     flagged = tr.health.first_flag_times()
     n_seen = np.bincount(sim.stream.led_id, minlength=len(sim.leds_true))
@@ -66,7 +66,7 @@ def test_refine_reestimates_only_suspect_leds_and_logs_the_change():
     s = sim.stream
     ids, counts = np.unique(s.led_id, return_counts=True)
     j = int(ids[np.argmax(counts)])  # the most sighted LED (48 sightings)
-    pos, sig = sim.calibrated_map.copy(), sim.calibrated_sigma.copy()
+    pos, sig = sim.reference_map.copy(), sim.reference_sigma.copy()
     pos[j] += np.array([0.002, 0.0, 0.0])
     sig[j] = 0.002
     for method in ("isam2", "scaat"):
@@ -97,10 +97,10 @@ def test_refine_reestimates_only_suspect_leds_and_logs_the_change():
 def test_refine_map_is_off_by_default_and_leaves_the_map_alone():
     sim = simulate_trajectory(TrajectoryOptions(duration_s=1.0, seed=32))
     s = sim.stream
-    leds = LedMap(sim.calibrated_map, sim.calibrated_sigma)
+    leds = LedMap(sim.reference_map, sim.reference_sigma)
     tr = Isam2Tracker(sim.head_model, leds, Isam2Options())
     run_tracker(tr, iter_sightings(s.t, s.led_id, s.view, s.uv, s.sigma), total=len(s))
-    assert tr.map_changes == [] and np.array_equal(tr.leds, sim.calibrated_map)
+    assert tr.map_changes == [] and np.array_equal(tr.leds, sim.reference_map)
     # fixed map: the window holds only poses and twists, at most lag * states/s * 2 + slack
     assert 0 < tr.summary().max_window_variables <= 2 * (0.05 * 2000 / 4 + 2)
 
@@ -112,7 +112,7 @@ def test_moved_leds_are_reestimated_to_their_new_place(method):
     (measured, seed 1 of tools/bench_tracking_robust.py: iSAM2 0.29 mm, SCAAT 0.61 mm max; this
     seed: see the assertion), no other LED moved."""
     sim = _moved(60.0, 34, 20)
-    leds = LedMap(sim.calibrated_map, sim.calibrated_sigma)
+    leds = LedMap(sim.reference_map, sim.reference_sigma)
     if method == "isam2":
         tr = Isam2Tracker(sim.head_model, leds, Isam2Options(refine_map=True))
     else:
@@ -123,4 +123,4 @@ def test_moved_leds_are_reestimated_to_their_new_place(method):
     err = np.linalg.norm(tr.refined_map().positions[moved] - sim.leds_true[moved], axis=1)
     assert err.max() < (0.5e-3 if method == "isam2" else 1.0e-3), err
     others = np.setdiff1d(np.arange(len(sim.leds_true)), moved)
-    assert np.array_equal(tr.leds[others], sim.calibrated_map[others])
+    assert np.array_equal(tr.leds[others], sim.reference_map[others])

@@ -53,7 +53,7 @@ class _FirstTable:
 
 def _rms(sim, model, method):
     s = sim.stream
-    tr = make_tracker(method, model, LedMap(sim.calibrated_map, sim.calibrated_sigma))
+    tr = make_tracker(method, model, LedMap(sim.reference_map, sim.reference_sigma))
     run = run_tracker(tr, iter_sightings(s.t, s.led_id, s.view, s.uv, s.sigma), total=len(s))
     R, p, v, _ = sim.truth_samples()
     ep, er = pose_errors(TruthTrajectory(sim.truth_t, R, p, v), run.t, run.R, run.p)

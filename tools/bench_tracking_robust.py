@@ -74,7 +74,7 @@ def run_case(case: str, seed: int, duration: float, generator: str, methods: lis
     sim = simulate_trajectory(case_options(case, seed, duration, generator))
     R, p, v, w = sim.truth_samples()
     truth = TruthTrajectory(sim.truth_t, R, p, v)
-    leds = LedMap(_ref_map(sim), _ref_sigma(sim))
+    leds = LedMap(sim.reference_map, sim.reference_sigma)
     s = sim.stream
     out = {
         "seed": seed,
@@ -103,20 +103,6 @@ def run_case(case: str, seed: int, duration: float, generator: str, methods: lis
             r.update(_led_figures(tracker, sim, case == "moved-refine"))
         out[method] = r
     return out
-
-
-def _ref_map(sim):
-    return (
-        getattr(sim, "reference_map", None) if hasattr(sim, "reference_map") else sim.calibrated_map
-    )
-
-
-def _ref_sigma(sim):
-    return (
-        getattr(sim, "reference_sigma", None)
-        if hasattr(sim, "reference_sigma")
-        else sim.calibrated_sigma
-    )
 
 
 def _pose_figures(run, truth) -> dict:
@@ -183,7 +169,7 @@ def _led_figures(tracker, sim, refine: bool) -> dict:
         out["moved_final_err_mm"] = [float(x * 1e3) for x in d]
         out["moved_final_err_max_mm"] = float(d.max() * 1e3)
         others = np.setdiff1d(np.arange(len(sim.leds_true)), moved)
-        dm = np.linalg.norm(ref.positions[others] - _ref_map(sim)[others], axis=1)
+        dm = np.linalg.norm(ref.positions[others] - sim.reference_map[others], axis=1)
         out["others_moved_max_mm"] = float(dm.max() * 1e3)
     return out
 
