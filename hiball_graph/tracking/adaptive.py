@@ -39,8 +39,8 @@ class AdaptiveOptions:
 
     enabled: bool = True
     alpha: float = 1.0 / 32.0
-    up_threshold: float = 0.6
-    up_gain: float = 0.5
+    up_threshold: float = 0.4
+    up_gain: float = 0.2
     halving_s: float = 0.25
     lam_max: float = 1000.0
     cap_d2: float = 100.0
