@@ -53,7 +53,7 @@ class LaggedIsam2Tracker(Isam2Tracker):
         super().__init__(*args, **kwargs)
 
     def _add_state(self):
-        t_prev = self.t_state if self.t_state > -math.inf else self.pending[0].t
+        t_prev = self.t_state if self.t_state > -math.inf else self.pending[0][0].t
         est = super()._add_state()
         if est is not None:  # read the states the next update will marginalize
             j, t_new = self.i, self.t_state
@@ -68,8 +68,8 @@ class LaggedIsam2Tracker(Isam2Tracker):
                 self._lagged.append((t_k, Xk.rotation().matrix(), Xk.translation()))
         return est
 
-    def _lost(self) -> None:
-        super()._lost()
+    def _lost(self, *args, **kwargs) -> None:
+        super()._lost(*args, **kwargs)
         self._window_states.clear()
 
     def lagged_estimates(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -61,7 +61,9 @@ def case_options(case: str, seed: int, duration: float, generator: str):
         motion = "jerk" if generator == "jerk" else "agile"
     elif case in ("moved", "moved-refine"):
         kw.update(moved_leds=20, moved_displacement_m=0.005)
-    return TrajectoryOptions(motion=motion, **kw)
+    if motion != "handheld":  # (left out otherwise: an older simulator runs the plain cases)
+        kw["motion"] = motion
+    return TrajectoryOptions(**kw)
 
 
 def run_case(case: str, seed: int, duration: float, generator: str, methods: list[str]) -> dict:
@@ -116,7 +118,7 @@ def _pose_figures(run, truth) -> dict:
     e = P - pt
     en = np.linalg.norm(e, axis=1)
     er = angle_between_rotations(Rt, run.R[inside])
-    trk = st == "tracking"
+    trk = (st == "tracking") | (st == "init")  # (an older tracker's first estimates: "init")
     out: dict = {"estimates": len(t), "estimates_tracking": int(trk.sum())}
     if trk.any():
         t0 = t[trk][0]
