@@ -74,3 +74,23 @@ def test_track_command_refine_map_writes_the_change_log(tmp_path):
         leds = (out / "leds.csv").read_text().splitlines()
         assert len(leds) == 1 + len(pos) and leds[0].startswith("led_id,sightings,tested")
         assert int(leds[1 + j].split(",")[1]) == int(np.sum(sim.stream.led_id == j))
+
+
+def test_track_command_says_the_map_does_not_fit(tmp_path, capsys):
+    """A map 10 mm off per LED (another ceiling, as in a mismatched calibration): most sightings
+    are rejected; the command says why, exits 1 and writes everything."""
+    from hiball_graph.dataset import write_ceiling_csv
+
+    sim = simulate_trajectory(TrajectoryOptions(duration_s=0.6, seed=24))
+    write_trajectory_datasets(sim, tmp_path / "sim")
+    rng = np.random.default_rng(0)
+    wrong = sim.reference_map + rng.normal(0.0, 0.01, sim.reference_map.shape)
+    write_ceiling_csv(tmp_path / "map.csv", np.arange(len(wrong)), wrong, sim.reference_sigma)
+    out = tmp_path / "t"
+    args = ["track", str(tmp_path / "sim"), "--ceiling", str(tmp_path / "map.csv"), "-o", str(out)]
+    assert main([*args, "--no-rrd"]) == 1
+    captured = capsys.readouterr()
+    assert "the map does not fit" in captured.out and "not usable" in captured.err
+    diag = json.loads((out / "summary.json").read_text())["diagnosis"]
+    assert diag["map_does_not_fit"]
+    assert diag["bursts_refused"] >= 10 or diag["median_whitened_ratio"] > 3

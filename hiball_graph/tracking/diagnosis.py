@@ -6,8 +6,8 @@ sighting before the gap), to the next confirmation) and their total,
 the share of tested sightings rejected, the median whitened innovation sqrt(d2) against its
 expected value (sqrt(2 ln 2) = 1.18 for innovations as the tracker predicts them), the LEDs
 flagged, and findings in plain words; "the map does not fit" when most tested sightings are
-rejected (or the innovations are several times their expected size), which makes the track not
-usable. ``led_table`` gives per-LED sighting, test and rejection counts with the LED test's state.
+rejected (or the innovations are several times their expected size, or no start-up burst fits),
+which makes the track not usable. ``led_table`` gives per-LED sighting, test and rejection counts with the LED test's state.
 """
 
 from __future__ import annotations
@@ -53,11 +53,21 @@ def diagnose(log: DecisionLog, t_end: float | None = None) -> dict:
         periods.append([since, t_end])
     no_track = float(sum(b - a for a, b in periods))
     flagged = sorted({e.led_id for e in log.events if e.kind == "led_flagged"})
+    refused = [e.cause.split(":")[0] for e in log.events if e.kind == "burst_refused"]
+    starts = sum(e.kind in ("initialized", "reinitialized") for e in log.events)
     findings = []
     misfit = n_tested >= 50 and (
         share > MAP_MISFIT_SHARE or (math.isfinite(ratio) and ratio > MAP_MISFIT_RATIO)
     )
-    if misfit:
+    if not starts and len(refused) >= 10:
+        misfit = True
+        common = max(set(refused), key=refused.count)
+        findings.append(
+            f"the map does not fit: no start-up burst fits it ({len(refused)} refused, most "
+            f"often: {common}); check that the map was calibrated for this ceiling (same frame, "
+            "same LEDs) and that the head model is this head's"
+        )
+    elif misfit:
         findings.append(
             f"the map does not fit: {100 * share:.0f} % of the {n_tested} tested sightings were "
             f"rejected and the median innovation is {ratio:.1f} times its expected size; check "
@@ -94,6 +104,7 @@ def diagnose(log: DecisionLog, t_end: float | None = None) -> dict:
         "no_track_s": no_track,
         "losses": int(losses),
         "leds_flagged": flagged,
+        "bursts_refused": len(refused),
         "map_does_not_fit": bool(misfit),
         "findings": findings,
     }

@@ -13,6 +13,8 @@ of a short burst of sightings (default 30 = 15 ms at 2,000/s), robustly, and wit
    limit: a head at 2.5 m/s blurs a static burst by 37 mm, the fit has no blur), Huber-weighted
    at first, then without the sightings whose whitened residual exceeds ``reject_k`` (refitted
    until the set is stable);
+   a window refused slides on by a third (by all of it after three refusals in a row, so that a
+   stream that fits no burst, e.g. on a wrong map, costs a few attempts per second);
 3. consensus: the burst is used only if at most ``max_outlier_share`` of it was dropped, the
    kept sightings span ``min_leds`` LEDs and their chi-square per degree of freedom is at most
    ``max_chi2_dof`` (a wrong solution that explains part of the burst fails this); else it is
@@ -103,12 +105,14 @@ class BurstInitializer:
         self.max_outliers = math.floor(max_outlier_share * burst)
         self.max_chi2_dof = max_chi2_dof
         self.window: deque[tuple[Sighting, int]] = deque(maxlen=burst)
+        self.refused_in_a_row = 0
         self.attempts = 0
         self.failures: list[str] = []
         self.last_refusal = ""
 
     def reset(self) -> None:
         self.window.clear()
+        self.refused_in_a_row = 0
 
     def add(self, s: Sighting, serial: int = -1) -> BurstPose | None:
         """Add a sighting (``serial``: its order in the stream); a pose when the window solves,
@@ -129,8 +133,10 @@ class BurstInitializer:
         if out is None:
             self.last_refusal = why
             self.failures.append(why)
-            self._slide()
+            self.refused_in_a_row += 1
+            self._slide(self.burst if self.refused_in_a_row >= 3 else max(1, self.burst // 3))
             return None
+        self.refused_in_a_row = 0
         self.window.clear()
         return out
 
@@ -162,7 +168,9 @@ class BurstInitializer:
         V = np.zeros(6)
         keep = np.ones(len(w), dtype=bool)
         for rnd in range(5):  # Huber on all first, then plain on the consensus until stable
-            X, V, r2, info, ok = self._fit(views, pts, uv, sig, t - t_ref, X, V, keep, rnd == 0)
+            X, V, r2, info, ok = self._fit(
+                views, pts, uv, sig, t - t_ref, X, V, keep, rnd == 0, 10 if rnd == 0 else 4
+            )
             if not ok:
                 return None, "constant-velocity fit did not converge"
             new = r2 <= self.reject_k**2
@@ -204,11 +212,11 @@ class BurstInitializer:
             "",
         )
 
-    def _fit(self, views, pts, uv, sig, tau, X, V, keep, huber: bool):
+    def _fit(self, views, pts, uv, sig, tau, X, V, keep, huber: bool, iterations: int):
         """Gauss-Newton on (X, V); returns (X, V, whitened residual chi-square per sighting
         (N,), information (12, 12) of the kept sightings and the prior, converged)."""
         info = None
-        for _ in range(12):
+        for _ in range(iterations):
             err, JX, JV, _ = projection_error_world(
                 self.views_c, views, pts, uv, X, V, tau, jacobians=True
             )
@@ -233,7 +241,7 @@ class BurstInitializer:
                 return X, V, r2, info, False
             X = X.retract(d[:6])
             V = V + d[6:]
-            if np.max(np.abs(d[:3])) < 1e-9 and np.max(np.abs(d[3:6])) < 1e-9:
+            if np.max(np.abs(d[:6])) < 1e-7:  # 0.1 urad, 0.1 um
                 break
         err, JX, JV, _ = projection_error_world(
             self.views_c, views, pts, uv, X, V, tau, jacobians=True
@@ -246,6 +254,6 @@ class BurstInitializer:
         info[6:, 6:] += self.prior_info
         return X, V, r2, info, bool(np.all(np.isfinite(r2)))
 
-    def _slide(self) -> None:
-        for _ in range(min(len(self.window), max(1, self.burst // 3))):
+    def _slide(self, n: int) -> None:
+        for _ in range(min(len(self.window), n)):
             self.window.popleft()

@@ -220,7 +220,9 @@ def track_stream(
     }
     if diag["map_does_not_fit"]:
         summary["tracker"]["usable"] = False
-        summary["tracker"]["message"] = diag["findings"][0]
+        summary["tracker"]["message"] = next(
+            f for f in diag["findings"] if f.startswith("the map does not fit")
+        )
     if options.get("refine_map") or options.get("autocalibrate"):
         changes = tracker.map_changes
         done = [c for c in changes if c.kind == "reestimated"]
