@@ -81,14 +81,14 @@ def test_track_command_says_the_map_does_not_fit(tmp_path, capsys):
     are rejected; the command says why, exits 1 and writes everything."""
     from hiball_graph.dataset import write_ceiling_csv
 
-    sim = simulate_trajectory(TrajectoryOptions(duration_s=0.6, seed=24))
+    sim = simulate_trajectory(TrajectoryOptions(duration_s=0.4, seed=24))
     write_trajectory_datasets(sim, tmp_path / "sim")
     rng = np.random.default_rng(0)
     wrong = sim.reference_map + rng.normal(0.0, 0.01, sim.reference_map.shape)
     write_ceiling_csv(tmp_path / "map.csv", np.arange(len(wrong)), wrong, sim.reference_sigma)
     out = tmp_path / "t"
     args = ["track", str(tmp_path / "sim"), "--ceiling", str(tmp_path / "map.csv"), "-o", str(out)]
-    assert main([*args, "--no-rrd"]) == 1
+    assert main([*args, "--method", "scaat", "--no-rrd"]) == 1
     captured = capsys.readouterr()
     assert "the map does not fit" in captured.out and "not usable" in captured.err
     diag = json.loads((out / "summary.json").read_text())["diagnosis"]

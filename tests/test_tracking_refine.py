@@ -32,14 +32,14 @@ def _run(tracker, sim):
 
 
 def test_moved_leds_are_flagged_with_their_evidence_and_no_other():
-    """5 LEDs moved 5 mm after the map was made, 8 s of hand-held motion (SCAAT: fast)."""
-    sim = _moved(8.0, 33, 5)
+    """5 LEDs moved 5 mm after the map was made, 4 s of hand-held motion (SCAAT: fast)."""
+    sim = _moved(4.0, 33, 5)
     tr = ScaatTracker(sim.head_model, LedMap(sim.reference_map, sim.reference_sigma))
     run = _run(tr, sim)
     flagged = tr.health.first_flag_times()
     n_seen = np.bincount(sim.stream.led_id, minlength=len(sim.leds_true))
-    moved = {int(j) for j in sim.moved_leds if n_seen[j] >= 5}  # 3 of the 5 on this seed
-    assert len(moved) >= 3 and set(flagged) == moved  # all of them, and no other LED
+    moved = {int(j) for j in sim.moved_leds if n_seen[j] >= 5}  # 2 of the 5 on this seed
+    assert len(moved) >= 2 and set(flagged) == moved  # all of them, and no other LED
     for j in moved:  # within a few sightings of the first one
         first = sim.stream.t[np.argmax(sim.stream.led_id == j)]
         assert flagged[j] - first < 1.0

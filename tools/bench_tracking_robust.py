@@ -220,16 +220,18 @@ def _print(case: str, rows: list[dict], methods: list[str]) -> None:
                 cells.append(f"{x:>{w}.4g}" if isinstance(x, (int, float)) else f"{x!s:>{w}s}")
         print(f"{r['seed']:>5d} " + " ".join(cells))
     for m in methods:
-        vals = {
-            k: [r[m].get(k) for r in rows if isinstance(r[m].get(k), (int, float))] for k in keys
-        }
-        agg = ", ".join(
-            f"{k} {('max' if k.startswith(('max', 'startup', 'over', 'flag', 'false', 'moved_final', 'others', 'losses', 'no_output')) else 'mean')} "
-            f"{(max(v) if k.startswith(('max', 'startup', 'over', 'flag', 'false', 'moved_final', 'others', 'losses', 'no_output')) else float(np.mean(v))):.4g}"
-            for k, v in vals.items()
-            if v
-        )
-        print(f"  {m}: {agg}")
+        parts = []
+        for k in keys:
+            v = [r[m][k] for r in rows if isinstance(r[m].get(k), (int, float))]
+            if v:
+                worst = k.startswith(WORST_OF)
+                agg = max(v) if worst else float(np.mean(v))
+                parts.append(f"{k} {'max' if worst else 'mean'} {agg:.4g}")
+        print(f"  {m}: " + ", ".join(parts))
+
+
+# figures summarized by their worst value over the seeds (the others by their mean)
+WORST_OF = ("max", "startup", "over", "flag", "false", "moved_final", "others", "losses", "no_")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -24,7 +24,16 @@ from enum import IntEnum
 
 import numpy as np
 
-__all__ = ["DecisionLog", "DecisionRecorder", "Reason", "SightingDecision", "TrackEvent"]
+__all__ = [
+    "MAX_EVENTS",
+    "DecisionLog",
+    "DecisionRecorder",
+    "Reason",
+    "SightingDecision",
+    "TrackEvent",
+]
+
+MAX_EVENTS = 100_000  # a tracker keeps at most this many events (memory stays bounded)
 
 
 class Reason(IntEnum):

@@ -74,7 +74,7 @@ from hiball_graph.kernels import (
 )
 from hiball_graph.tracking.adaptive import AdaptiveOptions, MotionNoise, StartupCheck
 from hiball_graph.tracking.common import CHI2_2DOF_999, LedMap, PoseEstimate, Sighting
-from hiball_graph.tracking.decisions import Reason, TrackEvent
+from hiball_graph.tracking.decisions import MAX_EVENTS, Reason, TrackEvent
 from hiball_graph.tracking.health import HealthOptions, LedHealth
 from hiball_graph.tracking.initialization import BurstInitializer, BurstPose
 from hiball_graph.tracking.refinement import MapChange, MapRefinement
@@ -378,7 +378,8 @@ class Isam2Tracker:
         self.noise.restart()
 
     def _event(self, t: float, kind: str, cause: str, led: int = -1, data=None) -> None:
-        self.events.append(TrackEvent(t, self.n_processed - 1, kind, cause, led, data or {}))
+        if len(self.events) < MAX_EVENTS:  # bounded memory on an endless live stream
+            self.events.append(TrackEvent(t, self.n_processed - 1, kind, cause, led, data or {}))
 
     def _lost(self, t: float, cause: str, since: float | None = None) -> None:
         self._commit_leds()
