@@ -22,8 +22,9 @@ Figures (position errors in W against the truth; "sigma" the tracker's reported 
   sum_k (e_k / sigma_k)^2 <= 9 (inside the 3-sigma ellipsoid of the diagonal covariance: 97.1 %
   for an honest Gaussian; target 95-99.5 %) and per axis |e_k| <= 3 sigma_k (99.73 %);
 - ``moved`` / ``moved-refine`` (20 LEDs moved 5 mm after the map was made): per moved LED the
-  delay from its first sighting to its flag (target <= 10 s), the other LEDs flagged (target:
-  none); with refinement (``moved-refine``) the distance of each moved LED from its new place at
+  delay from its first sighting to its flag, the same counting only the time over the LED
+  (intervals between its sightings of at most 0.5 s; target <= 10 s), the sightings it took,
+  the other LEDs flagged (target: none); with refinement (``moved-refine``) the distance of each moved LED from its new place at
   the end (target <= 0.5 mm within 60 s) and the CPU throughput (target >= 2,000 sightings/s).
 """
 
@@ -83,8 +84,8 @@ def run_case(case: str, seed: int, duration: float, generator: str, methods: lis
         "sightings": len(s),
         "peak_speed_mps": float(np.linalg.norm(v, axis=1).max()),
         "peak_rate_rad_s": float(np.linalg.norm(w, axis=1).max()),
-        "reflections": int(np.sum(sim.reflected)),
-        "reflections_first_30": int(np.sum(sim.reflected[:30])),
+        "reflections": int(np.sum(getattr(sim, "reflected", []))),
+        "reflections_first_30": int(np.sum(getattr(sim, "reflected", [])[:30])),
     }
     for method in methods:
         opts = {}
@@ -155,15 +156,25 @@ def _led_figures(tracker, sim, refine: bool) -> dict:
         out["flagging"] = "tracker has no LED health"
         return out
     flags = health.first_flag_times()  # {led: t}
-    first_seen = {}
+    delays, in_view, counts, unseen = [], [], [], 0
     for j in moved:
-        k = np.flatnonzero(s.led_id == j)
-        first_seen[j] = float(s.t[k[0]]) if len(k) else math.nan
-    delays = [flags[j] - first_seen[j] for j in moved if j in flags]
+        ts = s.t[s.led_id == j]
+        if len(ts) == 0:
+            unseen += 1
+        if j not in flags or len(ts) == 0:
+            continue
+        before = ts[ts <= flags[j]]
+        delays.append(flags[j] - ts[0])
+        # time over the LED: intervals between its sightings, those over 0.5 s (out of view)
+        # not counted
+        gaps = np.diff(before)
+        in_view.append(float(np.sum(gaps[gaps <= 0.5])))
+        counts.append(len(before))
     out["moved_flagged"] = len(delays)
-    out["moved_not_sighted"] = int(sum(math.isnan(first_seen[j]) for j in moved))
+    out["moved_not_sighted"] = unseen
     out["flag_delay_max_s"] = float(max(delays)) if delays else math.nan
-    out["flag_delay_median_s"] = float(np.median(delays)) if delays else math.nan
+    out["flag_delay_in_view_max_s"] = float(max(in_view)) if in_view else math.nan
+    out["flag_sightings_max"] = int(max(counts)) if counts else -1
     out["false_flags"] = len([j for j in flags if j not in moved])
     if refine:
         ref = tracker.refined_map()
@@ -195,7 +206,15 @@ def _print(case: str, rows: list[dict], methods: list[str]) -> None:
             "inside_3sigma_axis",
             "cpu_sightings_per_s",
         ],
-        "moved": ["moved_flagged", "flag_delay_max_s", "false_flags", "rms_pos_mm", "losses"],
+        "moved": [
+            "moved_flagged",
+            "flag_delay_max_s",
+            "flag_delay_in_view_max_s",
+            "flag_sightings_max",
+            "false_flags",
+            "rms_pos_mm",
+            "losses",
+        ],
         "moved-refine": [
             "moved_flagged",
             "flag_delay_max_s",
