@@ -25,10 +25,14 @@ setup: $(VENV)/.installed
 demo: setup
 	bash tools/demo.sh $(DEMO_OUT)
 
-# a simulated rig tracked live for a minute: a status line a second on the terminal, every pose
-# as OSC on 127.0.0.1:9000 (watch it with: .venv/bin/python tools/pose_listener.py)
+# live, in one command: calibrate datasets/demo (or reuse make demo's map), then track a simulated
+# rig under that same world on that map for LIVE_SECONDS; a status line a second, every pose as
+# OSC on 127.0.0.1:9000 (watch it with: .venv/bin/python tools/pose_listener.py);
+# LIVE_ARGS=--spawn adds the rerun viewer
+LIVE_SECONDS ?= 20
+LIVE_ARGS ?=
 live: setup
-	$(VENV)/bin/hiball track --device sim --duration 60
+	bash tools/live.sh $(LIVE_SECONDS) $(LIVE_ARGS)
 
 test: setup
 	$(PY) -m pytest -m "not slow" -q

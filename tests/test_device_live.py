@@ -50,6 +50,17 @@ print(json.dumps({"poses": poses, "gaps": gaps}))
 """
 
 
+def _reference_map_csv(directory: Path, seed: int) -> str:
+    """The rig's truth-reference map (true map + 0.05 mm) as a CSV: these tests exercise the
+    live loop, not the map (tests/test_live_chain.py tracks on a calibrated one)."""
+    from hiball_graph.dataset import write_ceiling_csv
+
+    pos, sig = motion_rig(seed, realtime=False).reference_map
+    path = directory / f"reference_ceiling_sim{seed}.csv"
+    write_ceiling_csv(path, np.arange(len(pos)), pos, sig)
+    return str(path)
+
+
 @pytest.mark.parametrize("seed", [2, 5])
 def test_acquisition_from_one_sweep(seed):
     """No prior pose: one reading of every LED on all six sensors finds the head."""
@@ -65,7 +76,7 @@ def test_acquisition_from_one_sweep(seed):
     fr = frame_readings(f)
     ok = fr.valid & (np.abs(fr.u) <= 1) & (np.abs(fr.v) <= 1)
     found = acquire_pose(
-        rig.user_head, rig.user_map[0], led[ok], sensor[ok], np.column_stack([fr.u, fr.v])[ok]
+        rig.user_head, rig.reference_map[0], led[ok], sensor[ok], np.column_stack([fr.u, fr.v])[ok]
     )
     assert found is not None
     R, p = w.pose(np.zeros(1))
@@ -89,6 +100,8 @@ def test_live_track_to_a_subscriber_process(tmp_path):
                 "track",
                 "--device",
                 "sim:2",
+                "--ceiling",
+                _reference_map_csv(tmp_path, 2),
                 "--sim-clock",
                 "virtual",
                 "--duration",
@@ -136,7 +149,7 @@ def _live(faults, seconds, seed=3, method="scaat"):
     rig = motion_rig(seed, realtime=False, faults=faults)
     c = Controller(UsbTransport(rig.vid, rig.pid, backend=rig.backend), timeout_s=0.3)
     c.connect()
-    pos, sig = rig.user_map
+    pos, sig = rig.reference_map
     leds = LedMap(pos, sig)
     src = DeviceSource(c, rig.user_head, leds, rig.layout)
     sightings, gaps = [], []
@@ -187,7 +200,7 @@ def test_frame_faults_at_random_points_of_a_live_track():
     for cause in ("corrupt", "lost", "duplicate", "reordered", "saturated"):
         assert cause in causes, (cause, causes)
     assert src.counters["sweeps"] == 1 and src.counters["searches"] == 0
-    requested = c._tag - len(rig.user_map[0])
+    requested = c._tag - len(rig.reference_map[0])
     lost = sum(g.lost for g in gaps if g.cause not in ("saturated", "not_seen"))
     accounted = len(sightings) + src.counters["saturated"] + src.counters["dark"] + lost
     assert 0 <= requested - accounted <= src.o.inflight  # the last ones still in flight
@@ -221,6 +234,8 @@ def test_record_then_replay(tmp_path):
                 "record",
                 "--device",
                 "sim:4",
+                "--ceiling",
+                _reference_map_csv(tmp_path, 4),
                 "--sim-clock",
                 "virtual",
                 "--duration",
@@ -237,6 +252,11 @@ def test_record_then_replay(tmp_path):
     tab = ds.table("trajectory_sightings")
     assert len(tab["t"]) > 3500 and ds.has_table("dld_readings") and ds.has_file("frames")
     assert (rec / "truth" / "manifest.json").exists() and not (rec / "record.journal").exists()
+    # the measurements hold the map the user gave (nothing made from the truth); the truth
+    # holds the reference map, labelled as such
+    assert ds.read_file("ceiling") == Path(_reference_map_csv(tmp_path, 4)).read_bytes()
+    tds = load_dataset(rec / "truth", expected_kind="truth")
+    assert tds.has_file("reference_ceiling") and "reference" in tds.metadata["reference_ceiling"]
     # replay (not realtime) recomputes every sighting from its raw phases: the same values
     src = ReplaySource(ds)
     assert np.array_equal(src.u, tab["u"]) and np.array_equal(src.sigma, tab["sigma"])
@@ -283,6 +303,34 @@ def test_record_then_replay(tmp_path):
     assert 1.0 <= wall < 3.0
 
 
+def test_live_needs_a_map(tmp_path, capsys):
+    """No simulator shortcut into the estimator: a device session without --ceiling is refused
+    before anything starts, for track and record, simulated rig included."""
+    assert main(["track", "--device", "sim:2", "--duration", "1"]) == 2
+    assert "--ceiling MAP is required" in capsys.readouterr().err
+    assert main(["record", "--device", "sim:2", "-o", str(tmp_path / "r"), "--duration", "1"]) == 2
+    assert "--ceiling MAP is required" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+
+
+def test_rig_under_a_scene():
+    """--scene: the motion rig runs under the scene's true ceiling and head, with its layout and
+    head model; the seed still draws the motion."""
+    from hiball_graph.head import head_to_dict
+    from hiball_graph.simulate.scene import load_scene
+
+    scene = load_scene(Path(__file__).resolve().parents[1] / "datasets" / "demo")
+    a, b = motion_rig(3, realtime=False, scene=scene), motion_rig(4, realtime=False, scene=scene)
+    assert a.layout == scene.layout and np.array_equal(a.world.leds_true, scene.true_leds)
+    assert head_to_dict(a.user_head) == head_to_dict(scene.user_head)
+    assert np.array_equal(a.world.leds_true, b.world.leds_true)
+    t = np.array([5.0, 8.0])
+    assert not np.allclose(a.world.pose(t)[1], b.world.pose(t)[1])
+    # the reference map is the scene's truth plus 0.05 mm, not another ceiling
+    d = np.linalg.norm(a.reference_map[0] - scene.true_leds, axis=1)
+    assert 2e-5 < np.sqrt(np.mean(d**2)) < 1.5e-4
+
+
 def test_live_view_file(tmp_path):
     """--view-file records what a live rerun viewer would show: the map, the head, the plots."""
     import warnings
@@ -296,6 +344,8 @@ def test_live_view_file(tmp_path):
                 "track",
                 "--device",
                 "sim:2",
+                "--ceiling",
+                _reference_map_csv(tmp_path, 2),
                 "--sim-clock",
                 "virtual",
                 "--duration",

@@ -66,7 +66,7 @@ def run_one(method: str, seconds: float, seed: int, realtime: bool) -> dict:
     rig = motion_rig(seed, realtime=realtime)
     c = Controller(UsbTransport(rig.vid, rig.pid, backend=rig.backend))
     c.connect()
-    pos, sig = rig.user_map
+    pos, sig = rig.reference_map  # the truth-reference map: a benchmark of the loop, not the map
     leds = LedMap(pos, sig)
     tracker = make_tracker(method, rig.user_head, leds)
     src = DeviceSource(c, rig.user_head, leds, rig.layout)

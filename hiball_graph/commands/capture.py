@@ -6,7 +6,8 @@ are found and each is read ``--readings`` times. Results go to the journal DIR/c
 as they come (crash-safe: after a crash or an unplug, rerun with ``--resume``); when every
 station is done the journal becomes the dataset DIR/measurements (kind campaign, with gaps.csv
 listing every fault) and is removed. With ``--device sim[:SEED]`` the simulated operator mounts
-the head, and DIR/truth is written beside the measurements for reports.
+the head, and DIR/truth is written beside the measurements for reports; ``--scene SIM_OUT`` puts
+the simulated rig under the true ceiling and head of an earlier simulation.
 """
 
 from __future__ import annotations
@@ -40,8 +41,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="the thesis's bar positions: 14 (cross), 22 (cross + diagonals) or 27",
     )
     parser.add_argument("--depth", type=float, default=1.35, help="head below the ceiling, m")
-    parser.add_argument("--rows", type=int, default=35, help="LED rows of the ceiling")
-    parser.add_argument("--strips", type=int, default=10, help="strips of 8 LEDs per row")
+    parser.add_argument(
+        "--rows", type=int, help="LED rows of the ceiling (default: 35, with --scene the scene's)"
+    )
+    parser.add_argument(
+        "--strips",
+        type=int,
+        help="strips of 8 LEDs per row (default: 10, with --scene the scene's)",
+    )
     parser.add_argument("--readings", type=int, default=100, help="readings per sighting")
     parser.add_argument("--bar-spacing", type=float, default=0.25, help="station spacing, m")
     parser.add_argument(
@@ -82,8 +89,12 @@ def _placements(args, layout):
 
 def run(args: argparse.Namespace) -> int:
     from hiball_graph import __version__
-    from hiball_graph.ceiling import CeilingLayout
-    from hiball_graph.commands.device_options import connect, device_spec, sim_faults
+    from hiball_graph.commands.device_options import (
+        connect,
+        device_layout,
+        device_spec,
+        sim_faults,
+    )
     from hiball_graph.device.capture import (
         JOURNAL_NAME,
         CaptureError,
@@ -112,7 +123,7 @@ def run(args: argparse.Namespace) -> int:
     spec = device_spec(args)
     out = Path(args.out)
     journal_path = out / JOURNAL_NAME
-    inputs = [args.plan, args.head]
+    inputs = [args.plan, args.head, getattr(args, "scene", None)]
     state = working_state(out, "capture")
     if args.resume:
         if state != "working" or not journal_path.exists():
@@ -122,7 +133,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"{journal_path}: an unfinished capture is there; pass --resume")
     else:
         target = prepare_output(out, "capture", overwrite=args.overwrite, inputs=inputs)
-    layout = CeilingLayout(n_rows=args.rows, strips_per_row=args.strips)
+    layout, scene = device_layout(args, spec)
     placements = _placements(args, layout)
     stations = plan_stations(placements, args.bar_spacing)
     options = CaptureOptions(
@@ -139,7 +150,10 @@ def run(args: argparse.Namespace) -> int:
         from hiball_graph.simulate.bar import BarPlacement
         from hiball_graph.simulate.rig import static_rig
 
-        say(f"building the simulated rig (seed {spec.seed})")
+        say(
+            f"building the simulated rig (seed {spec.seed}"
+            + (f", in the scene of {scene.source})" if scene is not None else ")")
+        )
         rig = static_rig(
             spec.seed,
             tuple(BarPlacement(*map(float, p)) for p in placements),
@@ -148,6 +162,7 @@ def run(args: argparse.Namespace) -> int:
             bar_spacing_m=args.bar_spacing,
             user_head_path=args.head,
             faults=sim_faults(args),
+            scene=scene,
         )
         head = rig.user_head
         operator = rig.operator()

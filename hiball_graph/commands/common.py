@@ -122,3 +122,24 @@ def live_viewer(args: argparse.Namespace):
     live = LiveViewer("connect", url)
     check_live(live)
     return live
+
+
+def layout_and_scene(args: argparse.Namespace, default_rows: int = 35, default_strips: int = 10):
+    """(layout, scene or None) from ``args.scene`` (a simulation output, read with
+    ``simulate.scene.load_scene``), ``args.rows`` and ``args.strips`` (None: the scene's, or the
+    defaults): with a scene, its layout, refused if --rows/--strips ask for another."""
+    from hiball_graph.ceiling import CeilingLayout
+
+    rows, strips = getattr(args, "rows", None), getattr(args, "strips", None)
+    if getattr(args, "scene", None) is None:
+        rows = default_rows if rows is None else rows
+        strips = default_strips if strips is None else strips
+        return CeilingLayout(n_rows=rows, strips_per_row=strips), None
+    from hiball_graph.simulate.scene import load_scene
+
+    scene = load_scene(args.scene)
+    if rows is not None or strips is not None:
+        rows = scene.layout.n_rows if rows is None else rows
+        strips = scene.layout.strips_per_row if strips is None else strips
+        scene.check_layout(CeilingLayout(n_rows=rows, strips_per_row=strips))
+    return scene.layout, scene

@@ -2,7 +2,9 @@
 
 Tracks live (the tracker chooses the LEDs to read, as in ``hiball track --device``) and records
 every sighting with its raw DLD phases into a trajectory dataset, DIR/measurements (journal
-DIR/record.journal while recording: crash-safe). With a simulated rig DIR/truth holds its truth.
+DIR/record.journal while recording: crash-safe), with the map it tracked on (``--ceiling``, the
+user's). With a simulated rig DIR/truth holds its truth, and there, labelled as such, the
+truth-reference map for benchmarks (reference_ceiling.csv).
 ``--finalize`` turns the journal of an interrupted recording into the dataset. Poses still go to
 the OSC stream (``--osc``) and the viewer (``--spawn``). Docs: docs/live_tracking.md.
 """
@@ -25,8 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--ceiling",
         metavar="FILE",
-        help="ceiling map CSV (required with a real controller; default with a simulated rig: "
-        "the rig's calibrated map)",
+        help="ceiling map CSV to track on (required), e.g. from `hiball calibrate` (stored with the "
+        "recording as the map used)",
     )
     parser.add_argument(
         "--head",
@@ -74,6 +76,8 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if not args.device:
         raise ValueError("--device DEVICE is required")
+    if not args.ceiling:
+        raise ValueError("--ceiling MAP is required: the map to track on (`hiball calibrate`)")
     if working_state(out, "record") == "working":
         raise ValueError(f"{out}: holds an interrupted recording; --finalize it first")
     return run_session(args, record_dir=out, session_out=None)

@@ -67,23 +67,14 @@ def _add_layout_arguments(p: argparse.ArgumentParser) -> None:
 
 def _layout_and_scene(args: argparse.Namespace):
     """(layout, scene or None): the scene's layout, refused if --rows/--strips differ."""
-    from hiball_graph.ceiling import CeilingLayout
+    from hiball_graph.commands.common import layout_and_scene
 
-    asked = args.rows is not None or args.strips is not None
-    if args.scene is None:
-        rows = DEFAULT_ROWS if args.rows is None else args.rows
-        strips = DEFAULT_STRIPS if args.strips is None else args.strips
-        return CeilingLayout(n_rows=rows, strips_per_row=strips), None
-    from hiball_graph.simulate.scene import load_scene
-
-    scene = load_scene(args.scene)
-    if asked:
-        rows = scene.layout.n_rows if args.rows is None else args.rows
-        strips = scene.layout.strips_per_row if args.strips is None else args.strips
-        scene.check_layout(CeilingLayout(n_rows=rows, strips_per_row=strips))
+    layout, scene = layout_and_scene(args, DEFAULT_ROWS, DEFAULT_STRIPS)
+    if scene is None:
+        return layout, None
     if getattr(args, "head_truth_from", None) or getattr(args, "head_truth", None) is not None:
         raise ValueError("--scene fixes the true head: leave out --head-truth / --head-truth-from")
-    return scene.layout, scene
+    return layout, scene
 
 
 def _add_static_arguments(p: argparse.ArgumentParser, kind: str) -> None:

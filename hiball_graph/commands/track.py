@@ -44,8 +44,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--ceiling",
         metavar="FILE",
-        help="ceiling map CSV (led_id,x,y,z[,sx,sy,sz]); required with a DATASET (default live: "
-        "the recording's or the simulated rig's map)",
+        help="ceiling map CSV (led_id,x,y,z[,sx,sy,sz]), e.g. from `hiball calibrate`; required "
+        "with a DATASET and with --device (default with --replay: the map the recording was "
+        "tracked on)",
     )
     parser.add_argument(
         "--head", metavar="FILE", help="head model JSON (default: the dataset's head.json)"

@@ -15,8 +15,6 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
 __all__ = ["add_device_live_arguments", "run_session"]
 
 
@@ -57,8 +55,18 @@ def add_device_live_arguments(parser: argparse.ArgumentParser, record: bool = Fa
         type=float,
         help="stop after this many seconds of device time (default: run until Ctrl-C)",
     )
-    g.add_argument("--rows", type=int, default=35, help="LED rows of the ceiling")
-    g.add_argument("--strips", type=int, default=10, help="strips of 8 LEDs per row")
+    g.add_argument(
+        "--rows",
+        type=int,
+        help="LED rows of the ceiling (default: 35, with --scene the scene's, with --replay the "
+        "recording's)",
+    )
+    g.add_argument(
+        "--strips",
+        type=int,
+        help="strips of 8 LEDs per row (default: 10, with --scene the scene's, with --replay "
+        "the recording's)",
+    )
     g.add_argument(
         "--sim-clock",
         choices=("realtime", "virtual"),
@@ -126,7 +134,13 @@ def run_session(
         writing,
     )
 
-    inputs = [replay, args.ceiling, args.head]
+    inputs = [replay, args.ceiling, args.head, getattr(args, "scene", None)]
+    if not replay and not args.ceiling:
+        raise ValueError(
+            "--ceiling MAP is required to track from a device: a map calibrated for its ceiling "
+            "(`hiball calibrate`; with --device sim --scene SIM_OUT, one calibrated from that "
+            "world's campaign, e.g. `make live`)"
+        )
     out_target = rec_target = None
     if session_out is not None:
         out_target = prepare_output(session_out, "track", overwrite=args.overwrite, inputs=inputs)
@@ -137,7 +151,6 @@ def run_session(
             overwrite=getattr(args, "overwrite", False) and session_out is None,
             inputs=inputs,
         )
-    layout = CeilingLayout(n_rows=args.rows, strips_per_row=args.strips)
     rig = controller = None
     map_data = None
     head_src = args.head
@@ -155,19 +168,29 @@ def run_session(
             head_src = str(ds.file_path("head"))
         else:
             raise ValueError(f"{meas}: no head.json; give --head")
-        if map_data is None:
+        if map_data is None:  # the map the recording was tracked on (given to `hiball record`)
             map_data = _map_from_dataset(ds)
             if map_data is None:
                 raise ValueError(f"{meas}: no ceiling.csv attachment; give --ceiling")
-        if "layout" in ds.metadata:
-            layout = CeilingLayout.from_dict(ds.metadata["layout"])
+        if args.rows is not None or args.strips is not None or getattr(args, "scene", None):
+            raise ValueError("--replay takes the layout from the recording: leave out "
+                             "--rows/--strips/--scene")  # fmt: skip
+        if "layout" not in ds.metadata:
+            raise ValueError(f"{ds.path}: manifest.json, field 'metadata.layout': missing")
+        layout = CeilingLayout.from_dict(ds.metadata["layout"])
         source = ReplaySource(ds, realtime=args.realtime)
         origin = f"replay of {meas}" + (" (realtime)" if args.realtime else "")
     else:
-        from hiball_graph.commands.device_options import connect, device_spec, sim_faults
+        from hiball_graph.commands.device_options import (
+            connect,
+            device_layout,
+            device_spec,
+            sim_faults,
+        )
         from hiball_graph.tracking.sources import DeviceSource, DeviceSourceOptions
 
         spec = device_spec(args)
+        layout, scene = device_layout(args, spec)
         if spec.kind == "sim":
             from hiball_graph.simulate.rig import motion_rig
 
@@ -177,18 +200,21 @@ def run_session(
                 hold_s=args.sim_hold,
                 realtime=args.sim_clock == "realtime",
                 faults=sim_faults(args),
+                scene=scene,
             )
             model = load_head(args.head) if args.head else rig.user_head
-            if map_data is None:
-                pos, sig = rig.user_map
-                map_data = (np.arange(len(pos)), pos, sig)
-                head_src = head_src or "the simulated rig's head"
+            if not args.head:
+                head_src = "the simulated rig's head model" + (
+                    f" (the scene's, {scene.source})" if scene is not None else ""
+                )
         else:
-            if not (args.head and args.ceiling):
-                raise ValueError("--head and --ceiling are required with a real controller")
+            if not args.head:
+                raise ValueError("--head is required with a real controller")
             model = load_head(args.head)
         controller = connect(args, spec, rig)
-        origin = f"{controller.transport.description} ({spec})"
+        origin = f"{controller.transport.description} ({spec})" + (
+            f" in the scene of {scene.source}" if scene is not None else ""
+        )
     ids, xyz, sig = map_data
     leds = LedMap.from_ids(ids, xyz, sig)
     if len(leds.positions) != layout.n_leds:
@@ -219,6 +245,12 @@ def run_session(
         from hiball_graph.tracking.publish import StatusLine
 
         pose_sinks.append(StatusLine(sys.stderr))
+    meter = None
+    if rig is not None:  # a report against the rig's truth, after the fact: never fed back
+        from hiball_graph.simulate.rig import TruthErrorMeter
+
+        meter = TruthErrorMeter(rig)
+        pose_sinks.append(meter)
     sighting_sinks = []
     dataset_id = None
     if record_dir is not None:
@@ -250,12 +282,15 @@ def run_session(
         source=origin,
         method=args.method,
         head=head_src,
-        ceiling=str(args.ceiling) if args.ceiling else "from the source",
+        ceiling=str(args.ceiling) if args.ceiling else "the recording's",
+        scene=rig.scene.source if rig is not None and rig.scene is not None else None,
         tracker=dict(tracker.summary().__dict__),
         osc={"sent": pose_sinks[0].sent, "errors": pose_sinks[0].errors}
         if pose_sinks and isinstance(pose_sinks[0], OscPoseStream)
         else None,
     )
+    if meter is not None:
+        result["errors_vs_rig_truth"] = meter.summary()
     if controller is not None:
         result["controller"] = dict(controller.counters)
         result["device_source"] = dict(source.counters)
@@ -281,6 +316,13 @@ def run_session(
         f"{summary.gaps_by_cause}; memory {result['memory_mb']['start']:.0f} -> "
         f"{result['memory_mb']['end']:.0f} MB"
     )
+    err = result.get("errors_vs_rig_truth") or {}
+    if err.get("poses"):
+        print(
+            f"vs the simulated rig's truth (a report; the tracker never sees it): position RMS "
+            f"{err['rms_pos_mm']:.3f} mm (max {err['max_pos_mm']:.3f}), orientation RMS "
+            f"{err['rms_rot_deg']:.4f} deg over {err['poses']} poses"
+        )
     if record_dir is not None:
         print(
             f"recorded {result['recording']['sightings']} sightings to {record_dir}/measurements"

@@ -208,6 +208,7 @@ class MotionWorld:
         hold_s: float = 2.0,
         model: HeadModel | None = None,
         cfg: lepd.LepdConfig | None = None,
+        distortion=None,
     ) -> None:
         self.motion = motion
         self.leds_true = np.asarray(leds_true, dtype=float)
@@ -217,6 +218,9 @@ class MotionWorld:
         self.ramp_s = 1.0
         self.model = model or nominal_head()
         self.cfg = cfg or lepd.LepdConfig()
+        # the true head's distortion (``head_truth.Distortion``; None: none, then the model's
+        # correction tables, if any, map ideal to measured), as ``trajectory.simulate_stream``
+        self.distortion = None if distortion is None or distortion.is_identity else distortion
         self._views = views_of_sensor()
 
     def motion_time(self, t: np.ndarray) -> np.ndarray:
@@ -259,7 +263,9 @@ class MotionWorld:
         first = np.unique(rows, return_index=True)[1]
         rows, views = rows[first], seen.views[first]
         uv = seen.uv[first]
-        if self.model.tables:
+        if self.distortion is not None:
+            uv = self.distortion.apply(views, uv) if len(views) else uv
+        elif self.model.tables:
             lens_W = np.einsum("nij,nj->ni", R[rows], self.model.view_centres[views]) + p[rows]
             dist = np.linalg.norm(self.leds_true[r.led[rows]] - lens_W, axis=1)
             uv = self.model.measured_from_ideal(views, uv, dist)

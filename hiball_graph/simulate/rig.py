@@ -1,17 +1,23 @@
 """A simulated HiBall rig for ``--device sim[:SEED]``: ceiling, head, controller on a USB bus.
 
 ``static_rig`` builds a bar campaign's world (the same truth as ``hiball simulate campaign`` with
-the same seed and bar positions) and a simulated operator that mounts the head where the
-capture asks; ``motion_rig`` builds a hand-held tracking world (the same ceiling and motion as
-``hiball simulate trajectory`` with the same seed). Both put a ``SimController`` behind a
-``SimUsbBackend``: the host talks to it through pyusb and ``device.usb.UsbTransport`` exactly as
-to hardware.
+the same seed, bar positions and scene) and a simulated operator that mounts the head where the
+capture asks; ``motion_rig`` builds a hand-held tracking world (the same ceiling, head and motion
+as ``hiball simulate trajectory`` with the same seed and scene). Both put a ``SimController``
+behind a ``SimUsbBackend``: the host talks to it through pyusb and ``device.usb.UsbTransport``
+exactly as to hardware.
 
-What the user of a rig gets (``user_head``, ``user_map``) is what they would have in real life:
-the head model (the true head's pinhole model, as ``hiball simulate`` writes it) and, for
-tracking, a calibrated map (the true map plus 0.05 mm of calibration noise, the one ``hiball
-simulate trajectory`` attaches). The truth stays in the rig and is written only on request, into
-a separate truth dataset (``write_truth``), for reports.
+A ``scene`` (``simulate.scene.Scene``, ``--scene SIM_OUT``) is the world of an earlier simulation:
+its true ceiling and true head (geometry and distortion) replace the ones the seed would draw,
+its head model is the user's; the seed still drives the motion, the poses and the noise.
+
+What the user of a rig gets (``user_head``) is what they would have in real life: the head model
+(as ``hiball simulate`` writes it). A map is not given: the user brings one (``hiball
+calibrate`` of a campaign of the same world, e.g. one captured through ``static_rig`` with the
+same scene). A motion rig keeps a ``reference_map`` (the true map plus 0.05 mm of independent
+noise, the reference of ``hiball simulate trajectory``'s truth) for benchmarks only: it is made
+from the truth. The truth stays in the rig and is written only on request, into a separate truth
+dataset (``write_truth``: the reference map goes there, labelled), for reports.
 """
 
 from __future__ import annotations
@@ -28,9 +34,10 @@ from hiball_graph.head import HeadModel, nominal_head
 from hiball_graph.simulate.controller import SimController
 from hiball_graph.simulate.device_world import MotionWorld, StaticWorld
 from hiball_graph.simulate.faults import FaultPlan
+from hiball_graph.simulate.scene import Scene
 from hiball_graph.simulate.usb_backend import SimUsbBackend
 
-__all__ = ["SimOperator", "SimRig", "motion_rig", "static_rig"]
+__all__ = ["SimOperator", "SimRig", "TruthErrorMeter", "motion_rig", "static_rig"]
 
 CREATED_BY = "hiball simulated rig"
 
@@ -52,7 +59,9 @@ class SimRig:
     backend: SimUsbBackend
     layout: CeilingLayout
     user_head: HeadModel
-    user_map: tuple[np.ndarray, np.ndarray] | None  # (positions (n,3), sigma (n,3)) or None
+    # motion rigs: (positions (n,3), sigma (n,3)) m, the true map + noise; benchmarks only
+    reference_map: tuple[np.ndarray, np.ndarray] | None
+    scene: Scene | None = None
     vid: int = DEFAULT_VID
     pid: int = DEFAULT_PID
 
@@ -121,11 +130,14 @@ def static_rig(
     realtime: bool = False,
     faults: FaultPlan | None = None,
     progress=None,
+    scene: Scene | None = None,
 ) -> SimRig:
-    """A bar campaign rig (module docstring); ``placements`` are ``simulate.bar.BarPlacement``."""
+    """A bar campaign rig (module docstring); ``placements`` are ``simulate.bar.BarPlacement``;
+    ``scene``: the true ceiling and head of an earlier simulation (``layout`` None or the
+    scene's)."""
     from hiball_graph.simulate.static import STREAMS, StaticOptions, static_truth
 
-    layout = layout or CeilingLayout()
+    layout = scene.check_layout(layout) if scene is not None else layout or CeilingLayout()
     opts = StaticOptions(
         layout=layout,
         kind="campaign",
@@ -136,6 +148,7 @@ def static_rig(
         head=head,
         seed=seed,
         user_head_path=user_head_path,
+        scene=scene,
     )
     truth = static_truth(opts, progress)
     world = StaticWorld(truth, _device_rng(seed, len(STREAMS)))
@@ -143,7 +156,7 @@ def static_rig(
         world, serial=f"SIM-{seed}", realtime=realtime, faults=faults, fault_seed=seed
     )
     backend = SimUsbBackend(firmware, DEFAULT_VID, DEFAULT_PID)
-    return SimRig(seed, "static", world, firmware, backend, layout, truth.head_model, None)
+    return SimRig(seed, "static", world, firmware, backend, layout, truth.head_model, None, scene)
 
 
 def motion_rig(
@@ -154,33 +167,58 @@ def motion_rig(
     faults: FaultPlan | None = None,
     depth_m: float = 1.5,
     stationary: bool = False,
+    scene: Scene | None = None,
 ) -> SimRig:
-    """A hand-held tracking rig (module docstring)."""
+    """A hand-held tracking rig (module docstring); ``scene``: the true ceiling and head of an
+    earlier simulation (``layout`` None or the scene's)."""
     from hiball_graph.simulate.ceiling_truth import simulated_real_ceiling
     from hiball_graph.simulate.trajectory import STREAMS, TrajectoryOptions, make_motion
 
-    layout = layout or CeilingLayout()
     opts = TrajectoryOptions(seed=seed, depth_m=depth_m, stationary=stationary)
     seqs = np.random.SeedSequence(seed).spawn(len(STREAMS))
     rngs = {name: np.random.default_rng(s) for name, s in zip(STREAMS, seqs, strict=True)}
-    leds_true = simulated_real_ceiling(layout, rngs["ceiling"])
+    if scene is not None:
+        layout = scene.check_layout(layout)
+        leds_true = scene.true_leds
+        model, distortion, user_head = (
+            scene.true_pinhole,
+            scene.true_head.distortion,
+            scene.user_head,
+        )
+    else:
+        layout = layout or CeilingLayout()
+        leds_true = simulated_real_ceiling(layout, rngs["ceiling"])
+        model, distortion = nominal_head(), None
+        user_head = model
     motion = make_motion(opts, layout, rngs["motion"])
-    cal = leds_true + opts.map_sigma_m * rngs["map"].standard_normal(leds_true.shape)
-    cal_sigma = np.full(leds_true.shape, max(opts.map_sigma_m, 1e-9))
-    model = nominal_head()
+    ref = leds_true + opts.map_sigma_m * rngs["map"].standard_normal(leds_true.shape)
+    ref_sigma = np.full(leds_true.shape, max(opts.map_sigma_m, 1e-9))
     world = MotionWorld(
-        motion, leds_true, layout, _device_rng(seed, len(STREAMS)), hold_s, model, opts.lepd_config
+        motion,
+        leds_true,
+        layout,
+        _device_rng(seed, len(STREAMS)),
+        hold_s,
+        model,
+        opts.lepd_config,
+        distortion,
     )
     firmware = SimController(
         world, serial=f"SIM-{seed}", realtime=realtime, faults=faults, fault_seed=seed
     )
     backend = SimUsbBackend(firmware, DEFAULT_VID, DEFAULT_PID)
-    return SimRig(seed, "motion", world, firmware, backend, layout, model, (cal, cal_sigma))
+    return SimRig(
+        seed, "motion", world, firmware, backend, layout, user_head, (ref, ref_sigma), scene
+    )
 
 
 def _write_motion_truth(rig: SimRig, path, dataset_id: str, t_span) -> None:
-    from hiball_graph.dataset import DatasetWriter
+    import tempfile
+
+    from hiball_graph.dataset import DatasetWriter, write_ceiling_csv
     from hiball_graph.geometry import quat_from_rotation
+    from hiball_graph.simulate.head_truth import nominal_true_head, true_head_metadata
+    from hiball_graph.simulate.trajectory import REFERENCE_MAP_NOTE
 
     world: MotionWorld = rig.world
     lo, hi = t_span if t_span is not None else (0.0, 1.0)
@@ -193,9 +231,21 @@ def _write_motion_truth(rig: SimRig, path, dataset_id: str, t_span) -> None:
     w = world.motion.body_rate(tm) * rate
     q = quat_from_rotation(R)
     leds = world.leds_true
-    with DatasetWriter(
-        path, "truth", f"{dataset_id}-truth", CREATED_BY, measurement_dataset_id=dataset_id
-    ) as wr:
+    ids = np.arange(len(leds))
+    true_head = rig.scene.true_head if rig.scene is not None else nominal_true_head()
+    extra = true_head_metadata(true_head)
+    if rig.scene is not None:
+        extra["scene"] = rig.scene.metadata()
+    with (
+        tempfile.TemporaryDirectory() as scratch,
+        DatasetWriter(
+            path, "truth", f"{dataset_id}-truth", CREATED_BY, measurement_dataset_id=dataset_id
+        ) as wr,
+    ):
+        ref, ref_sigma = rig.reference_map
+        reference = Path(scratch) / "reference_ceiling.csv"
+        write_ceiling_csv(reference, ids, ref, ref_sigma)
+        wr.add_file("reference_ceiling", reference, "reference_ceiling.csv")
         wr.add_table(
             "truth_trajectory",
             {
@@ -217,11 +267,83 @@ def _write_motion_truth(rig: SimRig, path, dataset_id: str, t_span) -> None:
         )
         wr.add_table(
             "truth_ceiling",
-            {"led_id": np.arange(len(leds)), "x": leds[:, 0], "y": leds[:, 1], "z": leds[:, 2]},
+            {"led_id": ids, "x": leds[:, 0], "y": leds[:, 1], "z": leds[:, 2]},
         )
         wr.set_metadata(
             layout=rig.layout.to_dict(),
             n_leds=rig.layout.n_leds,
             seed=rig.seed,
             hold_s=world.hold_s,
+            reference_ceiling=REFERENCE_MAP_NOTE,
+            **extra,
         )
+
+
+class TruthErrorMeter:
+    """A pose sink of the live loop that scores every published pose against a motion rig's
+    truth, in constant memory: poses are buffered ``batch`` at a time and compared in one
+    vectorized call; only sums are kept. Position error |p - p_true| (m), orientation error
+    |log(R^T R_true)| (rad); poses before ``settle_s`` after the first are not counted (the
+    tracker's start)."""
+
+    network = False
+
+    def __init__(self, rig: SimRig, settle_s: float = 0.5, batch: int = 1024) -> None:
+        if rig.kind != "motion":
+            raise ValueError("only a motion rig has a trajectory to score against")
+        self.rig = rig
+        self.settle_s = settle_s
+        self._t = np.empty(batch)
+        self._p = np.empty((batch, 3))
+        self._R = np.empty((batch, 3, 3))
+        self._k = 0
+        self._t0 = math.nan
+        self.n = 0
+        self.sum_sq_pos = 0.0
+        self.sum_sq_rot = 0.0
+        self.max_pos = 0.0
+
+    def pose(self, seq: int, e, flags: int) -> None:
+        if not math.isfinite(self._t0):
+            self._t0 = float(e.t)
+        if e.t < self._t0 + self.settle_s:
+            return
+        k = self._k
+        self._t[k], self._p[k], self._R[k] = e.t, e.p, e.R
+        self._k = k + 1
+        if self._k == len(self._t):
+            self._flush()
+
+    def _flush(self) -> None:
+        from hiball_graph.geometry import so3_log
+
+        k = self._k
+        if k == 0:
+            return
+        R_true, p_true = self.rig.world.pose(self._t[:k])
+        e_pos = np.linalg.norm(self._p[:k] - p_true, axis=1)
+        e_rot = np.linalg.norm(so3_log(np.swapaxes(self._R[:k], 1, 2) @ R_true), axis=1)
+        self.n += k
+        self.sum_sq_pos += float(np.sum(e_pos**2))
+        self.sum_sq_rot += float(np.sum(e_rot**2))
+        self.max_pos = max(self.max_pos, float(e_pos.max()))
+        self._k = 0
+
+    def gap(self, gap) -> None:
+        pass
+
+    def close(self) -> None:
+        self._flush()
+
+    def summary(self) -> dict:
+        """RMS and max position error (mm), RMS orientation error (deg), poses scored."""
+        self._flush()
+        if self.n == 0:
+            return {"poses": 0}
+        return {
+            "poses": self.n,
+            "rms_pos_mm": math.sqrt(self.sum_sq_pos / self.n) * 1e3,
+            "max_pos_mm": self.max_pos * 1e3,
+            "rms_rot_deg": math.degrees(math.sqrt(self.sum_sq_rot / self.n)),
+            "settle_s": self.settle_s,
+        }

@@ -6,11 +6,15 @@ its raw reading when there is one) and ``Gap`` records in time order; a live dev
 choose the next LEDs. The same loop runs a device, a recording replayed at its own pace or as
 fast as possible (``ReplaySource``): only the source differs.
 
-For each sighting: ``tracker.process``; if it returns a pose, every pose sink publishes it (the
-stream to applications first) and the end-to-end latency is taken then: from the arrival of the
-frame that completed the pose to the pose having been handed to the network. Sighting sinks
-(a recorder) come after. Gaps go to every sink. Memory is sampled every second. Everything kept
-per sighting is a fixed-size histogram, so a run of any length holds constant memory.
+For each sighting: ``tracker.process``; if it returns a pose, the network sinks (``network =
+True``: the stream to applications) publish it first and the end-to-end latency is taken then:
+from the arrival of the frame that completed the pose to the pose having been handed to the
+network; the other pose sinks (a file, the viewer, the status line) and the sighting sinks (a
+recorder) come after, outside the latency. Gaps go to every sink. The latency is split into its
+parts: ``wait`` (arrival to the start of ``process``: the frames before it in the same read,
+and the source's own work on them), ``process`` (the tracker) and ``publish`` (the network
+sinks). Memory is sampled every second. Everything kept per sighting is a fixed-size histogram,
+so a run of any length holds constant memory.
 """
 
 from __future__ import annotations
@@ -123,6 +127,8 @@ class LiveSummary:
     t_last: float = float("nan")
     latency: dict = field(default_factory=dict)
     process: dict = field(default_factory=dict)
+    wait: dict = field(default_factory=dict)  # of the sightings that completed a pose
+    publish: dict = field(default_factory=dict)
     memory_mb: list = field(default_factory=list)
 
     @property
@@ -154,6 +160,7 @@ class LiveSummary:
             "real_time_factor": self.real_time_factor,
             "latency_frame_to_pose": self.latency,
             "tracker_process": self.process,
+            "latency_parts": {"wait": self.wait, "process": self.process, "publish": self.publish},
             "memory_mb": {
                 "start": float(mem[0]),
                 "end": float(mem[-1]),
@@ -178,6 +185,12 @@ def run_live(
     out = LiveSummary()
     lat = LatencyHistogram()
     proc_hist = LatencyHistogram()
+    wait_hist = LatencyHistogram()
+    pub_hist = LatencyHistogram()
+    network = [k for k in pose_sinks if getattr(k, "network", False)]
+    others = [k for k in pose_sinks if not getattr(k, "network", False)]
+    if not network:  # nothing goes to the network: the latency covers every sink
+        network, others = others, []
     rss = psutil.Process().memory_info
     out.memory_mb.append(rss().rss / 2**20)
     next_mem = clock() + 1.0
@@ -215,9 +228,14 @@ def run_live(
             if est is not None:
                 flags = flags_pending | (FLAG_INIT if est.status != "tracking" else 0)
                 flags_pending = 0
-                for sink in pose_sinks:
+                for sink in network:
                     sink.pose(seq, est, flags)
-                lat.add(clock() - ev.arrival_s)
+                t2 = clock()
+                lat.add(t2 - ev.arrival_s)
+                wait_hist.add(t0 - ev.arrival_s)
+                pub_hist.add(t2 - t1)
+                for sink in others:
+                    sink.pose(seq, est, flags)
                 seq += 1
                 out.poses += 1
                 source.feedback(est)
@@ -245,4 +263,6 @@ def run_live(
         out.memory_mb.append(rss().rss / 2**20)
         out.latency = lat.stats_ms()
         out.process = proc_hist.stats_ms()
+        out.wait = wait_hist.stats_ms()
+        out.publish = pub_hist.stats_ms()
     return out

@@ -98,6 +98,8 @@ def pose_message(seq: int, e: PoseEstimate, flags: int) -> bytes:
 class OscPoseStream:
     """Poses and gaps as OSC over UDP to ``(host, port)`` (module docstring)."""
 
+    network = True  # the live loop publishes here first and takes the latency after it
+
     def __init__(self, host: str, port: int) -> None:
         self.address = (host, port)
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
