@@ -71,6 +71,32 @@ def test_capture_equals_the_simulator_to_the_byte(tmp_path, plan, simulated):
     assert ds.metadata["capture"]["gaps"] == 0 and not ds.has_file("gaps")
 
 
+def test_capture_under_a_scene_equals_the_simulator_under_it(tmp_path, plan):
+    """--scene: the simulated rig captures under the true ceiling and head of datasets/demo;
+    the result is the simulator's campaign under the same scene, to the byte, and its truth
+    is the scene's ceiling."""
+    scene = Path(__file__).resolve().parents[1] / "datasets" / "demo"
+    sim, cap = tmp_path / "sim", tmp_path / "cap"
+    common = ["--plan", str(plan), "--scene", str(scene), "--readings", "20", "-q"]
+    assert main(["simulate", "campaign", "--seed", "5", "-o", str(sim), *common]) == 0
+    assert main(["capture", "--device", "sim:5", "-o", str(cap), *common]) == 0
+    for name in TABLES:
+        a, b = (
+            (cap / "measurements" / name).read_bytes(),
+            (sim / "measurements" / name).read_bytes(),
+        )
+        assert a == b, name
+    truth = load_dataset(cap / "truth", expected_kind="truth")
+    assert truth.metadata["scene"]["source"] == str(scene)
+    got = truth.table("truth_ceiling")
+    want = load_dataset(scene / "truth", expected_kind="truth").table("truth_ceiling")
+    assert np.array_equal(got["x"], want["x"]) and np.array_equal(got["z"], want["z"])
+    # a scene is for the simulated rig only; and it fixes the layout
+    assert main(["capture", "--device", "usb", "-o", str(tmp_path / "u"), *common]) == 2
+    bad = ["--rows", "30", "-o", str(tmp_path / "r")]
+    assert main(["capture", "--device", "sim:5", *common, *bad]) == 2
+
+
 def test_kill_9_then_resume(tmp_path, plan, simulated):
     out = tmp_path / "cap"
     cmd = [

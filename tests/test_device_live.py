@@ -366,3 +366,92 @@ def test_live_view_file(tmp_path):
         reader = rr.chunk.RrdReader(str(path))
     entities = {c.entity_path for c in reader.stream()}
     assert {"/world/leds", "/world/head", "/plots/sigma_mm"} <= entities, entities
+
+
+def test_pose_message_is_the_documented_osc_message():
+    """The packed fast path gives the very bytes of the generic OSC encoder."""
+    from hiball_graph.geometry import so3_exp
+    from hiball_graph.osc import decode_message, encode_message
+    from hiball_graph.tracking.common import PoseEstimate
+    from hiball_graph.tracking.publish import POSE_ADDRESS, POSE_TYPES, pose_message, quaternion
+
+    R = so3_exp(np.array([0.3, -0.2, 2.5]))
+    e = PoseEstimate(
+        12.5, R, np.array([1.0, 2.0, -1.5]), np.zeros(3), np.zeros(3), np.full(3, 2e-4),
+        np.full(3, 3e-5), "tracking",
+    )  # fmt: skip
+    want = encode_message(
+        POSE_ADDRESS, POSE_TYPES, 7, 12.5, 1.0, 2.0, -1.5, *quaternion(R), *([2e-4] * 3),
+        *([3e-5] * 3), 5,
+    )  # fmt: skip
+    assert pose_message(7, e, 5) == want
+    addr, args = decode_message(want)
+    assert addr == POSE_ADDRESS and args[0] == 7 and args[-1] == 5
+
+
+def test_ready_times_are_the_lower_envelope_of_the_clock_difference():
+    """A frame read late is dated back to when it was ready: its device time plus the smallest
+    host-minus-device difference seen (allowed to rise slowly: clock drift)."""
+    from hiball_graph.device.controller import Frames
+    from hiball_graph.tracking.sources import DeviceSourceOptions
+
+    src = DeviceSource.__new__(DeviceSource)  # only the clock bookkeeping is exercised
+    src.o, src._offset, src._offset_at = DeviceSourceOptions(), float("inf"), 0.0
+    base = 1000.0  # host clock = device clock + 1000 s, plus 0.4 ms to the host when prompt
+    t = np.arange(8) * 5e-4
+    arrival = np.full(8, base + t[-1] + 4e-4)  # one read returned after all eight were ready
+    f = Frames(np.zeros(8, P.FRAME_DTYPE), np.arange(8), t, arrival)
+    ready = src._ready_times(f)
+    assert np.allclose(ready, base + t + 4e-4)  # the last one came promptly: the envelope
+    # later, a read 3 ms late: its frames are dated back, not to the read
+    t2 = 1.0 + np.arange(4) * 5e-4
+    f2 = Frames(np.zeros(4, P.FRAME_DTYPE), np.arange(4), t2, np.full(4, base + t2[-1] + 3.4e-3))
+    ready2 = src._ready_times(f2)
+    # dated back to within the drift allowance: 1e-4 s/s over the 1 s since the last read
+    assert np.all(ready2 >= base + t2 + 4e-4 - 1e-9)
+    assert np.all(ready2 <= base + t2 + 4e-4 + 1.01e-4)
+    assert np.all(f2.arrival_s - ready2 > 2.8e-3)  # the 3 ms it waited unread (less 0.1 ms)
+
+
+def test_predicted_poses(tmp_path):
+    """--predict: a pose per frame read, flagged, published before the tracker has seen the
+    frame, at most one per frame time, close to the truth; the tracker's poses are unchanged
+    in kind (unflagged, increasing in time) and come as before."""
+    from hiball_graph.tracking.live import FLAG_PREDICTED
+
+    rig = motion_rig(3, realtime=False)
+    c = Controller(UsbTransport(rig.vid, rig.pid, backend=rig.backend))
+    c.connect()
+    leds = LedMap(*rig.reference_map)
+    src = DeviceSource(c, rig.user_head, leds, rig.layout)
+    got = []
+
+    class Keep:
+        network = True
+
+        def pose(self, seq, e, flags):
+            got.append((seq, e.t, e.p.copy(), flags))
+
+        def gap(self, g):
+            pass
+
+        def close(self):
+            pass
+
+    summary = run_live(
+        make_tracker("scaat", rig.user_head, leds), src, [Keep()], [], 3.0, predict=True
+    )
+    c.close()
+    assert [g[0] for g in got] == list(range(len(got)))  # one sequence over both kinds
+    pred = [g for g in got if g[3] & FLAG_PREDICTED]
+    est = [g for g in got if not g[3] & FLAG_PREDICTED]
+    assert len(pred) == summary.predicted > 4000 and len(est) == summary.poses
+    tp = np.array([g[1] for g in pred])
+    assert np.all(np.diff(tp) > 0)  # one per frame time, in order
+    te = np.array([g[1] for g in est])
+    assert np.all(np.diff(te) > 0)
+    _R, p_true = rig.world.pose(tp)
+    err = np.linalg.norm(np.array([g[2] for g in pred]) - p_true, axis=1)[tp > tp[0] + 0.5]
+    # extrapolated over <= a few ms of hand-held motion from a ~0.5 mm estimate
+    assert np.sqrt(np.mean(err**2)) < 1.5e-3
+    assert summary.latency_predicted["n"] == summary.predicted

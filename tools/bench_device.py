@@ -14,6 +14,19 @@ the OSC pose stream to a local UDP port, exactly as ``hiball track --device sim`
 - resident memory every second (flat = the end minus the value 5 s into tracking);
 - accuracy against the rig's truth (RMS position and orientation, after 0.5 s).
 
+Variants (``--variants``, side by side in one run, each a fresh rig of the same seed):
+
+- ``scaat``, ``isam2``: the live loop as ``hiball track --device sim`` runs it;
+- ``isam2-before``: iSAM2 in the loop as it was before the latency work (every pose sink before
+  the latency is taken, the generic OSC encoder, no ``gc.freeze``): the baseline;
+- ``isam2+predict``: ``--predict``: a predicted pose per frame published the moment its read
+  returns (the latest estimate extrapolated to the frame's time; it does not include the frame),
+  the tracker's estimate after it as usual. Both latencies and both accuracies are reported.
+
+Besides the latency from the read's return (``arrival``), the latency from when the frame was
+ready on the controller (``ready``: the device clock's lower envelope, docs/live_tracking.md) is
+given: it includes the time frames wait unread while the host is busy.
+
 ``--clock virtual`` instead runs the device as fast as the host reads: the factor is then the
 capacity (how much faster than real time the whole chain, simulated device included, can go).
 Run pinned to one core: ``taskset -c 0 python tools/bench_device.py``. The machine's load is
@@ -33,24 +46,58 @@ import numpy as np
 from hiball_graph.device.controller import Controller
 from hiball_graph.device.usb import UsbTransport
 from hiball_graph.geometry import so3_log
+from hiball_graph.osc import encode_message
 from hiball_graph.simulate.rig import motion_rig
 from hiball_graph.tracking.common import LedMap
-from hiball_graph.tracking.live import run_live
+from hiball_graph.tracking.live import FLAG_PREDICTED, run_live
 from hiball_graph.tracking.pipeline import make_tracker
-from hiball_graph.tracking.publish import OscPoseStream
+from hiball_graph.tracking.publish import POSE_ADDRESS, POSE_TYPES, OscPoseStream, quaternion
 from hiball_graph.tracking.sources import DeviceSource
+
+VARIANTS = {  # name: (method, predict, before)
+    "scaat": ("scaat", False, False),
+    "isam2-before": ("isam2", False, True),
+    "isam2": ("isam2", False, False),
+    "isam2+predict": ("isam2", True, False),
+}
+
+
+class _GenericOsc(OscPoseStream):
+    """The pose stream with the generic OSC encoder (as before the latency work)."""
+
+    def pose(self, seq, e, flags) -> None:
+        q = quaternion(e.R)
+        self._send(
+            encode_message(
+                POSE_ADDRESS,
+                POSE_TYPES,
+                seq & 0x7FFFFFFF,
+                float(e.t),
+                *(float(x) for x in e.p),
+                *(float(x) for x in q),
+                *(float(x) for x in e.sigma_p),
+                *(float(x) for x in e.sigma_r),
+                int(flags),
+            )
+        )
 
 
 class _Poses:
-    """Keeps (t, p, R) of every pose in preallocated arrays (allocated before the run)."""
+    """Keeps (t, p, R) of every pose in preallocated arrays (allocated before the run): the
+    tracker's, or (``predicted``) the predicted ones."""
 
-    def __init__(self, n: int) -> None:
+    network = False
+
+    def __init__(self, n: int, predicted: bool = False) -> None:
         self.t = np.full(n, np.nan)
         self.p = np.full((n, 3), np.nan)
         self.R = np.full((n, 3, 3), np.nan)
         self.k = 0
+        self.predicted = predicted
 
     def pose(self, seq, e, flags) -> None:
+        if bool(flags & FLAG_PREDICTED) != self.predicted:
+            return
         if self.k < len(self.t):
             self.t[self.k], self.p[self.k], self.R[self.k] = e.t, e.p, e.R
             self.k += 1
@@ -62,7 +109,23 @@ class _Poses:
         pass
 
 
-def run_one(method: str, seconds: float, seed: int, realtime: bool) -> dict:
+def _errors(rig, keep: _Poses) -> dict | None:
+    t, p, R = keep.t[: keep.k], keep.p[: keep.k], keep.R[: keep.k]
+    if len(t) == 0:
+        return None
+    Rt, pt = rig.world.pose(t)
+    ok = t > t[0] + 0.5
+    e_pos = np.linalg.norm(p - pt, axis=1)[ok]
+    e_rot = np.linalg.norm(so3_log(np.swapaxes(R, 1, 2) @ Rt), axis=1)[ok]
+    return {
+        "rms_pos_mm": float(np.sqrt(np.mean(e_pos**2)) * 1e3),
+        "max_pos_mm": float(e_pos.max() * 1e3),
+        "rms_rot_deg": float(np.degrees(np.sqrt(np.mean(e_rot**2)))),
+    }
+
+
+def run_one(variant: str, seconds: float, seed: int, realtime: bool) -> dict:
+    method, predict, before = VARIANTS[variant]
     rig = motion_rig(seed, realtime=realtime)
     c = Controller(UsbTransport(rig.vid, rig.pid, backend=rig.backend))
     c.connect()
@@ -72,38 +135,37 @@ def run_one(method: str, seconds: float, seed: int, realtime: bool) -> dict:
     src = DeviceSource(c, rig.user_head, leds, rig.layout)
     rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     rx.bind(("127.0.0.1", 0))
-    osc = OscPoseStream("127.0.0.1", rx.getsockname()[1])
+    osc = (_GenericOsc if before else OscPoseStream)("127.0.0.1", rx.getsockname()[1])
     keep = _Poses(int(seconds * 600) + 1000)
-    s = run_live(tracker, src, [osc, keep], [], duration_s=seconds)
+    keep_pred = _Poses(int(seconds * 2200) + 1000, predicted=True) if predict else None
+    if before:  # every sink inside the latency, as before
+        keep.network = True
+    sinks = [osc, keep] + ([keep_pred] if keep_pred is not None else [])
+    s = run_live(tracker, src, sinks, [], duration_s=seconds, predict=predict, freeze_gc=not before)
     c.close()
     osc.close()
     rx.close()
-    t, p, R = keep.t[: keep.k], keep.p[: keep.k], keep.R[: keep.k]
-    if len(t) == 0:
+    err = _errors(rig, keep)
+    if err is None:
         return {"failed": "no pose", **s.to_dict()}
-    Rt, pt = rig.world.pose(t)
-    ok = t > t[0] + 0.5
-    e_pos = np.linalg.norm(p - pt, axis=1)[ok]
-    e_rot = np.linalg.norm(so3_log(np.swapaxes(R, 1, 2) @ Rt), axis=1)[ok]
     d = s.to_dict()
     mem = d["memory_mb"]["every_1s"]
     acq = int(np.ceil(s.wall_s - s.tracking_wall_s))
     d["memory_mb"]["growth_after_5s"] = mem[-1] - mem[min(acq + 5, len(mem) - 1)]
-    d["errors_vs_truth"] = {
-        "rms_pos_mm": float(np.sqrt(np.mean(e_pos**2)) * 1e3),
-        "max_pos_mm": float(e_pos.max() * 1e3),
-        "rms_rot_deg": float(np.degrees(np.sqrt(np.mean(e_rot**2)))),
-    }
+    d["errors_vs_truth"] = err
+    if keep_pred is not None:
+        d["errors_vs_truth_predicted"] = _errors(rig, keep_pred)
     d["controller"] = dict(c.counters)
     d["source"] = dict(src.counters)
     d["osc"] = {"sent": osc.sent, "errors": osc.errors}
+    d["variant"] = {"method": method, "predict": predict, "before": before}
     return d
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seconds", type=float, default=60.0)
-    ap.add_argument("--methods", default="scaat,isam2")
+    ap.add_argument("--seconds", "--duration", type=float, default=60.0)
+    ap.add_argument("--variants", "--methods", default="scaat,isam2-before,isam2,isam2+predict")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--clock", choices=("realtime", "virtual"), default="realtime")
     ap.add_argument("--json", help="write the results here")
@@ -116,35 +178,47 @@ def main() -> int:
         "seed": args.seed,
     }
     results = {}
-    for m in args.methods.split(","):
+    for m in args.variants.split(","):
+        if m not in VARIANTS:
+            raise SystemExit(f"--variants: unknown {m!r} (one of {', '.join(VARIANTS)})")
         t0 = time.perf_counter()
         results[m] = run_one(m, args.seconds, args.seed, args.clock == "realtime")
         results[m]["bench_wall_s"] = time.perf_counter() - t0
+        results[m]["load_after"] = os.getloadavg()
     env["load_after"] = os.getloadavg()
     print(f"cores {env['cpus_allowed']}, clock {args.clock}, load {env['load_before']} -> "
           f"{env['load_after']}")  # fmt: skip
-    head = (f"{'method':7} {'sightings/s':>11} {'RTF':>5} {'lat p50':>8} {'p90':>7} {'p99':>7} "
-            f"{'p99.9':>7} {'max':>7} {'proc p99':>8} {'CPU/wall':>8} {'mem MB':>12} "
-            f"{'+after 5s':>9} {'RMS mm':>7} {'deg':>7} gaps")  # fmt: skip
+    head = (f"{'variant':13} {'sight/s':>7} {'RTF':>4} {'pose p50':>8} {'p99':>6} {'p99.9':>6} "
+            f"{'ready p50':>9} {'p99':>6} {'wait p99':>8} {'proc p99':>8} {'pub p99':>7} "
+            f"{'pred p50':>8} {'p99':>6} {'CPU':>4} {'mem MB':>9} {'+5s':>4} {'RMS mm':>6} "
+            f"{'pred mm':>7}")  # fmt: skip
     print(head)
     for m, d in results.items():
         if "failed" in d:
-            print(f"{m:7} failed: {d['failed']} ({d['gaps_by_cause']})")
+            print(f"{m:13} failed: {d['failed']} ({d['gaps_by_cause']})")
             continue
-        lat, pr, mem, err = (
+        lat, rd, parts, mem, err = (
             d["latency_frame_to_pose"],
-            d["tracker_process"],
+            d["latency_ready_to_pose"],
+            d["latency_parts"],
             d["memory_mb"],
             d["errors_vs_truth"],
         )
+        pr = d["latency_frame_to_predicted"] if d["predicted_poses"] else None
+        pe = d.get("errors_vs_truth_predicted")
         print(
-            f"{m:7} {d['sightings_per_s']:11.0f} {d['real_time_factor']:5.2f} "
-            f"{lat['p50_ms']:7.3f}m {lat['p90_ms']:6.3f}m {lat['p99_ms']:6.3f}m "
-            f"{lat['p999_ms']:6.3f}m {lat['max_ms']:6.2f}m {pr['p99_ms']:7.3f}m "
-            f"{d['cpu_s'] / d['wall_s']:8.2f} {mem['start']:5.0f}->{mem['end']:<5.0f} "
-            f"{mem['growth_after_5s']:9.1f} {err['rms_pos_mm']:7.3f} {err['rms_rot_deg']:7.4f} "
-            f"{d['gaps_by_cause']}"
+            f"{m:13} {d['sightings_per_s']:7.0f} {d['real_time_factor']:4.2f} "
+            f"{lat['p50_ms']:8.3f} {lat['p99_ms']:6.2f} {lat['p999_ms']:6.2f} "
+            f"{rd['p50_ms']:9.3f} {rd['p99_ms']:6.2f} {parts['wait']['p99_ms']:8.2f} "
+            f"{parts['process']['p99_ms']:8.2f} {parts['publish']['p99_ms']:7.3f} "
+            + (f"{pr['p50_ms']:8.3f} {pr['p99_ms']:6.2f} " if pr else f"{'-':>8} {'-':>6} ")
+            + f"{d['cpu_s'] / d['wall_s']:4.2f} {mem['start']:4.0f}->{mem['end']:<4.0f} "
+            f"{mem['growth_after_5s']:4.1f} {err['rms_pos_mm']:6.3f} "
+            + (f"{pe['rms_pos_mm']:7.3f}" if pe else f"{'-':>7}")
         )
+    print("latencies in ms: pose = frame read -> the tracker's pose handed to the network; "
+          "ready = frame ready on the controller -> same; pred = frame read -> its predicted "
+          "pose (--predict)")  # fmt: skip
     if args.json:
         with open(args.json, "w") as fh:
             json.dump({"environment": env, "results": results}, fh, indent=1)

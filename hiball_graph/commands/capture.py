@@ -143,7 +143,8 @@ def run(args: argparse.Namespace) -> int:
     )
 
     def say(msg: str) -> None:
-        print(f"capture: {msg}", file=sys.stderr, flush=True)
+        if not getattr(args, "quiet", False):
+            print(f"capture: {msg}", file=sys.stderr, flush=True)
 
     rig = None
     if spec.kind == "sim":
@@ -184,7 +185,10 @@ def run(args: argparse.Namespace) -> int:
         check_resumable(old, header, journal_path)
         dataset_id = old["dataset_id"]
         if journal.torn_tail:
-            say("the journal's last record was cut by the interruption; it was dropped")
+            print(  # a warning: shown with -q too
+                "capture: the journal's last record was cut by the interruption; it was dropped",
+                file=sys.stderr,
+            )
         say(f"resuming: {len(done)} of {len(stations)} stations already done")
     else:
         start_working(target, [JOURNAL_NAME], inputs)

@@ -27,8 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--ceiling",
         metavar="FILE",
-        help="ceiling map CSV to track on (required), e.g. from `hiball calibrate` (stored with the "
-        "recording as the map used)",
+        help="ceiling map CSV to track on, e.g. from `hiball calibrate`, stored with the recording "
+        "as the map used (no default: required, except with --finalize)",
     )
     parser.add_argument(
         "--head",

@@ -46,6 +46,13 @@ def add_device_live_arguments(parser: argparse.ArgumentParser, record: bool = Fa
         help="send every pose as OSC over UDP to HOST:PORT ('off': do not)",
     )
     g.add_argument(
+        "--predict",
+        action="store_true",
+        help="also publish, the moment each read returns, a pose per frame: the latest estimate "
+        "extrapolated to the frame's time (flag 4 'predicted'; it does not include that frame; "
+        "the tracker's estimate follows); device only (docs/pose_stream.md)",
+    )
+    g.add_argument(
         "--view-file",
         metavar="FILE",
         help="write the live view to a rerun recording file (default: unused)",
@@ -248,8 +255,9 @@ def run_session(
     meter = None
     if rig is not None:  # a report against the rig's truth, after the fact: never fed back
         from hiball_graph.simulate.rig import TruthErrorMeter
+        from hiball_graph.tracking.live import FLAG_PREDICTED
 
-        meter = TruthErrorMeter(rig)
+        meter = TruthErrorMeter(rig, split_flag=FLAG_PREDICTED)
         pose_sinks.append(meter)
     sighting_sinks = []
     dataset_id = None
@@ -271,7 +279,14 @@ def run_session(
     names = ", ".join(type(x).__name__ for x in pose_sinks) or "nowhere"
     say(f"tracking live from {origin} with {args.method}; poses to {names}; Ctrl-C to stop")
     try:
-        summary = run_live(tracker, source, pose_sinks, sighting_sinks, args.duration)
+        summary = run_live(
+            tracker,
+            source,
+            pose_sinks,
+            sighting_sinks,
+            args.duration,
+            predict=getattr(args, "predict", False),
+        )
     finally:
         for s in pose_sinks + sighting_sinks:
             s.close()
@@ -316,7 +331,19 @@ def run_session(
         f"{summary.gaps_by_cause}; memory {result['memory_mb']['start']:.0f} -> "
         f"{result['memory_mb']['end']:.0f} MB"
     )
+    if summary.predicted:
+        lp = summary.latency_predicted
+        print(
+            f"predicted poses (--predict, flag 4): {summary.predicted}; frame-to-pose latency "
+            f"p50 {lp['p50_ms']:.3f} / p99 {lp['p99_ms']:.3f} ms"
+        )
     err = result.get("errors_vs_rig_truth") or {}
+    fl = err.get("flagged") or {}
+    if fl.get("poses"):
+        print(
+            f"predicted poses vs the rig's truth: position RMS {fl['rms_pos_mm']:.3f} mm, "
+            f"orientation RMS {fl['rms_rot_deg']:.4f} deg"
+        )
     if err.get("poses"):
         print(
             f"vs the simulated rig's truth (a report; the tracker never sees it): position RMS "

@@ -284,15 +284,22 @@ class TruthErrorMeter:
     truth, in constant memory: poses are buffered ``batch`` at a time and compared in one
     vectorized call; only sums are kept. Position error |p - p_true| (m), orientation error
     |log(R^T R_true)| (rad); poses before ``settle_s`` after the first are not counted (the
-    tracker's start)."""
+    tracker's start). Poses whose flags have ``split_flag`` (the live loop's predicted poses)
+    are scored apart (``summary()['flagged']``)."""
 
     network = False
 
-    def __init__(self, rig: SimRig, settle_s: float = 0.5, batch: int = 1024) -> None:
+    def __init__(
+        self, rig: SimRig, settle_s: float = 0.5, batch: int = 1024, split_flag: int = 0
+    ) -> None:
         if rig.kind != "motion":
             raise ValueError("only a motion rig has a trajectory to score against")
         self.rig = rig
         self.settle_s = settle_s
+        self.split_flag = split_flag
+        self.flagged = (
+            TruthErrorMeter(rig, settle_s, batch) if split_flag else None
+        )  # the flagged poses' meter
         self._t = np.empty(batch)
         self._p = np.empty((batch, 3))
         self._R = np.empty((batch, 3, 3))
@@ -304,6 +311,9 @@ class TruthErrorMeter:
         self.max_pos = 0.0
 
     def pose(self, seq: int, e, flags: int) -> None:
+        if flags & self.split_flag:
+            self.flagged.pose(seq, e, 0)
+            return
         if not math.isfinite(self._t0):
             self._t0 = float(e.t)
         if e.t < self._t0 + self.settle_s:
@@ -334,13 +344,20 @@ class TruthErrorMeter:
 
     def close(self) -> None:
         self._flush()
+        if self.flagged is not None:
+            self.flagged.close()
 
     def summary(self) -> dict:
-        """RMS and max position error (mm), RMS orientation error (deg), poses scored."""
+        """RMS and max position error (mm), RMS orientation error (deg), poses scored; with
+        ``split_flag``, the same of the flagged poses under 'flagged' when there are any."""
         self._flush()
+        out = {}
+        if self.flagged is not None and (self.flagged.n or self.flagged._k):
+            out["flagged"] = self.flagged.summary()
         if self.n == 0:
-            return {"poses": 0}
+            return {"poses": 0, **out}
         return {
+            **out,
             "poses": self.n,
             "rms_pos_mm": math.sqrt(self.sum_sq_pos / self.n) * 1e3,
             "max_pos_mm": self.max_pos * 1e3,

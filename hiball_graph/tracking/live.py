@@ -13,12 +13,28 @@ network; the other pose sinks (a file, the viewer, the status line) and the sigh
 recorder) come after, outside the latency. Gaps go to every sink. The latency is split into its
 parts: ``wait`` (arrival to the start of ``process``: the frames before it in the same read,
 and the source's own work on them), ``process`` (the tracker) and ``publish`` (the network
-sinks). Memory is sampled every second. Everything kept per sighting is a fixed-size histogram,
-so a run of any length holds constant memory.
+sinks). A device source also says when each frame was ready on the controller (``ready_s``,
+from the device clock: see ``tracking.sources``), so the latency is also given from there
+(``latency_ready_to_pose``: it includes the time frames waited unread while the host was busy).
+
+With ``predict`` (device sources, which announce every read with a ``FramesRead``), a pose is
+also published for every frame the moment its read returns, before the tracker has seen any of
+them: the latest estimate extrapolated at constant velocity (and constant body rate) to the
+frame's time, flagged ``FLAG_PREDICTED``, with the estimate's 1-sigma (not grown: the
+extrapolation spans a few ms). It carries no information from the frames just read; the
+tracker's own estimate follows as usual when its update is done. The latency of these poses
+is ``latency_frame_to_predicted``; ``latency_frame_to_pose`` stays that of the tracker's.
+
+Memory is sampled every second. Everything kept per sighting is a fixed-size histogram, so a run
+of any length holds constant memory. The objects alive when the loop starts (the map, the
+tracker, the source's tables) are frozen out of Python's cyclic garbage collector for the run
+(``gc.freeze``, undone at the end): its full collections, which traverse them, took ~20 ms each
+in the middle of a stream; the young generations are collected as usual.
 """
 
 from __future__ import annotations
 
+import gc
 import math
 import time
 from collections.abc import Iterator
@@ -32,6 +48,10 @@ from hiball_graph.device.controller import Gap
 from hiball_graph.tracking.common import PoseEstimate, Sighting
 
 __all__ = [
+    "FLAG_AFTER_GAP",
+    "FLAG_INIT",
+    "FLAG_PREDICTED",
+    "FramesRead",
     "LatencyHistogram",
     "LiveSighting",
     "LiveSummary",
@@ -50,10 +70,20 @@ class LiveSighting(NamedTuple):
     arrival_s: float
     raw: object = None
     seq: int = -1
+    ready_s: float = math.nan  # host time the frame was ready on the controller (estimate)
+
+
+class FramesRead(NamedTuple):
+    """Announces the frames of one read, before their sightings follow: device times (s),
+    the host time the read returned, and the estimated host times each frame was ready."""
+
+    t: tuple
+    arrival_s: float
+    ready_s: tuple
 
 
 class SightingSource(Protocol):
-    def events(self) -> Iterator[LiveSighting | Gap]: ...
+    def events(self) -> Iterator[LiveSighting | Gap | FramesRead]: ...
 
     def feedback(self, estimate: PoseEstimate) -> None: ...
 
@@ -111,6 +141,29 @@ class LatencyHistogram:
 #: status flags of a published pose
 FLAG_INIT = 1  # the tracker is (re)initializing: first estimates after a start or a loss
 FLAG_AFTER_GAP = 2  # the first pose after a gap in the sightings
+FLAG_PREDICTED = 4  # extrapolated from the latest estimate to a frame just read (``predict``)
+
+
+def extrapolate(e: PoseEstimate, t: float) -> PoseEstimate:
+    """The estimate ``e`` carried to time t at constant velocity and body rate (same 1-sigma):
+    R(t) = R Exp(omega dt), p(t) = p + v dt (Rodrigues in plain Python: one 3-vector)."""
+    dt = t - e.t
+    wx, wy, wz = (float(w) * dt for w in e.omega)
+    th2 = wx * wx + wy * wy + wz * wz
+    if th2 < 1e-12:
+        a, b = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
+    else:
+        th = math.sqrt(th2)
+        a, b = math.sin(th) / th, (1.0 - math.cos(th)) / th2
+    # Exp(w) = I + a [w]x + b [w]x^2
+    E = np.array(
+        [
+            [1.0 - b * (wy * wy + wz * wz), -a * wz + b * wx * wy, a * wy + b * wx * wz],
+            [a * wz + b * wx * wy, 1.0 - b * (wx * wx + wz * wz), -a * wx + b * wy * wz],
+            [-a * wy + b * wx * wz, a * wx + b * wy * wz, 1.0 - b * (wx * wx + wy * wy)],
+        ]
+    )
+    return e._replace(t=t, R=e.R @ E, p=e.p + np.asarray(e.v) * dt, status="predicted")
 
 
 @dataclass
@@ -125,7 +178,10 @@ class LiveSummary:
     cpu_s: float = 0.0
     t_first: float = float("nan")
     t_last: float = float("nan")
+    predicted: int = 0
     latency: dict = field(default_factory=dict)
+    latency_ready: dict = field(default_factory=dict)
+    latency_predicted: dict = field(default_factory=dict)
     process: dict = field(default_factory=dict)
     wait: dict = field(default_factory=dict)  # of the sightings that completed a pose
     publish: dict = field(default_factory=dict)
@@ -159,6 +215,9 @@ class LiveSummary:
             else None,
             "real_time_factor": self.real_time_factor,
             "latency_frame_to_pose": self.latency,
+            "latency_ready_to_pose": self.latency_ready,
+            "predicted_poses": self.predicted,
+            "latency_frame_to_predicted": self.latency_predicted,
             "tracker_process": self.process,
             "latency_parts": {"wait": self.wait, "process": self.process, "publish": self.publish},
             "memory_mb": {
@@ -178,12 +237,18 @@ def run_live(
     duration_s: float | None = None,
     clock=time.perf_counter,
     max_wait_s: float = 30.0,
+    predict: bool = False,
+    freeze_gc: bool = True,
 ) -> LiveSummary:
     """Run until the source ends, ``duration_s`` of device time has been covered (or, with no
     sightings coming, ``duration_s + max_wait_s`` of wall time has passed), or Ctrl-C (which
-    ends the run cleanly: the summary is returned and the sinks closed by the caller)."""
+    ends the run cleanly: the summary is returned and the sinks closed by the caller).
+    ``predict``: also publish a predicted pose for every frame read; ``freeze_gc``: keep the
+    objects alive at the start out of the cyclic garbage collector (module docstring)."""
     out = LiveSummary()
     lat = LatencyHistogram()
+    lat_ready = LatencyHistogram()
+    lat_pred = LatencyHistogram()
     proc_hist = LatencyHistogram()
     wait_hist = LatencyHistogram()
     pub_hist = LatencyHistogram()
@@ -201,8 +266,32 @@ def run_live(
     start = clock()
     first_arrival = None
     t_zero = math.nan  # device time of the first sighting: the duration counts from it
+    last: PoseEstimate | None = None  # the latest tracking estimate (for predictions)
+    t_predicted = -math.inf
+    if freeze_gc:
+        gc.collect()
+        gc.freeze()
     try:
         for ev in source.events():
+            if type(ev) is FramesRead:
+                if not predict or last is None:
+                    continue
+                preds = []
+                for t in ev.t:  # every frame of the read to the network first, then the rest
+                    if t <= t_predicted or t - last.t > 0.1:
+                        continue  # one prediction per frame time, never from a stale state
+                    pe = extrapolate(last, t)
+                    for sink in network:
+                        sink.pose(seq, pe, FLAG_PREDICTED)
+                    lat_pred.add(clock() - ev.arrival_s)
+                    preds.append((seq, pe))
+                    seq += 1
+                    t_predicted = t
+                for k, pe in preds:
+                    for sink in others:
+                        sink.pose(k, pe, FLAG_PREDICTED)
+                out.predicted += len(preds)
+                continue
             if isinstance(ev, Gap):
                 if duration_s is not None:
                     t = ev.t_end_s if math.isfinite(ev.t_end_s) else ev.t_start_s
@@ -215,6 +304,7 @@ def run_live(
                 out.gaps_by_cause[ev.cause] = out.gaps_by_cause.get(ev.cause, 0) + 1
                 if ev.lost:
                     flags_pending |= FLAG_AFTER_GAP
+                    last = None  # no prediction across a gap
                 for sink in pose_sinks:
                     sink.gap(ev)
                 for sink in sighting_sinks:
@@ -232,12 +322,15 @@ def run_live(
                     sink.pose(seq, est, flags)
                 t2 = clock()
                 lat.add(t2 - ev.arrival_s)
+                if ev.ready_s == ev.ready_s:  # not NaN
+                    lat_ready.add(t2 - ev.ready_s)
                 wait_hist.add(t0 - ev.arrival_s)
                 pub_hist.add(t2 - t1)
                 for sink in others:
                     sink.pose(seq, est, flags)
                 seq += 1
                 out.poses += 1
+                last = est if est.status == "tracking" else None
                 source.feedback(est)
             for sink in sighting_sinks:
                 sink.sighting(ev)
@@ -255,6 +348,8 @@ def run_live(
     except KeyboardInterrupt:
         pass
     finally:
+        if freeze_gc:
+            gc.unfreeze()
         source.stop()
         end = clock()
         out.wall_s = end - start
@@ -262,6 +357,8 @@ def run_live(
         out.cpu_s = time.process_time() - cpu0
         out.memory_mb.append(rss().rss / 2**20)
         out.latency = lat.stats_ms()
+        out.latency_ready = lat_ready.stats_ms()
+        out.latency_predicted = lat_pred.stats_ms()
         out.process = proc_hist.stats_ms()
         out.wait = wait_hist.stats_ms()
         out.publish = pub_hist.stats_ms()

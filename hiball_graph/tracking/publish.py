@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 import socket
+import struct
 from pathlib import Path
 
 import numpy as np
@@ -80,17 +81,28 @@ def quaternion(R) -> tuple[float, float, float, float]:
     return tuple(sign * c / n for c in q)
 
 
+_POSE_BODY = struct.Struct(">id" + "f" * 13 + "i")  # the arguments of POSE_TYPES, big-endian
+_POSE_HEAD = encode_message(POSE_ADDRESS, POSE_TYPES, 0, 0.0, *([0.0] * 13), 0)[: -_POSE_BODY.size]
+
+
 def pose_message(seq: int, e: PoseEstimate, flags: int) -> bytes:
+    """The /hiball/pose message of one estimate: the constant address and type tags, then the
+    arguments packed in one call (the same bytes as ``osc.encode_message``, ~4x faster)."""
     q = quaternion(e.R)
-    return encode_message(
-        POSE_ADDRESS,
-        POSE_TYPES,
+    p, sp, sr = e.p, e.sigma_p, e.sigma_r
+    return _POSE_HEAD + _POSE_BODY.pack(
         seq & 0x7FFFFFFF,
         float(e.t),
-        *(float(x) for x in e.p),
-        *(float(x) for x in q),
-        *(float(x) for x in e.sigma_p),
-        *(float(x) for x in e.sigma_r),
+        float(p[0]),
+        float(p[1]),
+        float(p[2]),
+        *q,
+        float(sp[0]),
+        float(sp[1]),
+        float(sp[2]),
+        float(sr[0]),
+        float(sr[1]),
+        float(sr[2]),
         int(flags),
     )
 

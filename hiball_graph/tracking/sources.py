@@ -16,6 +16,16 @@ least recently used LED of that view). States:
   them. Back to ``track`` at its first tracking estimate, to ``acquire`` after
   ``search_timeout_s`` (the head must then be held still again).
 
+Each read is announced (``FramesRead``: the frames' device times) before its sightings follow,
+so that the live loop can publish predicted poses at once (``run_live(predict=True)``). Each
+sighting carries, besides the host time its read returned (``arrival_s``), an estimate of when
+its frame was ready on the controller (``ready_s``): its device time plus the smallest
+host-minus-device clock difference seen so far (the lower envelope of arrival - device time,
+allowed to rise by ``clock_drift`` per second for a device clock slightly slower than the
+host's; reset after a disconnection), i.e. when it would have arrived had the host been reading.
+A host busy elsewhere leaves frames waiting unread; ``arrival_s`` does not see that wait,
+``ready_s`` does.
+
 Every reading that comes back unusable is reported: saturated ones (and, while tracking, those
 that saw nothing) as ``Gap`` records; the automatic exposure (``device.exposure``, integration
 time kept at nominal so the rate holds) adapts the pair's LED current. Transport faults come
@@ -46,7 +56,7 @@ from hiball_graph.geometry import so3_exp
 from hiball_graph.head import VIEW_SENSOR, HeadModel, project
 from hiball_graph.tracking.acquisition import acquire_pose
 from hiball_graph.tracking.common import LedMap, PoseEstimate, Sighting
-from hiball_graph.tracking.live import LiveSighting
+from hiball_graph.tracking.live import FramesRead, LiveSighting
 from hiball_graph.visibility import build_index, visible_sightings
 
 __all__ = ["DeviceSource", "DeviceSourceOptions", "ReplaySource"]
@@ -65,6 +75,7 @@ class DeviceSourceOptions:
     search_reach_m: float = 0.3  # estimates farther than this from the searched pose are ignored
     exposure: ExposureOptions = field(default_factory=ExposureOptions)
     seed: int = 0
+    clock_drift: float = 1e-4  # s/s the host-minus-device clock difference may rise
 
 
 class DeviceSource:
@@ -110,6 +121,19 @@ class DeviceSource:
         self._dark_run = 0
         self._search_since = 0.0
         self._stopped = False
+        self._offset = math.inf  # lower envelope of arrival - device time, s
+        self._offset_at = 0.0  # host time it was last updated
+
+    def _ready_times(self, f) -> np.ndarray:
+        """Host times the frames ``f`` were ready on the controller (module docstring)."""
+        a = float(f.arrival_s.max())
+        seen = float(np.min(f.arrival_s - f.time_s))
+        if math.isfinite(self._offset):
+            self._offset = min(self._offset + self.o.clock_drift * (a - self._offset_at), seen)
+        else:
+            self._offset = seen
+        self._offset_at = a
+        return np.minimum(f.time_s + self._offset, f.arrival_s)
 
     # -- SightingSource -----------------------------------------------------------------------
     def feedback(self, estimate: PoseEstimate) -> None:
@@ -128,7 +152,7 @@ class DeviceSource:
     def stop(self) -> None:
         self._stopped = True
 
-    def events(self) -> Iterator[LiveSighting | Gap]:
+    def events(self) -> Iterator[LiveSighting | Gap | FramesRead]:
         while not self._stopped:
             if self.state == "acquire":
                 yield from self._acquire()
@@ -151,6 +175,7 @@ class DeviceSource:
             r = self.c.poll(0.05)
             yield from r.gaps
             if len(r.frames):
+                self._ready_times(r.frames)
                 parts.append(r.frames)
         r = self.c.drain()
         yield from r.gaps
@@ -308,6 +333,8 @@ class DeviceSource:
                 self._tags.pop(tag, None)
             if g.cause in ("disconnected", "timeout"):
                 self._enter_search()
+            if g.cause == "disconnected":
+                self._offset = math.inf  # the device clock restarts at power-on
             yield g
         for d in r.done:
             if not d.complete:
@@ -317,7 +344,9 @@ class DeviceSource:
             tags = f.data["tag"].tolist()
             times = f.time_s.tolist()
             arrivals = f.arrival_s.tolist()
+            ready = self._ready_times(f).tolist()
             seqs = f.seq.tolist()
+            yield FramesRead(tuple(times), max(arrivals), tuple(ready))
             for i, tag in enumerate(tags):
                 pick = self._tags.pop(tag, None)
                 if pick is None:
@@ -335,7 +364,7 @@ class DeviceSource:
                 if valid and abs(u) <= 1.0 and abs(v) <= 1.0:
                     self._dark_run = 0
                     yield LiveSighting(
-                        Sighting(t, led, view, u, v, sigma), arrivals[i], rec, seqs[i]
+                        Sighting(t, led, view, u, v, sigma), arrivals[i], rec, seqs[i], ready[i]
                     )
                     continue
                 if sat:
