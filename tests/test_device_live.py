@@ -414,9 +414,9 @@ def test_ready_times_are_the_lower_envelope_of_the_clock_difference():
 
 
 def test_predicted_poses(tmp_path):
-    """--predict: a pose per frame read, flagged, published before the tracker has seen the
-    frame, at most one per frame time, close to the truth; the tracker's poses are unchanged
-    in kind (unflagged, increasing in time) and come as before."""
+    """--predict: a pose per read, flagged, published before the tracker has seen its frames,
+    at most one per frame time, close to the truth; the tracker's poses are unchanged in kind
+    (unflagged, increasing in time) and come as before."""
     from hiball_graph.tracking.live import FLAG_PREDICTED
 
     rig = motion_rig(3, realtime=False)
@@ -445,9 +445,9 @@ def test_predicted_poses(tmp_path):
     assert [g[0] for g in got] == list(range(len(got)))  # one sequence over both kinds
     pred = [g for g in got if g[3] & FLAG_PREDICTED]
     est = [g for g in got if not g[3] & FLAG_PREDICTED]
-    assert len(pred) == summary.predicted > 4000 and len(est) == summary.poses
+    assert len(pred) == summary.predicted > 50 and len(est) == summary.poses  # one per read
     tp = np.array([g[1] for g in pred])
-    assert np.all(np.diff(tp) > 0)  # one per frame time, in order
+    assert np.all(np.diff(tp) > 0)  # at most one per frame time, in order
     te = np.array([g[1] for g in est])
     assert np.all(np.diff(te) > 0)
     _R, p_true = rig.world.pose(tp)

@@ -19,9 +19,12 @@ Variants (``--variants``, side by side in one run, each a fresh rig of the same 
 - ``scaat``, ``isam2``: the live loop as ``hiball track --device sim`` runs it;
 - ``isam2-before``: iSAM2 in the loop as it was before the latency work (every pose sink before
   the latency is taken, the generic OSC encoder, no ``gc.freeze``): the baseline;
-- ``isam2+predict``: ``--predict``: a predicted pose per frame published the moment its read
-  returns (the latest estimate extrapolated to the frame's time; it does not include the frame),
-  the tracker's estimate after it as usual. Both latencies and both accuracies are reported.
+- ``isam2+predict``: ``--predict``: a predicted pose published the moment each read returns
+  (the latest estimate extrapolated to the newest frame's time; it does not include the frames
+  read), the tracker's estimate after it as usual. Both latencies and accuracies are reported.
+
+``--repeat N`` runs the variants N times in turn (A B C D A B C D ...: the machine's load drifts
+alike for all) and prints every run and each variant's median.
 
 Besides the latency from the read's return (``arrival``), the latency from when the frame was
 ready on the controller (``ready``: the device clock's lower envelope, docs/live_tracking.md) is
@@ -124,9 +127,9 @@ def _errors(rig, keep: _Poses) -> dict | None:
     }
 
 
-def run_one(variant: str, seconds: float, seed: int, realtime: bool) -> dict:
+def run_one(variant: str, seconds: float, seed: int, realtime: bool, hold_s: float = 3.0) -> dict:
     method, predict, before = VARIANTS[variant]
-    rig = motion_rig(seed, realtime=realtime)
+    rig = motion_rig(seed, realtime=realtime, hold_s=hold_s)
     c = Controller(UsbTransport(rig.vid, rig.pid, backend=rig.backend))
     c.connect()
     pos, sig = rig.reference_map  # the truth-reference map: a benchmark of the loop, not the map
@@ -162,14 +165,47 @@ def run_one(variant: str, seconds: float, seed: int, realtime: bool) -> dict:
     return d
 
 
+def _row(name: str, d: dict, realtime: bool) -> str:
+    if "failed" in d:
+        return f"{name:15} failed: {d['failed']} ({d['gaps_by_cause']})"
+    lat, rd, parts, mem, err = (
+        d["latency_frame_to_pose"],
+        d["latency_ready_to_pose"],
+        d["latency_parts"],
+        d["memory_mb"],
+        d["errors_vs_truth"],
+    )
+    pr = d["latency_frame_to_predicted"] if d["predicted_poses"] else None
+    pe = d.get("errors_vs_truth_predicted")
+    ready = f"{rd['p50_ms']:9.3f} {rd['p99_ms']:6.2f} " if realtime else f"{'-':>9} {'-':>6} "
+    return (
+        f"{name:15} {d['sightings_per_s']:7.0f} {d['real_time_factor']:4.2f} "
+        f"{lat['p50_ms']:8.3f} {lat['p99_ms']:6.2f} {lat['p999_ms']:6.2f} "
+        + ready
+        + f"{parts['wait']['p99_ms']:8.2f} {parts['process']['p99_ms']:8.2f} "
+        f"{parts['publish']['p99_ms']:7.3f} "
+        + (f"{pr['p50_ms']:8.3f} {pr['p99_ms']:6.2f} " if pr else f"{'-':>8} {'-':>6} ")
+        + f"{d['cpu_s'] / d['wall_s']:4.2f} {mem['start']:4.0f}->{mem['end']:<4.0f} "
+        f"{mem['growth_after_5s']:4.1f} {err['rms_pos_mm']:6.3f} "
+        + (f"{pe['rms_pos_mm']:7.3f}" if pe else f"{'-':>7}")
+    )
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", "--duration", type=float, default=60.0)
     ap.add_argument("--variants", "--methods", default="scaat,isam2-before,isam2,isam2+predict")
+    ap.add_argument("--repeat", type=int, default=1, help="run the variants this many times")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--hold", type=float, default=3.0, help="s the head is held still at start")
     ap.add_argument("--clock", choices=("realtime", "virtual"), default="realtime")
     ap.add_argument("--json", help="write the results here")
     args = ap.parse_args()
+    realtime = args.clock == "realtime"
+    variants = args.variants.split(",")
+    for m in variants:
+        if m not in VARIANTS:
+            raise SystemExit(f"--variants: unknown {m!r} (one of {', '.join(VARIANTS)})")
     env = {
         "cpus_allowed": sorted(os.sched_getaffinity(0)),
         "load_before": os.getloadavg(),
@@ -177,45 +213,45 @@ def main() -> int:
         "seconds": args.seconds,
         "seed": args.seed,
     }
-    results = {}
-    for m in args.variants.split(","):
-        if m not in VARIANTS:
-            raise SystemExit(f"--variants: unknown {m!r} (one of {', '.join(VARIANTS)})")
-        t0 = time.perf_counter()
-        results[m] = run_one(m, args.seconds, args.seed, args.clock == "realtime")
-        results[m]["bench_wall_s"] = time.perf_counter() - t0
-        results[m]["load_after"] = os.getloadavg()
+    results: dict[str, list] = {m: [] for m in variants}
+    for _ in range(args.repeat):
+        for m in variants:
+            t0 = time.perf_counter()
+            d = run_one(m, args.seconds, args.seed, realtime, args.hold)
+            d["bench_wall_s"] = time.perf_counter() - t0
+            d["load_after"] = os.getloadavg()
+            results[m].append(d)
     env["load_after"] = os.getloadavg()
     print(f"cores {env['cpus_allowed']}, clock {args.clock}, load {env['load_before']} -> "
           f"{env['load_after']}")  # fmt: skip
-    head = (f"{'variant':13} {'sight/s':>7} {'RTF':>4} {'pose p50':>8} {'p99':>6} {'p99.9':>6} "
+    head = (f"{'variant':15} {'sight/s':>7} {'RTF':>4} {'pose p50':>8} {'p99':>6} {'p99.9':>6} "
             f"{'ready p50':>9} {'p99':>6} {'wait p99':>8} {'proc p99':>8} {'pub p99':>7} "
             f"{'pred p50':>8} {'p99':>6} {'CPU':>4} {'mem MB':>9} {'+5s':>4} {'RMS mm':>6} "
             f"{'pred mm':>7}")  # fmt: skip
     print(head)
-    for m, d in results.items():
-        if "failed" in d:
-            print(f"{m:13} failed: {d['failed']} ({d['gaps_by_cause']})")
-            continue
-        lat, rd, parts, mem, err = (
-            d["latency_frame_to_pose"],
-            d["latency_ready_to_pose"],
-            d["latency_parts"],
-            d["memory_mb"],
-            d["errors_vs_truth"],
-        )
-        pr = d["latency_frame_to_predicted"] if d["predicted_poses"] else None
-        pe = d.get("errors_vs_truth_predicted")
-        print(
-            f"{m:13} {d['sightings_per_s']:7.0f} {d['real_time_factor']:4.2f} "
-            f"{lat['p50_ms']:8.3f} {lat['p99_ms']:6.2f} {lat['p999_ms']:6.2f} "
-            f"{rd['p50_ms']:9.3f} {rd['p99_ms']:6.2f} {parts['wait']['p99_ms']:8.2f} "
-            f"{parts['process']['p99_ms']:8.2f} {parts['publish']['p99_ms']:7.3f} "
-            + (f"{pr['p50_ms']:8.3f} {pr['p99_ms']:6.2f} " if pr else f"{'-':>8} {'-':>6} ")
-            + f"{d['cpu_s'] / d['wall_s']:4.2f} {mem['start']:4.0f}->{mem['end']:<4.0f} "
-            f"{mem['growth_after_5s']:4.1f} {err['rms_pos_mm']:6.3f} "
-            + (f"{pe['rms_pos_mm']:7.3f}" if pe else f"{'-':>7}")
-        )
+    for k in range(args.repeat):
+        for m in variants:
+            print(_row(f"{m} #{k + 1}" if args.repeat > 1 else m, results[m][k], realtime))
+    if args.repeat > 1:
+        print("medians over the runs (ms): pose p50 / p99, ready p50 / p99, predicted p50 / p99")
+        for m in variants:
+            ok = [d for d in results[m] if "failed" not in d]
+            if not ok:
+                print(f"  {m:15} every run failed")
+                continue
+
+            def med(key, q, ok=ok):
+                v = [d[key][q] for d in ok if d[key].get("n")]
+                return float(np.median(v)) if v else float("nan")
+
+            print(
+                f"  {m:15} {med('latency_frame_to_pose', 'p50_ms'):6.3f} / "
+                f"{med('latency_frame_to_pose', 'p99_ms'):6.2f}   "
+                f"{med('latency_ready_to_pose', 'p50_ms'):6.3f} / "
+                f"{med('latency_ready_to_pose', 'p99_ms'):6.2f}   "
+                f"{med('latency_frame_to_predicted', 'p50_ms'):6.3f} / "
+                f"{med('latency_frame_to_predicted', 'p99_ms'):6.2f}   ({len(ok)} runs)"
+            )
     print("latencies in ms: pose = frame read -> the tracker's pose handed to the network; "
           "ready = frame ready on the controller -> same; pred = frame read -> its predicted "
           "pose (--predict)")  # fmt: skip

@@ -48,9 +48,10 @@ def add_device_live_arguments(parser: argparse.ArgumentParser, record: bool = Fa
     g.add_argument(
         "--predict",
         action="store_true",
-        help="also publish, the moment each read returns, a pose per frame: the latest estimate "
-        "extrapolated to the frame's time (flag 4 'predicted'; it does not include that frame; "
-        "the tracker's estimate follows); device only (docs/pose_stream.md)",
+        help="also publish a pose the moment each read of the controller returns: the latest "
+        "estimate extrapolated to the newest frame's time (flag 4 'predicted'; it does not "
+        "include the frames read; the tracker's estimate follows); device only "
+        "(docs/pose_stream.md)",
     )
     g.add_argument(
         "--view-file",

@@ -18,12 +18,13 @@ from the device clock: see ``tracking.sources``), so the latency is also given f
 (``latency_ready_to_pose``: it includes the time frames waited unread while the host was busy).
 
 With ``predict`` (device sources, which announce every read with a ``FramesRead``), a pose is
-also published for every frame the moment its read returns, before the tracker has seen any of
-them: the latest estimate extrapolated at constant velocity (and constant body rate) to the
-frame's time, flagged ``FLAG_PREDICTED``, with the estimate's 1-sigma (not grown: the
+also published the moment each read returns, before the tracker has seen its frames: the latest
+estimate extrapolated at constant velocity (and constant body rate) to the time of the read's
+newest frame, flagged ``FLAG_PREDICTED``, with the estimate's 1-sigma (not grown: the
 extrapolation spans a few ms). It carries no information from the frames just read; the
 tracker's own estimate follows as usual when its update is done. The latency of these poses
-is ``latency_frame_to_predicted``; ``latency_frame_to_pose`` stays that of the tracker's.
+(read returned -> predicted pose handed to the network) is ``latency_frame_to_predicted``;
+``latency_frame_to_pose`` stays that of the tracker's.
 
 Memory is sampled every second. Everything kept per sighting is a fixed-size histogram, so a run
 of any length holds constant memory. The objects alive when the loop starts (the map, the
@@ -274,23 +275,20 @@ def run_live(
     try:
         for ev in source.events():
             if type(ev) is FramesRead:
-                if not predict or last is None:
+                if not predict or last is None or not ev.t:
                     continue
-                preds = []
-                for t in ev.t:  # every frame of the read to the network first, then the rest
-                    if t <= t_predicted or t - last.t > 0.1:
-                        continue  # one prediction per frame time, never from a stale state
-                    pe = extrapolate(last, t)
-                    for sink in network:
-                        sink.pose(seq, pe, FLAG_PREDICTED)
-                    lat_pred.add(clock() - ev.arrival_s)
-                    preds.append((seq, pe))
-                    seq += 1
-                    t_predicted = t
-                for k, pe in preds:
-                    for sink in others:
-                        sink.pose(k, pe, FLAG_PREDICTED)
-                out.predicted += len(preds)
+                t = ev.t[-1]  # the newest frame of the read
+                if t <= t_predicted or t - last.t > 0.1:
+                    continue  # never twice for one time, never from a stale estimate
+                pe = extrapolate(last, t)
+                for sink in network:
+                    sink.pose(seq, pe, FLAG_PREDICTED)
+                lat_pred.add(clock() - ev.arrival_s)
+                for sink in others:
+                    sink.pose(seq, pe, FLAG_PREDICTED)
+                seq += 1
+                out.predicted += 1
+                t_predicted = t
                 continue
             if isinstance(ev, Gap):
                 if duration_s is not None:
