@@ -18,7 +18,9 @@ Variants (``--variants``, side by side in one run, each a fresh rig of the same 
 
 - ``scaat``, ``isam2``: the live loop as ``hiball track --device sim`` runs it;
 - ``isam2-before``: iSAM2 in the loop as it was before the latency work (every pose sink before
-  the latency is taken, the generic OSC encoder, no ``gc.freeze``): the baseline;
+  the latency is taken, the generic OSC encoder, no ``gc.freeze``, always 48 readings in
+  flight): the baseline;
+- ``isam2-noguard``: today's loop without the latency guard (always 48 readings in flight);
 - ``isam2+predict``: ``--predict``: a predicted pose published the moment each read returns
   (the latest estimate extrapolated to the newest frame's time; it does not include the frames
   read), the tracker's estimate after it as usual. Both latencies and accuracies are reported.
@@ -55,13 +57,15 @@ from hiball_graph.tracking.common import LedMap
 from hiball_graph.tracking.live import FLAG_PREDICTED, run_live
 from hiball_graph.tracking.pipeline import make_tracker
 from hiball_graph.tracking.publish import POSE_ADDRESS, POSE_TYPES, OscPoseStream, quaternion
-from hiball_graph.tracking.sources import DeviceSource
+from hiball_graph.tracking.sources import DeviceSource, DeviceSourceOptions
 
-VARIANTS = {  # name: (method, predict, before)
-    "scaat": ("scaat", False, False),
-    "isam2-before": ("isam2", False, True),
-    "isam2": ("isam2", False, False),
-    "isam2+predict": ("isam2", True, False),
+NO_GUARD = {"max_unread_s": None}  # always 48 readings in flight
+VARIANTS = {  # name: (method, predict, before, DeviceSourceOptions overrides)
+    "scaat": ("scaat", False, False, {}),
+    "isam2-before": ("isam2", False, True, NO_GUARD),
+    "isam2-noguard": ("isam2", False, False, NO_GUARD),
+    "isam2": ("isam2", False, False, {}),
+    "isam2+predict": ("isam2", True, False, {}),
 }
 
 
@@ -128,14 +132,16 @@ def _errors(rig, keep: _Poses) -> dict | None:
 
 
 def run_one(variant: str, seconds: float, seed: int, realtime: bool, hold_s: float = 3.0) -> dict:
-    method, predict, before = VARIANTS[variant]
+    method, predict, before, source_options = VARIANTS[variant]
     rig = motion_rig(seed, realtime=realtime, hold_s=hold_s)
     c = Controller(UsbTransport(rig.vid, rig.pid, backend=rig.backend))
     c.connect()
     pos, sig = rig.reference_map  # the truth-reference map: a benchmark of the loop, not the map
     leds = LedMap(pos, sig)
     tracker = make_tracker(method, rig.user_head, leds)
-    src = DeviceSource(c, rig.user_head, leds, rig.layout)
+    if not realtime:  # the guard measures wall-clock waits: meaningless on a virtual clock
+        source_options = {**source_options, **NO_GUARD}
+    src = DeviceSource(c, rig.user_head, leds, rig.layout, DeviceSourceOptions(**source_options))
     rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     rx.bind(("127.0.0.1", 0))
     osc = (_GenericOsc if before else OscPoseStream)("127.0.0.1", rx.getsockname()[1])
@@ -194,7 +200,9 @@ def _row(name: str, d: dict, realtime: bool) -> str:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", "--duration", type=float, default=60.0)
-    ap.add_argument("--variants", "--methods", default="scaat,isam2-before,isam2,isam2+predict")
+    ap.add_argument(
+        "--variants", "--methods", default="scaat,isam2-before,isam2-noguard,isam2,isam2+predict"
+    )
     ap.add_argument("--repeat", type=int, default=1, help="run the variants this many times")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--hold", type=float, default=3.0, help="s the head is held still at start")

@@ -235,7 +235,10 @@ def run_session(
         opts.update(sightings_per_state=args.sightings_per_state, lag_s=args.lag)
     tracker = make_tracker(args.method, model, leds, **opts)
     if controller is not None:
-        source = DeviceSource(controller, model, leds, layout, DeviceSourceOptions())
+        virtual = rig is not None and args.sim_clock == "virtual"
+        # the latency guard measures wall-clock waits: off on a virtual device clock
+        opts_src = DeviceSourceOptions(max_unread_s=None) if virtual else DeviceSourceOptions()
+        source = DeviceSource(controller, model, leds, layout, opts_src)
     pose_sinks = []
     if args.osc and args.osc != "off":
         host, port = parse_endpoint(args.osc)

@@ -24,7 +24,11 @@ host-minus-device clock difference seen so far (the lower envelope of arrival - 
 allowed to rise by ``clock_drift`` per second for a device clock slightly slower than the
 host's; reset after a disconnection), i.e. when it would have arrived had the host been reading.
 A host busy elsewhere leaves frames waiting unread; ``arrival_s`` does not see that wait,
-``ready_s`` does.
+``ready_s`` does. The same measure guards the latency: when the host falls behind (a read's
+oldest frame waited more than ``max_unread_s``), fewer readings are kept in flight, so that
+what the controller measures is processed while it is fresh rather than queued (a host that
+cannot keep up then takes fewer readings per second instead of ever older ones); the limit
+grows back while reads come promptly.
 
 Every reading that comes back unusable is reported: saturated ones (and, while tracking, those
 that saw nothing) as ``Gap`` records; the automatic exposure (``device.exposure``, integration
@@ -64,7 +68,12 @@ __all__ = ["DeviceSource", "DeviceSourceOptions", "ReplaySource"]
 
 @dataclass(frozen=True)
 class DeviceSourceOptions:
-    inflight: int = 48  # readings queued on the device (24 ms at 2,000/s)
+    inflight: int = 48  # readings queued on the device at most (24 ms at 2,000/s)
+    # latency guard: when the frames of a read had waited longer than this unread (the host
+    # busy: arrival - ready), fewer readings are kept in flight (down to ``inflight_min``), and
+    # more again (up to ``inflight``) while reads come promptly; None: always ``inflight``
+    max_unread_s: float | None = 0.003
+    inflight_min: int = 16
     group: int = 16  # readings chosen and sent together (one BURST command)
     track_limit: float = 0.75
     search_limit: float = 1.6
@@ -123,6 +132,19 @@ class DeviceSource:
         self._stopped = False
         self._offset = math.inf  # lower envelope of arrival - device time, s
         self._offset_at = 0.0  # host time it was last updated
+        self.inflight = self.o.inflight  # the latency guard's current limit
+
+    def _guard(self, unread_s: float) -> None:
+        """The latency guard (``DeviceSourceOptions.max_unread_s``): a read whose oldest frame
+        waited longer than the bound cuts the readings in flight by a group; a prompt one
+        (under half the bound) adds one back."""
+        bound = self.o.max_unread_s
+        if bound is None:
+            return
+        if unread_s > bound:
+            self.inflight = max(self.o.inflight_min, self.inflight - self.o.group)
+        elif unread_s < 0.5 * bound:
+            self.inflight = min(self.o.inflight, self.inflight + 1)
 
     def _ready_times(self, f) -> np.ndarray:
         """Host times the frames ``f`` were ready on the controller (module docstring)."""
@@ -293,10 +315,10 @@ class DeviceSource:
         return None
 
     def _fill(self) -> None:
-        if self.o.inflight - self.c.pending < self.o.group:
+        if self.inflight - self.c.pending < self.o.group:
             return
         picks = []
-        for k in range(self.o.inflight - self.c.pending):
+        for k in range(self.inflight - self.c.pending):
             t = self._t_dev + (self.c.pending + k + 1) * self.cycle_s
             pick = self._choose(t)
             if pick is None:
@@ -344,7 +366,9 @@ class DeviceSource:
             tags = f.data["tag"].tolist()
             times = f.time_s.tolist()
             arrivals = f.arrival_s.tolist()
-            ready = self._ready_times(f).tolist()
+            ready_a = self._ready_times(f)
+            self._guard(float(f.arrival_s.max() - ready_a.min()))
+            ready = ready_a.tolist()
             seqs = f.seq.tolist()
             yield FramesRead(tuple(times), max(arrivals), tuple(ready))
             for i, tag in enumerate(tags):
