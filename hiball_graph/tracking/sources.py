@@ -120,6 +120,7 @@ class DeviceSource:
             "saturated": 0,
             "sweeps": 0,
             "rejected_estimates": 0,
+            "inflight_cuts": 0,  # times the latency guard cut the readings in flight
         }
         self._est: PoseEstimate | None = None
         self._tags: dict[int, tuple[int, int]] = {}
@@ -142,6 +143,8 @@ class DeviceSource:
         if bound is None:
             return
         if unread_s > bound:
+            if self.inflight > self.o.inflight_min:
+                self.counters["inflight_cuts"] += 1
             self.inflight = max(self.o.inflight_min, self.inflight - self.o.group)
         elif unread_s < 0.5 * bound:
             self.inflight = min(self.o.inflight, self.inflight + 1)
