@@ -226,9 +226,14 @@ def run_session(
     ids, xyz, sig = map_data
     leds = LedMap.from_ids(ids, xyz, sig)
     if len(leds.positions) != layout.n_leds:
+        hint = (
+            "; --scene SIM_OUT runs the simulated rig in the world the map was calibrated in"
+            if rig is not None and rig.scene is None
+            else ""
+        )
         raise ValueError(
-            f"the map has {len(leds.positions)} LEDs but the layout {layout.n_leds} "
-            "(--rows/--strips)"
+            f"{args.ceiling or 'the map'}: {len(leds.positions)} LEDs but the layout has "
+            f"{layout.n_leds} (--rows/--strips){hint}"
         )
     opts = {"q_v": args.q_v, "q_omega": args.q_omega}
     if args.method == "isam2":
