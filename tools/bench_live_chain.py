@@ -18,7 +18,9 @@ for the device steps, through the simulated controller on the simulated USB bus 
    the rig's truth (``errors_vs_rig_truth``, after the first 0.5 s).
 
 The ratio calibrated / reference of the RMS position error is the cost of the map, end to end
-through the device. ``--json PATH`` writes every figure; ``--keep DIR`` keeps the outputs.
+through the device. ``--json PATH`` writes every figure, ``--plot PATH`` draws them (RMS
+position error per seed and method, calibrated beside reference map); ``--keep DIR`` keeps the
+outputs.
 """
 
 from __future__ import annotations
@@ -175,6 +177,37 @@ def run_chain(
     return result
 
 
+def plot(res: dict, path: Path) -> None:
+    """Bars: RMS position error of each live run, calibrated map beside reference map."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = res["tracks"]
+    x = np.arange(len(rows))
+    cal = [r["calibrated"]["rms_pos_mm"] for r in rows]
+    ref = [r["reference"]["rms_pos_mm"] for r in rows]
+    fig, ax = plt.subplots(figsize=(1.2 * len(rows) + 3, 3.6))
+    ax.bar(x - 0.2, cal, 0.4, label="calibrated map (hiball capture + calibrate)")
+    ax.bar(x + 0.2, ref, 0.4, label="truth-reference map (true + 0.05 mm)")
+    for i, r in enumerate(rows):
+        ax.text(i, max(cal[i], ref[i]) * 1.02, f"x{r['cost_of_the_map']:.3f}", ha="center")
+    ax.set_xticks(x, [f"{r['method']}\nseed {r['seed']}" for r in rows])
+    ax.set_ylabel("live track, RMS position error (mm)")
+    m = res["calibration"]["map_vs_truth"]
+    ax.set_title(
+        f"live through the simulated device, {Path(res['scene']).name} world; map vs truth "
+        f"{m['raw_rms_mm']:.3f} mm RMS",
+        fontsize=9,
+    )
+    ax.set_ylim(0, max(cal + ref) * 1.5)
+    ax.legend(fontsize=7, loc="upper center", ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scene", default=str(ROOT / "datasets" / "demo"))
@@ -186,6 +219,7 @@ def main() -> int:
     ap.add_argument("--methods", default="isam2,scaat")
     ap.add_argument("--keep", type=Path, help="keep the outputs here (default: a temporary dir)")
     ap.add_argument("--json", type=Path, help="write every figure here")
+    ap.add_argument("--plot", type=Path, help="draw the figures into this PNG")
     args = ap.parse_args()
     seeds = tuple(int(s) for s in args.track_seeds.split(","))
     start = time.perf_counter()
@@ -221,6 +255,8 @@ def main() -> int:
         print(f"{method}: cost of the map, mean over seeds x{np.mean(costs):.3f}")
     if args.json:
         args.json.write_text(json.dumps(res, indent=1) + "\n")
+    if args.plot:
+        plot(res, args.plot)
     return 0
 
 
