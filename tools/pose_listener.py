@@ -1,6 +1,6 @@
 """Listen to the live pose stream (OSC over UDP) and print it: the smallest possible client.
 
-    python tools/pose_listener.py [--port 9000]      # then, elsewhere: hiball track --device sim
+    python tools/pose_listener.py [--port 9000]      # then, elsewhere: make live
 
 Prints at most ``--rate`` lines a second (every message is decoded and counted); Ctrl-C stops.
 The message layout is documented in docs/pose_stream.md; any OSC library reads it as well.
