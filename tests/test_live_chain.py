@@ -46,3 +46,44 @@ def test_capture_calibrate_track_live_through_the_device(tmp_path):
     # the cost of the map: the calibrated map's errors are ~0.1 mm against a 0.45 mm track; the
     # closed loop chooses different LEDs on each map (run-to-run ~1 %): 15 % is a broken map
     assert row["cost_of_the_map"] < 1.15, row
+
+
+@pytest.mark.slow
+def test_make_live_script(tmp_path):
+    """tools/live.sh (what `make live` runs) as a newcomer would: no map yet, so it calibrates
+    datasets/demo, then tracks the same world live on that map and reports against the truth."""
+    import json
+    import os
+    import subprocess
+
+    env = {
+        **os.environ,
+        "LIVE_OUT": str(tmp_path / "live"),
+        "DEMO_OUT": str(tmp_path / "no-demo"),  # no `make demo` output to reuse
+        "PATH": f"{ROOT / '.venv' / 'bin'}:{os.environ.get('PATH', '')}",
+    }
+    r = subprocess.run(
+        ["bash", str(ROOT / "tools" / "live.sh"), "3", "--sim-clock", "virtual", "--osc", "off"],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "calibrate the map of datasets/demo" in r.stdout
+    summary = json.loads((tmp_path / "live" / "track" / "summary.json").read_text())
+    assert summary["ceiling"] == str(tmp_path / "live" / "calibration" / "ceiling.csv")
+    assert summary["scene"].endswith("datasets/demo")
+    assert summary["errors_vs_rig_truth"]["rms_pos_mm"] < 1.0
+    # a second run reuses a map hiball calibrated from datasets/demo
+    env["DEMO_OUT"] = str(tmp_path / "live")
+    r = subprocess.run(
+        ["bash", str(ROOT / "tools" / "live.sh"), "2", "--sim-clock", "virtual", "--osc", "off"],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert r.returncode == 0 and "calibrated from datasets/demo by" in r.stdout, r.stdout

@@ -9,13 +9,15 @@
 #      DURATION s; every pose as OSC on 127.0.0.1:9000, poses.csv and summary.json in
 #      out/live/track, and at the end the error against the simulated truth.
 # Usage: tools/live.sh [DURATION_S] [extra `hiball track` options, e.g. --spawn]
+# (LIVE_OUT=DIR writes DIR/calibration and DIR/track instead of out/live/...)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DURATION=${1:-20}
 shift || true
 HB=.venv/bin/hiball
 DEMO_CAL=${DEMO_OUT:-out/demo}/calibration
-CAL=out/live/calibration
+LIVE_OUT=${LIVE_OUT:-out/live}
+CAL=$LIVE_OUT/calibration
 if .venv/bin/python - "$DEMO_CAL" <<'PY'
 import sys
 from pathlib import Path
@@ -40,7 +42,7 @@ echo "== 2/2 track live for $DURATION s: simulated rig under datasets/demo's wor
 echo "   poses as OSC on 127.0.0.1:9000: watch them with  .venv/bin/python tools/pose_listener.py"
 echo "   (another terminal); in the rerun viewer:  make live LIVE_ARGS=--spawn ; Ctrl-C stops"
 $HB track --device sim --scene datasets/demo --ceiling "$CAL/ceiling.csv" --duration "$DURATION" \
-  -o out/live/track --overwrite "$@"
+  -o "$LIVE_OUT/track" --overwrite "$@"
 echo
-echo "Outputs: out/live/track/poses.csv (every pose, as streamed), out/live/track/summary.json"
+echo "Outputs: $LIVE_OUT/track/poses.csv (every pose, as streamed), $LIVE_OUT/track/summary.json"
 echo "(latency, real-time factor, gaps, error against the simulated truth); the map: $CAL/."

@@ -290,7 +290,7 @@ class TruthErrorMeter:
     network = False
 
     def __init__(
-        self, rig: SimRig, settle_s: float = 0.5, batch: int = 1024, split_flag: int = 0
+        self, rig: SimRig, settle_s: float = 0.5, batch: int = 256, split_flag: int = 0
     ) -> None:
         if rig.kind != "motion":
             raise ValueError("only a motion rig has a trajectory to score against")
