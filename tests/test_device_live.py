@@ -143,8 +143,10 @@ def test_live_track_to_a_subscriber_process(tmp_path):
     # the command's own report against the rig's truth scores the same poses the same way
     # (float32 on the wire: 0.5 um)
     mine = summary["errors_vs_rig_truth"]
-    assert mine["poses"] == int(settled.sum())
-    assert abs(mine["rms_pos_mm"] - 1e3 * np.sqrt(np.mean(err**2))) < 2e-3
+    kept = t >= t[0] + 0.5  # the meter's rule (settle 0.5 s after the first pose)
+    e_kept = np.linalg.norm(xyz - p, axis=1)[kept]
+    assert mine["poses"] == int(kept.sum())
+    assert abs(mine["rms_pos_mm"] - 1e3 * np.sqrt(np.mean(e_kept**2))) < 2e-3
     sig = np.array([q[9:12] for q in poses])
     assert np.all(sig > 0) and np.all(sig < 0.01)
     assert {q[-1] for q in poses[:3]} & {1}  # the first poses are flagged initializing
