@@ -50,6 +50,17 @@ print(json.dumps({"poses": poses, "gaps": gaps}))
 """
 
 
+def _reference_map_csv(directory: Path, seed: int) -> str:
+    """The rig's truth-reference map (true map + 0.05 mm) as a CSV: these tests exercise the
+    live loop, not the map (tests/test_live_chain.py tracks on a calibrated one)."""
+    from hiball_graph.dataset import write_ceiling_csv
+
+    pos, sig = motion_rig(seed, realtime=False).reference_map
+    path = directory / f"reference_ceiling_sim{seed}.csv"
+    write_ceiling_csv(path, np.arange(len(pos)), pos, sig)
+    return str(path)
+
+
 @pytest.mark.parametrize("seed", [2, 5])
 def test_acquisition_from_one_sweep(seed):
     """No prior pose: one reading of every LED on all six sensors finds the head."""
@@ -65,7 +76,7 @@ def test_acquisition_from_one_sweep(seed):
     fr = frame_readings(f)
     ok = fr.valid & (np.abs(fr.u) <= 1) & (np.abs(fr.v) <= 1)
     found = acquire_pose(
-        rig.user_head, rig.user_map[0], led[ok], sensor[ok], np.column_stack([fr.u, fr.v])[ok]
+        rig.user_head, rig.reference_map[0], led[ok], sensor[ok], np.column_stack([fr.u, fr.v])[ok]
     )
     assert found is not None
     R, p = w.pose(np.zeros(1))
@@ -89,6 +100,8 @@ def test_live_track_to_a_subscriber_process(tmp_path):
                 "track",
                 "--device",
                 "sim:2",
+                "--ceiling",
+                _reference_map_csv(tmp_path, 2),
                 "--sim-clock",
                 "virtual",
                 "--duration",
@@ -127,6 +140,13 @@ def test_live_track_to_a_subscriber_process(tmp_path):
     settled = t > t[0] + 0.5
     err = np.linalg.norm(xyz - p, axis=1)[settled]
     assert np.sqrt(np.mean(err**2)) < 1.5e-3  # SCAAT at 2,000/s: ~0.5 mm RMS
+    # the command's own report against the rig's truth scores the same poses the same way
+    # (float32 on the wire: 0.5 um)
+    mine = summary["errors_vs_rig_truth"]
+    kept = t >= t[0] + 0.5  # the meter's rule (settle 0.5 s after the first pose)
+    e_kept = np.linalg.norm(xyz - p, axis=1)[kept]
+    assert mine["poses"] == int(kept.sum())
+    assert abs(mine["rms_pos_mm"] - 1e3 * np.sqrt(np.mean(e_kept**2))) < 2e-3
     sig = np.array([q[9:12] for q in poses])
     assert np.all(sig > 0) and np.all(sig < 0.01)
     assert {q[-1] for q in poses[:3]} & {1}  # the first poses are flagged initializing
@@ -136,7 +156,7 @@ def _live(faults, seconds, seed=3, method="scaat"):
     rig = motion_rig(seed, realtime=False, faults=faults)
     c = Controller(UsbTransport(rig.vid, rig.pid, backend=rig.backend), timeout_s=0.3)
     c.connect()
-    pos, sig = rig.user_map
+    pos, sig = rig.reference_map
     leds = LedMap(pos, sig)
     src = DeviceSource(c, rig.user_head, leds, rig.layout)
     sightings, gaps = [], []
@@ -187,7 +207,7 @@ def test_frame_faults_at_random_points_of_a_live_track():
     for cause in ("corrupt", "lost", "duplicate", "reordered", "saturated"):
         assert cause in causes, (cause, causes)
     assert src.counters["sweeps"] == 1 and src.counters["searches"] == 0
-    requested = c._tag - len(rig.user_map[0])
+    requested = c._tag - len(rig.reference_map[0])
     lost = sum(g.lost for g in gaps if g.cause not in ("saturated", "not_seen"))
     accounted = len(sightings) + src.counters["saturated"] + src.counters["dark"] + lost
     assert 0 <= requested - accounted <= src.o.inflight  # the last ones still in flight
@@ -221,6 +241,8 @@ def test_record_then_replay(tmp_path):
                 "record",
                 "--device",
                 "sim:4",
+                "--ceiling",
+                _reference_map_csv(tmp_path, 4),
                 "--sim-clock",
                 "virtual",
                 "--duration",
@@ -237,6 +259,11 @@ def test_record_then_replay(tmp_path):
     tab = ds.table("trajectory_sightings")
     assert len(tab["t"]) > 3500 and ds.has_table("dld_readings") and ds.has_file("frames")
     assert (rec / "truth" / "manifest.json").exists() and not (rec / "record.journal").exists()
+    # the measurements hold the map the user gave (nothing made from the truth); the truth
+    # holds the reference map, labelled as such
+    assert ds.read_file("ceiling") == Path(_reference_map_csv(tmp_path, 4)).read_bytes()
+    tds = load_dataset(rec / "truth", expected_kind="truth")
+    assert tds.has_file("reference_ceiling") and "reference" in tds.metadata["reference_ceiling"]
     # replay (not realtime) recomputes every sighting from its raw phases: the same values
     src = ReplaySource(ds)
     assert np.array_equal(src.u, tab["u"]) and np.array_equal(src.sigma, tab["sigma"])
@@ -283,6 +310,34 @@ def test_record_then_replay(tmp_path):
     assert 1.0 <= wall < 3.0
 
 
+def test_live_needs_a_map(tmp_path, capsys):
+    """No simulator shortcut into the estimator: a device session without --ceiling is refused
+    before anything starts, for track and record, simulated rig included."""
+    assert main(["track", "--device", "sim:2", "--duration", "1"]) == 2
+    assert "--ceiling MAP is required" in capsys.readouterr().err
+    assert main(["record", "--device", "sim:2", "-o", str(tmp_path / "r"), "--duration", "1"]) == 2
+    assert "--ceiling MAP is required" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+
+
+def test_rig_under_a_scene():
+    """--scene: the motion rig runs under the scene's true ceiling and head, with its layout and
+    head model; the seed still draws the motion."""
+    from hiball_graph.head import head_to_dict
+    from hiball_graph.simulate.scene import load_scene
+
+    scene = load_scene(Path(__file__).resolve().parents[1] / "datasets" / "demo")
+    a, b = motion_rig(3, realtime=False, scene=scene), motion_rig(4, realtime=False, scene=scene)
+    assert a.layout == scene.layout and np.array_equal(a.world.leds_true, scene.true_leds)
+    assert head_to_dict(a.user_head) == head_to_dict(scene.user_head)
+    assert np.array_equal(a.world.leds_true, b.world.leds_true)
+    t = np.array([5.0, 8.0])
+    assert not np.allclose(a.world.pose(t)[1], b.world.pose(t)[1])
+    # the reference map is the scene's truth plus 0.05 mm, not another ceiling
+    d = np.linalg.norm(a.reference_map[0] - scene.true_leds, axis=1)
+    assert 2e-5 < np.sqrt(np.mean(d**2)) < 1.5e-4
+
+
 def test_live_view_file(tmp_path):
     """--view-file records what a live rerun viewer would show: the map, the head, the plots."""
     import warnings
@@ -296,6 +351,8 @@ def test_live_view_file(tmp_path):
                 "track",
                 "--device",
                 "sim:2",
+                "--ceiling",
+                _reference_map_csv(tmp_path, 2),
                 "--sim-clock",
                 "virtual",
                 "--duration",
@@ -316,3 +373,92 @@ def test_live_view_file(tmp_path):
         reader = rr.chunk.RrdReader(str(path))
     entities = {c.entity_path for c in reader.stream()}
     assert {"/world/leds", "/world/head", "/plots/sigma_mm"} <= entities, entities
+
+
+def test_pose_message_is_the_documented_osc_message():
+    """The packed fast path gives the very bytes of the generic OSC encoder."""
+    from hiball_graph.geometry import so3_exp
+    from hiball_graph.osc import decode_message, encode_message
+    from hiball_graph.tracking.common import PoseEstimate
+    from hiball_graph.tracking.publish import POSE_ADDRESS, POSE_TYPES, pose_message, quaternion
+
+    R = so3_exp(np.array([0.3, -0.2, 2.5]))
+    e = PoseEstimate(
+        12.5, R, np.array([1.0, 2.0, -1.5]), np.zeros(3), np.zeros(3), np.full(3, 2e-4),
+        np.full(3, 3e-5), "tracking",
+    )  # fmt: skip
+    want = encode_message(
+        POSE_ADDRESS, POSE_TYPES, 7, 12.5, 1.0, 2.0, -1.5, *quaternion(R), *([2e-4] * 3),
+        *([3e-5] * 3), 5,
+    )  # fmt: skip
+    assert pose_message(7, e, 5) == want
+    addr, args = decode_message(want)
+    assert addr == POSE_ADDRESS and args[0] == 7 and args[-1] == 5
+
+
+def test_ready_times_are_the_lower_envelope_of_the_clock_difference():
+    """A frame read late is dated back to when it was ready: its device time plus the smallest
+    host-minus-device difference seen (allowed to rise slowly: clock drift)."""
+    from hiball_graph.device.controller import Frames
+    from hiball_graph.tracking.sources import DeviceSourceOptions
+
+    src = DeviceSource.__new__(DeviceSource)  # only the clock bookkeeping is exercised
+    src.o, src._offset, src._offset_at = DeviceSourceOptions(), float("inf"), 0.0
+    base = 1000.0  # host clock = device clock + 1000 s, plus 0.4 ms to the host when prompt
+    t = np.arange(8) * 5e-4
+    arrival = np.full(8, base + t[-1] + 4e-4)  # one read returned after all eight were ready
+    f = Frames(np.zeros(8, P.FRAME_DTYPE), np.arange(8), t, arrival)
+    ready = src._ready_times(f)
+    assert np.allclose(ready, base + t + 4e-4)  # the last one came promptly: the envelope
+    # later, a read 3 ms late: its frames are dated back, not to the read
+    t2 = 1.0 + np.arange(4) * 5e-4
+    f2 = Frames(np.zeros(4, P.FRAME_DTYPE), np.arange(4), t2, np.full(4, base + t2[-1] + 3.4e-3))
+    ready2 = src._ready_times(f2)
+    # dated back to within the drift allowance: 1e-4 s/s over the 1 s since the last read
+    assert np.all(ready2 >= base + t2 + 4e-4 - 1e-9)
+    assert np.all(ready2 <= base + t2 + 4e-4 + 1.01e-4)
+    assert np.all(f2.arrival_s - ready2 > 2.8e-3)  # the 3 ms it waited unread (less 0.1 ms)
+
+
+def test_predicted_poses(tmp_path):
+    """--predict: a pose per read, flagged, published before the tracker has seen its frames,
+    at most one per frame time, close to the truth; the tracker's poses are unchanged in kind
+    (unflagged, increasing in time) and come as before."""
+    from hiball_graph.tracking.live import FLAG_PREDICTED
+
+    rig = motion_rig(3, realtime=False)
+    c = Controller(UsbTransport(rig.vid, rig.pid, backend=rig.backend))
+    c.connect()
+    leds = LedMap(*rig.reference_map)
+    src = DeviceSource(c, rig.user_head, leds, rig.layout)
+    got = []
+
+    class Keep:
+        network = True
+
+        def pose(self, seq, e, flags):
+            got.append((seq, e.t, e.p.copy(), flags))
+
+        def gap(self, g):
+            pass
+
+        def close(self):
+            pass
+
+    summary = run_live(
+        make_tracker("scaat", rig.user_head, leds), src, [Keep()], [], 3.0, predict=True
+    )
+    c.close()
+    assert [g[0] for g in got] == list(range(len(got)))  # one sequence over both kinds
+    pred = [g for g in got if g[3] & FLAG_PREDICTED]
+    est = [g for g in got if not g[3] & FLAG_PREDICTED]
+    assert len(pred) == summary.predicted > 50 and len(est) == summary.poses  # one per read
+    tp = np.array([g[1] for g in pred])
+    assert np.all(np.diff(tp) > 0)  # at most one per frame time, in order
+    te = np.array([g[1] for g in est])
+    assert np.all(np.diff(te) > 0)
+    _R, p_true = rig.world.pose(tp)
+    err = np.linalg.norm(np.array([g[2] for g in pred]) - p_true, axis=1)[tp > tp[0] + 0.5]
+    # extrapolated over <= a few ms of hand-held motion from a ~0.5 mm estimate
+    assert np.sqrt(np.mean(err**2)) < 1.5e-3
+    assert summary.latency_predicted["n"] == summary.predicted

@@ -16,6 +16,20 @@ least recently used LED of that view). States:
   them. Back to ``track`` at its first tracking estimate, to ``acquire`` after
   ``search_timeout_s`` (the head must then be held still again).
 
+Each read is announced (``FramesRead``: the frames' device times) before its sightings follow,
+so that the live loop can publish predicted poses at once (``run_live(predict=True)``). Each
+sighting carries, besides the host time its read returned (``arrival_s``), an estimate of when
+its frame was ready on the controller (``ready_s``): its device time plus the smallest
+host-minus-device clock difference seen so far (the lower envelope of arrival - device time,
+allowed to rise by ``clock_drift`` per second for a device clock slightly slower than the
+host's; reset after a disconnection), i.e. when it would have arrived had the host been reading.
+A host busy elsewhere leaves frames waiting unread; ``arrival_s`` does not see that wait,
+``ready_s`` does. The same measure guards the latency: when the host falls behind (a read's
+oldest frame waited more than ``max_unread_s``), fewer readings are kept in flight, so that
+what the controller measures is processed while it is fresh rather than queued (a host that
+cannot keep up then takes fewer readings per second instead of ever older ones); the limit
+grows back while reads come promptly.
+
 Every reading that comes back unusable is reported: saturated ones (and, while tracking, those
 that saw nothing) as ``Gap`` records; the automatic exposure (``device.exposure``, integration
 time kept at nominal so the rate holds) adapts the pair's LED current. Transport faults come
@@ -46,7 +60,7 @@ from hiball_graph.geometry import so3_exp
 from hiball_graph.head import VIEW_SENSOR, HeadModel, project
 from hiball_graph.tracking.acquisition import acquire_pose
 from hiball_graph.tracking.common import LedMap, PoseEstimate, Sighting
-from hiball_graph.tracking.live import LiveSighting
+from hiball_graph.tracking.live import FramesRead, LiveSighting
 from hiball_graph.visibility import build_index, visible_sightings
 
 __all__ = ["DeviceSource", "DeviceSourceOptions", "ReplaySource"]
@@ -54,7 +68,12 @@ __all__ = ["DeviceSource", "DeviceSourceOptions", "ReplaySource"]
 
 @dataclass(frozen=True)
 class DeviceSourceOptions:
-    inflight: int = 48  # readings queued on the device (24 ms at 2,000/s)
+    inflight: int = 48  # readings queued on the device at most (24 ms at 2,000/s)
+    # latency guard: when the frames of a read had waited longer than this unread (the host
+    # busy: arrival - ready), fewer readings are kept in flight (down to ``inflight_min``), and
+    # more again (up to ``inflight``) while reads come promptly; None: always ``inflight``
+    max_unread_s: float | None = 0.003
+    inflight_min: int = 16
     group: int = 16  # readings chosen and sent together (one BURST command)
     track_limit: float = 0.75
     search_limit: float = 1.6
@@ -65,6 +84,7 @@ class DeviceSourceOptions:
     search_reach_m: float = 0.3  # estimates farther than this from the searched pose are ignored
     exposure: ExposureOptions = field(default_factory=ExposureOptions)
     seed: int = 0
+    clock_drift: float = 1e-4  # s/s the host-minus-device clock difference may rise
 
 
 class DeviceSource:
@@ -100,6 +120,7 @@ class DeviceSource:
             "saturated": 0,
             "sweeps": 0,
             "rejected_estimates": 0,
+            "inflight_cuts": 0,  # times the latency guard cut the readings in flight
         }
         self._est: PoseEstimate | None = None
         self._tags: dict[int, tuple[int, int]] = {}
@@ -110,6 +131,34 @@ class DeviceSource:
         self._dark_run = 0
         self._search_since = 0.0
         self._stopped = False
+        self._offset = math.inf  # lower envelope of arrival - device time, s
+        self._offset_at = 0.0  # host time it was last updated
+        self.inflight = self.o.inflight  # the latency guard's current limit
+
+    def _guard(self, unread_s: float) -> None:
+        """The latency guard (``DeviceSourceOptions.max_unread_s``): a read whose oldest frame
+        waited longer than the bound cuts the readings in flight by a group; a prompt one
+        (under half the bound) adds one back."""
+        bound = self.o.max_unread_s
+        if bound is None:
+            return
+        if unread_s > bound:
+            if self.inflight > self.o.inflight_min:
+                self.counters["inflight_cuts"] += 1
+            self.inflight = max(self.o.inflight_min, self.inflight - self.o.group)
+        elif unread_s < 0.5 * bound:
+            self.inflight = min(self.o.inflight, self.inflight + 1)
+
+    def _ready_times(self, f) -> np.ndarray:
+        """Host times the frames ``f`` were ready on the controller (module docstring)."""
+        a = float(f.arrival_s.max())
+        seen = float(np.min(f.arrival_s - f.time_s))
+        if math.isfinite(self._offset):
+            self._offset = min(self._offset + self.o.clock_drift * (a - self._offset_at), seen)
+        else:
+            self._offset = seen
+        self._offset_at = a
+        return np.minimum(f.time_s + self._offset, f.arrival_s)
 
     # -- SightingSource -----------------------------------------------------------------------
     def feedback(self, estimate: PoseEstimate) -> None:
@@ -128,7 +177,7 @@ class DeviceSource:
     def stop(self) -> None:
         self._stopped = True
 
-    def events(self) -> Iterator[LiveSighting | Gap]:
+    def events(self) -> Iterator[LiveSighting | Gap | FramesRead]:
         while not self._stopped:
             if self.state == "acquire":
                 yield from self._acquire()
@@ -151,6 +200,7 @@ class DeviceSource:
             r = self.c.poll(0.05)
             yield from r.gaps
             if len(r.frames):
+                self._ready_times(r.frames)
                 parts.append(r.frames)
         r = self.c.drain()
         yield from r.gaps
@@ -268,10 +318,10 @@ class DeviceSource:
         return None
 
     def _fill(self) -> None:
-        if self.o.inflight - self.c.pending < self.o.group:
+        if self.inflight - self.c.pending < self.o.group:
             return
         picks = []
-        for k in range(self.o.inflight - self.c.pending):
+        for k in range(self.inflight - self.c.pending):
             t = self._t_dev + (self.c.pending + k + 1) * self.cycle_s
             pick = self._choose(t)
             if pick is None:
@@ -308,6 +358,8 @@ class DeviceSource:
                 self._tags.pop(tag, None)
             if g.cause in ("disconnected", "timeout"):
                 self._enter_search()
+            if g.cause == "disconnected":
+                self._offset = math.inf  # the device clock restarts at power-on
             yield g
         for d in r.done:
             if not d.complete:
@@ -317,7 +369,11 @@ class DeviceSource:
             tags = f.data["tag"].tolist()
             times = f.time_s.tolist()
             arrivals = f.arrival_s.tolist()
+            ready_a = self._ready_times(f)
+            self._guard(float(f.arrival_s.max() - ready_a.min()))
+            ready = ready_a.tolist()
             seqs = f.seq.tolist()
+            yield FramesRead(tuple(times), max(arrivals), tuple(ready))
             for i, tag in enumerate(tags):
                 pick = self._tags.pop(tag, None)
                 if pick is None:
@@ -335,7 +391,7 @@ class DeviceSource:
                 if valid and abs(u) <= 1.0 and abs(v) <= 1.0:
                     self._dark_run = 0
                     yield LiveSighting(
-                        Sighting(t, led, view, u, v, sigma), arrivals[i], rec, seqs[i]
+                        Sighting(t, led, view, u, v, sigma), arrivals[i], rec, seqs[i], ready[i]
                     )
                     continue
                 if sat:
