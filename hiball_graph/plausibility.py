@@ -18,7 +18,7 @@ frame W, metres, radians, seconds, normalized sensor units (u, v in [-1, 1]).
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -136,6 +136,36 @@ def _rows(mask: np.ndarray) -> tuple[int, int]:
     return int(idx[0]), len(idx)
 
 
+def _first_bad(
+    bad: np.ndarray,
+    severity: str,
+    file: str | Callable[[int], str],
+    first_line: int | None,
+    field: str | None,
+    values: np.ndarray | None,
+    message: str | Callable[[int], str],
+    count_of: str = "rows",
+) -> list[Finding]:
+    """[] when no entry of ``bad`` is True; else one finding for the first bad row i (line
+    ``first_line + i``, value ``values[i]``) that counts them all. ``file`` and ``message``
+    may be functions of i."""
+    if not bad.any():
+        return []
+    i, n = _rows(bad)
+    return [
+        Finding(
+            severity,
+            file(i) if callable(file) else file,
+            None if first_line is None else i + first_line,
+            field,
+            None if values is None else values[i],
+            message(i) if callable(message) else message,
+            n,
+            count_of,
+        )
+    ]
+
+
 # -- measurements --------------------------------------------------------------------------------
 
 
@@ -153,21 +183,15 @@ def check_sigmas(
     out = []
     for k, name in enumerate(fields):
         col = s[:, k]
-        bad = ~((col >= lo) & (col <= hi))
-        if bad.any():
-            i, n = _rows(bad)
-            out.append(
-                Finding(
-                    REFUSE,
-                    file,
-                    i + first_line,
-                    name,
-                    col[i],
-                    f"a standard error outside the physical range [{lo:g}, {hi:g}] "
-                    "(normalized units)",
-                    n,
-                )
-            )
+        out += _first_bad(
+            ~((col >= lo) & (col <= hi)),
+            REFUSE,
+            file,
+            first_line,
+            name,
+            col,
+            f"a standard error outside the physical range [{lo:g}, {hi:g}] (normalized units)",
+        )
     return out
 
 
@@ -191,12 +215,10 @@ def check_timestamps(
         return []
     out = []
     dt = np.diff(t)
-    back = dt < -TIME_RESOLUTION_S
-    if back.any():
-        i, n = _rows(back)
-        out.append(
-            Finding(REFUSE, file, i + 1 + first_line, field, t[i + 1], "time goes backwards", n)
-        )
+    later = t[1:]
+    out += _first_bad(
+        dt < -TIME_RESOLUTION_S, REFUSE, file, first_line + 1, field, later, "time goes backwards"
+    )
     if not t[-1] - t[0] > TIME_RESOLUTION_S:
         out.append(
             Finding(
@@ -210,36 +232,28 @@ def check_timestamps(
         )
         return out
     same = np.abs(dt) <= TIME_RESOLUTION_S
-    if same.any():
-        i, n = _rows(same)
-        sev = REFUSE if n > len(t) // 2 else WARN
-        out.append(
-            Finding(
-                sev,
-                file,
-                i + 1 + first_line,
-                field,
-                t[i + 1],
-                f"the same time stamp as the previous sighting (within {TIME_RESOLUTION_S:g} s): "
-                "a tracker needs strictly increasing times",
-                n,
-            )
-        )
-    gap = dt > TIME_GAP_WARN_S
-    if gap.any():
-        i, n = _rows(gap)
-        out.append(
-            Finding(
-                WARN,
-                file,
-                i + 1 + first_line,
-                field,
-                t[i + 1],
-                f"a gap of {dt[i]:.3g} s after the previous sighting (over {TIME_GAP_WARN_S:g} s:"
-                " the tracker starts again)",
-                n,
-            )
-        )
+    out += _first_bad(
+        same,
+        REFUSE if np.count_nonzero(same) > len(t) // 2 else WARN,
+        file,
+        first_line + 1,
+        field,
+        later,
+        f"the same time stamp as the previous sighting (within {TIME_RESOLUTION_S:g} s): "
+        "a tracker needs strictly increasing times",
+    )
+    out += _first_bad(
+        dt > TIME_GAP_WARN_S,
+        WARN,
+        file,
+        first_line + 1,
+        field,
+        later,
+        lambda i: (
+            f"a gap of {dt[i]:.3g} s after the previous sighting "
+            f"(over {TIME_GAP_WARN_S:g} s: the tracker starts again)"
+        ),
+    )
     return out
 
 
@@ -247,13 +261,15 @@ def check_led_distances(distance_m: np.ndarray, file: str, field: str) -> list[F
     """Goniometer LED distances (m) inside ``LED_DISTANCE_RANGE_M``."""
     d = np.asarray(distance_m, dtype=float)
     lo, hi = LED_DISTANCE_RANGE_M
-    bad = ~((d >= lo) & (d <= hi))
-    if not bad.any():
-        return []
-    i, n = _rows(bad)
-    return [
-        Finding(REFUSE, file, i + 2, field, d[i], f"an LED distance outside [{lo:g}, {hi:g}] m", n)
-    ]
+    return _first_bad(
+        ~((d >= lo) & (d <= hi)),
+        REFUSE,
+        file,
+        2,
+        field,
+        d,
+        f"an LED distance outside [{lo:g}, {hi:g}] m",
+    )
 
 
 def check_view_counts(view: np.ndarray, file: str, *, minimum: int = 6) -> list[Finding]:
@@ -302,37 +318,29 @@ def check_map(
     xyz = np.asarray(xyz, dtype=float).reshape(-1, 3)
     out = []
     for k, a in enumerate("xyz"):
-        bad = ~(np.abs(xyz[:, k]) <= MAP_MAX_M)
-        if bad.any():
-            i, n = _rows(bad)
-            out.append(
-                Finding(
-                    REFUSE,
-                    file,
-                    i + first_line,
-                    a,
-                    xyz[i, k],
-                    f"an LED coordinate beyond {MAP_MAX_M:g} m: not a room",
-                    n,
-                )
-            )
+        c = xyz[:, k]
+        out += _first_bad(
+            ~(np.abs(c) <= MAP_MAX_M),
+            REFUSE,
+            file,
+            first_line,
+            a,
+            c,
+            f"an LED coordinate beyond {MAP_MAX_M:g} m: not a room",
+        )
     if sigma is not None:
         sigma = np.asarray(sigma, dtype=float).reshape(-1, 3)
         for k, a in enumerate("xyz"):
-            bad = ~(sigma[:, k] <= MAP_SIGMA_MAX_M)
-            if bad.any():
-                i, n = _rows(bad)
-                out.append(
-                    Finding(
-                        REFUSE,
-                        file,
-                        i + first_line,
-                        f"s{a}",
-                        sigma[i, k],
-                        f"an LED 1-sigma over {MAP_SIGMA_MAX_M:g} m",
-                        n,
-                    )
-                )
+            c = sigma[:, k]
+            out += _first_bad(
+                ~(c <= MAP_SIGMA_MAX_M),
+                REFUSE,
+                file,
+                first_line,
+                f"s{a}",
+                c,
+                f"an LED 1-sigma over {MAP_SIGMA_MAX_M:g} m",
+            )
     if not out:
         centred = xyz - xyz.mean(axis=0) if len(xyz) else xyz
         sv = np.linalg.svd(centred, compute_uv=False) if len(xyz) >= 3 else np.zeros(1)
@@ -347,97 +355,72 @@ def check_head(model, source: str) -> list[Finding]:
     """A head model is a valid camera for every view: focal lengths in ``FOCAL_RANGE`` (so
     positive), aspect ratio in ``FY_FX_RANGE``, principal point within ``PRINCIPAL_POINT_MAX``,
     lens centres within ``LENS_CENTRE_MAX_M`` of the origin, finite view rotations."""
+
+    def in_views(i: int) -> str:
+        return f"{source}: views[{i}]"
+
     out = []
     lo, hi = FOCAL_RANGE
-    for name, values, field in (
-        ("fx", model.fx, "alpha"),
-        ("fy", model.fy, "beta"),
-    ):
-        v = np.asarray(values, dtype=float)
-        bad = ~((v >= lo) & (v <= hi))
-        if bad.any():
-            i, n = _rows(bad)
-            out.append(
-                Finding(
-                    REFUSE,
-                    f"{source}: views[{i}]",
-                    None,
-                    field,
-                    v[i],
-                    f"focal length {name} outside [{lo:g}, {hi:g}] (normalized units): "
-                    "not a camera",
-                    n,
-                    "views",
-                )
-            )
+    for name, field in (("fx", "alpha"), ("fy", "beta")):
+        v = np.asarray(getattr(model, name), dtype=float)
+        out += _first_bad(
+            ~((v >= lo) & (v <= hi)),
+            REFUSE,
+            in_views,
+            None,
+            field,
+            v,
+            f"focal length {name} outside [{lo:g}, {hi:g}] (normalized units): not a camera",
+            "views",
+        )
     if not out:
         aspect = np.asarray(model.fy, float) / np.asarray(model.fx, float)
         a_lo, a_hi = FY_FX_RANGE
-        bad = ~((aspect >= a_lo) & (aspect <= a_hi))
-        if bad.any():
-            i, n = _rows(bad)
-            out.append(
-                Finding(
-                    REFUSE,
-                    f"{source}: views[{i}]",
-                    None,
-                    "beta",
-                    aspect[i],
-                    f"aspect ratio fy/fx outside [{a_lo:g}, {a_hi:g}]",
-                    n,
-                    "views",
-                )
-            )
+        out += _first_bad(
+            ~((aspect >= a_lo) & (aspect <= a_hi)),
+            REFUSE,
+            in_views,
+            None,
+            "beta",
+            aspect,
+            f"aspect ratio fy/fx outside [{a_lo:g}, {a_hi:g}]",
+            "views",
+        )
     for name in ("u0", "v0"):
         v = np.asarray(getattr(model, name), dtype=float)
-        bad = ~(np.abs(v) <= PRINCIPAL_POINT_MAX)
-        if bad.any():
-            i, n = _rows(bad)
-            out.append(
-                Finding(
-                    REFUSE,
-                    f"{source}: views[{i}]",
-                    None,
-                    name,
-                    v[i],
-                    f"principal point beyond {PRINCIPAL_POINT_MAX:g} (normalized units)",
-                    n,
-                    "views",
-                )
-            )
-    c = np.linalg.norm(np.asarray(model.lens_centres, dtype=float), axis=1)
-    bad = ~(c <= LENS_CENTRE_MAX_M)
-    if bad.any():
-        i, n = _rows(bad)
-        out.append(
-            Finding(
-                REFUSE,
-                f"{source}: lenses[{i}]",
-                None,
-                "centre_m",
-                c[i],
-                f"a lens centre {c[i]:.3g} m from the head origin (over {LENS_CENTRE_MAX_M:g} m)",
-                n,
-                "lenses",
-            )
+        out += _first_bad(
+            ~(np.abs(v) <= PRINCIPAL_POINT_MAX),
+            REFUSE,
+            in_views,
+            None,
+            name,
+            v,
+            f"principal point beyond {PRINCIPAL_POINT_MAX:g} (normalized units)",
+            "views",
         )
+    c = np.linalg.norm(np.asarray(model.lens_centres, dtype=float), axis=1)
+    out += _first_bad(
+        ~(c <= LENS_CENTRE_MAX_M),
+        REFUSE,
+        lambda i: f"{source}: lenses[{i}]",
+        None,
+        "centre_m",
+        c,
+        lambda i: f"a lens centre {c[i]:.3g} m from the head origin (over {LENS_CENTRE_MAX_M:g} m)",
+        "lenses",
+    )
     R = np.asarray(model.view_rotations, dtype=float)
     err = np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3)).reshape(len(R), -1).max(axis=1)
-    bad = ~(err <= 1e-6) | ~(np.linalg.det(R) > 0)
-    if bad.any():
-        i, n = _rows(bad)
-        out.append(
-            Finding(
-                REFUSE,
-                f"{source}: views[{i}]",
-                None,
-                "camera_from_head_wxyz",
-                None,
-                "the view's rotation is not a proper rotation",
-                n,
-                "views",
-            )
-        )
+    out += _first_bad(
+        ~(err <= 1e-6) | ~(np.linalg.det(R) > 0),
+        REFUSE,
+        in_views,
+        None,
+        "camera_from_head_wxyz",
+        None,
+        "the view's rotation is not a proper rotation",
+        "views",
+    )
     return out
 
 
@@ -455,36 +438,26 @@ def check_poses_in_room(
     lo, hi = leds.min(axis=0), leds.max(axis=0)
     out = []
     for k, a in enumerate("xy"):
-        bad = ~((t[:, k] >= lo[k] - ROOM_MARGIN_M) & (t[:, k] <= hi[k] + ROOM_MARGIN_M))
-        if bad.any():
-            i, n = _rows(bad)
-            out.append(
-                Finding(
-                    REFUSE,
-                    file,
-                    i + first_line,
-                    a,
-                    t[i, k],
-                    f"the pose guess is outside the room: the nominal map spans "
-                    f"[{lo[k]:.3g}, {hi[k]:.3g}] m (margin {ROOM_MARGIN_M:g} m)",
-                    n,
-                )
-            )
-    bad = ~((t[:, 2] <= hi[2]) & (t[:, 2] >= lo[2] - ROOM_DEPTH_M))
-    if bad.any():
-        i, n = _rows(bad)
-        out.append(
-            Finding(
-                REFUSE,
-                file,
-                i + first_line,
-                "z",
-                t[i, 2],
-                f"the pose guess is not below the ceiling: LEDs at z in [{lo[2]:.3g}, "
-                f"{hi[2]:.3g}] m, the head hangs at most {ROOM_DEPTH_M:g} m below",
-                n,
-            )
+        out += _first_bad(
+            ~((t[:, k] >= lo[k] - ROOM_MARGIN_M) & (t[:, k] <= hi[k] + ROOM_MARGIN_M)),
+            REFUSE,
+            file,
+            first_line,
+            a,
+            t[:, k],
+            f"the pose guess is outside the room: the nominal map spans "
+            f"[{lo[k]:.3g}, {hi[k]:.3g}] m (margin {ROOM_MARGIN_M:g} m)",
         )
+    out += _first_bad(
+        ~((t[:, 2] <= hi[2]) & (t[:, 2] >= lo[2] - ROOM_DEPTH_M)),
+        REFUSE,
+        file,
+        first_line,
+        "z",
+        t[:, 2],
+        f"the pose guess is not below the ceiling: LEDs at z in [{lo[2]:.3g}, "
+        f"{hi[2]:.3g}] m, the head hangs at most {ROOM_DEPTH_M:g} m below",
+    )
     return out
 
 
@@ -526,46 +499,44 @@ def check_pose_sightings(
         if len(a):
             med[i] = np.median(a)
             behind[i] = np.mean(~np.isfinite(a))
-    out = []
     seen = np.isfinite(med) | (behind > 0)
-    bad = seen & ((behind > 0.5) | ~(med <= POSE_RESIDUAL_REFUSE_RAD))
-    if bad.any():
-        i, n = _rows(bad)
+
+    def refused(i: int) -> str:
         what = (
             "most of its LEDs are behind the views"
             if behind[i] > 0.5
             else f"median angle {med[i]:.3g} rad between predicted and measured sightings"
         )
-        out.append(
-            Finding(
-                REFUSE,
-                pose_file,
-                i + first_line,
-                None,
-                None,
-                f"the pose guess (x, y, z, qw..qz) does not explain its own sightings ({what}; "
-                f"limit {POSE_RESIDUAL_REFUSE_RAD:g} rad)",
-                n,
-                "poses",
-            )
+        return (
+            f"the pose guess (x, y, z, qw..qz) does not explain its own sightings ({what}; "
+            f"limit {POSE_RESIDUAL_REFUSE_RAD:g} rad)"
         )
+
+    out = _first_bad(
+        seen & ((behind > 0.5) | ~(med <= POSE_RESIDUAL_REFUSE_RAD)),
+        REFUSE,
+        pose_file,
+        first_line,
+        None,
+        None,
+        refused,
+        "poses",
+    )
+    if out:
         return out
-    warn = seen & (med > POSE_RESIDUAL_WARN_RAD)
-    if warn.any():
-        i, n = _rows(warn)
-        out.append(
-            Finding(
-                WARN,
-                pose_file,
-                i + first_line,
-                None,
-                None,
-                f"the pose guess (x, y, z, qw..qz) explains its sightings poorly (median angle "
-                f"{med[i]:.3g} rad, over {POSE_RESIDUAL_WARN_RAD:g})",
-                n,
-                "poses",
-            )
-        )
+    out += _first_bad(
+        seen & (med > POSE_RESIDUAL_WARN_RAD),
+        WARN,
+        pose_file,
+        first_line,
+        None,
+        None,
+        lambda i: (
+            f"the pose guess (x, y, z, qw..qz) explains its sightings poorly (median angle "
+            f"{med[i]:.3g} rad, over {POSE_RESIDUAL_WARN_RAD:g})"
+        ),
+        "poses",
+    )
     with np.errstate(all="ignore"):
         cost = 0.5 * float(np.sum(((pr.uv - uv) / sigma) ** 2))
     if not math.isfinite(cost):
@@ -602,20 +573,15 @@ def check_bar(
     out = []
     length_m = np.asarray(length_m, dtype=float)
     lo, hi = BAR_LENGTH_RANGE_M
-    bad = ~((length_m >= lo) & (length_m <= hi))
-    if bad.any():
-        i, n = _rows(bad)
-        out.append(
-            Finding(
-                REFUSE,
-                bar_file,
-                i + 2,
-                "length_m",
-                length_m[i],
-                f"a bar length outside [{lo:g}, {hi:g}] m",
-                n,
-            )
-        )
+    out += _first_bad(
+        ~((length_m >= lo) & (length_m <= hi)),
+        REFUSE,
+        bar_file,
+        2,
+        "length_m",
+        length_m,
+        f"a bar length outside [{lo:g}, {hi:g}] m",
+    )
     on = np.asarray(bar_position) >= 0
     keys = {}
     for i in np.flatnonzero(on):
