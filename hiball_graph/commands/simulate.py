@@ -67,23 +67,14 @@ def _add_layout_arguments(p: argparse.ArgumentParser) -> None:
 
 def _layout_and_scene(args: argparse.Namespace):
     """(layout, scene or None): the scene's layout, refused if --rows/--strips differ."""
-    from hiball_graph.ceiling import CeilingLayout
+    from hiball_graph.commands.common import layout_and_scene
 
-    asked = args.rows is not None or args.strips is not None
-    if args.scene is None:
-        rows = DEFAULT_ROWS if args.rows is None else args.rows
-        strips = DEFAULT_STRIPS if args.strips is None else args.strips
-        return CeilingLayout(n_rows=rows, strips_per_row=strips), None
-    from hiball_graph.simulate.scene import load_scene
-
-    scene = load_scene(args.scene)
-    if asked:
-        rows = scene.layout.n_rows if args.rows is None else args.rows
-        strips = scene.layout.strips_per_row if args.strips is None else args.strips
-        scene.check_layout(CeilingLayout(n_rows=rows, strips_per_row=strips))
+    layout, scene = layout_and_scene(args, DEFAULT_ROWS, DEFAULT_STRIPS)
+    if scene is None:
+        return layout, None
     if getattr(args, "head_truth_from", None) or getattr(args, "head_truth", None) is not None:
         raise ValueError("--scene fixes the true head: leave out --head-truth / --head-truth-from")
-    return scene.layout, scene
+    return layout, scene
 
 
 def _add_emission_arguments(p: argparse.ArgumentParser) -> None:
@@ -215,6 +206,22 @@ def _add_trajectory_arguments(p: argparse.ArgumentParser) -> None:
         "--raw-dld", action="store_true", help="simulate and store the raw DLD phases of readings"
     )
     p.add_argument("--stationary", action="store_true", help="the head does not move")
+    p.add_argument(
+        "--motion",
+        choices=("handheld", "agile", "jerk"),
+        default="handheld",
+        help="motion profile: slow sinusoids, fast sinusoids reaching the limits, or "
+        "piecewise-constant jerk",
+    )
+    p.add_argument("--max-speed", type=float, default=1.0, help="speed limit of the head, m/s")
+    p.add_argument("--max-rate", type=float, default=180.0, help="body rate limit, deg/s")
+    p.add_argument(
+        "--reflections", type=float, default=0.0, help="share of sightings that are reflections"
+    )
+    p.add_argument(
+        "--moved-leds", type=int, default=0, help="LEDs moved after the map was made (truth only)"
+    )
+    p.add_argument("--moved-mm", type=float, default=5.0, help="how far they moved, mm")
     _add_layout_arguments(p)
     _add_emission_arguments(p)
 
@@ -361,6 +368,12 @@ def _run_trajectory(args: argparse.Namespace) -> int:
         raw_dld=args.raw_dld,
         stationary=args.stationary,
         emission=_emission(args),
+        motion=args.motion,
+        max_speed_mps=args.max_speed,
+        max_rate_rad_s=math.radians(args.max_rate),
+        reflections=args.reflections,
+        moved_leds=args.moved_leds,
+        moved_displacement_m=args.moved_mm * 1e-3,
     )
     say = progress_printer(args)
     say(f"simulating {options.duration_s:g} s at {options.rate_hz:g} sightings/s")
