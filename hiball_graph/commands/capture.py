@@ -21,7 +21,7 @@ HELP = "capture a bar campaign through a controller (static acquisition, crash-s
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from hiball_graph.commands.common import add_output_arguments
+    from hiball_graph.commands.common import add_output_arguments, add_rig_head_argument
     from hiball_graph.commands.device_options import add_device_arguments
 
     add_device_arguments(parser)
@@ -51,12 +51,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--readings", type=int, default=100, help="readings per sighting")
     parser.add_argument("--bar-spacing", type=float, default=0.25, help="station spacing, m")
-    parser.add_argument(
-        "--head",
-        metavar="FILE",
-        help="head model JSON (required with a real controller; default with a simulated rig: "
-        "the rig's head)",
-    )
+    add_rig_head_argument(parser)
     parser.add_argument(
         "--exposure",
         choices=("auto", "fixed"),

@@ -90,6 +90,28 @@ def print_warnings(command: str, findings: Iterable[Finding]) -> list[dict]:
     return out
 
 
+def add_motion_arguments(p: argparse.ArgumentParser) -> None:
+    """The trackers' motion model (white-noise accelerations) and iSAM2's state spacing."""
+    p.add_argument("--q-v", type=float, default=0.03, help="white acceleration, (m/s)^2/s")
+    p.add_argument(
+        "--q-omega", type=float, default=0.05, help="white angular acceleration, (rad/s)^2/s"
+    )
+    p.add_argument(
+        "--sightings-per-state", type=int, default=4, help="iSAM2: sightings per pose state"
+    )
+    p.add_argument("--lag", type=float, default=0.05, help="iSAM2 smoother lag, s")
+
+
+def add_rig_head_argument(p: argparse.ArgumentParser) -> None:
+    """``--head FILE`` of the commands that read a controller."""
+    p.add_argument(
+        "--head",
+        metavar="FILE",
+        help="head model JSON (required with a real controller; default with a simulated rig: "
+        "the rig's head)",
+    )
+
+
 def add_live_arguments(p: argparse.ArgumentParser) -> None:
     """``--spawn`` / ``--connect [URL]``: stream the rerun recording to a viewer as the work
     proceeds (the .rrd file is still written unless ``--no-rrd``)."""

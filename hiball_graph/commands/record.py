@@ -18,7 +18,12 @@ HELP = "record a live stream (raw DLD included) into a trajectory dataset"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from hiball_graph.commands.common import add_live_arguments, add_output_arguments
+    from hiball_graph.commands.common import (
+        add_live_arguments,
+        add_motion_arguments,
+        add_output_arguments,
+        add_rig_head_argument,
+    )
     from hiball_graph.commands.track_live import add_device_live_arguments
 
     add_output_arguments(
@@ -30,26 +35,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="ceiling map CSV to track on, e.g. from `hiball calibrate`, stored with the recording "
         "as the map used (no default: required, except with --finalize)",
     )
-    parser.add_argument(
-        "--head",
-        metavar="FILE",
-        help="head model JSON (required with a real controller; default with a simulated rig: "
-        "the rig's head)",
-    )
+    add_rig_head_argument(parser)
     parser.add_argument(
         "--method",
         choices=("isam2", "scaat"),
         default="scaat",
         help="tracker that chooses the LEDs (SCAAT: the lightest)",
     )
-    parser.add_argument("--q-v", type=float, default=0.03, help="white acceleration, (m/s)^2/s")
-    parser.add_argument(
-        "--q-omega", type=float, default=0.05, help="white angular acceleration, (rad/s)^2/s"
-    )
-    parser.add_argument(
-        "--sightings-per-state", type=int, default=4, help="iSAM2: sightings per pose state"
-    )
-    parser.add_argument("--lag", type=float, default=0.05, help="iSAM2 smoother lag, s")
+    add_motion_arguments(parser)
     parser.add_argument(
         "--finalize",
         action="store_true",

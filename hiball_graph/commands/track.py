@@ -29,6 +29,7 @@ import numpy as np
 
 from hiball_graph.commands.common import (
     add_live_arguments,
+    add_motion_arguments,
     add_output_arguments,
     live_viewer,
     print_warnings,
@@ -67,14 +68,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--truth", help="truth dataset (default: OUT/truth beside the dataset, if present)"
     )
-    parser.add_argument("--q-v", type=float, default=0.03, help="white acceleration, (m/s)^2/s")
-    parser.add_argument(
-        "--q-omega", type=float, default=0.05, help="white angular acceleration, (rad/s)^2/s"
-    )
-    parser.add_argument(
-        "--sightings-per-state", type=int, default=4, help="iSAM2: sightings per pose state"
-    )
-    parser.add_argument("--lag", type=float, default=0.05, help="iSAM2 smoother lag, s")
+    add_motion_arguments(parser)
     parser.add_argument(
         "--refine-map",
         "--autocalibrate",
