@@ -2,7 +2,8 @@
 #   make demo   set up, then calibrate and validate the dataset shipped in datasets/
 #   make test   set up, then run the default (fast) test suite
 SHELL := /bin/bash
-VENV := .venv
+PYTHON ?= python3
+VENV ?= .venv
 PY := $(VENV)/bin/python
 APT_PACKAGES := libusb-1.0-0 libudev1 libegl1 libgl1 libx11-6 libidn2-0 libgomp1
 DEMO_OUT ?= out/demo
@@ -15,7 +16,7 @@ $(VENV)/.installed: pyproject.toml constraints.txt
 	  echo "installing Debian packages:$$missing"; \
 	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing; \
 	fi
-	test -x $(PY) || python3 -m venv $(VENV)
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -c constraints.txt -e '.[dev]'
 	touch $@

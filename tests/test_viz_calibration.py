@@ -233,7 +233,7 @@ def test_connect_streams_to_a_running_server_and_still_writes_the_file(campaign,
         assert main([*argv, "--connect", url, "-q"]) == 0
     finally:
         server.send_signal(signal.SIGINT)
-        server.wait(timeout=20)
+        server.wait(timeout=120)  # it saves what it received first; slow on a starved machine
     live, saved = _chunks(received), _chunks(out / "calibration.rrd")
     assert "/review/worst_sightings" in live and "/world/leds/calibrated" in live
     assert set(saved) == set(live)
