@@ -23,10 +23,11 @@ parameter against its posterior sigma, the validation figures with each head, th
 joint problem's run time (wall and CPU). The same without a change: nothing significant.
 
 Seeds: development used 3-5, 21, 22, 31, 32 (campaigns) and 103, 105, 5 (head changes); the
-defaults here (11, change seed 11, false-alarm seeds 201..) were not used while tuning.
+defaults here (11, change seed 11, false-alarm seeds 201..) were not used while tuning; the
+figures in the docs are from seeds 11-13 and false-alarm seeds 201-220 and 301-320.
 
 Run: ``.venv/bin/python tools/bench_beyond.py [--part A B C] [--json out.json]``. Thesis scale
-takes ~15-25 min on the shared 2-core machine.
+takes ~11 min (all parts) on the 2-core machine when it is otherwise idle, ~18 min when shared.
 """
 
 from __future__ import annotations
