@@ -2,7 +2,8 @@
 
 Ceiling calibration and tracking graphs:
 - ``X(i)``: head pose i (Pose3, world_from_head); ``L(j)``: LED j, its chain address (Point3, W);
-  ``V(i)``: head velocity i (Vector6);
+  ``V(i)``: head velocity i (Vector6); ``A(i)``: head acceleration i (Vector6, the
+  constant-acceleration motion model of the tracker);
 - ``T(orientation_deg, station)``: constrained bar, the translation from the station-0 head pose
   to the station-s one (s = 1..3) of plate orientation o (0/90/180/270), shared by every bar
   position (Point3, m, in the station-0 head frame);
@@ -33,6 +34,7 @@ _CHARS = {
     "pose": "x",
     "led": "l",
     "velocity": "v",
+    "acceleration": "g",
     "bar": "t",
     "lens_centre": "c",
     "sensor_rotation": "r",
@@ -46,6 +48,7 @@ _NAMES = {
     "pose": "pose",
     "led": "LED",
     "velocity": "velocity",
+    "acceleration": "acceleration",
     "bar": "bar translation",
     "lens_centre": "lens centre",
     "sensor_rotation": "sensor rotation",
@@ -77,6 +80,11 @@ def L(j: int) -> int:
 def V(i: int) -> int:
     """Key of head velocity i."""
     return _key("velocity", i)
+
+
+def A(i: int) -> int:
+    """Key of head acceleration i."""
+    return _key("acceleration", i)
 
 
 def T(orientation_deg: int, station: int) -> int:

@@ -10,6 +10,7 @@ INDEXED = [
     (keys.X, "pose"),
     (keys.L, "led"),
     (keys.V, "velocity"),
+    (keys.A, "acceleration"),
     (keys.lens_centre, "lens_centre"),
     (keys.sensor_rotation, "sensor_rotation"),
     (keys.view_calibration, "view_calibration"),
