@@ -67,6 +67,22 @@ def case_options(case: str, seed: int, duration: float, generator: str):
     return TrajectoryOptions(**kw)
 
 
+def method_options(method: str) -> tuple[str, dict]:
+    """"isam2-ca" (the constant-acceleration motion model) or "NAME:key=value,..." (tracker
+    options, numbers as floats) -> (tracker name, options)."""
+    name, _, spec = method.partition(":")
+    opts: dict = {}
+    if name == "isam2-ca":
+        name, opts["motion_model"] = "isam2", "ca"
+    for item in filter(None, spec.split(",")):
+        k, _, v = item.partition("=")
+        try:
+            opts[k] = float(v)
+        except ValueError:
+            opts[k] = v
+    return name, opts
+
+
 def run_case(case: str, seed: int, duration: float, generator: str, methods: list[str]) -> dict:
     from hiball_graph.simulate.trajectory import simulate_trajectory
     from hiball_graph.tracking.common import LedMap, iter_sightings
@@ -88,10 +104,10 @@ def run_case(case: str, seed: int, duration: float, generator: str, methods: lis
         "reflections_first_30": int(np.sum(getattr(sim, "reflected", [])[:30])),
     }
     for method in methods:
-        opts = {}
+        name, opts = method_options(method)
         if case == "moved-refine":
-            opts = {"refine_map": True} if method == "isam2" else {"autocalibrate": True}
-        tracker = make_tracker(method, sim.head_model, leds, **opts)
+            opts.update({"refine_map": True} if name == "isam2" else {"autocalibrate": True})
+        tracker = make_tracker(name, sim.head_model, leds, **opts)
         c0 = time.thread_time()
         run = run_tracker(
             tracker, iter_sightings(s.t, s.led_id, s.view, s.uv, s.sigma), total=len(s)
@@ -259,14 +275,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", default="101-104", help="e.g. 101-120 or 1,3,5")
     ap.add_argument("--duration", type=float, help="s (default: startup 3, moved 60, else 30)")
     ap.add_argument("--generator", choices=("sinusoid", "jerk"), default="sinusoid")
-    ap.add_argument("--methods", default="scaat,isam2")
+    ap.add_argument(
+        "--methods",
+        default="scaat,isam2",
+        help="comma-separated (scaat, isam2, isam2-ca), or ';'-separated with tracker options: "
+        "'isam2;isam2-ca:q_jerk_v=50,q_jerk_omega=200'",
+    )
     ap.add_argument("--json", help="write the figures to this JSON file")
     args = ap.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     duration = args.duration or {"startup": 3.0, "moved": 60.0, "moved-refine": 60.0}.get(
         args.case, 30.0
     )
-    methods = args.methods.split(",")
+    methods = args.methods.split(";") if ";" in args.methods else args.methods.split(",")
     print(
         f"case {args.case}, generator {args.generator}, {duration:g} s, seeds {args.seeds}, pid "
         f"{os.getpid()} on CPUs {sorted(os.sched_getaffinity(0))}",

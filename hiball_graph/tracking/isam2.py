@@ -60,8 +60,14 @@ import gtsam
 import numpy as np
 
 from hiball_graph import keys
-from hiball_graph.factors.interpolation import projection_factor_interp
-from hiball_graph.factors.motion import constant_velocity_factor_world
+from hiball_graph.factors.interpolation import (
+    projection_factor_interp,
+    projection_factor_interp_ca,
+)
+from hiball_graph.factors.motion import (
+    constant_acceleration_factor_world,
+    constant_velocity_factor_world,
+)
 from hiball_graph.factors.tracking_projection import projection_factor_world
 from hiball_graph.head import HeadModel
 from hiball_graph.kernels import (
@@ -84,6 +90,7 @@ __all__ = ["Isam2Options", "Isam2Summary", "Isam2Tracker", "MapChange"]
 
 RELINEARIZE_THRESHOLD = 0.01  # ISAM2Params when ``relinearize`` is on
 RELINEARIZE_SKIP = 10
+MOTION_MODELS = ("cv", "ca")
 NAN = math.nan
 
 
@@ -113,6 +120,10 @@ class Isam2Options:
     initial_velocity_sigma: tuple[float, float] = (1.0, math.pi)  # m/s, rad/s (initial_pose)
     max_speed_mps: float = 3.0  # the burst fit's twist prior (1-sigma; not a limit)
     max_rate_rad_s: float = 6 * math.pi
+    motion_model: str = "cv"  # "cv" constant velocity, "ca" constant acceleration (white jerk)
+    q_jerk_v: float = 100.0  # (m/s^3)^2/s, "ca" only
+    q_jerk_omega: float = 300.0  # (rad/s^3)^2/s, "ca" only
+    initial_acceleration_sigma: tuple[float, float] = (20.0, 60.0)  # m/s^2, rad/s^2 ("ca")
     adaptive: AdaptiveOptions = field(default_factory=AdaptiveOptions)
     health: HealthOptions = field(default_factory=HealthOptions)
 
@@ -125,6 +136,12 @@ class Isam2Options:
             raise ValueError("burst >= 6 and max_rejects >= 1 required")
         if self.factorization not in ("CHOLESKY", "QR"):
             raise ValueError("factorization must be CHOLESKY or QR")
+        if self.motion_model not in MOTION_MODELS:
+            raise ValueError(f"motion_model must be one of {', '.join(MOTION_MODELS)}")
+        if not (self.q_jerk_v > 0 and self.q_jerk_omega > 0):
+            raise ValueError("q_jerk_v and q_jerk_omega must be > 0")
+        if not min(self.initial_acceleration_sigma) > 0:
+            raise ValueError("initial_acceleration_sigma must be > 0")
 
 
 @dataclass(frozen=True)
@@ -152,10 +169,15 @@ class Isam2Summary:
 
 # -- graph pieces ---------------------------------------------------------------------------
 def start_graph(
-    i: int, X: gtsam.Pose3, cov_X: np.ndarray, V: np.ndarray, cov_V: np.ndarray
+    i: int,
+    X: gtsam.Pose3,
+    cov_X: np.ndarray,
+    V: np.ndarray,
+    cov_V: np.ndarray,
+    sigma_A: np.ndarray | None = None,
 ) -> gtsam.NonlinearFactorGraph:
     """Priors of the first state of a (re)start: X(i) ~ N(X, cov_X) [omega, v] tangent, V(i) ~
-    N(V, cov_V)."""
+    N(V, cov_V); with ``sigma_A`` (6,) (constant-acceleration model) A(i) ~ N(0, diag(sigma_A^2))."""
     g = gtsam.NonlinearFactorGraph()
     g.add(gtsam.PriorFactorPose3(keys.X(i), X, gtsam.noiseModel.Gaussian.Covariance(cov_X)))
     g.add(
@@ -163,13 +185,31 @@ def start_graph(
             keys.V(i), np.asarray(V, float), gtsam.noiseModel.Gaussian.Covariance(cov_V)
         )
     )
+    if sigma_A is not None:
+        g.add(
+            gtsam.PriorFactorVector(
+                keys.A(i), np.zeros(6), gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigma_A))
+            )
+        )
     return g
 
 
-def motion_graph(i: int, j: int, dt: float, q: np.ndarray) -> gtsam.NonlinearFactorGraph:
-    """The constant-velocity factor between states i and j, dt s apart (q (6,) [omega, v])."""
+def state_keys(i: int, j: int) -> tuple[int, int, int, int, int, int]:
+    """(X(i), V(i), A(i), X(j), V(j), A(j)): the two constant-acceleration states."""
+    return keys.X(i), keys.V(i), keys.A(i), keys.X(j), keys.V(j), keys.A(j)
+
+
+def motion_graph(
+    i: int, j: int, dt: float, q: np.ndarray, model: str = "cv"
+) -> gtsam.NonlinearFactorGraph:
+    """The motion factor between states i and j, dt s apart: constant velocity (``model`` "cv",
+    q (6,) [omega, v] white-acceleration densities) or constant acceleration ("ca", q the
+    white-jerk densities)."""
     g = gtsam.NonlinearFactorGraph()
-    g.add(constant_velocity_factor_world(keys.X(i), keys.V(i), keys.X(j), keys.V(j), dt, q))
+    if model == "ca":
+        g.add(constant_acceleration_factor_world(*state_keys(i, j), dt, q))
+    else:
+        g.add(constant_velocity_factor_world(keys.X(i), keys.V(i), keys.X(j), keys.V(j), dt, q))
     return g
 
 
@@ -183,10 +223,27 @@ def interpolated_graph(
     offsets: np.ndarray,
     dt: float,
     robust_k: float | None,
+    model: str = "cv",
 ) -> gtsam.NonlinearFactorGraph:
     """The sightings at ``offsets`` (N,) s in (0, dt] after state i, at their GP-interpolated
-    poses between states i and j, dt s apart (ideal ``uv`` (N, 2), ``leds`` (N, 3) W)."""
+    poses between states i and j, dt s apart (ideal ``uv`` (N, 2), ``leds`` (N, 3) W), under
+    the constant-velocity (``model`` "cv") or constant-acceleration ("ca") prior."""
     g = gtsam.NonlinearFactorGraph()
+    if model == "ca":
+        g.add(
+            projection_factor_interp_ca(
+                views_c,
+                [s.view for s in sightings],
+                leds,
+                uv,
+                np.array([s.sigma for s in sightings]),
+                state_keys(i, j),
+                offsets,
+                dt,
+                robust_k,
+            )
+        )
+        return g
     g.add(
         projection_factor_interp(
             views_c,
@@ -236,8 +293,13 @@ def extrapolated_graph(
     return g
 
 
-def predict_pose(X: gtsam.Pose3, V: np.ndarray, dt: float) -> gtsam.Pose3:
-    """The constant-velocity prediction dt s after (X, V = [omega body, v W])."""
+def predict_pose(
+    X: gtsam.Pose3, V: np.ndarray, dt: float, A: np.ndarray | None = None
+) -> gtsam.Pose3:
+    """The constant-velocity prediction dt s after (X, V = [omega body, v W]), or with ``A``
+    ([alpha body, a W]) the constant-acceleration one."""
+    if A is not None:
+        V = V + (dt / 2) * np.asarray(A)
     return gtsam.Pose3(
         X.rotation().compose(gtsam.Rot3.Expmap(dt * V[:3])), X.translation() + dt * V[3:]
     )
@@ -264,8 +326,16 @@ class Isam2Tracker:
         self.views_c = ViewConstants(model)
         self._centres = [list(map(float, c)) for c in model.view_centres]
         self._tables = TableConstants(model)
-        self.q = np.array([o.q_omega] * 3 + [o.q_v] * 3)
-        self._q_gate = np.diag([o.q_v] * 3 + [o.q_omega] * 3)  # [p_W, theta] order
+        self.ca = o.motion_model == "ca"
+        if self.ca:  # white-jerk densities; the gate's process term is then |tau|^5/20 q
+            self.q = np.array([o.q_jerk_omega] * 3 + [o.q_jerk_v] * 3)
+            self._q_gate = np.diag([o.q_jerk_v] * 3 + [o.q_jerk_omega] * 3)
+            sa_v, sa_w = o.initial_acceleration_sigma
+            self._sigma_A = np.array([sa_w] * 3 + [sa_v] * 3)
+        else:
+            self.q = np.array([o.q_omega] * 3 + [o.q_v] * 3)
+            self._q_gate = np.diag([o.q_v] * 3 + [o.q_omega] * 3)  # [p_W, theta] order
+            self._sigma_A = None
         self.init = BurstInitializer(
             model,
             self.leds,
@@ -301,6 +371,8 @@ class Isam2Tracker:
         self.cov_X = np.eye(6)
         self.cov_V = np.eye(6)
         self.cov_XV = np.zeros((6, 6))
+        self.A = np.zeros(6)  # latest acceleration ("ca"; stays zero under "cv")
+        self.cov_full = np.zeros((18, 18)) if self.ca else None  # "ca": (X, V, A) marginal
         self.pending: list[tuple] = []
         self.held: list[tuple] = []  # gated, waiting for their second test
         self.late: list[tuple] = []  # (entries, i, j, t_i, dt) re-accepted, for the next update
@@ -362,10 +434,17 @@ class Isam2Tracker:
         vals.insert(keys.X(i), X)
         vals.insert(keys.V(i), V)
         ts = 0.0 if t0 is None else float(t0)
-        self.smoother.update(
-            start_graph(i, X, cov_X, V, cov_V), vals, {keys.X(i): ts, keys.V(i): ts}
-        )
+        stamps = {keys.X(i): ts, keys.V(i): ts}
+        if self.ca:
+            vals.insert(keys.A(i), np.zeros(6))
+            stamps[keys.A(i)] = ts
+        self.smoother.update(start_graph(i, X, cov_X, V, cov_V, self._sigma_A), vals, stamps)
         self.i, self.X, self.V = i, X, V.copy()
+        self.A = np.zeros(6)
+        if self.ca:
+            self.cov_full = np.zeros((18, 18))
+            self.cov_full[:6, :6], self.cov_full[6:12, 6:12] = cov_X, cov_V
+            self.cov_full[12:, 12:] = np.diag(self._sigma_A**2)
         self.t_state = -math.inf if t0 is None else float(t0)
         self.cov_X, self.cov_V = np.array(cov_X, dtype=float), np.array(cov_V, dtype=float)
         self.cov_XV = np.zeros((6, 6))
@@ -431,6 +510,21 @@ class Isam2Tracker:
         Tv = np.zeros((6, 6))  # [omega, v] -> [p_W, theta] per unit tau
         Tv[0:3, 3:6] = np.eye(3)
         Tv[3:6, 0:3] = np.eye(3)
+        if self.ca and self.cov_full is not None:
+            # prediction x(tau) = B0 z + tau B1 z + tau^2 B2 z, z = (X, V, A): C(tau) = sum over
+            # powers of tau of the B_a Sigma B_b^T terms (``_innovation``)
+            A = np.asarray(self.A, dtype=float)
+            self._g_al, self._g_a = A[:3].tolist(), A[3:].tolist()
+            Z = np.zeros((6, 6))
+            B = [np.hstack([T, Z, Z]), np.hstack([Z, Tv, Z]), np.hstack([Z, Z, Tv / 2])]
+            S = self.cov_full
+            P = [[B[a] @ S @ B[b].T for b in range(3)] for a in range(3)]
+            self._g_C0 = P[0][0]
+            self._g_C1 = P[0][1] + P[1][0]
+            self._g_C2 = P[1][1] + P[0][2] + P[2][0]
+            self._g_C3 = P[1][2] + P[2][1]
+            self._g_C4 = P[2][2]
+            return
         self._g_C0 = T @ self.cov_X @ T.T
         X_V = T @ self.cov_XV @ Tv.T
         self._g_C1 = X_V + X_V.T  # times tau: the pose-twist cross-covariance
@@ -445,6 +539,11 @@ class Isam2Tracker:
         w0, w1, w2 = self._g_w
         v0, v1, v2 = self._g_v
         p = self._g_p
+        if self.ca and tau:  # constant acceleration: the twist at tau / 2 times tau
+            h = tau / 2
+            al, a = self._g_al, self._g_a
+            w0, w1, w2 = w0 + h * al[0], w1 + h * al[1], w2 + h * al[2]
+            v0, v1, v2 = v0 + h * a[0], v1 + h * a[1], v2 + h * a[2]
         q = quat_exp_mul(self._g_q, tau * w0, tau * w1, tau * w2) if tau else self._g_q
         x = [p[0] + tau * v0, p[1] + tau * v1, p[2] + tau * v2]
         d = self._leds[s.led_id]
@@ -468,7 +567,11 @@ class Isam2Tracker:
             return None
         H = np.array(Hl).reshape(2, 6)
         C = self._g_C0
-        if tau:
+        if tau and self.ca:
+            lam, t2 = self.noise.lam, tau * tau
+            C = C + tau * self._g_C1 + t2 * self._g_C2 + (t2 * tau) * self._g_C3
+            C = C + (t2 * t2) * self._g_C4 + (lam * abs(tau) ** 5 / 20) * self._q_gate
+        elif tau:
             lam = self.noise.lam
             C = C + tau * self._g_C1 + (tau * tau) * self._g_C2
             C = C + (lam * abs(tau) ** 3 / 3) * self._q_gate
@@ -610,6 +713,7 @@ class Isam2Tracker:
                     np.maximum(np.array([x.t for x in ss]) - t_i, 1e-9),
                     ldt,
                     self.options.robust_k,
+                    self.options.motion_model,
                 )
             )
         self.late = []
@@ -627,7 +731,7 @@ class Isam2Tracker:
         ref = self.refinement
         act = [e for e in batch if ref is not None and e[0].led_id in ref.active]
         fixed = [e for e in batch if ref is None or e[0].led_id not in ref.active]
-        g = motion_graph(i, j, dt, self.q * self.noise.lam)
+        g = motion_graph(i, j, dt, self.q * self.noise.lam, o.motion_model)
         if fixed:
             ss = [e[0] for e in fixed]
             leds = self._led_points(ss)
@@ -635,7 +739,9 @@ class Isam2Tracker:
             if self.t_state < t_new:
                 offsets = np.maximum(np.array([s.t - t_new for s in ss]) + dt, 1e-9)
                 g.push_back(
-                    interpolated_graph(self.views_c, ss, leds, uv, i, j, offsets, dt, o.robust_k)
+                    interpolated_graph(
+                        self.views_c, ss, leds, uv, i, j, offsets, dt, o.robust_k, o.motion_model
+                    )
                 )
             else:
                 g.push_back(
@@ -666,15 +772,19 @@ class Isam2Tracker:
                 self._reestimated(self.refinement.apply_gone(self.smoother, leaving, self.t_state))
             X = self.smoother.calculateEstimatePose3(keys.X(j))
             V = self.smoother.calculateEstimateVector(keys.V(j))
+            if self.ca:
+                self.A = np.asarray(self.smoother.calculateEstimateVector(keys.A(j)))
             self.states_since_cov += 1
             self.states_since_start += 1
             if (
                 self.states_since_cov >= o.covariance_every
                 or self.states_since_start <= o.settle_states
             ):
-                jm = self.smoother.getISAM2().jointMarginalCovariance([keys.X(j), keys.V(j)])
-                C = jm.fullMatrix()
-                self.cov_X, self.cov_V, self.cov_XV = C[:6, :6], C[6:, 6:], C[:6, 6:]
+                ks = [keys.X(j), keys.V(j)] + ([keys.A(j)] if self.ca else [])
+                C = self.smoother.getISAM2().jointMarginalCovariance(ks).fullMatrix()
+                self.cov_X, self.cov_V, self.cov_XV = C[:6, :6], C[6:12, 6:12], C[:6, 6:12]
+                if self.ca:
+                    self.cov_full = C
                 self.states_since_cov = 0
         except RuntimeError as exc:
             self.last_error = str(exc)
@@ -698,8 +808,14 @@ class Isam2Tracker:
         values = gtsam.Values()
         stamps = {keys.X(j): t_new, keys.V(j): t_new}
         g, leaving = self._state_graph(batch, i, j, dt, values, stamps)
-        values.insert(keys.X(j), predict_pose(self.X, self.V, dt))
-        values.insert(keys.V(j), self.V)
+        if self.ca:
+            stamps[keys.A(j)] = t_new
+            values.insert(keys.X(j), predict_pose(self.X, self.V, dt, self.A))
+            values.insert(keys.V(j), self.V + dt * self.A)
+            values.insert(keys.A(j), self.A)
+        else:
+            values.insert(keys.X(j), predict_pose(self.X, self.V, dt))
+            values.insert(keys.V(j), self.V)
         t_i = self.t_state
         solved = self._update(g, values, stamps, j, leaving)
         if solved is None:
