@@ -74,12 +74,21 @@ def method_options(method: str) -> tuple[str, dict]:
     opts: dict = {}
     if name == "isam2-ca":
         name, opts["motion_model"] = "isam2", "ca"
+    adaptive: dict = {}
     for item in filter(None, spec.split(",")):
         k, _, v = item.partition("=")
         try:
-            opts[k] = float(v)
+            x: float | str = float(v)
         except ValueError:
-            opts[k] = v
+            x = v
+        if k.startswith("adaptive."):  # the process-noise adaptation's settings
+            adaptive[k.removeprefix("adaptive.")] = x
+        else:
+            opts[k] = x
+    if adaptive:
+        from hiball_graph.tracking.adaptive import AdaptiveOptions
+
+        opts["adaptive"] = AdaptiveOptions(**adaptive)
     return name, opts
 
 

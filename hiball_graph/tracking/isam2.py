@@ -107,7 +107,7 @@ class Isam2Options:
     max_gap_s: float = 0.1
     burst: int = 30
     relinearize: bool = False  # measured: no accuracy change, p99 x3 (docs/tracking.md)
-    factorization: str = "CHOLESKY"  # or "QR"
+    factorization: str = "auto"  # CHOLESKY or QR; auto: CHOLESKY for "cv", QR for "ca"
     covariance_every: int = 8  # gate covariance refresh (states) once settled
     settle_states: int = 64  # after a (re)start the covariance is refreshed at every state
     refine_map: bool = False  # re-estimate flagged and suspect LEDs (``refinement``)
@@ -121,10 +121,10 @@ class Isam2Options:
     max_speed_mps: float = 3.0  # the burst fit's twist prior (1-sigma; not a limit)
     max_rate_rad_s: float = 6 * math.pi
     motion_model: str = "cv"  # "cv" constant velocity, "ca" constant acceleration (white jerk)
-    q_jerk_v: float = 100.0  # (m/s^3)^2/s, "ca" only
-    q_jerk_omega: float = 300.0  # (rad/s^3)^2/s, "ca" only
+    q_jerk_v: float = 10.0  # (m/s^3)^2/s, "ca" only (tuned as q_v, docs/tracking.md)
+    q_jerk_omega: float = 30.0  # (rad/s^3)^2/s, "ca" only
     initial_acceleration_sigma: tuple[float, float] = (20.0, 60.0)  # m/s^2, rad/s^2 ("ca")
-    adaptive: AdaptiveOptions = field(default_factory=AdaptiveOptions)
+    adaptive: AdaptiveOptions | None = None  # None: ``default_adaptive(motion_model)``
     health: HealthOptions = field(default_factory=HealthOptions)
 
     def __post_init__(self) -> None:
@@ -134,8 +134,8 @@ class Isam2Options:
             raise ValueError("lag_s, q_v, q_omega and gate_chi2 must be > 0")
         if self.burst < 6 or self.max_rejects < 1:
             raise ValueError("burst >= 6 and max_rejects >= 1 required")
-        if self.factorization not in ("CHOLESKY", "QR"):
-            raise ValueError("factorization must be CHOLESKY or QR")
+        if self.factorization not in ("auto", "CHOLESKY", "QR"):
+            raise ValueError("factorization must be auto, CHOLESKY or QR")
         if self.motion_model not in MOTION_MODELS:
             raise ValueError(f"motion_model must be one of {', '.join(MOTION_MODELS)}")
         if not (self.q_jerk_v > 0 and self.q_jerk_omega > 0):
@@ -165,6 +165,16 @@ class Isam2Summary:
     leds_flagged: int = 0
     leds_ever_flagged: int = 0
     lam_peak: float = 1.0
+
+
+def default_adaptive(motion_model: str) -> AdaptiveOptions:
+    """The process-noise adaptation of a motion model: the shared defaults for "cv"; for "ca"
+    a wider range and a faster rise (lam_max 3000, up_gain 0.3): its white-jerk densities are
+    tuned on slow motion, and agile motion needs them ~1000 times larger within a few sightings
+    (measured on the tuning seeds, docs/tracking.md)."""
+    if motion_model == "ca":
+        return AdaptiveOptions(up_gain=0.3, lam_max=3000.0)
+    return AdaptiveOptions()
 
 
 # -- graph pieces ---------------------------------------------------------------------------
@@ -359,7 +369,7 @@ class Isam2Tracker:
             else None
         )
         self.health = LedHealth(len(self.leds), o.health)
-        self.noise = MotionNoise(o.adaptive)
+        self.noise = MotionNoise(o.adaptive or default_adaptive(o.motion_model))
         self.check = StartupCheck()
         self.ok = False
         self.smoother: gtsam.IncrementalFixedLagSmoother | None = None
@@ -415,7 +425,10 @@ class Isam2Tracker:
         params.enableRelinearization = o.relinearize
         params.enablePartialRelinearizationCheck = False
         params.findUnusedFactorSlots = True  # reuse the marginalized factors' slots (flat memory)
-        params.setFactorization(o.factorization)
+        fact = o.factorization
+        if fact == "auto":  # the white-jerk information at 2 ms intervals defeats Cholesky
+            fact = "QR" if self.ca else "CHOLESKY"
+        params.setFactorization(fact)
         return gtsam.IncrementalFixedLagSmoother(o.lag_s, params)
 
     def _commit_leds(self) -> None:
