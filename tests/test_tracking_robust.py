@@ -77,3 +77,29 @@ def test_hand_held_motion_keeps_the_tuned_noise():
     sim = _sim(2.0, 53)
     tr, _run, _ = _track(sim, "scaat")
     assert tr.summary().losses == 0 and tr.noise.lam_peak < 5
+
+
+def _track_opts(sim, **opts):
+    s = sim.stream
+    tr = make_tracker("isam2", sim.head_model, LedMap(sim.reference_map, sim.reference_sigma), **opts)
+    run = run_tracker(tr, iter_sightings(s.t, s.led_id, s.view, s.uv, s.sigma), total=len(s))
+    R, p, v, _ = sim.truth_samples()
+    _, pt = TruthTrajectory(sim.truth_t, R, p, v).at(run.t)
+    return tr, run, run.p - pt
+
+
+def test_constant_acceleration_model_beats_constant_velocity_on_agile_motion():
+    """iSAM2 ``motion_model="ca"`` (white jerk) against the default constant velocity on the
+    same 2 s agile stream: no loss, an honest sigma, and a smaller error (measured on this
+    stream 0.6 vs 0.8 mm; the constant-velocity model lags the acceleration)."""
+    sim = _sim(2.0, 52, motion="agile", max_speed_mps=2.55, max_rate_rad_s=5 * math.pi / 0.98)
+    rms = {}
+    for model in ("cv", "ca"):
+        tr, run, e = _track_opts(sim, motion_model=model)
+        late = run.t > 0.5
+        rms[model] = np.sqrt(np.mean(np.sum(e[late] ** 2, axis=1)))
+        if model == "ca":
+            assert tr.summary().losses == 0 and tr.window_variables() > 52  # A(i) in the window
+            z2 = np.sum((e[late] / run.sigma_p[late]) ** 2, axis=1)
+            assert 0.93 < np.mean(z2 <= 9.0) < 0.999, np.mean(z2 <= 9.0)
+    assert rms["ca"] < 0.85 * rms["cv"], rms

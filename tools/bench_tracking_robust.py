@@ -69,7 +69,8 @@ def case_options(case: str, seed: int, duration: float, generator: str):
 
 def method_options(method: str) -> tuple[str, dict]:
     """"isam2-ca" (the constant-acceleration motion model) or "NAME:key=value,..." (tracker
-    options, numbers as floats) -> (tracker name, options)."""
+    options, numbers as floats, "a/b" pairs, "adaptive.KEY" the adaptation's) -> (tracker name,
+    options)."""
     name, _, spec = method.partition(":")
     opts: dict = {}
     if name == "isam2-ca":
@@ -77,8 +78,10 @@ def method_options(method: str) -> tuple[str, dict]:
     adaptive: dict = {}
     for item in filter(None, spec.split(",")):
         k, _, v = item.partition("=")
-        try:
-            x: float | str = float(v)
+        try:  # numbers as floats, "a/b" as a pair of floats
+            x: float | str | tuple = (
+                tuple(float(y) for y in v.split("/")) if "/" in v else float(v)
+            )
         except ValueError:
             x = v
         if k.startswith("adaptive."):  # the process-noise adaptation's settings

@@ -100,6 +100,13 @@ def add_motion_arguments(p: argparse.ArgumentParser) -> None:
         "--sightings-per-state", type=int, default=4, help="iSAM2: sightings per pose state"
     )
     p.add_argument("--lag", type=float, default=0.05, help="iSAM2 smoother lag, s")
+    p.add_argument(
+        "--motion-model",
+        choices=("cv", "ca"),
+        default="cv",
+        help="iSAM2 motion model: cv constant velocity (white acceleration, --q-v, --q-omega); "
+        "ca constant acceleration (white jerk, its own densities; docs/tracking.md)",
+    )
 
 
 def add_rig_head_argument(p: argparse.ArgumentParser) -> None:

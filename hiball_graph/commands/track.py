@@ -204,6 +204,7 @@ def run(args: argparse.Namespace) -> int:
         args.lag,
         refine_map=args.refine_map,
         relinearize=args.relinearize,
+        motion_model=args.motion_model,
     )
     ds = load_dataset(meas_dir, expected_kind="trajectory")
     model, head_src = head_for(args.head, ds)

@@ -123,7 +123,7 @@ class Isam2Options:
     motion_model: str = "cv"  # "cv" constant velocity, "ca" constant acceleration (white jerk)
     q_jerk_v: float = 10.0  # (m/s^3)^2/s, "ca" only (tuned as q_v, docs/tracking.md)
     q_jerk_omega: float = 30.0  # (rad/s^3)^2/s, "ca" only
-    initial_acceleration_sigma: tuple[float, float] = (20.0, 60.0)  # m/s^2, rad/s^2 ("ca")
+    initial_acceleration_sigma: tuple[float, float] = (5.0, 15.0)  # m/s^2, rad/s^2 ("ca")
     adaptive: AdaptiveOptions | None = None  # None: ``default_adaptive(motion_model)``
     health: HealthOptions = field(default_factory=HealthOptions)
 

@@ -87,10 +87,12 @@ def tracker_options(
     refine_map: bool = False,
     relinearize: bool = False,
     autocalibrate: bool = False,
+    motion_model: str = "cv",
 ) -> dict:
     """The options of ``make_tracker(method, ...)`` from the command's settings. The map
     refinement (re-estimation of flagged and suspect LEDs) is ``refine_map`` for iSAM2 and
-    ``autocalibrate`` for SCAAT; either flag turns it on for either method."""
+    ``autocalibrate`` for SCAAT; either flag turns it on for either method. ``motion_model``
+    (iSAM2 only): "cv" or "ca" (``Isam2Options``)."""
     opts: dict = {"q_v": q_v, "q_omega": q_omega}
     if method == "isam2":
         opts.update(sightings_per_state=sightings_per_state, lag_s=lag_s)
@@ -98,6 +100,8 @@ def tracker_options(
             opts.update(refine_map=True)
         if relinearize:
             opts.update(relinearize=True)
+        if motion_model != "cv":
+            opts.update(motion_model=motion_model)
     else:
         if refine_map or autocalibrate:  # SCAAT's form of the map refinement
             opts.update(autocalibrate=True)
