@@ -223,7 +223,11 @@ def _gp_coefficients_ca(dt: float, s: tuple) -> tuple:
 
     def Q(a):
         return np.array(
-            [[a**5 / 20, a**4 / 8, a**3 / 6], [a**4 / 8, a**3 / 3, a**2 / 2], [a**3 / 6, a**2 / 2, a]]
+            [
+                [a**5 / 20, a**4 / 8, a**3 / 6],
+                [a**4 / 8, a**3 / 3, a**2 / 2],
+                [a**3 / 6, a**2 / 2, a],
+            ]
         )
 
     Qi = np.linalg.inv(Q(1.0))

@@ -36,7 +36,9 @@ def ca_uv(views, P, X, V, A, taus) -> np.ndarray:
     for k in range(len(views)):
         Xk, _ = ca_state_at(X, V, A, taus[k])
         out.append(
-            project(MODEL, views[k : k + 1], Xk.rotation().matrix(), Xk.translation(), P[k : k + 1]).uv
+            project(
+                MODEL, views[k : k + 1], Xk.rotation().matrix(), Xk.translation(), P[k : k + 1]
+            ).uv
         )
     return np.vstack(out)
 
@@ -142,9 +144,7 @@ def test_tiny_graph_ca_sightings_recover_both_states():
     graph.add(gtsam.PriorFactorVector(K[1], V, gtsam.noiseModel.Isotropic.Sigma(6, 10.0)))
     graph.add(gtsam.PriorFactorVector(K[2], A, gtsam.noiseModel.Isotropic.Sigma(6, 100.0)))
     graph.add(constant_acceleration_factor_world(*K, dt, np.ones(6)))
-    graph.add(
-        projection_factor_interp_ca(VC, views, LEDS[leds], uv, np.full(16, 1e-4), K, s, dt)
-    )
+    graph.add(projection_factor_interp_ca(VC, views, LEDS[leds], uv, np.full(16, 1e-4), K, s, dt))
     init = gtsam.Values()
     init.insert(K[0], X0.retract(np.full(6, 1e-3)))
     init.insert(K[3], X1.retract(np.full(6, -1e-3)))

@@ -81,7 +81,9 @@ def test_hand_held_motion_keeps_the_tuned_noise():
 
 def _track_opts(sim, **opts):
     s = sim.stream
-    tr = make_tracker("isam2", sim.head_model, LedMap(sim.reference_map, sim.reference_sigma), **opts)
+    tr = make_tracker(
+        "isam2", sim.head_model, LedMap(sim.reference_map, sim.reference_sigma), **opts
+    )
     run = run_tracker(tr, iter_sightings(s.t, s.led_id, s.view, s.uv, s.sigma), total=len(s))
     R, p, v, _ = sim.truth_samples()
     _, pt = TruthTrajectory(sim.truth_t, R, p, v).at(run.t)

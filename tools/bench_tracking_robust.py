@@ -68,7 +68,7 @@ def case_options(case: str, seed: int, duration: float, generator: str):
 
 
 def method_options(method: str) -> tuple[str, dict]:
-    """"isam2-ca" (the constant-acceleration motion model) or "NAME:key=value,..." (tracker
+    """ "isam2-ca" (the constant-acceleration motion model) or "NAME:key=value,..." (tracker
     options, numbers as floats, "a/b" pairs, "adaptive.KEY" the adaptation's) -> (tracker name,
     options)."""
     name, _, spec = method.partition(":")
@@ -79,9 +79,7 @@ def method_options(method: str) -> tuple[str, dict]:
     for item in filter(None, spec.split(",")):
         k, _, v = item.partition("=")
         try:  # numbers as floats, "a/b" as a pair of floats
-            x: float | str | tuple = (
-                tuple(float(y) for y in v.split("/")) if "/" in v else float(v)
-            )
+            x: float | str | tuple = tuple(float(y) for y in v.split("/")) if "/" in v else float(v)
         except ValueError:
             x = v
         if k.startswith("adaptive."):  # the process-noise adaptation's settings

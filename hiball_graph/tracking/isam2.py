@@ -19,6 +19,14 @@ Graph (keys from ``hiball_graph.keys``; factors in ``factors.motion``, ``factors
 - the first state of a (re)start, at the burst's mean time, gets priors on its pose and twist
   from the robust burst fit (``initialization``); the burst is not replayed.
 - the motion factors' densities are scaled by the learnt factor lam (``adaptive.MotionNoise``).
+- ``motion_model="ca"`` (an option, ``--motion-model ca``): each state also holds A(i) = [alpha
+  (body, rad/s^2), a (W, m/s^2)]; the motion factor is a white jerk (``q_jerk_omega``,
+  ``q_jerk_v``; ``factors.motion.constant_acceleration_factor_world``), the sightings are
+  interpolated with the accelerations (``projection_factor_interp_ca``), the prediction and the
+  gate use them (C(tau) from the joint (X, V, A) marginal, process term |tau|^5/20 q), the start
+  puts a zero-mean prior on A, the solver is QR, the adaptation its own
+  (``default_adaptive``). The first interval of a start and the LEDs under re-estimation keep
+  the constant-velocity extrapolation from the later state.
 
 Fixed lag: ``gtsam.IncrementalFixedLagSmoother`` (``lag_s``, default 0.05 s) marginalizes the
 variables older than the lag, so time per update and memory stay flat (``window_variables``:
