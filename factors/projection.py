@@ -8,8 +8,8 @@ calibration ``Cal3_S2(fx, fy, s, u0, v0)`` of that view (docs/system.md: head, r
 Error (2-vector, normalized LEPD units): predicted (u, v) - measured ideal (u, v), where the
 measurement has already been through the view's correction table (``head.ideal_from_measured``).
 The noise is ``Diagonal.Sigmas([sigma_u, sigma_v])`` (the sample standard error of the averaged
-reading), optionally wrapped in a robust Huber or Cauchy kernel whose threshold is in units of
-sigma. Jacobians follow GTSAM's Pose3 tangent [omega, v] (right perturbation).
+reading), optionally wrapped in a robust Huber, Cauchy or Geman-McClure kernel whose threshold is in
+units of sigma. Jacobians follow GTSAM's Pose3 tangent [omega, v] (right perturbation).
 
 Behind the camera (docs/system.md: library notes): GTSAM's factor returns a constant error of
 2·fx per axis and zero Jacobians (``throwCheirality=False``), the rule every projection factor
@@ -26,7 +26,7 @@ import numpy as np
 
 from hiball_graph.head import N_VIEWS, HeadModel
 
-ROBUST_KINDS = ("none", "huber", "cauchy")
+ROBUST_KINDS = ("none", "huber", "cauchy", "geman-mcclure")
 
 
 @dataclass(frozen=True)
@@ -50,7 +50,8 @@ def view_cameras(head: HeadModel) -> ViewCameras:
 def sighting_noise(
     sigma_uv: np.ndarray, robust: str = "none", threshold: float = 3.0
 ) -> gtsam.noiseModel.Base:
-    """Diagonal noise (sigma_u, sigma_v), optionally wrapped in a Huber/Cauchy kernel.
+    """Diagonal noise (sigma_u, sigma_v), optionally wrapped in a Huber, Cauchy or Geman-McClure
+    kernel (the last two redescend: a gross outlier's pull vanishes).
 
     ``threshold`` is the kernel parameter k in units of sigma (the whitened residual).
     """
@@ -64,6 +65,8 @@ def sighting_noise(
         kernel = gtsam.noiseModel.mEstimator.Huber.Create(threshold)
     elif robust == "cauchy":
         kernel = gtsam.noiseModel.mEstimator.Cauchy.Create(threshold)
+    elif robust == "geman-mcclure":
+        kernel = gtsam.noiseModel.mEstimator.GemanMcClure.Create(threshold)
     else:
         raise ValueError(f"robust kernel {robust!r} is not one of {ROBUST_KINDS}")
     return gtsam.noiseModel.Robust.Create(kernel, base)

@@ -140,6 +140,27 @@ def express_in_ceiling_frame(positions: np.ndarray, layout: CeilingLayout) -> np
     return (np.asarray(positions, dtype=float) - o) @ R
 
 
+def nominal_fit_frame(positions: np.ndarray, nominal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(R, t) of the nominal-fit frame of a map given in any frame F: p_W = R p_F + t is the
+    rigid motion that best fits the map onto the nominal map (least squares over every LED,
+    equal weights; Kabsch without scale). Both arrays (n_leds, 3), indexed by chain address."""
+    a = np.asarray(positions, dtype=float)
+    b = np.asarray(nominal, dtype=float)
+    if a.shape != b.shape or a.ndim != 2 or a.shape[1] != 3 or len(a) < 3:
+        raise ValueError(f"map {a.shape} and nominal map {b.shape}: expected the same (n, 3)")
+    ca, cb = a.mean(axis=0), b.mean(axis=0)
+    U, _, Vt = np.linalg.svd((b - cb).T @ (a - ca))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    R = U @ D @ Vt
+    return R, cb - R @ ca
+
+
+def express_in_nominal_fit_frame(positions: np.ndarray, nominal: np.ndarray) -> np.ndarray:
+    """The same map expressed in its nominal-fit frame (``nominal_fit_frame``)."""
+    R, t = nominal_fit_frame(positions, nominal)
+    return np.asarray(positions, dtype=float) @ R.T + t
+
+
 def led_normals(n_leds: int) -> np.ndarray:
     """Emission axis of each LED in W: straight down (-z) for a ceiling-mounted grid."""
     return np.tile(np.array([0.0, 0.0, -1.0]), (n_leds, 1))

@@ -5,7 +5,9 @@
   (``plausibility.check_head``).
 - Ceiling maps: ``read_map(path)``: the map format (datasets/README.md) and
   ``plausibility.check_map``; ``read_map_sigma(choice, ceiling, map_ids)``: the per-LED sigma
-  to weight sightings with (``ceiling_shape_sigma.csv`` beside the map, or a named file).
+  to weight sightings with (``ceiling_shape_sigma.csv`` beside the map, or a named file);
+  ``read_map_uncertainty``: the same, preferring the full covariances and campaign pose counts
+  of ``ceiling_covariance.csv``.
 - A dataset's attachments: ``check_attachments(ds)`` validates each by its own schema.
 
 Every error is a ``ValueError`` subclass with a one-line message naming the file and the field.
@@ -88,6 +90,44 @@ def read_map_sigma(
     return sigma[
         [pos[int(i)] for i in map_ids]
     ], f"sightings weighted by the LED shape sigma of {choice}"
+
+
+def read_map_uncertainty(
+    choice: str, ceiling: str | os.PathLike[str], map_ids: np.ndarray
+) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None, str]:
+    """(shape covariance (M, 3, 3) or None, shape sigma (M, 3) or None, campaign pose counts
+    (M,) or None, where it came from), aligned with ``map_ids``. ``choice``: 'none'; 'auto'
+    (``ceiling_covariance.csv`` beside the map if present: full covariances and pose counts;
+    else ``ceiling_shape_sigma.csv``; else nothing); a covariance sidecar (a file whose header
+    starts ``led_id,n_poses``) or a map CSV with sx, sy, sz."""
+    from hiball_graph.dataset import read_ceiling_covariance_csv
+
+    if choice == "auto":
+        candidate = Path(ceiling).with_name("ceiling_covariance.csv")
+        if candidate.exists():
+            choice = str(candidate)
+    is_cov = choice not in ("auto", "none") and _header(choice).startswith("led_id,n_poses")
+    if not is_cov:
+        sigma, source = read_map_sigma(choice, ceiling, map_ids)
+        return None, sigma, None, source
+    ids, n_poses, shape, _world = read_ceiling_covariance_csv(choice)
+    pos = {int(i): k for k, i in enumerate(ids)}
+    missing = [int(i) for i in map_ids if int(i) not in pos]
+    if missing:
+        raise ValueError(
+            f"{choice}: {len(missing)} LEDs of the map are missing (e.g. {missing[0]})"
+        )
+    rows = [pos[int(i)] for i in map_ids]
+    return shape[rows], None, n_poses[rows], f"LED shape covariance of {choice}"
+
+
+def _header(path: str) -> str:
+    """The first line of a text file ('' if it cannot be read: the reader says why later)."""
+    try:
+        with open(path, "rb") as f:
+            return f.readline(256).decode("utf-8", "replace").strip()
+    except OSError:
+        return ""
 
 
 def check_attachments(ds) -> list[str]:

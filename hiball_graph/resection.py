@@ -153,14 +153,39 @@ def _as_inputs(views, uv, leds_W) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return views, uv, leds_W
 
 
+def whitener(cov: np.ndarray) -> np.ndarray:
+    """(N, 2, 2) L⁻¹ of 2 x 2 covariances S = L Lᵀ (closed-form Cholesky): L⁻¹ r has
+    covariance I. Raises ValueError unless every S is finite and positive definite."""
+    cov = np.asarray(cov, dtype=float)
+    a2 = cov[:, 0, 0]
+    if not np.all(np.isfinite(cov)) or np.any(a2 <= 0):
+        raise ValueError("sigma: 2 x 2 covariances must be finite and positive definite")
+    a = np.sqrt(a2)
+    b = 0.5 * (cov[:, 1, 0] + cov[:, 0, 1]) / a
+    c2 = cov[:, 1, 1] - b**2
+    if np.any(c2 <= 0):
+        raise ValueError("sigma: 2 x 2 covariances must be finite and positive definite")
+    c = np.sqrt(c2)
+    out = np.zeros_like(cov)
+    out[:, 0, 0] = 1 / a
+    out[:, 1, 0] = -b / (a * c)
+    out[:, 1, 1] = 1 / c
+    return out
+
+
 def _as_sigma(sigma, n: int) -> np.ndarray:
+    """(N, 2) sigmas, or for (N, 2, 2) covariances their whiteners (``whitener``)."""
     s = np.asarray(sigma, dtype=float)
+    if s.shape == (n, 2, 2):
+        return whitener(s)
     if s.ndim == 0:
         s = np.full((n, 2), float(s))
     elif s.shape == (n,):
         s = np.repeat(s[:, None], 2, axis=1)
     elif s.shape != (n, 2):
-        raise ValueError(f"sigma: expected a scalar, ({n},) or ({n}, 2), got {s.shape}")
+        raise ValueError(
+            f"sigma: expected a scalar, ({n},), ({n}, 2) or ({n}, 2, 2) covariances, got {s.shape}"
+        )
     if np.any(~np.isfinite(s)) or np.any(s <= 0):
         raise ValueError("sigma: must be finite and > 0")
     return s
@@ -330,8 +355,12 @@ class _Eval:
 
 def _evaluate(model, views, uv, sig, leds_W, R, t, mask, huber_k) -> _Eval:
     pr = head.project(model, views, R, t, leds_W, jacobians=True)
-    r = (pr.uv - uv) / sig
-    J = pr.J_pose / sig[:, :, None]
+    if sig.ndim == 3:  # whiteners of full 2 x 2 covariances
+        r = np.einsum("nab,nb->na", sig, pr.uv - uv)
+        J = np.einsum("nab,nbk->nak", sig, pr.J_pose)
+    else:
+        r = (pr.uv - uv) / sig
+        J = pr.J_pose / sig[:, :, None]
     ok = mask & (pr.depth > 0) & np.all(np.isfinite(r), axis=1)
     r = np.where(ok[:, None], r, 0.0)
     e = np.sqrt(np.einsum("ni,ni->n", r, r))
@@ -464,7 +493,8 @@ def refine_pose(
 ) -> ResectionResult:
     """Refine world_from_head (R0, t0) on the sigma-weighted reprojection error (thesis §4.2.4).
 
-    views (N,), ideal uv (N, 2), sigma scalar, (N,) or (N, 2) in normalized sensor units,
+    views (N,), ideal uv (N, 2), sigma scalar, (N,) or (N, 2) in normalized sensor units, or
+    (N, 2, 2) full covariances of each (u, v) (e.g. the reading's plus its LED's, projected),
     leds_W (N, 3) in W (m). ``huber_k`` (in sigmas, e.g. 2) turns on Huber weighting of each
     sighting's normalized residual norm. ``reject_k`` (in sigmas, e.g. 5) drops sightings whose
     normalized residual norm exceeds it after convergence and refines again (up to 5 rounds).

@@ -39,7 +39,10 @@ from hiball_graph.compare import align_maps
 from hiball_graph.geometry import so3_log
 from hiball_graph.resection import resect
 
+MIN_LED_POSES = 3  # default of hiball validate: LEDs seen from fewer campaign poses left out
+
 __all__ = [
+    "MIN_LED_POSES",
     "REQUIREMENT_ORIENTATION_RAD",
     "REQUIREMENT_POSITION_M",
     "PoseErrors",
@@ -103,7 +106,8 @@ class SolvedPoses:
     n_sightings (P,) sightings of the pose on the map, n_used (P,) kept by the refinement;
     rms (P,) RMS of the normalized residuals (≈ 1 when map, head and σ are right);
     sigmas (P, 6) 1-σ of [ω (rad), v (m)] from the covariance; messages (P,) why a pose failed.
-    n_unmapped: sightings dropped because their LED is not in the map.
+    n_unmapped: sightings dropped because their LED is not in the map; n_left_out: sightings of
+    LEDs seen from too few campaign poses (``solve_poses``'s ``min_led_poses``).
     """
 
     pose_ids: np.ndarray
@@ -116,6 +120,7 @@ class SolvedPoses:
     sigmas: np.ndarray
     messages: tuple[str, ...]
     n_unmapped: int = 0
+    n_left_out: int = 0  # sightings of LEDs seen from too few campaign poses, left out
 
     @property
     def failed(self) -> list[tuple[int, str]]:
@@ -151,14 +156,21 @@ def solve_poses(
     huber_k: float | None = None,
     reject_k: float | None = None,
     map_sigma: np.ndarray | None = None,
+    map_cov: np.ndarray | None = None,
+    led_n_poses: np.ndarray | None = None,
+    min_led_poses: int = 0,
 ) -> SolvedPoses:
     """Solve every pose from its own sightings on the map (map_ids (M,), map_xyz (M, 3) m, in W).
 
-    ``map_sigma`` (M, 3), optional: 1-σ of each LED (m). Each sighting's σ is then widened by its
-    LED's uncertainty projected through the view at a first solution (σ² + J_L diag(σ_L²) J_Lᵀ,
-    diagonal part), and the pose solved again, so that weakly surveyed LEDs weigh little. Use the
-    map's *shape* σ (``ceiling_shape_sigma.csv``), not the ceiling-frame σ: the frame's own
-    uncertainty moves every LED together and is not independent per sighting.
+    ``map_cov`` (M, 3, 3) or ``map_sigma`` (M, 3), optional: each LED's uncertainty (m², m).
+    Each sighting's covariance is then widened by its LED's projected through the view at a
+    first solution, S = diag(σ²) + J_L Σ_L J_Lᵀ (full 2 x 2; Σ_L = diag(σ_L²) from
+    ``map_sigma``), and the pose solved again, so that weakly surveyed LEDs weigh little. Use
+    the map's *shape* uncertainty (``ceiling_covariance.csv``'s shape columns, or
+    ``ceiling_shape_sigma.csv``), not the world-frame one: the frame's own uncertainty moves
+    every LED together and is not independent per sighting. ``led_n_poses`` (M,) with
+    ``min_led_poses`` K > 0: sightings of LEDs that fewer than K campaign poses saw are left
+    out (a pose keeps them when fewer than 8 sightings would remain).
 
     Measured (u, v) go through ``model.ideal_from_measured`` first; with correction tables at
     several distances, the distance of each LED comes from a first solution and the pose is
@@ -173,12 +185,28 @@ def solve_poses(
     if map_xyz.shape != (len(map_ids), 3):
         raise ValueError(f"map: ids {map_ids.shape} and xyz {map_xyz.shape} do not match")
     leds_all, found = _lookup(map_ids, map_xyz, sightings.led_id)
-    led_sigma_all = None
-    if map_sigma is not None:
+    led_cov_all = None
+    if map_sigma is not None and map_cov is None:
         map_sigma = np.asarray(map_sigma, dtype=float)
         if map_sigma.shape != map_xyz.shape or not np.all(np.isfinite(map_sigma)):
             raise ValueError(f"map sigma: expected finite {map_xyz.shape}, got {map_sigma.shape}")
-        led_sigma_all, _ = _lookup(map_ids, map_sigma, sightings.led_id)
+        map_cov = np.einsum("ni,ij->nij", map_sigma**2, np.eye(3))
+    if map_cov is not None:
+        map_cov = np.asarray(map_cov, dtype=float)
+        if map_cov.shape != (len(map_ids), 3, 3) or not np.all(np.isfinite(map_cov)):
+            raise ValueError(
+                f"map covariance: expected finite ({len(map_ids)}, 3, 3), got {map_cov.shape}"
+            )
+        led_cov_all = _lookup(map_ids, map_cov.reshape(-1, 9), sightings.led_id)[0].reshape(
+            -1, 3, 3
+        )
+    few = np.zeros(len(sightings.led_id), dtype=bool)
+    if led_n_poses is not None and min_led_poses > 0:
+        n_poses = np.asarray(led_n_poses, dtype=float)
+        if n_poses.shape != (len(map_ids),):
+            raise ValueError(f"LED pose counts: expected ({len(map_ids)},), got {n_poses.shape}")
+        counts = _lookup(map_ids, n_poses[:, None], sightings.led_id)[0][:, 0]
+        few = found & (counts < min_led_poses)
     ids = (
         np.unique(sightings.pose_id)
         if pose_ids is None
@@ -197,9 +225,13 @@ def solve_poses(
     keep = np.flatnonzero(found)
     order = keep[np.argsort(sightings.pose_id[keep], kind="stable")]
     sorted_pose = sightings.pose_id[order]
+    n_left_out = 0
     for i, pid in enumerate(ids):
         lo, hi = np.searchsorted(sorted_pose, [pid, pid + 1])
         idx = order[lo:hi]
+        if few[idx].any() and np.count_nonzero(~few[idx]) >= 8:
+            n_left_out += int(np.count_nonzero(few[idx]))
+            idx = idx[~few[idx]]
         n_sight[i] = len(idx)
         if len(idx) == 0:
             messages.append("no sightings of LEDs in the map")
@@ -213,11 +245,12 @@ def solve_poses(
             dist = _view_distances(model, views, leds, res.R, res.t)
             uv = model.ideal_from_measured(views, sightings.uv[idx], dist)
             res = resect(model, views, uv, sig, leds, (res.R, res.t), huber_k, reject_k)
-        if res.converged and led_sigma_all is not None:
+        if res.converged and led_cov_all is not None:
             J = head_mod.project(model, views, res.R, res.t, leds, jacobians=True).J_point
-            extra = np.einsum("nak,nk->na", J**2, led_sigma_all[idx] ** 2)
-            sig_eff = np.sqrt(np.broadcast_to(sig, (len(idx), 2)) ** 2 + extra)
-            res = resect(model, views, uv, sig_eff, leds, (res.R, res.t), huber_k, reject_k)
+            S = np.einsum("nak,nkl,nbl->nab", J, led_cov_all[idx], J)
+            S[:, 0, 0] += sig[:, 0] ** 2
+            S[:, 1, 1] += sig[:, 1] ** 2
+            res = resect(model, views, uv, S, leds, (res.R, res.t), huber_k, reject_k)
         messages.append(res.message if not res.converged else "")
         if res.converged:
             R[i], t[i] = res.R, res.t
@@ -236,6 +269,7 @@ def solve_poses(
         sigmas,
         tuple(messages),
         int(np.count_nonzero(~found)),
+        n_left_out,
     )
 
 
@@ -262,6 +296,9 @@ def bar_metric_of_dataset(
     map_xyz: np.ndarray,
     map_sigma: np.ndarray | None = None,
     reject_k: float | None = None,
+    map_cov: np.ndarray | None = None,
+    led_n_poses: np.ndarray | None = None,
+    min_led_poses: int = 0,
 ) -> tuple[BarMetric, SolvedPoses]:
     """Solve every pose of a bar ``dataset`` (campaign or validation with a ``bar`` table) on the
     map and return its bar metric with the solved poses (see ``solve_poses``, ``bar_metric``)."""
@@ -275,6 +312,9 @@ def bar_metric_of_dataset(
         dataset.table("poses")["pose_id"],
         reject_k=reject_k,
         map_sigma=map_sigma,
+        map_cov=map_cov,
+        led_n_poses=led_n_poses,
+        min_led_poses=min_led_poses,
     )
     return dataset_bar_metric(dataset, solved), solved
 

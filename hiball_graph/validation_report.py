@@ -163,11 +163,16 @@ def validate_map(
     names: dict[str, str] | None = None,
     input_warnings: list[dict] | None = None,
     progress: Callable[[str], None] | None = None,
+    map_cov: np.ndarray | None = None,
+    led_n_poses: np.ndarray | None = None,
+    min_led_poses: int = 0,
 ) -> ValidationReport:
-    """Validate the map (ids (M,), xyz (M, 3) m in W, optional per-LED sigma (M, 3)) on the
-    campaign or validation dataset ``ds`` (module docstring). ``names`` ('map', 'head',
-    'sigma_source', 'truth'): how to name the inputs in the text and the report;
-    ``input_warnings``: the plausibility warnings of the inputs, for the report."""
+    """Validate the map (ids (M,), xyz (M, 3) m in W, optional per-LED shape uncertainty:
+    covariance (M, 3, 3) or sigma (M, 3); optional campaign pose counts (M,) and the least a
+    used LED needs, ``validation.solve_poses``) on the campaign or validation dataset ``ds``
+    (module docstring). ``names`` ('map', 'head', 'sigma_source', 'truth'): how to name the
+    inputs in the text and the report; ``input_warnings``: the plausibility warnings of the
+    inputs, for the report."""
     names = {"map": "<map>", "head": "<head>", "sigma_source": "", "truth": "", **(names or {})}
     poses = ds.table("poses")
     pose_ids = poses["pose_id"]
@@ -182,13 +187,29 @@ def validate_map(
         pose_ids,
         reject_k=reject_k,
         map_sigma=map_sigma,
+        map_cov=map_cov,
+        led_n_poses=led_n_poses,
+        min_led_poses=min_led_poses,
     )
     t_solve = time.perf_counter() - t0
+    weighting = (
+        "full 3 x 3 LED covariance"
+        if map_cov is not None
+        else "per-axis LED sigma"
+        if map_sigma is not None
+        else "none (reading sigma only)"
+    )
+    selection = (
+        f"LEDs seen from fewer than {min_led_poses} campaign poses left out "
+        f"({solved.n_left_out} sightings)"
+        if led_n_poses is not None and min_led_poses > 0
+        else "every LED of the map used"
+    )
     ok = solved.converged
     lines = [
         f"validation of {names['map']} on {ds.path} ({ds.kind}, id {ds.dataset_id!r})",
         f"  head model: {names['head']}",
-        f"  LED uncertainty: {names['sigma_source']}",
+        f"  LED uncertainty: {names['sigma_source']} ({weighting}); {selection}",
         f"  poses: {len(pose_ids)}, solved {int(ok.sum())}, failed {int((~ok).sum())} "
         f"({t_solve:.1f} s); normalized residual RMS median "
         f"{np.nanmedian(solved.rms) if ok.any() else float('nan'):.2f}",
@@ -207,6 +228,12 @@ def validate_map(
         "n_solved": int(ok.sum()),
         "failed": [{"pose_id": p, "message": m} for p, m in solved.failed],
         "n_unmapped_sightings": solved.n_unmapped,
+        "led_weighting": {
+            "source": names["sigma_source"],
+            "weighting": weighting,
+            "min_led_poses": int(min_led_poses) if led_n_poses is not None else None,
+            "n_left_out_sightings": solved.n_left_out,
+        },
         "input_warnings": list(input_warnings or []),
         "requirement": {
             "max_position_m": val.REQUIREMENT_POSITION_M,

@@ -27,6 +27,12 @@ def noisy():
     return scene, calibrate(scene.data)
 
 
+@pytest.fixture(scope="module")
+def noisy_thesis(noisy):
+    scene, _ = noisy
+    return scene, calibrate(scene.data, CalibrationOptions(frame="thesis", predict_poses=0))
+
+
 def test_noise_free_recovers_truth():
     """No noise and exact initial poses (their priors centred on the truth): every factor but the
     LED priors (at the nominal map, 4 mm off) is zero at the truth. Sightings of LEDs seen from a
@@ -83,17 +89,37 @@ def test_noisy_errors_consistent_with_shape_covariance(noisy):
     assert sh["rms_mm"] < 0.2 * cmp["leds_ceiling_frame"]["nominal_rms_mm"]
 
 
-def test_led_zero_is_the_origin_with_zero_covariance(noisy):
-    _, r = noisy
+def test_led_zero_is_the_origin_with_zero_covariance_in_the_thesis_frame(noisy_thesis):
+    _, r = noisy_thesis
     np.testing.assert_allclose(r.leds[0], 0.0, atol=1e-12)
     assert np.max(np.abs(r.led_cov[0])) < 1e-14
 
 
+def test_nominal_frame_is_the_fit_onto_the_nominal_map(noisy, noisy_thesis):
+    """The default frame: the map's rigid fit onto the nominal map leaves no rigid motion; LED 0
+    has a real sigma there, and the frame is fixed by all LEDs: its origin and axes sigmas are
+    far below the thesis frame's (LED 0, first row and column)."""
+    scene, r = noisy
+    from hiball_graph.ceiling import nominal_fit_frame
+
+    R, t = nominal_fit_frame(r.leds, scene.data.nominal_leds)
+    np.testing.assert_allclose(R, np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(t, 0.0, atol=1e-12)
+    assert np.all(r.led_sigma[0] > 0.5 * r.led_sigma_shape[0])
+    thesis = noisy_thesis[1]
+    assert np.all(r.frame_sigma[0] < thesis.frame_sigma[0])  # origin
+    seen = r.led_seen
+    assert np.all(np.median(r.led_sigma[seen], 0) < np.median(thesis.led_sigma[seen], 0))
+
+
 def test_cost_decreases_and_history_recorded(noisy):
+    """Pass 0 is robust (Cauchy: large residuals cost ~log, so the drop is smaller than a plain
+    pass's), pass 1 plain from its solution."""
     _, r = noisy
-    costs = [h.error for h in r.history if h.solve_pass == 0]
-    assert costs[0] > 100 * costs[-1]
-    assert all(b <= a * (1 + 1e-12) for a, b in itertools.pairwise(costs))
+    for p, factor in ((0, 20), (1, 1)):
+        costs = [h.error for h in r.history if h.solve_pass == p]
+        assert len(costs) >= 2 and costs[0] >= factor * costs[-1]
+        assert all(b <= a * (1 + 1e-12) for a, b in itertools.pairwise(costs))
     assert r.summary.final_error <= r.summary.initial_error
 
 
@@ -142,10 +168,11 @@ def test_scale_factor_gradient_matches_central_differences(noisy):
             assert grad[i, k] == pytest.approx(num, rel=1e-4, abs=1e-10)
 
 
-def test_free_bar_propagates_scale_uncertainty(noisy):
-    """eta's sigma is reported, and LED 0 (the origin, about which the map is scaled) keeps a
-    zero covariance; a far LED's x/y shape sigma grows with eta's sigma times its lever arm."""
-    scene, r = noisy
+def test_free_bar_propagates_scale_uncertainty(noisy_thesis):
+    """eta's sigma is reported, and LED 0 (the thesis frame's origin, about which the map is
+    scaled) keeps a zero covariance; a far LED's x/y shape sigma grows with eta's sigma times
+    its lever arm."""
+    scene, r = noisy_thesis
     assert r.scale_sigma is not None and 1e-6 < r.scale_sigma < 1e-2
     assert np.max(np.abs(r.led_cov[0])) < 1e-14
     off = calibrate(scene.data, CalibrationOptions(bar="off", reject_sigma=0.0))
@@ -154,10 +181,11 @@ def test_free_bar_propagates_scale_uncertainty(noisy):
     assert r.led_cov_shape[far][0, 0] > off.led_cov_shape[far][0, 0]
 
 
-def test_frame_origin_sigma_is_led_zero_shape_sigma(noisy):
-    """LED 0 is the origin (zero ceiling-frame error), so the frame's offset from the shape is
-    minus LED 0's shape error: the two covariances are one (free bar, eta propagated)."""
-    _, r = noisy
+def test_frame_origin_sigma_is_led_zero_shape_sigma(noisy_thesis):
+    """In the thesis frame LED 0 is the origin (zero error), so the frame's offset from the
+    shape is minus LED 0's shape error: the two covariances are one (free bar, eta
+    propagated)."""
+    _, r = noisy_thesis
     np.testing.assert_allclose(r.frame_cov[:3, :3], r.led_cov_shape[0], rtol=1e-6, atol=1e-16)
     origin, axes = r.frame_sigma
     assert np.all(origin > 0) and np.all((axes > 0) & (axes < 1e-3))

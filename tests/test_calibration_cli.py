@@ -11,7 +11,8 @@ import pytest
 from hiball_graph.calibration.problem import campaign_from_dataset
 from hiball_graph.calibration.solve import CalibrationOptions, calibrate
 from hiball_graph.cli import main
-from hiball_graph.dataset import load_dataset, read_ceiling_csv
+from hiball_graph.ceiling import CeilingLayout, nominal_map
+from hiball_graph.dataset import load_dataset, read_ceiling_covariance_csv, read_ceiling_csv
 from hiball_graph.head import N_VIEWS, CorrectionTable, load_head
 
 
@@ -45,10 +46,19 @@ def test_calibrate_command_writes_readable_outputs(campaign, tmp_path):
     ids, xyz, sig = read_ceiling_csv(out / "ceiling.csv", require_contiguous=True)
     _, xyz_s, sig_s = read_ceiling_csv(out / "ceiling_shape_sigma.csv", require_contiguous=True)
     assert len(ids) == n and sig is not None and np.all(sig > 0)
+    assert np.all(sig >= sig_s)  # a world sigma is never below the shape sigma
     np.testing.assert_array_equal(xyz_s, xyz)  # same map, other sigma
-    np.testing.assert_allclose(xyz[ids == 0], 0.0, atol=1e-12)  # LED 0 is the origin
+    # the default world frame is the rigid fit onto the nominal map: no mean offset left
+    nominal = nominal_map(CeilingLayout(n_rows=16, strips_per_row=4))
+    np.testing.assert_allclose(xyz[np.argsort(ids)].mean(axis=0), nominal.mean(axis=0), atol=1e-9)
     seen = np.median(sig_s, axis=0)
     assert np.all(seen < 1e-3)  # sub-mm shape sigma
+    cids, n_poses, shape_cov, world_cov = read_ceiling_covariance_csv(out / "ceiling_covariance.csv")
+    np.testing.assert_array_equal(cids, ids)
+    np.testing.assert_allclose(np.sqrt(np.einsum("nii->ni", shape_cov)), sig_s, rtol=1e-12)
+    assert np.all(np.sqrt(np.einsum("nii->ni", world_cov)) <= sig * (1 + 1e-12))
+    few, many = n_poses <= 1, n_poses >= 3  # LEDs that one pose saw are the weakest
+    assert few.any() and np.median(sig_s[few, 2]) > 3 * np.median(sig_s[many, 2])
     names = ("residual_histogram", "residual_review", "per_view_rms", "per_pose_rms")
     for name in (*names, "led_sigma_z", "cost", "truth_error_map"):
         assert (out / f"{name}.png").stat().st_size > 1000, name

@@ -54,13 +54,16 @@ def test_usable_needs_whitened_rms_at_most_two():
 def test_understated_sigmas_make_the_calibration_not_usable():
     """The scene's sighting sigmas divided by 3: the whitened residuals are ~3x N(0, 1) (the
     scene's own RMS is ~0.77, so ~2.3 here), the rejection threshold follows their spread (few
-    removals), and the summary says the sigmas do not fit: grade D."""
+    removals), and the summary says the sigmas do not fit: grade D. The robust first pass
+    widens its kernel to the residuals' spread (else a 3-sigma kernel would take the body of a
+    2.3-sigma-wide distribution for outliers); this scene's tail is not Gaussian (a few
+    sightings at 10-40 sigma even with the true sigmas), measured 1.3 % left out: bound 2 %."""
     scene = make_scene(seed=12)
     data = dataclasses.replace(scene.data, sigma=scene.data.sigma / 3)
     r = calibrate(data, CalibrationOptions(covariance="none"))
     s = r.summary
     assert 2.1 < s.whitened_rms < 2.6, s.whitened_rms
-    assert s.n_removed < 0.01 * s.n_sightings
+    assert s.n_removed < 0.02 * s.n_sightings
     assert not s.usable and any("sigmas do not fit" in x for x in s.reasons)
     assert grade(r)[0] == "D"
     honest = calibrate(scene.data, CalibrationOptions(covariance="none"))
@@ -80,13 +83,13 @@ def test_human_summary_prints_the_fractions_it_is_given():
         "bar": {"max_mm": None},
         "truth": {
             "leds_ceiling_frame": {"rms_mm": 0.05, "max_mm": 0.2}
-            | {"fraction_inside_3sigma_per_axis": 0.9973},
+            | {"fraction_inside_3sigma_all_axes": 0.9973},
             "leds_shape": {"rms_mm": 0.04, "max_mm": 0.1}
-            | {"fraction_inside_3sigma_per_axis": 0.998}
+            | {"fraction_inside_3sigma_all_axes": 0.998}
             | {"fraction_inside_3sigma_mahalanobis": 0.9985},
         },
         "runtime_s": {"total": 1.0},
     }
     text = human_summary(report)
-    assert "99.73 % inside 3 sigma per axis" in text
-    assert "99.80 % inside 3 sigma per axis, 99.85 % Mahalanobis" in text
+    assert "99.73 % inside 3 sigma on all axes" in text
+    assert "99.80 % inside 3 sigma on all axes, 99.85 % Mahalanobis" in text

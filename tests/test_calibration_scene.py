@@ -17,8 +17,7 @@ from hiball_graph.calibration.problem import CampaignData
 from hiball_graph.ceiling import (
     EMISSION_HALF_ANGLE_RAD,
     CeilingLayout,
-    ceiling_frame,
-    express_in_ceiling_frame,
+    nominal_fit_frame,
     nominal_map,
 )
 from hiball_graph.geometry import compose_perturbation, rot_z
@@ -27,7 +26,7 @@ from hiball_graph.geometry import compose_perturbation, rot_z
 @dataclass(frozen=True)
 class Scene:
     data: CampaignData
-    true_leds: np.ndarray  # (n, 3) in their own ceiling frame
+    true_leds: np.ndarray  # (n, 3) in the world frame (their own fit onto the nominal map)
     true_R: np.ndarray
     true_t: np.ndarray
     outlier_ids: np.ndarray  # sighting ids of the injected 40-sigma outliers
@@ -52,8 +51,8 @@ def make_scene(
     )
     layout = CeilingLayout(n_rows=n_rows, strips_per_row=strips_per_row)
     nominal = nominal_map(layout)
-    # truth in the nominal frame first (where the vendor's pose guesses live), expressed in its
-    # own ceiling frame (as the simulator's truth) at the end
+    # truth in the nominal frame first (where the vendor's pose guesses live), expressed in the
+    # world frame (its own rigid fit onto the nominal map, as the simulator's truth) at the end
     true_leds_nominal_frame = nominal + rng_truth.normal(scale=install_error_m, size=nominal.shape)
     true_leds = true_leds_nominal_frame
     ex, ey = layout.extent_m()
@@ -116,12 +115,12 @@ def make_scene(
         sighting_ids=np.arange(N) + 1000,
         source="synthetic scene",
     )
-    Rc, o = ceiling_frame(true_leds, layout)
+    Rw, tw = nominal_fit_frame(true_leds, nominal)
     return Scene(
         data,
-        express_in_ceiling_frame(true_leds, layout),
-        np.einsum("ji,njk->nik", Rc, true_R),
-        (true_t - o) @ Rc,
+        true_leds @ Rw.T + tw,
+        np.einsum("ij,njk->nik", Rw, true_R),
+        true_t @ Rw.T + tw,
         bad + 1000,
     )
 

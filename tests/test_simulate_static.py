@@ -7,7 +7,7 @@ import shutil
 import numpy as np
 import pytest
 
-from hiball_graph.ceiling import CeilingLayout, ceiling_frame, nominal_map
+from hiball_graph.ceiling import CeilingLayout, nominal_fit_frame, nominal_map
 from hiball_graph.cli import main
 from hiball_graph.dataset import DatasetError, load_dataset
 from hiball_graph.geometry import angle_between_rotations
@@ -29,9 +29,9 @@ def test_real_ceiling_matches_thesis_model():
     rng = np.random.default_rng(0)
     real = simulated_real_ceiling(layout, rng)
     nominal = nominal_map(layout)
-    # strip ends within 10 mm, LEDs within 1 mm more; the map is then re-expressed in its own
-    # ceiling frame, whose axes (line fits through row 0 and column 0) tilt by ~1e-3 rad, i.e.
-    # up to ~10 mm over 7 m. After the best rigid alignment every LED is within 11 mm.
+    # strip ends within 10 mm, LEDs within 1 mm more; the map is then re-expressed in the
+    # world frame, its own best rigid fit onto the nominal map. After the best rigid alignment
+    # every LED is within 11 mm.
     c_r, c_n = real - real.mean(0), nominal - nominal.mean(0)
     U, _, Vt = np.linalg.svd(c_n.T @ c_r)
     D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
@@ -39,9 +39,9 @@ def test_real_ceiling_matches_thesis_model():
     dev = np.linalg.norm(aligned - c_n, axis=1)
     assert dev.max() < 0.011 + 1e-3
     assert dev.mean() > 2e-3  # it is displaced, not nominal
-    # its own ceiling frame: LED 0 at the origin, first row along x
-    R, o = ceiling_frame(real, layout)
-    assert np.allclose(o, 0.0, atol=1e-12)
+    # the world frame: the map's own rigid fit onto the nominal map is the identity
+    R, t = nominal_fit_frame(real, nominal)
+    assert np.allclose(t, 0.0, atol=1e-12)
     assert np.allclose(R, np.eye(3), atol=1e-12)
     # LEDs of a strip stay at the nominal pitch to within the 1 mm per-LED displacement
     strip = real[8:16]

@@ -69,6 +69,24 @@ class LedInformation:
     W: sp.csr_matrix  # (3m, n_p) C^-1 H_lp
     Sigma_pp: np.ndarray  # (n_p, n_p) covariance of the non-LED variables
     pose_offsets: dict[int, int] = field(default_factory=dict)  # pose index -> row in Sigma_pp
+    S_chol: np.ndarray | None = None  # lower Cholesky factor of S = Sigma_pp^-1 (for draws)
+
+    def sample(self, rng: np.random.Generator, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """k joint draws from N(0, H^-1): (non-LED variables (k, n_p) in the order of
+        ``Sigma_pp``, LEDs (k, m, 3) in the order of ``seen``). δx_p = L_S^-T z has covariance
+        S^-1 = Σ_pp; given δx_p the LEDs are N(-W δx_p, C^-1) (H's block structure)."""
+        n_p = self.Sigma_pp.shape[0]
+        m = len(self.seen)
+        L = (
+            self.S_chol
+            if self.S_chol is not None
+            else np.linalg.cholesky(np.linalg.inv(self.Sigma_pp))
+        )
+        xp = scipy.linalg.solve_triangular(L.T, rng.standard_normal((n_p, k)), lower=False)
+        lc = np.linalg.cholesky(self.C_inv)  # (m, 3, 3)
+        el = -(self.W @ xp).T.reshape(k, m, 3)
+        el += np.einsum("mij,kmj->kmi", lc, rng.standard_normal((k, m, 3)))
+        return xp.T, el
 
     def marginals(self) -> np.ndarray:
         """(m, 3, 3) marginal covariance of every LED of ``seen``."""
@@ -127,8 +145,9 @@ def led_information(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> 
     W = (sp.block_diag(list(C_inv), format="csr") @ Hpl.T).tocsr()  # C^-1 H_lp, (3 n_l, n_p)
     S = H[other_cols][:, other_cols].toarray() - (Hpl @ W).toarray()
     S = 0.5 * (S + S.T)
-    Sigma_pp = scipy.linalg.cho_solve(scipy.linalg.cho_factor(S), np.eye(S.shape[0]))
-    return LedInformation(np.array(seen, dtype=np.int64), C_inv, W, Sigma_pp, pose_offsets)
+    L_S = scipy.linalg.cholesky(S, lower=True)
+    Sigma_pp = scipy.linalg.cho_solve((L_S, True), np.eye(S.shape[0]))
+    return LedInformation(np.array(seen, dtype=np.int64), C_inv, W, Sigma_pp, pose_offsets, L_S)
 
 
 def led_covariances_schur(

@@ -4,13 +4,16 @@ The estimator never calls this. A report compares against a truth dataset (kind 
 the user names or that sits beside the measurements (``DATASET/../truth``).
 
 Two comparisons, each against its matching covariance:
-- in the ceiling frame (docs/system.md: frames, what ``ceiling.csv`` holds): error = estimate - truth, against
-  ``led_cov`` (which includes the uncertainty of the frame's definition: LED 0, first row and
-  column). The frame is set by a single LED, so these errors are strongly correlated: one draw.
+- in the world frame (docs/system.md: frames, what ``ceiling.csv`` holds): the truth is first
+  expressed in the *same* frame definition as the calibration (``frame_of_truth``: the truth's
+  own fit onto the nominal map, or its own LED 0, first row and column), so that the comparison
+  is apples to apples; error = estimate - truth, against ``led_cov`` (which includes the frame
+  definition's own uncertainty; with the thesis frame, set by a few LEDs, these errors are
+  strongly correlated: one draw).
 - shape: after the best rigid fit of the estimate on the truth over the seen LEDs (unweighted
   least squares, no scale), against ``led_cov_shape`` (same fit, propagated).
-Fractions "inside 3 sigma": per axis |e| < 3 sigma (Gaussian: 99.73 %), and Mahalanobis
-eᵀΣ⁻¹e < 14.16 (chi-square 3 dof, 99.73 %).
+Fractions "inside 3 sigma": per axis |e| < 3 sigma (Gaussian: 99.73 %), on all three axes at
+once (99.2 %), and Mahalanobis eᵀΣ⁻¹e < 14.16 (chi-square 3 dof, 99.73 %).
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import numpy as np
 
 from hiball_graph.calibration.problem import CampaignData
 from hiball_graph.calibration.solve import CalibrationResult
+from hiball_graph.ceiling import ceiling_frame, nominal_fit_frame
 from hiball_graph.geometry import angle_between_rotations
 
 CHI2_3DOF_9973 = 14.156
@@ -64,6 +68,7 @@ def consistency(err: np.ndarray, cov: np.ndarray) -> dict:
         return {
             "fraction_inside_3sigma_per_axis": None,
             "fraction_inside_3sigma_per_axis_xyz": None,
+            "fraction_inside_3sigma_all_axes": None,
             "fraction_inside_3sigma_mahalanobis": None,
             "mean_mahalanobis_sq": None,
         }
@@ -74,14 +79,33 @@ def consistency(err: np.ndarray, cov: np.ndarray) -> dict:
     return {
         "fraction_inside_3sigma_per_axis": float(np.mean(inside_axis)),
         "fraction_inside_3sigma_per_axis_xyz": [float(x) for x in np.mean(inside_axis, axis=0)],
+        "fraction_inside_3sigma_all_axes": float(np.mean(np.all(inside_axis, axis=1))),
         "fraction_inside_3sigma_mahalanobis": float(np.mean(m2 < CHI2_3DOF_9973)),
         "mean_mahalanobis_sq": float(np.mean(m2)),  # 3 when the covariance is right
     }
 
 
+def frame_of_truth(
+    frame: str, true_leds: np.ndarray, data: CampaignData
+) -> tuple[np.ndarray, np.ndarray]:
+    """(A, b) that express the truth (given in any frame) in the calibration's frame definition
+    ``frame`` applied to the true map itself: p = A p_truth + b."""
+    if frame == "thesis":
+        Rc, o = ceiling_frame(true_leds, data.layout)
+        return Rc.T, -Rc.T @ o
+    return nominal_fit_frame(true_leds, data.nominal_leds)
+
+
 def compare_to_truth(result: CalibrationResult, data: CampaignData, truth: dict) -> dict:
     """Errors of the calibrated map (and poses) against truth, in mm and degrees (see module)."""
     out: dict = {}
+    if "leds" in truth and len(truth["leds"]) == data.n_leds and np.all(np.isfinite(truth["leds"])):
+        A, b = frame_of_truth(result.options.frame, truth["leds"], data)
+        truth = dict(truth)
+        truth["leds"] = truth["leds"] @ A.T + b
+        if "t" in truth:
+            truth["t"] = truth["t"] @ A.T + b
+            truth["R"] = A @ truth["R"]
     if "leds" in truth and len(truth["leds"]) == data.n_leds:
         true = truth["leds"]
         seen = result.led_seen & np.all(np.isfinite(true), axis=1)

@@ -1,7 +1,22 @@
-"""Expressing a calibrated map in its ceiling frame, covariances included (docs/system.md: frames).
+"""Expressing a calibrated map in its world frame, covariances included (docs/system.md: frames).
 
-The ceiling frame is defined by the map itself: origin at LED 0, x along the first row, y along
-the first column (``ceiling.ceiling_frame``). Its definition is uncertain too, so the covariance
+Two frame definitions, both functions of the map itself:
+
+- **nominal** (the default): the rigid motion that best fits the map onto the nominal map, every
+  LED with the same weight (``ceiling.nominal_fit_frame``). It is fixed by all LEDs at once, so
+  its own uncertainty is that of a mean over ~2,800 LEDs. First order, with z the map's errors
+  (scaled, solver axes) and the fit f = A z over a set of LEDs (``rigid_fit_operator``), the
+  error of LED j after the fit is a_j = z_j - B_j f: ``aligned_covariance`` (the same function,
+  over the seen LEDs only, gives the *shape* covariance of either frame).
+- **thesis**: origin at LED 0, x along the first row, y along the first column
+  (``ceiling.ceiling_frame``), as below.
+
+The bar scale eta (free-bar mode) is an estimate correlated with the map: ``ScaledErrors`` is the
+linear model of the scaled map's errors z_j = eta e_j + (p_j - c) δeta (c the scaling centre),
+with Cov(e, δeta) from the Schur information, used by both.
+
+The thesis frame is defined by the map itself: origin at LED 0, x along
+the first row, y along the first column (``ceiling.ceiling_frame``). Its definition is uncertain too, so the covariance
 of a coordinate in that frame is not just the rotated marginal. To first order, with the frame
 parameters f = [δo, δφ] (origin shift, rotation Rc → Rc Exp(δφ)) a linear function f = F δp of
 the LEDs that define it (LED 0, first row, first column; F by central differences of
@@ -16,6 +31,8 @@ of the rest, with their prior covariance.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -89,30 +106,6 @@ def ceiling_frame_covariance(
     return 0.5 * (out + np.swapaxes(out, 1, 2))
 
 
-def rigid_aligned_covariance(
-    leds: np.ndarray, cov: np.ndarray, info: LedInformation, Rc: np.ndarray
-) -> np.ndarray:
-    """(m, 3, 3) covariance of the errors of the LEDs ``info.seen`` after the best rigid fit
-    (unweighted least squares over those LEDs, i.e. Umeyama without scale, to first order):
-    the uncertainty of the map's *shape*, free of any frame definition. Rotated by ``Rc`` into
-    the ceiling frame. With e the errors, B_j = [I, -[p_j]×], A = (BᵀB)⁻¹Bᵀ the fit
-    f = A e, the aligned error is e_j - B_j f, and
-        Σa_j = Σ_jj - B_j G_jᵀ - G_j B_jᵀ + B_j (A G) B_jᵀ,   G = Σ Aᵀ.
-    """
-    seen = info.seen
-    p = leds[seen] - leds[seen].mean(axis=0)
-    m = len(seen)
-    B = np.concatenate([np.broadcast_to(np.eye(3), (m, 3, 3)), -skew(p)], axis=2)  # (m, 3, 6)
-    BtB = np.einsum("nki,nkj->ij", B, B)
-    A = np.linalg.solve(BtB, B.reshape(3 * m, 6).T)  # (6, 3m)
-    G = info.solve(A.T).reshape(m, 3, 6)
-    AG = A @ G.reshape(3 * m, 6)
-    BG = np.einsum("nik,njk->nij", B, G)
-    out = cov[seen] - BG - np.swapaxes(BG, 1, 2) + np.einsum("nik,kl,njl->nij", B, AG, B)
-    out = np.einsum("ji,njk,kl->nil", Rc, out, Rc)
-    return 0.5 * (out + np.swapaxes(out, 1, 2))
-
-
 # --- the bar scale eta (free-pose mode): its own uncertainty, propagated --------------------
 #
 # With ``bar="free"`` the map is multiplied by eta = mean(known / estimated station distance),
@@ -148,26 +141,6 @@ def ceiling_frame_cross(leds: np.ndarray, layout: CeilingLayout, c: np.ndarray) 
     return c @ Rc + B @ Fc
 
 
-def rigid_aligned_cross(
-    leds: np.ndarray, info: LedInformation, c: np.ndarray, Rc: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """For the LEDs ``info.seen`` after the rigid fit of ``rigid_aligned_covariance``: (d (m, 3)
-    Cov(aligned error_j, s), q (m, 3) the part of the map p_j that the fit cannot absorb,
-    p - B A p, i.e. what a scale change moves), both rotated into the ceiling frame by ``Rc``.
-    ``c`` (m, 3) = Cov(p_j, s) in the solver frame."""
-    seen = info.seen
-    p = leds[seen] - leds[seen].mean(axis=0)
-    m = len(seen)
-    B = np.concatenate([np.broadcast_to(np.eye(3), (m, 3, 3)), -skew(p)], axis=2)
-    BtB = np.einsum("nki,nkj->ij", B, B)
-    A = np.linalg.solve(BtB, B.reshape(3 * m, 6).T)  # (6, 3m)
-
-    def residual(x):
-        return x - np.einsum("nik,k->ni", B, A @ x.reshape(-1))
-
-    return residual(c) @ Rc, residual(p) @ Rc
-
-
 def scaled_covariance(
     cov: np.ndarray, p: np.ndarray, d: np.ndarray, var_s: float, eta: float
 ) -> np.ndarray:
@@ -188,11 +161,11 @@ def frame_relative_covariance(
     """(6, 6) covariance of the ceiling frame's own definition relative to the map's shape:
     the rigid motion m = [τ (m), ω (rad)], on the ceiling axes and about LED 0, that separates
     the ceiling-frame errors from the rigid-fit (shape) errors, ε_j = Rcᵀ a_j + τ + ω × p_c,j
-    (ε: ceiling frame, a: after the rigid fit of ``rigid_aligned_covariance``). τ is minus LED
+    (ε: ceiling frame, a: after the rigid fit over the seen LEDs, ``aligned_covariance``). τ is minus LED
     0's shape error; ω is how well the first row and column fix the axes. This is what makes the
     ceiling.csv sigmas exceed the shape sigmas (|ω| times the distance from LED 0).
 
-    With h = A e the fit (``rigid_aligned_covariance``) and f = [δo, δφ] = F e the frame
+    With h = A e that fit (``rigid_fit_operator``) and f = [δo, δφ] = F e the frame
     (module docstring): ω = Rcᵀ h_ω - δφ, τ = Rcᵀ h_t + [p̄_c]× Rcᵀ h_ω - Rcᵀ δo (p̄ the
     centroid of the seen LEDs). ``scale`` (eta, Cov(LED, eta) (m, 3) on ``info.seen``,
     Var(eta)): the map is then scaled by eta about LED 0, m' = eta m + μ δeta, where μ = M (p - o)
@@ -235,4 +208,121 @@ def frame_relative_covariance(
         out = (
             eta**2 * out + eta * (np.outer(mu, cm) + np.outer(cm, mu)) + var_eta * np.outer(mu, mu)
         )
+    return 0.5 * (out + out.T)
+
+
+# --- fits over a set of LEDs (nominal frame, shape), the scale included ----------------------
+@dataclass(frozen=True)
+class ScaledErrors:
+    """First-order model of the errors of a map scaled by eta about c, in the solver's axes:
+    z_j = eta e_j + u_j δeta, u_j = p_j - c (n, 3). ``cov`` (n, 3, 3): marginals of e (the
+    prior's for LEDs without a sighting, independent of the seen ones); ``info``: the joint
+    covariance of the seen LEDs; ``cross`` (n, 3) = Cov(e_j, δeta) (zero for unseen LEDs) and
+    ``var_eta`` = Var(δeta) (0: no scale uncertainty). ``unseen_groups`` (n,): LEDs without a
+    sighting that share a group id (their strip) move *together* (correlation 1: strips are
+    rigid and installed as a whole, so their installation errors are shared; the conservative
+    limit), -1 elsewhere; None: independent. m, m²."""
+
+    info: LedInformation
+    cov: np.ndarray
+    u: np.ndarray
+    eta: float = 1.0
+    cross: np.ndarray | None = None
+    var_eta: float = 0.0
+    unseen_groups: np.ndarray | None = None
+
+    def apply(self, V: np.ndarray) -> np.ndarray:
+        """Σ_z V for V (n, 3, k): the covariance of z times k vectors (never Σ_z itself)."""
+        k = V.shape[2]
+        seen = self.info.seen
+        W = V
+        if self.unseen_groups is not None:  # unseen LEDs of one group share their error
+            g = np.asarray(self.unseen_groups)
+            grouped = g >= 0
+            if grouped.any():
+                _, inv = np.unique(g[grouped], return_inverse=True)
+                sums = np.zeros((inv.max() + 1, 3, k))
+                np.add.at(sums, inv, V[grouped])
+                W = V.copy()
+                W[grouped] = sums[inv]
+        out = np.einsum("nij,njk->nik", self.cov, W)  # unseen: prior (per group)
+        if len(seen):
+            out[seen] = self.info.solve(V[seen].reshape(3 * len(seen), k)).reshape(-1, 3, k)
+        out *= self.eta**2
+        if self.var_eta or self.cross is not None:
+            uV = np.einsum("ni,nik->k", self.u, V)
+            out += self.var_eta * self.u[:, :, None] * uV[None, None, :]
+            if self.cross is not None:
+                cV = np.einsum("ni,nik->k", self.cross, V)
+                out += self.eta * (self.cross[:, :, None] * uV + self.u[:, :, None] * cV)
+        return out
+
+    def blocks(self) -> np.ndarray:
+        """(n, 3, 3) Cov(z_j)."""
+        out = self.eta**2 * self.cov + self.var_eta * np.einsum("ni,nj->nij", self.u, self.u)
+        if self.cross is not None:
+            cu = np.einsum("ni,nj->nij", self.cross, self.u)
+            out = out + self.eta * (cu + np.swapaxes(cu, 1, 2))
+        return out
+
+
+def rigid_fit_operator(q: np.ndarray, members: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(B (n, 3, 6), A (6, n, 3)) of the first-order rigid fit over the LEDs ``members`` (bool
+    (n,)) of a map q (n, 3), equal weights: a change z moves the fit by f = [δt, δθ] = A z
+    (translation at the members' centroid, rotation), and LED j by B_j f, B_j = [I, -[q_j - q̄]×].
+    A is zero on the non-members."""
+    q = np.asarray(q, dtype=float)
+    members = np.asarray(members, dtype=bool)
+    n = len(q)
+    p = q - q[members].mean(axis=0)
+    B = np.concatenate([np.broadcast_to(np.eye(3), (n, 3, 3)), -skew(p)], axis=2)
+    Bm = B[members]
+    BtB = np.einsum("nki,nkj->ij", Bm, Bm)
+    A = np.zeros((6, n, 3))
+    A[:, members] = np.linalg.solve(BtB, Bm.reshape(-1, 6).T).reshape(6, -1, 3)
+    return B, A
+
+
+def aligned_covariance(
+    model: ScaledErrors, q: np.ndarray, members: np.ndarray, R_out: np.ndarray
+) -> np.ndarray:
+    """(n, 3, 3) covariance of every LED's error after the rigid fit over ``members`` of the
+    scaled map q (n, 3, solver frame), rotated into the output axes (p_out = R_out p):
+        Σa_j = Σz_j - B_j G_jᵀ - G_j B_jᵀ + B_j (A G) B_jᵀ,   G = Σ_z Aᵀ.
+    members = every LED: the nominal frame's absolute covariance; the seen LEDs: the shape."""
+    B, A = rigid_fit_operator(q, members)
+    G = model.apply(np.moveaxis(A, 0, 2))  # (n, 3, 6)
+    AG = np.einsum("knj,nji->ki", A, G)  # (6, 6)
+    BG = np.einsum("nik,njk->nij", B, G)
+    out = model.blocks() - BG - np.swapaxes(BG, 1, 2) + np.einsum("nik,kl,njl->nij", B, AG, B)
+    out = np.einsum("ij,njk,lk->nil", R_out, out, R_out)
+    return 0.5 * (out + np.swapaxes(out, 1, 2))
+
+
+def fit_motion_covariance(
+    model: ScaledErrors,
+    q: np.ndarray,
+    members_a: np.ndarray,
+    members_b: np.ndarray,
+    at: np.ndarray,
+    R_out: np.ndarray,
+) -> np.ndarray:
+    """(6, 6) covariance of the rigid motion [τ (m), ω (rad)] between the fits over
+    ``members_a`` and over ``members_b`` of the scaled map q (solver frame): τ is the
+    difference of the two fits' displacements at the point ``at`` (solver frame), ω of their
+    rotations, both on the output axes R_out. With a = every LED and b = the seen ones, it is
+    the nominal frame's own uncertainty relative to the map's shape (what makes ceiling.csv's
+    sigmas exceed the shape sigmas)."""
+    M = np.zeros((6, len(q), 3))
+    for sign, members in ((1.0, members_a), (-1.0, members_b)):
+        _, A = rigid_fit_operator(q, members)
+        arm = np.asarray(at, dtype=float) - q[np.asarray(members, dtype=bool)].mean(axis=0)
+        T = np.eye(6)
+        T[:3, 3:] = -skew(arm)  # displacement at `at`: δt + δθ × arm
+        M += sign * np.einsum("kl,lnj->knj", T, A)
+    rot = np.zeros((6, 6))
+    rot[:3, :3] = R_out
+    rot[3:, 3:] = R_out
+    M = np.einsum("kl,lnj->knj", rot, M)
+    out = np.einsum("knj,nji->ki", M, model.apply(np.moveaxis(M, 0, 2)))
     return 0.5 * (out + out.T)

@@ -20,6 +20,7 @@ from hiball_graph.factors.projection import ROBUST_KINDS
 
 __all__ = [
     "BAR_MODES",
+    "FRAMES",
     "GAUGES",
     "OPTIMIZERS",
     "CalibrationOptions",
@@ -33,6 +34,7 @@ __all__ = [
 BAR_MODES = ("free", "constrained", "off")
 OPTIMIZERS = ("dogleg", "lm")
 GAUGES = ("led-priors", "first-pose")
+FRAMES = ("nominal", "thesis")
 
 Progress = Callable[[str, int, float], None]
 
@@ -43,10 +45,16 @@ class CalibrationOptions:
 
     bar: str = "free"
     optimizer: str = "dogleg"
-    robust: str = "none"
+    robust: str = "cauchy"  # kernel of the first solve (later passes are plain least squares)
     robust_threshold: float = 3.0  # kernel parameter, in sigma
-    reject_sigma: float | None = 4.0  # None or 0: no rejection pass
+    gate_sigma: float | None = 5.0  # initial gate, installation sigmas (None or 0: no gate)
+    reject_sigma: float | None = 4.0  # None or 0: no rejection (the kernel stays on)
+    max_passes: int = 5  # solve passes in all: robust first, then rejection / re-admission
     gauge: str = "led-priors"
+    frame: str = "nominal"  # world frame: fit onto the nominal map, or the thesis's LED 0 frame
+    bar_play_m: float = 0.03e-3  # the bar's translation play per placement, peak to peak
+    predict_poses: int = 200  # synthetic validation poses of the predicted pose error (0: none)
+    predict_draws: int = 200  # draws of the map's error for it
     led_prior_sigma_m: float = LED_PRIOR_SIGMA_M  # 12.7 mm taken as 3 sigma
     pose_prior_sigma_rot_rad: float = math.radians(2.0)
     pose_prior_sigma_trans_m: float = 0.02
@@ -55,12 +63,13 @@ class CalibrationOptions:
     bar_range_sigma_m: float | None = 1e-6  # constrained bar: known lengths (None: not used)
     max_iterations: int = 100
     relative_tolerance: float = 1e-8
+    robust_relative_tolerance: float = 1e-4  # the robust first pass only has to find outliers
     absolute_tolerance: float = 1e-9
     delta_initial: float = 1.0  # Dog-Leg initial trust region (thesis: 1)
     covariance: str = "schur"  # "schur", "gtsam" or "none"
     min_poses_per_led: int = 2  # LEDs seen from fewer distinct poses are flagged
     flag_sigma_m: float = 0.5e-3  # LEDs with a larger 1-sigma (any axis) are flagged
-    max_indeterminate_retries: int = 20
+    max_indeterminate_retries: int = 20  # indeterminate systems recovered (sightings removed)
 
     def __post_init__(self) -> None:
         checks = (
@@ -68,6 +77,7 @@ class CalibrationOptions:
             ("optimizer", OPTIMIZERS),
             ("robust", ROBUST_KINDS),
             ("gauge", GAUGES),
+            ("frame", FRAMES),
             ("covariance", (*METHODS, "none")),
         )
         for name, allowed in checks:
@@ -92,6 +102,14 @@ class CalibrationOptions:
             raise ValueError("CalibrationOptions.reject_sigma must be >= 0 (0: no rejection)")
         if self.max_iterations < 1:
             raise ValueError("CalibrationOptions.max_iterations must be >= 1")
+        if self.max_passes < 1:
+            raise ValueError("CalibrationOptions.max_passes must be >= 1")
+        if self.gate_sigma is not None and self.gate_sigma < 0:
+            raise ValueError("CalibrationOptions.gate_sigma must be >= 0 (0: no gate)")
+        if not self.bar_play_m >= 0:
+            raise ValueError("CalibrationOptions.bar_play_m must be >= 0")
+        if self.predict_poses < 0 or self.predict_draws < 2:
+            raise ValueError("CalibrationOptions: predict_poses >= 0 and predict_draws >= 2")
 
 
 @dataclass(frozen=True)
@@ -144,6 +162,13 @@ class CalibrationSummary:
     bar_rms_m: float | None
     bar_max_initial_m: float | None  # with the initial poses
     runtime_s: dict[str, float] = field(default_factory=dict)
+    frame: str = "nominal"
+    n_gated: int = 0  # held out by the initial gate and never re-admitted
+    n_readmitted: int = 0  # held out at some point, used at the end
+    n_recovered: int = 0  # removed to recover from an indeterminate system
+    n_passes: int = 0
+    bar_scale_reason: str = ""  # why the scale was (not) applied
+    bar_positions: int = 0  # bar positions with at least one complete station pair
 
 
 @dataclass(frozen=True)
@@ -167,13 +192,19 @@ class CalibrationResult:
     history: tuple[IterationRecord, ...]
     bar_initial: BarMetric
     bar_final: BarMetric
-    frame_R: np.ndarray  # ceiling frame of the solution: p_W = frame_R^T (p - frame_o), then ·eta
+    # world frame of the solution: p_W = frame_R^T (p' - frame_o), p' the solver's map scaled by
+    # eta (about LED 0 in the thesis frame, about the LEDs' centroid in the nominal frame)
+    frame_R: np.ndarray
     frame_o: np.ndarray
     scale: float  # eta applied (1 if none)
     scale_sigma: float | None = None  # 1-sigma of eta (free bar with covariances), propagated
     frame_cov: np.ndarray | None = None  # (6, 6) frame vs shape [origin m, axes rad] (frame.py)
     residuals_all: np.ndarray | None = None  # (N, 2) every sighting at the solution, used or not
     depth: np.ndarray | None = None  # (N,) m, each sighting's LED depth in its camera
+    led_n_poses: np.ndarray | None = None  # (n,) distinct poses with a used sighting of the LED
+    scale_parts: dict[str, float] = field(default_factory=dict)  # Var(eta) by source
+    bar_evidence: object | None = None  # scale.BarEvidence after the final scale
+    prediction: object | None = None  # prediction.PosePrediction (None: not computed)
 
     @property
     def led_sigma_shape(self) -> np.ndarray:
@@ -185,9 +216,12 @@ class CalibrationResult:
 
     @property
     def frame_sigma(self) -> tuple[np.ndarray, np.ndarray] | None:
-        """(origin 1-sigma (3,) m, axes 1-sigma (3,) rad) of the ceiling frame's definition
-        (LED 0, first row, first column) relative to the map's shape, on the ceiling axes
-        (``frame.frame_relative_covariance``); None without covariances."""
+        """(origin 1-sigma (3,) m, axes 1-sigma (3,) rad) of the world frame's definition
+        relative to the map's shape, on the world axes: the thesis frame's (LED 0, first row,
+        first column; origin at LED 0, ``frame.frame_relative_covariance``) or the nominal
+        frame's (the fit onto the nominal map over every LED against the fit over the seen ones;
+        origin at the origin of W, ``frame.fit_motion_covariance``); None without
+        covariances."""
         if self.frame_cov is None:
             return None
         s = np.sqrt(np.maximum(np.diag(self.frame_cov), 0.0))

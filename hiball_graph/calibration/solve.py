@@ -3,7 +3,11 @@
 ``calibrate(data, options)`` estimates every LED position (and every head pose) of a static
 campaign, in stages that each take and return typed values:
 
-1. ``build_graph`` (factor pieces in ``graph``): one projection factor per used sighting, a
+1. ``gate.initial_gate``: each pose re-fitted robustly on the nominal map, then every sighting
+   compared with its prediction at the initial guess; those more than ``gate_sigma``
+   installation sigmas off (or whose LED is behind or at its camera) are held out of the first
+   solve.
+2. ``build_graph`` (factor pieces in ``graph``): one projection factor per used sighting, a
    prior per LED at its nominal position (σ = 12.7 mm / 3 by default), rotation and translation
    priors at each initial pose, and with ``bar="constrained"`` the thesis's eq. 4.26 (station
    poses tied by shared pure translations T(o, s), plus the known station distances).
@@ -11,30 +15,35 @@ campaign, in stages that each take and return typed values:
    scale η and validates; ``bar="off"``: the bar is not used at all (its metric is still
    reported). Gauge: ``"led-priors"`` (default): the LED priors define position, orientation
    and scale; ``"first-pose"``: the thesis's choice, the first pose held at its initial guess.
-2. ``optimize.solve_pass``: Powell's Dog-Leg (Δ0 = 1, thesis §4.1.1) or Levenberg-Marquardt,
-   one iteration at a time; an indeterminate variable gets a prior and is flagged.
-3. ``reject_outliers``: sightings whose whitened residual exceeds ``reject_sigma`` on either axis
-   (or behind the camera) are removed and the problem is solved again (warm start, one more
-   pass); every removal is listed. When the whitened residuals are wider than N(0, 1) (robust
-   spread 1.4826·median|w| > 1) the threshold is ``reject_sigma`` times that spread, so a model
-   that does not fit is reported, not gutted. (``bundle_adjust`` runs 1-3.)
-4. ``led_covariances``: 3x3 marginal per LED (``covariance``) in the solver's gauge; LEDs without
+3. ``solve_pass``: Powell's Dog-Leg (Δ0 = 1, thesis §4.1.1) or Levenberg-Marquardt, one
+   iteration at a time (``optimize``). The first pass uses a robust kernel (default Cauchy at
+   3 σ, which redescends: a gross outlier's pull vanishes); the later ones plain least squares.
+   An indeterminate system is recovered by *removing* the sightings that made it so (those
+   putting the named LED, or pose, within ``MIN_DEPTH_M`` of a camera plane; else every
+   sighting of that LED) and solving again; a non-finite cost stops the calibration
+   (``CalibrationFailed``, with the reason).
+4. ``review_sightings``: after each pass, the used set becomes every sighting (except those
+   removed by a recovery) whose whitened residual is within ``reject_sigma`` (times the robust
+   spread of the whitened residuals when they are wider than N(0, 1)) and whose LED is in
+   front of its camera: outliers leave, and held-out sightings that fit again are re-admitted.
+   Passes repeat until the set no longer changes after a plain pass (``max_passes`` at most).
+5. ``led_covariances``: 3x3 marginal per LED (``covariance``) in the solver's gauge; LEDs without
    a sighting keep the prior σ. ``flag_leds``: unseen, seen from one pose, σ above the limit.
-5. ``express_in_ceiling_frame``: the map and poses in the map's own ceiling frame (docs/system.md: frames), the
-   covariance *with* the frame definition's own uncertainty (LED 0, first row and column;
-   ``frame``), ``led_cov_shape`` after the best rigid fit (the map's shape) and ``frame_cov``.
-6. ``apply_bar_scale``: with ``bar="free"`` the map and pose translations are multiplied by
-   η = mean(known / estimated station distance) (``bar.BarMetric.scale_factor``) about the frame
-   origin (LED 0), the covariances scaled by η with η's own uncertainty propagated (η is an
-   estimate from the pose distances, correlated with the map).
-7. ``summarize``: usable or not, and why (``usability``).
+6. ``express_in_world_frame``: the bar scale (``scale.decide_scale``: applied only when
+   plausible, its σ from the poses, the bar's play and what the bar's distances show), then the
+   map and poses in the world frame (``options.frame``: ``"nominal"``, the rigid fit onto the
+   nominal map over every LED, the default; or ``"thesis"``, LED 0, first row and column), the
+   covariances *with* the frame's and the scale's own uncertainty (``frame``), ``led_cov_shape``
+   after the best rigid fit over the seen LEDs (the map's shape) and ``frame_cov``.
+7. ``prediction.predict_pose_errors``: the pose error the map's uncertainty (frame included)
+   can cause on synthetic validation poses over the working volume, for the grade.
+8. ``summarize``: usable or not, and why (``usability``).
 
 The estimator reads only ``CampaignData``: never the simulator, never truth.
 """
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass
 
@@ -50,19 +59,22 @@ from hiball_graph.calibration.covariance import (
     led_information,
 )
 from hiball_graph.calibration.frame import (
+    ScaledErrors,
+    aligned_covariance,
     ceiling_frame_covariance,
     ceiling_frame_cross,
+    fit_motion_covariance,
     frame_relative_covariance,
     pose_translation_functional,
-    rigid_aligned_covariance,
-    rigid_aligned_cross,
     scaled_covariance,
 )
+from hiball_graph.calibration.gate import MIN_DEPTH_M, Gate, initial_gate
 from hiball_graph.calibration.metrics import sighting_residuals
-from hiball_graph.calibration.optimize import PassResult, Recovery, solve_pass
+from hiball_graph.calibration.optimize import CalibrationFailed, Indeterminate, PassResult, iterate
 from hiball_graph.calibration.problem import CampaignData
 from hiball_graph.calibration.result import (
     BAR_MODES,
+    FRAMES,
     GAUGES,
     OPTIMIZERS,
     CalibrationOptions,
@@ -72,49 +84,60 @@ from hiball_graph.calibration.result import (
     Progress,
     RemovedSighting,
 )
-from hiball_graph.ceiling import ceiling_frame
+from hiball_graph.calibration.scale import ScaleDecision, bar_evidence, decide_scale
+from hiball_graph.ceiling import ceiling_frame, nominal_fit_frame
 from hiball_graph.factors.projection import ViewCameras, view_cameras
+from hiball_graph.head import project
 
 __all__ = [
     "BAR_MODES",
+    "FRAMES",
     "GAUGES",
     "OPTIMIZERS",
     "BundleAdjustment",
+    "CalibrationFailed",
     "CalibrationOptions",
     "CalibrationResult",
     "CalibrationSummary",
     "Covariances",
     "FramedSolution",
-    "Rejection",
-    "ScaledSolution",
-    "apply_bar_scale",
+    "SightingReview",
     "build_graph",
     "bundle_adjust",
     "calibrate",
-    "express_in_ceiling_frame",
+    "express_in_world_frame",
     "flag_leds",
     "led_covariances",
-    "reject_outliers",
+    "review_sightings",
+    "solve_pass",
     "summarize",
     "usability",
 ]
 
 WHITENED_RMS_LIMIT = 2.0  # above: the model or the sigmas do not fit the data (not usable)
-REJECTED_FRACTION_LIMIT = 0.05  # more rejected sightings: not usable
+REJECTED_FRACTION_LIMIT = 0.05  # more sightings left out: not usable
+MIN_BAR_POSITIONS = 2  # fewer bar positions with a complete pair: the scale is unverified
+KERNEL_RESCALE_SPREAD = 1.25  # robust spread of the whitened residuals above which the kernel widens
+MAX_KERNEL_RESCALES = 2
 
 
-# -- 1. graph -------------------------------------------------------------------------------------
+# -- 2. graph -------------------------------------------------------------------------------------
 def build_graph(
     data: CampaignData,
     options: CalibrationOptions,
     cameras: ViewCameras,
     used: np.ndarray,
-    recovery: Recovery,
+    robust: str | None = None,
+    kernel_scale: float = 1.0,
 ) -> tuple[gtsam.NonlinearFactorGraph, np.ndarray]:
-    """(graph, LED ids with a used sighting) of the sightings ``used`` (N,) (module docstring),
-    with the priors ``recovery`` added to indeterminate variables in earlier passes."""
+    """(graph, LED ids with a used sighting) of the sightings ``used`` (N,) (module docstring);
+    ``robust``: the kernel of the sightings (default ``options.robust``), its threshold
+    ``options.robust_threshold`` times ``kernel_scale``."""
+    robust = options.robust if robust is None else robust
     seen = np.unique(data.led_id[used])
-    g = G.sighting_factors(data, cameras, used, options.robust, options.robust_threshold)
+    g = G.sighting_factors(
+        data, cameras, used, robust, options.robust_threshold * kernel_scale
+    )
     g.push_back(G.led_prior_factors(data, seen, options.led_prior_sigma_m))
     g.push_back(
         G.pose_prior_factors(
@@ -132,68 +155,172 @@ def build_graph(
                 options.bar_range_sigma_m,
             )
         )
-    g.push_back(recovery.factors_for(set(seen.tolist())))
     return g, seen
 
 
-# -- 2.-3. solve, reject, solve again --------------------------------------------------------------
-@dataclass(frozen=True)
-class Rejection:
-    """Sightings to remove after a pass: ``bad`` (N,) bool, their records, the threshold used
-    (in sigma) and the robust spread of the whitened residuals it came from."""
+# -- 3. one pass, with recovery ---------------------------------------------------------------------
+@dataclass
+class SolveState:
+    """What the passes carry: the estimate (poses R (P, 3, 3), t (P, 3), LEDs (n, 3), bar
+    translations), the used mask (N,), the sightings removed by recoveries (never re-admitted),
+    why each unused sighting is out, and the LED flags of the recoveries."""
 
-    bad: np.ndarray
-    removed: tuple[RemovedSighting, ...]
+    R: np.ndarray
+    t: np.ndarray
+    leds: np.ndarray
+    T_est: dict[tuple[int, int], np.ndarray]
+    used: np.ndarray
+    excluded: np.ndarray
+    reasons: np.ndarray  # (N,) object: "" for used sightings
+    flags: dict[int, str]
+    n_recoveries: int = 0
+    kernel_scale: float = 1.0  # the robust kernel's threshold, in units of robust_threshold
+
+
+def _extract(values: gtsam.Values, data: CampaignData, seen, R, t, leds):
+    """Poses and seen LEDs read from ``values`` into copies of (R, t, leds)."""
+    R, t, leds = R.copy(), t.copy(), leds.copy()
+    for i in range(data.n_poses):
+        p = values.atPose3(keys.X(i))
+        R[i] = p.rotation().matrix()
+        t[i] = p.translation()
+    for j in seen:
+        if values.exists(keys.L(int(j))):
+            leds[int(j)] = values.atPoint3(keys.L(int(j)))
+    return R, t, leds
+
+
+def _depth(data: CampaignData, rows: np.ndarray, R, t, leds) -> np.ndarray:
+    pi = data.pose_index[rows]
+    return project(data.head, data.view[rows], R[pi], t[pi], leds[data.led_id[rows]]).depth
+
+
+def _recover(data: CampaignData, state: SolveState, exc: Indeterminate, seen) -> str:
+    """Remove the sightings behind an indeterminate system (module docstring, stage 3) from
+    ``state`` and restart from the last accepted values; returns what was done. Raises
+    ``CalibrationFailed`` when nothing can be removed."""
+    kind, index = keys.parse(exc.key)
+    what = keys.describe(exc.key)
+    R, t, leds = _extract(exc.values, data, seen, state.R, state.t, state.leds)
+    if kind == "led":
+        rows = np.flatnonzero(state.used & (data.led_id == index))
+    elif kind == "pose":
+        rows = np.flatnonzero(state.used & (data.pose_index == index))
+    else:
+        raise CalibrationFailed(f"indeterminate system near {what}: no sighting to remove")
+    if len(rows) == 0:
+        raise CalibrationFailed(f"indeterminate system near {what}, which has no sighting left")
+    near = rows[_depth(data, rows, R, t, leds) < MIN_DEPTH_M]
+    if len(near):
+        bad, why = near, f"recovery: {what} within {MIN_DEPTH_M:g} m of a camera plane"
+    elif kind == "led":
+        n_poses = len(np.unique(data.pose_index[rows]))
+        bad = rows
+        why = f"recovery: {what} indeterminate (seen from {n_poses} pose(s)); its sightings removed"
+    else:
+        raise CalibrationFailed(
+            f"indeterminate system near {what}: none of its {len(rows)} sightings is at a "
+            "camera plane (the pose is not determined by its sightings)"
+        )
+    state.used[bad] = False
+    state.excluded[bad] = True
+    state.reasons[bad] = why
+    if kind == "led":
+        leds[index] = data.nominal_leds[index]
+        state.flags[int(index)] = f"indeterminate: {len(bad)} sighting(s) removed"
+    state.R, state.t, state.leds = R, t, leds
+    state.n_recoveries += 1
+    return f"{why} ({len(bad)} sighting(s))"
+
+
+def solve_pass(
+    data: CampaignData,
+    options: CalibrationOptions,
+    cameras: ViewCameras,
+    state: SolveState,
+    n_pass: int,
+    robust: str,
+    t0: float,
+    progress: Progress | None,
+) -> tuple[PassResult, gtsam.NonlinearFactorGraph, np.ndarray]:
+    """Build and solve the graph of ``state.used``; on an indeterminate system remove the
+    offending sightings (``_recover``) and solve again, at most ``max_indeterminate_retries``
+    times. When nothing can be removed and the pass is robust, the kernel itself is the cause
+    (a redescending kernel gives a gross residual almost no weight, which can leave a variable
+    held by nothing but hard constraints): the pass is solved again without it. Returns (pass
+    result, graph, LEDs seen)."""
+    while True:
+        graph, seen = build_graph(data, options, cameras, state.used, robust, state.kernel_scale)
+        values = G.initial_values(data, seen, state.R, state.t, state.leds, state.T_est)
+        tol = None
+        if robust != "none" and options.reject_sigma:  # plain passes follow: find the outliers
+            tol = max(options.robust_relative_tolerance, options.relative_tolerance)
+        try:
+            return iterate(graph, values, options, n_pass, t0, progress, tol), graph, seen
+        except Indeterminate as exc:
+            if state.n_recoveries >= options.max_indeterminate_retries:
+                raise CalibrationFailed(
+                    f"{exc} after {state.n_recoveries} recoveries (each removed the sightings "
+                    "of an indeterminate variable): the campaign does not determine the map",
+                    exc.records,
+                ) from None
+            try:
+                done = _recover(data, state, exc, seen)
+            except CalibrationFailed:
+                if robust == "none":
+                    raise
+                state.n_recoveries += 1
+                done = f"{exc}, no sighting to remove: the {robust} kernel is dropped"
+                robust = "none"
+            if progress:
+                progress(f"indeterminate system: {done}; solving again", 0, 0.0)
+
+
+# -- 4. rejection and re-admission ----------------------------------------------------------------
+@dataclass(frozen=True)
+class SightingReview:
+    """The used set after a pass (``used`` (N,)), the threshold (in sigma) and the robust spread
+    of the whitened residuals it came from, and the whitened residuals (N, 2)."""
+
+    used: np.ndarray
     threshold: float
     spread: float
+    whitened: np.ndarray
 
 
-def reject_outliers(
+def review_sightings(
     data: CampaignData,
     residuals: np.ndarray,
     depth: np.ndarray,
     used: np.ndarray,
+    excluded: np.ndarray,
     reject_sigma: float,
-) -> Rejection:
-    """The used sightings whose whitened |residual| exceeds ``reject_sigma`` times
-    max(1, 1.4826 median |w|) on either axis, or whose LED is behind the camera."""
-    w = np.abs(residuals / data.sigma)
+) -> SightingReview:
+    """Every sighting not ``excluded`` whose whitened |residual| is within ``reject_sigma`` times
+    max(1, 1.4826 median |w|) on both axes and whose LED is at least ``MIN_DEPTH_M`` in front of
+    its camera (stage 4 of the module docstring). The median runs over every sighting not
+    ``excluded`` (the held-out ones too: the median ignores a minority of outliers, and a
+    spread taken over the kept ones only would shrink with every cut)."""
+    w = residuals / data.sigma
+    aw = np.abs(w)
     # the threshold is reject_sigma sigmas, or as many robust standard deviations of the
     # whitened residuals when they are wider than N(0, 1) (a model that does not fit, e.g.
     # the constrained bar on a real bar, must not lose most of its sightings)
-    spread = 1.4826 * float(np.median(w[used])) if np.any(used) else 1.0
+    pool = ~excluded & np.all(np.isfinite(aw), axis=1)
+    spread = 1.4826 * float(np.median(aw[pool])) if np.any(pool) else 1.0
     threshold = reject_sigma * max(1.0, spread)
-    bad = used & ((np.max(w, axis=1) > threshold) | (depth <= 0))
-    removed = []
-    for n in np.flatnonzero(bad):
-        reason = (
-            "behind the camera"
-            if depth[n] <= 0
-            else f"whitened residual {np.max(w[n]):.1f} > {threshold:.3g} sigma"
-        )
-        removed.append(
-            RemovedSighting(
-                int(data.sighting_ids[n]),
-                int(data.pose_ids[data.pose_index[n]]),
-                int(data.led_id[n]),
-                int(data.view[n]),
-                (
-                    float(residuals[n, 0] / data.sigma[n, 0]),
-                    float(residuals[n, 1] / data.sigma[n, 1]),
-                ),
-                reason,
-                int(n),
-            )
-        )
-    return Rejection(bad, tuple(removed), threshold, spread)
+    fits = np.all(np.isfinite(aw), axis=1) & (np.max(aw, axis=1) <= threshold)
+    fits &= depth >= MIN_DEPTH_M
+    return SightingReview(fits & ~excluded, threshold, spread, w)
 
 
 @dataclass(frozen=True)
 class BundleAdjustment:
-    """The solution in the solver's gauge after the last pass: the graph (with any added
-    priors) and values it was solved with, poses R (P, 3, 3), t (P, 3), LEDs (n, 3) (nominal
-    where unseen), the LEDs seen, bar translations {(o, s): T}, per-sighting residuals (N, 2)
-    and depths (N,) at the solution, the used mask, the removals, every pass's record."""
+    """The solution in the solver's gauge after the last pass: the graph and values it was
+    solved with, poses R (P, 3, 3), t (P, 3), LEDs (n, 3) (nominal where unseen), the LEDs seen,
+    bar translations {(o, s): T}, per-sighting residuals (N, 2) and depths (N,) at the solution,
+    the used mask, the sightings left out with their reasons, every pass's record, the LED
+    flags of the recoveries, the gate, and the counts of re-admitted and recovered sightings."""
 
     graph: gtsam.NonlinearFactorGraph
     values: gtsam.Values
@@ -208,22 +335,34 @@ class BundleAdjustment:
     removed: tuple[RemovedSighting, ...]
     passes: tuple[PassResult, ...]
     flags: dict[int, str]
+    gate: Gate | None = None
+    n_readmitted: int = 0
+    n_recovered: int = 0
+    settled: bool = True
 
     @property
     def history(self) -> tuple[IterationRecord, ...]:
         return tuple(r for p in self.passes for r in p.records)
 
 
-def _extract(values: gtsam.Values, data: CampaignData, seen, R, t, leds):
-    """Poses and seen LEDs read from ``values`` into copies of (R, t, leds)."""
-    R, t, leds = R.copy(), t.copy(), leds.copy()
-    for i in range(data.n_poses):
-        p = values.atPose3(keys.X(i))
-        R[i] = p.rotation().matrix()
-        t[i] = p.translation()
-    for j in seen:
-        leds[int(j)] = values.atPoint3(keys.L(int(j)))
-    return R, t, leds
+def _removed(data, used, residuals, reasons) -> tuple[RemovedSighting, ...]:
+    out = []
+    for n in np.flatnonzero(~used):
+        out.append(
+            RemovedSighting(
+                int(data.sighting_ids[n]),
+                int(data.pose_ids[data.pose_index[n]]),
+                int(data.led_id[n]),
+                int(data.view[n]),
+                (
+                    float(residuals[n, 0] / data.sigma[n, 0]),
+                    float(residuals[n, 1] / data.sigma[n, 1]),
+                ),
+                str(reasons[n]) or "left out",
+                int(n),
+            )
+        )
+    return tuple(out)
 
 
 def bundle_adjust(
@@ -233,52 +372,113 @@ def bundle_adjust(
     t_start: float,
     runtime: dict[str, float],
 ) -> BundleAdjustment:
-    """Stages 1-3: build, solve, reject, solve again (timings into ``runtime``)."""
+    """Stages 1-4: gate, then solve passes with rejection and re-admission (timings into
+    ``runtime``). Raises ``CalibrationFailed``."""
     cameras = view_cameras(data.head)
-    used = np.ones(data.n_sightings, dtype=bool)
-    recovery = Recovery()
-    R, t, leds = data.initial_R.copy(), data.initial_t.copy(), data.nominal_leds.copy()
+    N = data.n_sightings
+    t0 = time.perf_counter()
+    gate = initial_gate(data, options.led_prior_sigma_m, options.gate_sigma)
+    runtime["gate"] = time.perf_counter() - t0
+    reasons = np.full(N, "", dtype=object)
+    for n in np.flatnonzero(gate.bad):
+        reasons[n] = gate.reason(int(n))
     T_est = G.initial_bar_translations(data) if options.bar == "constrained" else {}
+    state = SolveState(
+        gate.R.copy(),
+        gate.t.copy(),
+        data.nominal_leds.copy(),
+        T_est,
+        ~gate.bad,
+        np.zeros(N, dtype=bool),
+        reasons,
+        {},
+    )
+    ever_out = gate.bad.copy()
+    rejecting = bool(options.reject_sigma)
     passes: list[PassResult] = []
-    removed: list[RemovedSighting] = []
-    for n_pass in range(2):  # the first solve, then at most one after rejection
+    settled = False
+    graph = seen = result = None
+    robust = options.robust
+    n_rescaled = 0
+    for n_pass in range(options.max_passes):
         t0 = time.perf_counter()
-        graph, seen = build_graph(data, options, cameras, used, recovery)
-        values = G.initial_values(data, seen, R, t, leds, T_est)
-        runtime[f"build_{n_pass}"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        result = solve_pass(graph, values, data, options, n_pass, t_start, progress, recovery)
-        runtime[f"optimize_{n_pass}"] = time.perf_counter() - t0
+        result, graph, seen = solve_pass(
+            data, options, cameras, state, n_pass, robust, t_start, progress
+        )
+        runtime[f"solve_{n_pass}"] = time.perf_counter() - t0
         passes.append(result)
-        values = result.values
-        R, t, leds = _extract(values, data, seen, R, t, leds)
-        T_est = {k: values.atPoint3(keys.T(*k)) for k in T_est}
-        res, depth = sighting_residuals(data, R, t, leds)
-        if not options.reject_sigma or n_pass >= 1:
+        state.R, state.t, state.leds = _extract(
+            result.values, data, seen, state.R, state.t, state.leds
+        )
+        state.T_est = {k: result.values.atPoint3(keys.T(*k)) for k in state.T_est}
+        res, depth = sighting_residuals(data, state.R, state.t, state.leds)
+        if not rejecting:
+            settled = True
             break
-        rejection = reject_outliers(data, res, depth, used, options.reject_sigma)
-        if not np.any(rejection.bad):
+        rev = review_sightings(data, res, depth, state.used, state.excluded, options.reject_sigma)
+        widen = rev.spread > max(KERNEL_RESCALE_SPREAD, 1.1 * state.kernel_scale)
+        if robust != "none" and widen and n_rescaled < MAX_KERNEL_RESCALES:
+            n_rescaled += 1
+            # the whitened residuals are wider than N(0, 1): a kernel at k sigma would treat the
+            # body of the distribution as outliers; solve robustly again, the kernel widened
+            state.kernel_scale = rev.spread
+            if progress:
+                progress(
+                    f"after pass {n_pass}: whitened residuals {rev.spread:.2f} x wider than "
+                    "their sigmas: the robust pass again with the kernel widened as much",
+                    0,
+                    0.0,
+                )
+            continue
+        if robust == "none" and np.array_equal(rev.used, state.used):
+            settled = True
             break
-        removed.extend(rejection.removed)
-        used = used & ~rejection.bad
+        robust = "none"
+        if n_pass + 1 == options.max_passes:
+            break
+        left = state.used & ~rev.used
+        back = ~state.used & rev.used
+        for n in np.flatnonzero(left):
+            if depth[n] < MIN_DEPTH_M:
+                state.reasons[n] = f"LED {depth[n]:.3g} m from the camera plane (pass {n_pass})"
+            else:
+                state.reasons[n] = (
+                    f"whitened residual {np.max(np.abs(rev.whitened[n])):.1f} > "
+                    f"{rev.threshold:.3g} sigma (pass {n_pass})"
+                )
+        state.reasons[back] = ""
+        ever_out |= left
+        state.used = rev.used
+        if progress:
+            progress(
+                f"after pass {n_pass}: {int(left.sum())} sightings out, {int(back.sum())} back "
+                f"in (threshold {rev.threshold:.3g} sigma)",
+                0,
+                0.0,
+            )
+    used = state.used.copy()
     return BundleAdjustment(
         graph,
-        values,
-        R,
-        t,
-        leds,
+        result.values,
+        state.R,
+        state.t,
+        state.leds,
         seen,
-        {k: np.asarray(v) for k, v in T_est.items()},
+        {k: np.asarray(v) for k, v in state.T_est.items()},
         res,
         depth,
         used,
-        tuple(removed),
+        _removed(data, used, res, state.reasons),
         tuple(passes),
-        recovery.flags,
+        dict(state.flags),
+        gate,
+        int(np.count_nonzero(ever_out & used)),
+        int(np.count_nonzero(state.excluded)),
+        settled,
     )
 
 
-# -- 4. covariances and flags ---------------------------------------------------------------------
+# -- 5. covariances and flags ---------------------------------------------------------------------
 @dataclass(frozen=True)
 class Covariances:
     """(n, 3, 3) LED covariances in the solver's gauge (m²; the prior's where unseen) and the
@@ -291,15 +491,29 @@ class Covariances:
 def led_covariances(
     ba: BundleAdjustment, data: CampaignData, options: CalibrationOptions
 ) -> Covariances:
-    """Stage 4: marginal covariance of every seen LED (``options.covariance``)."""
+    """Stage 5: marginal covariance of every seen LED (``options.covariance``). Raises
+    ``CalibrationFailed`` when the information matrix is singular."""
     cov = np.tile(np.eye(3) * options.led_prior_sigma_m**2, (data.n_leds, 1, 1))
     info = None
-    if options.covariance == "schur" and len(ba.seen):
-        info = led_information(ba.graph, ba.values)
-        cov[info.seen] = info.marginals()
-    elif options.covariance == "gtsam" and len(ba.seen):
-        cov[ba.seen] = led_covariances_gtsam(ba.graph, ba.values, ba.seen)
+    try:
+        if options.covariance == "schur" and len(ba.seen):
+            info = led_information(ba.graph, ba.values)
+            cov[info.seen] = info.marginals()
+        elif options.covariance == "gtsam" and len(ba.seen):
+            cov[ba.seen] = led_covariances_gtsam(ba.graph, ba.values, ba.seen)
+    except (np.linalg.LinAlgError, RuntimeError) as exc:
+        raise CalibrationFailed(
+            f"the covariances could not be computed (singular information: {exc})", ba.history
+        ) from None
     return Covariances(cov, info)
+
+
+def poses_per_led(data: CampaignData, used: np.ndarray) -> np.ndarray:
+    """(n,) distinct poses with a used sighting of each LED."""
+    pairs = np.unique(np.stack([data.led_id[used], data.pose_index[used]], axis=1), axis=0)
+    if not len(pairs):
+        return np.zeros(data.n_leds, dtype=np.int64)
+    return np.bincount(pairs[:, 0], minlength=data.n_leds)
 
 
 def flag_leds(
@@ -313,12 +527,7 @@ def flag_leds(
     """{LED id: why} of the LEDs to distrust (sorted), added to ``flags`` (the solver's): unseen,
     seen from fewer than ``min_poses_per_led`` poses, or 1-sigma above ``flag_sigma_m``."""
     flags = dict(flags)
-    pairs = np.unique(np.stack([data.led_id[used], data.pose_index[used]], axis=1), axis=0)
-    n_poses_per_led = (
-        np.bincount(pairs[:, 0], minlength=data.n_leds)
-        if len(pairs)
-        else np.zeros(data.n_leds, dtype=np.int64)
-    )
+    n_poses_per_led = poses_per_led(data, used)
     for j in range(data.n_leds):
         if j in flags:
             continue
@@ -333,13 +542,14 @@ def flag_leds(
     return dict(sorted(flags.items()))
 
 
-# -- 5. ceiling frame -----------------------------------------------------------------------------
+# -- 6. scale and world frame ---------------------------------------------------------------------
 @dataclass(frozen=True)
 class FramedSolution:
-    """The solution in the map's ceiling frame: LEDs (n, 3), poses R (P, 3, 3), t (P, 3); the
-    frame (p_c = frame_R^T (p - frame_o)); LED covariances with the frame definition's
-    uncertainty (n, 3, 3), after the best rigid fit (NaN: unseen or no Schur information), and
-    the frame's own (6, 6) (None without Schur information). m, m²."""
+    """The solution in the world frame: LEDs (n, 3), poses R (P, 3, 3), t (P, 3); the frame
+    (p_W = frame_R^T (p' - frame_o), p' the solver's map scaled by ``scale.eta`` about
+    ``scale_centre`` when applied); LED covariances with the frame's and the scale's
+    uncertainty (n, 3, 3), after the best rigid fit over the seen LEDs (NaN: unseen or no Schur
+    information), and the frame's own (6, 6) (None without Schur information). m, m²."""
 
     leds: np.ndarray
     R: np.ndarray
@@ -349,98 +559,104 @@ class FramedSolution:
     led_cov: np.ndarray
     led_cov_shape: np.ndarray
     frame_cov: np.ndarray | None
-
-
-def express_in_ceiling_frame(
-    ba: BundleAdjustment, covs: Covariances, data: CampaignData
-) -> FramedSolution:
-    """Stage 5 (module docstring)."""
-    Rc, o = ceiling_frame(ba.leds, data.layout)
-    leds_c = (ba.leds - o) @ Rc
-    R_c = np.einsum("ji,njk->nik", Rc, ba.R)
-    t_c = (ba.t - o) @ Rc
-    cov_c = ceiling_frame_covariance(ba.leds, data.layout, covs.cov, covs.info)
-    frame_cov = None
-    cov_shape = np.full((data.n_leds, 3, 3), np.nan)
-    if covs.info is not None:
-        frame_cov = frame_relative_covariance(ba.leds, data.layout, covs.cov, covs.info)
-        cov_shape[covs.info.seen] = rigid_aligned_covariance(ba.leds, covs.cov, covs.info, Rc)
-    return FramedSolution(leds_c, R_c, t_c, Rc, o, cov_c, cov_shape, frame_cov)
-
-
-# -- 6. bar scale ---------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class ScaledSolution:
-    """The framed solution after the bar scale (``framed`` unchanged when not applied): the
-    metric before scaling, eta applied (1 if none), its 1-sigma (free bar with Schur
-    information; None otherwise)."""
-
-    framed: FramedSolution
-    bar_before: BarMetric
-    scale: float
-    scale_sigma: float | None
+    scale: ScaleDecision
+    scale_applied: float
+    scale_centre: np.ndarray
 
 
 def _bar_metric(data: CampaignData, R: np.ndarray, t: np.ndarray) -> BarMetric:
     return bar_metric(R, t, data.bar_position, data.station, data.orientation_deg, data.bar_lengths)
 
 
-def apply_bar_scale(
-    framed: FramedSolution,
-    ba: BundleAdjustment,
-    covs: Covariances,
-    data: CampaignData,
-    options: CalibrationOptions,
-) -> ScaledSolution:
-    """Stage 6 (module docstring): free bar only, and only with bar pairs."""
-    bar_before = _bar_metric(data, framed.R, framed.t)
-    eta = bar_before.scale_factor()
+def _scale_decision(ba, covs, data, options) -> tuple[ScaleDecision, np.ndarray | None]:
+    """(decision, Cov(seen LED, eta) (m, 3) or None) of the solver's solution."""
+    metric = _bar_metric(data, ba.R, ba.t)
+    eta = metric.scale_factor()
     if options.bar != "free" or eta is None:
-        return ScaledSolution(framed, bar_before, 1.0, None)
-    info, scale, scale_sigma = covs.info, eta, None
-    cov_c, cov_shape, frame_cov = framed.led_cov, framed.led_cov_shape, framed.frame_cov
-    if info is not None:  # eta is an estimate too: propagate it (frame.py)
-        g = pose_translation_functional(info, ba.R, bar_before.scale_factor_gradient(ba.t))
-        c_seen, var_eta = info.led_cross_pose_functional(g)
-        scale_sigma = math.sqrt(max(var_eta, 0.0))
-        c = np.zeros((data.n_leds, 3))
-        c[info.seen] = c_seen
-        cov_c = scaled_covariance(
-            cov_c, framed.leds, ceiling_frame_cross(ba.leds, data.layout, c), var_eta, scale
-        )
-        d_s, q_s = rigid_aligned_cross(ba.leds, info, c_seen, framed.frame_R)
-        cov_shape = cov_shape.copy()
-        cov_shape[info.seen] = scaled_covariance(cov_shape[info.seen], q_s, d_s, var_eta, scale)
-        frame_cov = frame_relative_covariance(
-            ba.leds, data.layout, covs.cov, info, (scale, c_seen, var_eta)
-        )
+        why = "no bar pair" if eta is None else f"not applied: bar mode {options.bar!r}"
+        ev = None if eta is None else bar_evidence(metric, 1.0, ba.t, ba.R, covs.info, 0.0)
+        return ScaleDecision(eta, False, why, None, {}, ev), None
+    var_prop, c_seen = None, None
+    if covs.info is not None:
+        g = pose_translation_functional(covs.info, ba.R, metric.scale_factor_gradient(ba.t))
+        c_seen, var_prop = covs.info.led_cross_pose_functional(g)
+    return decide_scale(metric, ba.t, ba.R, covs.info, var_prop, options.bar_play_m), c_seen
+
+
+def express_in_world_frame(
+    ba: BundleAdjustment, covs: Covariances, data: CampaignData, options: CalibrationOptions
+) -> FramedSolution:
+    """Stage 6 (module docstring)."""
+    decision, c_seen = _scale_decision(ba, covs, data, options)
+    eta = decision.eta if decision.applied else 1.0
+    var_eta = decision.sigma**2 if decision.applied and decision.sigma is not None else 0.0
+    info = covs.info
+    n = data.n_leds
+    seen_mask = np.zeros(n, dtype=bool)
+    seen_mask[ba.seen] = True
+    cross = None
+    if info is not None and decision.applied and c_seen is not None:
+        cross = np.zeros((n, 3))
+        cross[info.seen] = c_seen
+    centre = ba.leds.mean(axis=0) if options.frame == "nominal" else ba.leds[0].copy()
+    q = eta * (ba.leds - centre) + centre  # the scaled map, solver frame
+    t_q = eta * (ba.t - centre) + centre
+    cov_shape = np.full((n, 3, 3), np.nan)
+    frame_cov = None
+    if options.frame == "nominal":
+        Rf, tf = nominal_fit_frame(q, data.nominal_leds)
+        frame_R, frame_o = Rf.T, -Rf.T @ tf
+        R_out = Rf
     else:
-        cov_c = cov_c * scale**2
-        cov_shape = cov_shape * scale**2
-    scaled = FramedSolution(
-        framed.leds * scale,
-        framed.R,
-        framed.t * scale,
-        framed.frame_R,
-        framed.frame_o,
-        cov_c,
-        cov_shape,
-        frame_cov,
+        Rc, o = ceiling_frame(q, data.layout)
+        frame_R, frame_o, R_out = Rc, o, Rc.T
+    leds_W = (q - frame_o) @ frame_R
+    t_W = (t_q - frame_o) @ frame_R
+    R_W = np.einsum("ji,njk->nik", frame_R, ba.R)
+    if info is None:
+        cov_w = eta**2 * np.einsum("ij,njk,lk->nil", R_out, covs.cov, R_out)
+    else:
+        groups = np.where(seen_mask, -1, data.layout.strip_of(np.arange(n)))
+        model = ScaledErrors(info, covs.cov, ba.leds - centre, eta, cross, var_eta, groups)
+        shape = aligned_covariance(model, q, seen_mask, R_out)
+        cov_shape[seen_mask] = shape[seen_mask]
+        if options.frame == "nominal":
+            everything = np.ones(n, dtype=bool)
+            cov_w = aligned_covariance(model, q, everything, R_out)
+            frame_cov = fit_motion_covariance(model, q, everything, seen_mask, frame_o, R_out)
+        else:  # thesis frame: LED 0, first row and column; the scale about LED 0
+            cov_w = ceiling_frame_covariance(ba.leds, data.layout, covs.cov, info)
+            if cross is not None or var_eta:
+                c = np.zeros((n, 3)) if cross is None else cross
+                p_c = (ba.leds - ba.leds[0]) @ Rc
+                cov_w = scaled_covariance(
+                    cov_w, p_c, ceiling_frame_cross(ba.leds, data.layout, c), var_eta, eta
+                )
+                frame_cov = frame_relative_covariance(
+                    ba.leds, data.layout, covs.cov, info, (eta, c[info.seen], var_eta)
+                )
+            else:
+                frame_cov = frame_relative_covariance(ba.leds, data.layout, covs.cov, info)
+    return FramedSolution(
+        leds_W, R_W, t_W, frame_R, frame_o, cov_w, cov_shape, frame_cov, decision, eta, centre
     )
-    return ScaledSolution(scaled, bar_before, scale, scale_sigma)
 
 
-# -- 7. summary -----------------------------------------------------------------------------------
+# -- 8. summary -----------------------------------------------------------------------------------
 def usability(
     termination: str,
     whitened_rms: float,
     n_removed: int,
     n_sightings: int,
     finite: bool,
+    *,
+    scale: ScaleDecision | None = None,
+    bar_positions: int | None = None,
 ) -> tuple[bool, tuple[str, ...]]:
     """(usable, reasons): the last pass converged, the whitened residual RMS is at most
     ``WHITENED_RMS_LIMIT`` (the sigmas fit), at most ``REJECTED_FRACTION_LIMIT`` of the
-    sightings were rejected, and every estimate is finite."""
+    sightings were left out, every estimate is finite; with the free bar (``scale`` given) the
+    scale was plausible enough to apply and ``bar_positions`` >= ``MIN_BAR_POSITIONS``."""
     reasons = []
     if not termination.startswith("converged"):
         reasons.append(f"optimizer did not converge: {termination}")
@@ -452,9 +668,19 @@ def usability(
             "the sigmas do not fit the data"
         )
     if n_sightings and n_removed > REJECTED_FRACTION_LIMIT * n_sightings:
-        reasons.append(f"{n_removed} sightings rejected (> {100 * REJECTED_FRACTION_LIMIT:g} %)")
+        reasons.append(f"{n_removed} sightings left out (> {100 * REJECTED_FRACTION_LIMIT:g} %)")
     if not finite:
         reasons.append("non-finite estimate")
+    if scale is not None:
+        if scale.eta is None:
+            reasons.append("no complete bar pair: the scale is not verified")
+        elif not scale.applied:
+            reasons.append(f"bar scale {scale.reason}")
+    if bar_positions is not None and bar_positions < MIN_BAR_POSITIONS:
+        reasons.append(
+            f"{bar_positions} bar position(s) with a complete station pair (at least "
+            f"{MIN_BAR_POSITIONS} needed to verify the scale)"
+        )
     usable = not reasons
     if usable:
         reasons.append("converged; residuals consistent with the sigmas")
@@ -471,17 +697,31 @@ def summarize(
     n_flagged: int,
     bar_initial: BarMetric,
     bar_final: BarMetric,
-    eta: float | None,
     runtime: dict[str, float],
 ) -> CalibrationSummary:
-    """Stage 7: what happened and whether the result can be used."""
+    """Stage 8: what happened and whether the result can be used."""
     used = ba.used
     whitened = residuals[used] / data.sigma[used] if np.any(used) else np.zeros((0, 2))
     w_rms = float(np.sqrt(np.mean(whitened**2))) if whitened.size else float("nan")
     finite = bool(np.all(np.isfinite(final.leds)) and np.all(np.isfinite(final.led_cov)))
     terminations = [p.termination for p in ba.passes]
-    usable, reasons = usability(terminations[-1], w_rms, len(ba.removed), data.n_sightings, finite)
+    n_positions = len(set(bar_final.bar_position.tolist())) if bar_final.n_pairs else 0
+    usable, reasons = usability(
+        terminations[-1],
+        w_rms,
+        len(ba.removed),
+        data.n_sightings,
+        finite,
+        scale=final.scale if options.bar == "free" else None,
+        bar_positions=n_positions if options.bar != "off" else None,
+    )
     history = ba.history
+    termination = "; ".join(terminations)
+    if not ba.settled:
+        termination += f"; the used set still changed after {len(ba.passes)} passes"
+    gate_out = 0
+    if ba.gate is not None:
+        gate_out = int(np.count_nonzero(ba.gate.bad & ~used))
     return CalibrationSummary(
         usable=usable,
         reasons=reasons,
@@ -491,7 +731,7 @@ def summarize(
         initial_error=float(history[0].error),
         final_error=float(history[-1].error),
         iterations=sum(1 for r in history if r.iteration > 0),
-        termination="; ".join(terminations),
+        termination=termination,
         n_sightings=data.n_sightings,
         n_used=int(used.sum()),
         n_removed=len(ba.removed),
@@ -499,12 +739,19 @@ def summarize(
         n_leds_seen=int(led_seen.sum()),
         n_flagged=n_flagged,
         whitened_rms=w_rms,
-        bar_scale=eta,
-        bar_scale_applied=options.bar == "free" and eta is not None,
+        bar_scale=final.scale.eta,
+        bar_scale_applied=bool(final.scale.applied),
         bar_max_m=bar_final.max_m(),
         bar_rms_m=bar_final.rms_m(),
         bar_max_initial_m=bar_initial.max_m(),
         runtime_s=runtime,
+        frame=options.frame,
+        n_gated=gate_out,
+        n_readmitted=ba.n_readmitted,
+        n_recovered=ba.n_recovered,
+        n_passes=len(ba.passes),
+        bar_scale_reason=final.scale.reason,
+        bar_positions=n_positions,
     )
 
 
@@ -515,7 +762,10 @@ def calibrate(
     progress: Progress | None = None,
 ) -> CalibrationResult:
     """Calibrate the ceiling of ``data`` (see module docstring). ``progress(stage, it, cost)``
-    is called after every iteration."""
+    is called after every iteration. Raises ``CalibrationFailed`` (the reason, the costs so
+    far) when the solve cannot go on."""
+    from hiball_graph.calibration.prediction import predict_pose_errors
+
     options = options or CalibrationOptions()
     t_start = time.perf_counter()
     runtime: dict[str, float] = {}
@@ -533,26 +783,28 @@ def calibrate(
 
     bar_initial = _bar_metric(data, data.initial_R, data.initial_t)
     t0 = time.perf_counter()
-    framed = express_in_ceiling_frame(ba, covs, data)
-    scaled = apply_bar_scale(framed, ba, covs, data, options)
+    final = express_in_world_frame(ba, covs, data, options)
     runtime["frame_covariance"] = time.perf_counter() - t0
-    final = scaled.framed
     bar_final = _bar_metric(data, final.R, final.t)
+    evidence = final.scale.evidence
+    if final.scale.eta is not None:
+        evidence = bar_evidence(
+            _bar_metric(data, ba.R, ba.t),
+            final.scale_applied,
+            ba.t,
+            ba.R,
+            covs.info,
+            options.bar_play_m,
+        )
+    t0 = time.perf_counter()
+    prediction = None
+    if options.predict_poses and covs.info is not None:
+        prediction = predict_pose_errors(data, options, ba, covs, final)
+    runtime["prediction"] = time.perf_counter() - t0
     runtime["total"] = time.perf_counter() - t_start
 
-    eta = scaled.bar_before.scale_factor()
     summary = summarize(
-        data,
-        options,
-        ba,
-        residuals,
-        final,
-        led_seen,
-        len(flags),
-        bar_initial,
-        bar_final,
-        eta,
-        runtime,
+        data, options, ba, residuals, final, led_seen, len(flags), bar_initial, bar_final, runtime
     )
     return CalibrationResult(
         options=options,
@@ -573,9 +825,13 @@ def calibrate(
         bar_final=bar_final,
         frame_R=final.frame_R,
         frame_o=final.frame_o,
-        scale=scaled.scale,
-        scale_sigma=scaled.scale_sigma,
+        scale=final.scale_applied,
+        scale_sigma=final.scale.sigma if final.scale.applied else None,
         frame_cov=final.frame_cov,
         residuals_all=ba.residuals,
         depth=ba.depth,
+        led_n_poses=poses_per_led(data, ba.used),
+        scale_parts=dict(final.scale.var_parts),
+        bar_evidence=evidence,
+        prediction=prediction,
     )

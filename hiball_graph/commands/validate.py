@@ -42,8 +42,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--led-sigma",
         default="auto",
         metavar="CSV|auto|none",
-        help="weight each sighting by its LED's uncertainty from this map CSV's sx, sy, sz "
-        "(the shape sigma); auto: ceiling_shape_sigma.csv beside --ceiling if present",
+        help="weight each sighting by its LED's shape uncertainty: a covariance sidecar "
+        "(ceiling_covariance.csv: full 3 x 3, with campaign pose counts) or a map CSV's sx, sy, "
+        "sz; auto: ceiling_covariance.csv beside --ceiling, else ceiling_shape_sigma.csv, if "
+        "present",
+    )
+    parser.add_argument(
+        "--min-led-poses",
+        type=int,
+        default=3,
+        help="leave out LEDs that fewer campaign poses saw (needs the pose counts of "
+        "ceiling_covariance.csv; 0: keep every LED)",
     )
     parser.add_argument(
         "--reject-k",
@@ -57,7 +66,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from hiball_graph import plausibility as pl
     from hiball_graph.dataset import load_dataset, resolve_dataset, truth_dataset
-    from hiball_graph.inputs import head_for, read_map, read_map_sigma
+    from hiball_graph.inputs import head_for, read_map, read_map_uncertainty
     from hiball_graph.output import prepare_output, writing
     from hiball_graph.validation_report import validate_map
 
@@ -65,14 +74,20 @@ def run(args: argparse.Namespace) -> int:
     say = progress_printer(args)
     if args.reject_k is not None and not args.reject_k > 0:
         raise ValueError(f"--reject-k {args.reject_k}: a rejection threshold is > 0 (sigma)")
+    if args.min_led_poses < 0:
+        raise ValueError(f"--min-led-poses {args.min_led_poses}: a count is >= 0")
     meas_dir, truth_dir = resolve_dataset(args.dataset, args.truth)
-    sigma_csv = {"auto": Path(args.ceiling).with_name("ceiling_shape_sigma.csv"), "none": None}
+    beside = Path(args.ceiling).with_name
+    sigma_csv = {
+        "auto": [beside("ceiling_shape_sigma.csv"), beside("ceiling_covariance.csv")],
+        "none": [],
+    }
     inputs = [
         meas_dir,
         truth_dir,
         args.ceiling,
         args.head,
-        sigma_csv.get(args.led_sigma, args.led_sigma),
+        *sigma_csv.get(args.led_sigma, [args.led_sigma]),
     ]
     target = None
     if args.out:
@@ -80,7 +95,9 @@ def run(args: argparse.Namespace) -> int:
     ds = load_dataset(meas_dir, expected_kind=("campaign", "validation"))
     model, head_source = head_for(args.head, ds)
     map_ids, map_xyz, _ = read_map(args.ceiling)
-    map_sigma, sigma_source = read_map_sigma(args.led_sigma, args.ceiling, map_ids)
+    map_cov, map_sigma, n_poses, sigma_source = read_map_uncertainty(
+        args.led_sigma, args.ceiling, map_ids
+    )
     warnings = print_warnings("validate", pl.refuse_or_warnings(_input_findings(ds, meas_dir)))
     truth = truth_dataset(truth_dir, ds)
     names = {
@@ -90,7 +107,19 @@ def run(args: argparse.Namespace) -> int:
         "truth": str(truth_dir),
     }
     result = validate_map(
-        ds, model, map_ids, map_xyz, map_sigma, truth, args.reject_k, names, warnings, say
+        ds,
+        model,
+        map_ids,
+        map_xyz,
+        map_sigma,
+        truth,
+        args.reject_k,
+        names,
+        warnings,
+        say,
+        map_cov=map_cov,
+        led_n_poses=n_poses,
+        min_led_poses=args.min_led_poses,
     )
     lines = list(result.lines)
     report = result.report

@@ -26,9 +26,11 @@ from __future__ import annotations
 from hiball_graph.dataset.maps import (
     main,
     parse_ceiling_csv,
+    read_ceiling_covariance_csv,
     read_ceiling_csv,
     resolve_dataset,
     schema_markdown,
+    write_ceiling_covariance_csv,
     write_ceiling_csv,
 )
 from hiball_graph.dataset.reader import (
@@ -74,6 +76,7 @@ __all__ = [
     "load_dataset",
     "main",
     "parse_ceiling_csv",
+    "read_ceiling_covariance_csv",
     "read_ceiling_csv",
     "resolve_dataset",
     "schema_markdown",
@@ -81,5 +84,6 @@ __all__ = [
     "truth_dataset",
     "truth_poses",
     "validate_dataset",
+    "write_ceiling_covariance_csv",
     "write_ceiling_csv",
 ]

@@ -27,6 +27,7 @@ from hiball_graph.dataset.schemas import (
     KINDS,
     MANIFEST_NAME,
     SCHEMAS,
+    STANDALONE_TABLES,
     _fail,
 )
 from hiball_graph.dataset.tables import (
@@ -164,9 +165,9 @@ def _check_manifest(m: Any, text: str | None, display: str, *, complete: bool = 
 
     tables: dict[str, tuple[str, int, str]] = {}
     for name, entry in m["tables"].items():
-        if name not in SCHEMAS or name == "ceiling_map":
+        if name not in SCHEMAS or name in STANDALONE_TABLES:
             fail(
-                f"unknown table (known: {', '.join(n for n in SCHEMAS if n != 'ceiling_map')})",
+                f"unknown table (known: {', '.join(n for n in SCHEMAS if n not in STANDALONE_TABLES)})",
                 "tables",
                 name,
             )

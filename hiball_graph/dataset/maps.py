@@ -83,6 +83,54 @@ def write_ceiling_csv(
     atomic_write_bytes(path, data)
 
 
+_COV_PAIRS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+_COV_NAMES = ("xx", "xy", "xz", "yy", "yz", "zz")
+
+
+def _sym(cols: dict, prefix: str) -> np.ndarray:
+    out = np.empty((len(cols["led_id"]), 3, 3))
+    for (a, b), name in zip(_COV_PAIRS, _COV_NAMES):
+        out[:, a, b] = out[:, b, a] = cols[f"{prefix}_{name}"]
+    return out
+
+
+def read_ceiling_covariance_csv(
+    path: str | os.PathLike[str],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Read a map's covariance sidecar (schema ``ceiling_covariance``): (ids (N,), n_poses (N,),
+    shape covariance (N, 3, 3) m², world-frame covariance (N, 3, 3) m²), in file order. A
+    matrix that is not positive definite is refused with its line and field."""
+    p = Path(path)
+    display = str(p)
+    cols = _parse_table(
+        SCHEMAS["ceiling_covariance"],
+        _split_lines(_read(p, "ceiling covariance"), display),
+        display,
+    )
+    shape, world = _sym(cols, "shape"), _sym(cols, "world")
+    for name, m in (("shape", shape), ("world", world)):
+        ok = np.array([np.all(np.linalg.eigvalsh(x) > 0) for x in m], dtype=bool)
+        if not ok.all():
+            i = _first(~ok)
+            _fail(display, "the covariance is not positive definite", i + 2, f"{name}_xx")
+    return cols["led_id"].copy(), cols["n_poses"].copy(), shape, world
+
+
+def write_ceiling_covariance_csv(
+    path: str | os.PathLike[str], ids: Any, n_poses: Any, shape_cov: Any, world_cov: Any
+) -> None:
+    """Write a map's covariance sidecar atomically (format of ``read_ceiling_covariance_csv``)."""
+    ids = np.asarray(ids)
+    columns: dict[str, Any] = {"led_id": ids, "n_poses": np.asarray(n_poses, dtype=np.int64)}
+    for prefix, cov in (("shape", np.asarray(shape_cov)), ("world", np.asarray(world_cov))):
+        if cov.shape != (len(ids), 3, 3):
+            _fail(str(path), f"{prefix} covariance {cov.shape}: expected ({len(ids)}, 3, 3)")
+        for (a, b), name in zip(_COV_PAIRS, _COV_NAMES):
+            columns[f"{prefix}_{name}"] = cov[:, a, b]
+    data, _ = _format_table(SCHEMAS["ceiling_covariance"], columns, str(path))
+    atomic_write_bytes(path, data)
+
+
 # --------------------------------------------------------------------------------------------
 # Documentation and command line
 

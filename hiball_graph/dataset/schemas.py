@@ -27,8 +27,8 @@ CANONICAL_UNITS: dict[str, str] = {
 DEFAULT_UNITS: dict[str, str] = {**CANONICAL_UNITS, "current": "ADC counts (0..65535)"}
 DEFAULT_FRAMES: dict[str, str] = {
     "world": (
-        "W, the ceiling frame (docs/system.md: frames): origin at LED 0 of the chain, x along the first row, "
-        "y along the first column, z = x cross y (up by default)"
+        "W, the ceiling's world frame (docs/system.md: frames): the rigid motion that best fits the "
+        "installed LEDs onto the nominal map, every LED alike; z up by default"
     ),
     "head": (
         "H (docs/system.md: frames): origin at the centre of the dodecahedron, z along lens 0's axis, "
@@ -455,8 +455,34 @@ SCHEMAS: dict[str, TableSchema] = {
             ),
             optional_groups=(("sx", "sy", "sz"),),
         ),
+        TableSchema(
+            "ceiling_covariance",
+            "Standalone sidecar of a calibrated map (`ceiling_covariance.csv`, written by "
+            "`hiball calibrate` beside `ceiling.csv`), read by `read_ceiling_covariance_csv`; not "
+            "a dataset table. Per LED: how many campaign poses saw it and its full 3 x 3 "
+            "covariance, of the map's shape (after the best rigid fit: what `hiball validate` "
+            "weights sightings by) and in the world frame (what `ceiling.csv`'s sigmas come "
+            "from). Each matrix must be positive definite.",
+            (
+                _c(
+                    "led_id", "int", "-", "LED address (chain position), unique", min=0, unique=True
+                ),
+                _c("n_poses", "int", "-", "distinct campaign poses with a used sighting", min=0),
+                *(
+                    _c(f"shape_{ab}", "float", "m²", f"shape covariance, {ab}")
+                    for ab in ("xx", "xy", "xz", "yy", "yz", "zz")
+                ),
+                *(
+                    _c(f"world_{ab}", "float", "m²", f"world-frame covariance, {ab}")
+                    for ab in ("xx", "xy", "xz", "yy", "yz", "zz")
+                ),
+            ),
+        ),
     )
 }
+
+STANDALONE_TABLES = ("ceiling_map", "ceiling_covariance")
+"""Schemas of files that are not dataset tables."""
 
 KINDS: dict[str, KindRule] = {
     "campaign": KindRule(

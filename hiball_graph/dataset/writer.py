@@ -32,6 +32,7 @@ from hiball_graph.dataset.schemas import (
     KINDS,
     MANIFEST_NAME,
     SCHEMAS,
+    STANDALONE_TABLES,
     DatasetError,
     _fail,
 )
@@ -210,7 +211,7 @@ class DatasetWriter:
         """Add table ``name`` from ``{column: 1-D array}`` (every schema column, any order)."""
         self._check_open()
         display = str(self.path / f"{name}.csv")
-        if name not in SCHEMAS or name == "ceiling_map":
+        if name not in SCHEMAS or name in STANDALONE_TABLES:
             _fail(display, f"unknown table {name!r}")
         allowed = KINDS[self.kind].allowed
         if name not in allowed:
