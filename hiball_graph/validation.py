@@ -131,12 +131,13 @@ class SolvedPoses:
 
 
 def _lookup(map_ids: np.ndarray, map_xyz: np.ndarray, led_id: np.ndarray):
-    """(positions (N, 3) with NaN rows for LEDs absent from the map, found mask (N,))."""
+    """(rows (N, k) of ``map_xyz`` (M, k) with NaN rows for LEDs absent from the map, found
+    mask (N,))."""
     order = np.argsort(map_ids)
     sorted_ids = map_ids[order]
     pos = np.clip(np.searchsorted(sorted_ids, led_id), 0, len(sorted_ids) - 1)
     found = sorted_ids[pos] == led_id
-    xyz = np.full((len(led_id), 3), np.nan)
+    xyz = np.full((len(led_id), np.shape(map_xyz)[1]), np.nan)
     xyz[found] = map_xyz[order[pos[found]]]
     return xyz, found
 

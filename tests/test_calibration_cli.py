@@ -53,7 +53,9 @@ def test_calibrate_command_writes_readable_outputs(campaign, tmp_path):
     np.testing.assert_allclose(xyz[np.argsort(ids)].mean(axis=0), nominal.mean(axis=0), atol=1e-9)
     seen = np.median(sig_s, axis=0)
     assert np.all(seen < 1e-3)  # sub-mm shape sigma
-    cids, n_poses, shape_cov, world_cov = read_ceiling_covariance_csv(out / "ceiling_covariance.csv")
+    cids, n_poses, shape_cov, world_cov = read_ceiling_covariance_csv(
+        out / "ceiling_covariance.csv"
+    )
     np.testing.assert_array_equal(cids, ids)
     np.testing.assert_allclose(np.sqrt(np.einsum("nii->ni", shape_cov)), sig_s, rtol=1e-12)
     assert np.all(np.sqrt(np.einsum("nii->ni", world_cov)) <= sig * (1 + 1e-12))

@@ -16,7 +16,7 @@ def test_refine_map_pulls_a_displaced_led_toward_the_truth_and_logs_every_change
     sim = simulate_trajectory(TrajectoryOptions(duration_s=3.0, seed=31))
     s = sim.stream
     ids, counts = np.unique(s.led_id, return_counts=True)
-    j = int(ids[np.argmax(counts)])  # the most sighted LED (48 sightings)
+    j = int(ids[np.argmax(counts)])  # the most sighted LED (53 sightings)
     pos, sig = sim.calibrated_map.copy(), sim.calibrated_sigma.copy()
     pos[j] += np.array([0.002, 0.0, 0.0])
     sig[j] = 0.002
@@ -28,8 +28,9 @@ def test_refine_map_pulls_a_displaced_led_toward_the_truth_and_logs_every_change
     assert summ.usable and summ.gtsam_failures == 0 and summ.initializations == 1
     e0 = np.linalg.norm(pos[j] - sim.leds_true[j])
     e1 = np.linalg.norm(tr.leds[j] - sim.leds_true[j])
-    # 2.0 -> ~1.35 mm: the across-ray components are observed, the depth only by the parallax
-    # of a 3 s motion; a bound well clear of no change
+    # 2.0 -> 0.11 mm (the gate allows for the LED's 2 mm prior, so its sightings are used): the
+    # across-ray components are observed, the depth by the parallax of a 3 s motion; a bound
+    # well clear of no change
     assert e1 < 0.8 * e0, (e0, e1)
     mine = [c for c in tr.map_changes if c.led_id == j]
     assert len(mine) >= 2 and all(c.n_sightings > 0 for c in mine)

@@ -41,7 +41,7 @@ from hiball_graph.visibility import visible_sightings_batch
 
 __all__ = ["PosePrediction", "map_error_draws", "predict_pose_errors", "working_volume_poses"]
 
-READING_SIGMA = 1.5e-4  # averaged reading at 1.5 m (docs/system.md: the LEPD measurement)
+READING_SIGMA = 1.5e-4  # averaged reading at 1.5 m (docs/system.md: LEPD)
 PREDICT_SEED = 20100  # fixed: the same synthetic poses for every calibration
 CHUNK = 16  # draws per vectorized block
 

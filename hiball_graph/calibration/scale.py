@@ -23,7 +23,9 @@ lengths or the poses are wrong) and the bar's distances after scaling leave an u
 τ of at most ``BAR_EXCESS_LIMIT`` (half the 0.5 mm requirement): τ is what must be added (in
 quadrature) to every distance's predicted sigma for the errors to fit it, beyond three standard
 deviations of chi-square's own sampling noise (``unexplained_rms``).
-Otherwise the map keeps the solver's scale and the calibration is not usable.
+Otherwise the map keeps the solver's scale and the calibration is not usable. Without
+covariances (``covariance="none"``) the distances cannot be judged (no predicted variance): only
+the first test applies.
 """
 
 from __future__ import annotations
@@ -193,7 +195,7 @@ def decide_scale(
     problems = []
     if abs(eta - 1) > SCALE_LIMIT:
         problems.append(f"scale factor {eta:.6g} is more than {100 * SCALE_LIMIT:g} % from 1")
-    if ev.excess_rms_m > BAR_EXCESS_LIMIT:
+    if info is not None and ev.excess_rms_m > BAR_EXCESS_LIMIT:  # needs the poses' covariance
         problems.append(
             f"the bar's distances leave {1e3 * ev.excess_rms_m:.3f} mm RMS unexplained after "
             f"scaling (> {1e3 * BAR_EXCESS_LIMIT:g} mm)"

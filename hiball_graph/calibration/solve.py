@@ -117,7 +117,9 @@ __all__ = [
 WHITENED_RMS_LIMIT = 2.0  # above: the model or the sigmas do not fit the data (not usable)
 REJECTED_FRACTION_LIMIT = 0.05  # more sightings left out: not usable
 MIN_BAR_POSITIONS = 2  # fewer bar positions with a complete pair: the scale is unverified
-KERNEL_RESCALE_SPREAD = 1.25  # robust spread of the whitened residuals above which the kernel widens
+KERNEL_RESCALE_SPREAD = (
+    1.25  # robust spread of the whitened residuals above which the kernel widens
+)
 MAX_KERNEL_RESCALES = 2
 
 
@@ -135,9 +137,7 @@ def build_graph(
     ``options.robust_threshold`` times ``kernel_scale``."""
     robust = options.robust if robust is None else robust
     seen = np.unique(data.led_id[used])
-    g = G.sighting_factors(
-        data, cameras, used, robust, options.robust_threshold * kernel_scale
-    )
+    g = G.sighting_factors(data, cameras, used, robust, options.robust_threshold * kernel_scale)
     g.push_back(G.led_prior_factors(data, seen, options.led_prior_sigma_m))
     g.push_back(
         G.pose_prior_factors(

@@ -100,7 +100,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--validate",
         metavar="DATASET",
-        help="held-out campaign or validation dataset solved on the new map for the grade",
+        help="held-out campaign or validation dataset solved on the new map for the grade "
+        "(default: none)",
     )
     p.add_argument(
         "--force",

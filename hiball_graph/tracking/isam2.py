@@ -27,7 +27,9 @@ measured, relinearization changes the errors in the 4th digit at most and triple
 latency (the periodic relinearization pass re-eliminates the whole window).
 
 Gating and lost track: each sighting's innovation against the prediction from the latest state,
-with S = H C(tau) H^T + sigma^2 I, C(tau) = Sigma_XX + tau (Sigma_XV + Sigma_VX) + tau^2 Sigma_VV
+with S = H C(tau) H^T + sigma^2 I (+ H_L Sigma_L H_L^T, the LED's own covariance, with
+``refine_map``: an LED held as a variable may sit as far off as its prior says),
+C(tau) = Sigma_XX + tau (Sigma_XV + Sigma_VX) + tau^2 Sigma_VV
 + |tau|^3/3 diag(q) from the latest state's joint pose-twist marginal
 (``jointMarginalCovariance``, refreshed at every state for ``settle_states`` after a (re)start,
 then every ``covariance_every``), is chi-square gated (``gate_chi2``, 13.8 = 99.9 % for 2 dof).
@@ -366,7 +368,11 @@ class Isam2Tracker:
         C = self._g_C0
         if tau:
             C = C + tau * self._g_C1 + (tau * tau) * self._g_C2 + (abs(tau) ** 3 / 3) * self._q_gate
-        (s00, s01), (_, s11) = (H @ C @ H.T).tolist()
+        S = H @ C @ H.T
+        if self.refinement is not None:  # the LED is a variable: its own uncertainty too
+            Hp = H[:, :3]  # d uv / d LED = -Hp
+            S = S + Hp @ self.refinement.cov[s.led_id] @ Hp.T
+        (s00, s01), (_, s11) = S.tolist()
         r2 = s.sigma * s.sigma
         s00 += r2
         s11 += r2
