@@ -10,8 +10,8 @@ import pytest
 
 from hiball_graph.calibration.problem import campaign_from_dataset
 from hiball_graph.calibration.solve import CalibrationOptions, calibrate
-from hiball_graph.cli import main
 from hiball_graph.ceiling import CeilingLayout, nominal_map
+from hiball_graph.cli import main
 from hiball_graph.dataset import load_dataset, read_ceiling_covariance_csv, read_ceiling_csv
 from hiball_graph.head import N_VIEWS, CorrectionTable, load_head
 
