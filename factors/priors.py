@@ -21,12 +21,18 @@ from hiball_graph.ceiling import INSTALL_TOLERANCE_M
 LED_PRIOR_SIGMA_M = INSTALL_TOLERANCE_M / 3.0
 
 
-def led_prior(key: int, nominal: np.ndarray, sigma_m: float) -> gtsam.PriorFactorPoint3:
-    """Isotropic prior (sigma_m, m) on an LED at its nominal position (3,) in W."""
+def led_prior(
+    key: int, nominal: np.ndarray, sigma_m: float | np.ndarray
+) -> gtsam.PriorFactorPoint3:
+    """Prior on an LED at its nominal position (3,) in W: isotropic (``sigma_m`` a number, m)
+    or per axis (``sigma_m`` (3,), m, diagonal)."""
     p = np.asarray(nominal, dtype=float).reshape(3)
-    return gtsam.PriorFactorPoint3(
-        key, gtsam.Point3(*p), gtsam.noiseModel.Isotropic.Sigma(3, float(sigma_m))
-    )
+    sig = np.asarray(sigma_m, dtype=float)
+    if sig.ndim == 0:
+        noise = gtsam.noiseModel.Isotropic.Sigma(3, float(sig))
+    else:
+        noise = gtsam.noiseModel.Diagonal.Sigmas(sig.reshape(3))
+    return gtsam.PriorFactorPoint3(key, gtsam.Point3(*p), noise)
 
 
 def pose_prior(

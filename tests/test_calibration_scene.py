@@ -44,8 +44,10 @@ def make_scene(
     pose_error: tuple[float, float] = (0.003, 0.002),
     outliers: int = 0,
     noise: bool = True,
+    strip_offset: tuple[int, tuple[float, float, float]] | None = None,
 ) -> Scene:
-    """A campaign on a small ceiling. ``placements``: (x, y, yaw) of each bar (station 0)."""
+    """A campaign on a small ceiling. ``placements``: (x, y, yaw) of each bar (station 0).
+    ``strip_offset`` (strip, (dx, dy, dz) m): that strip installed off its nominal place."""
     rng_truth, rng_noise, rng_pose, rng_out = (
         np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(4)
     )
@@ -55,6 +57,9 @@ def make_scene(
     # world frame (its own rigid fit onto the nominal map, as the simulator's truth) at the end
     true_leds_nominal_frame = nominal + rng_truth.normal(scale=install_error_m, size=nominal.shape)
     true_leds = true_leds_nominal_frame
+    if strip_offset is not None:
+        strip, offset = strip_offset
+        true_leds[layout.strip_of(np.arange(layout.n_leds)) == strip] += np.asarray(offset)
     ex, ey = layout.extent_m()
     if placements is None:  # a 3 x 3 grid of bar positions, each with its own yaw
         grid = [(x, y) for x in (0.15, 0.5, 0.85) for y in (0.15, 0.5, 0.85)]

@@ -20,7 +20,7 @@ too. Units SI.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import numpy as np
@@ -65,7 +65,6 @@ class WorldOptions:
     head: str = "exact"  # "exact" or "wrong" (true head machined, user has the design model)
     n_validation: int = 1000
     validation_depth_m: float = 1.5
-    extra: dict = field(default_factory=dict)
 
     def with_(self, **kw) -> WorldOptions:
         return replace(self, **kw)

@@ -10,8 +10,9 @@ Two comparisons, each against its matching covariance:
   is apples to apples; error = estimate - truth, against ``led_cov`` (which includes the frame
   definition's own uncertainty; with the thesis frame, set by a few LEDs, these errors are
   strongly correlated: one draw).
-- shape: after the best rigid fit of the estimate on the truth over the seen LEDs (unweighted
-  least squares, no scale), against ``led_cov_shape`` (same fit, propagated).
+- shape: after the best rigid fit of the estimate on the truth over the LEDs that define the
+  shape (``CalibrationResult.shape_members``, ``solve.shape_members``: the well-determined
+  seen LEDs; unweighted least squares, no scale), against ``led_cov_shape`` (same fit, propagated).
 Fractions "inside 3 sigma": per axis |e| < 3 sigma (Gaussian: 99.73 %), on all three axes at
 once (99.2 %), and Mahalanobis eᵀΣ⁻¹e < 14.16 (chi-square 3 dof, 99.73 %).
 """
@@ -119,7 +120,10 @@ def compare_to_truth(result: CalibrationResult, data: CampaignData, truth: dict)
             "nominal_rms_mm": float(1e3 * np.sqrt(np.mean(nominal_err[seen] ** 2))),
             **consistency(err[seen], result.led_cov[seen]),
         }
-        R, t = rigid_fit(result.leds[seen], true[seen])
+        members = seen.copy()
+        if result.shape_members is not None:
+            members = seen & result.shape_members
+        R, t = rigid_fit(result.leds[members], true[members])
         aligned = result.leds @ R.T + t - true
         ea = np.linalg.norm(aligned[seen], axis=1)
         shape = {

@@ -157,27 +157,36 @@ def frame_relative_covariance(
     cov: np.ndarray,
     info: LedInformation,
     scale: tuple[float, np.ndarray, float] | None = None,
+    members: np.ndarray | None = None,
 ) -> np.ndarray:
     """(6, 6) covariance of the ceiling frame's own definition relative to the map's shape:
     the rigid motion m = [τ (m), ω (rad)], on the ceiling axes and about LED 0, that separates
     the ceiling-frame errors from the rigid-fit (shape) errors, ε_j = Rcᵀ a_j + τ + ω × p_c,j
-    (ε: ceiling frame, a: after the rigid fit over the seen LEDs, ``aligned_covariance``). τ is minus LED
-    0's shape error; ω is how well the first row and column fix the axes. This is what makes the
-    ceiling.csv sigmas exceed the shape sigmas (|ω| times the distance from LED 0).
+    (ε: ceiling frame, a: after the rigid fit over the LEDs ``members`` (bool (n,), default the
+    seen ones), ``aligned_covariance``). τ is minus LED 0's shape error; ω is how well the first
+    row and column fix the axes. This is what makes the ceiling.csv sigmas exceed the shape
+    sigmas (|ω| times the distance from LED 0).
 
     With h = A e that fit (``rigid_fit_operator``) and f = [δo, δφ] = F e the frame
     (module docstring): ω = Rcᵀ h_ω - δφ, τ = Rcᵀ h_t + [p̄_c]× Rcᵀ h_ω - Rcᵀ δo (p̄ the
-    centroid of the seen LEDs). ``scale`` (eta, Cov(LED, eta) (m, 3) on ``info.seen``,
+    centroid of the fit's LEDs). ``scale`` (eta, Cov(LED, eta) (m, 3) on ``info.seen``,
     Var(eta)): the map is then scaled by eta about LED 0, m' = eta m + μ δeta, where μ = M (p - o)
     is the rigid part of that scaling as the fit and the frame see it.
     """
     Rc, o = ceiling_frame(leds, layout)
     seen = info.seen
     m = len(seen)
-    p = leds[seen] - leds[seen].mean(axis=0)
-    pbar_c = (leds[seen].mean(axis=0) - o) @ Rc
+    fit = np.ones(m, dtype=bool) if members is None else np.asarray(members, bool)[seen]
+    centroid = leds[seen][fit].mean(axis=0)
+    p = leds[seen] - centroid
+    pbar_c = (centroid - o) @ Rc
     B = np.concatenate([np.broadcast_to(np.eye(3), (m, 3, 3)), -skew(p)], axis=2)
-    A = np.linalg.solve(np.einsum("nki,nkj->ij", B, B), B.reshape(3 * m, 6).T)  # (6, 3m)
+    Bf = B[fit]
+    A = np.zeros((6, m, 3))
+    A[:, fit] = np.linalg.solve(np.einsum("nki,nkj->ij", Bf, Bf), Bf.reshape(-1, 6).T).reshape(
+        6, -1, 3
+    )
+    A = A.reshape(6, 3 * m)
     Mh = np.zeros((6, 6))
     Mh[:3, :3] = Rc.T
     Mh[:3, 3:] = skew(pbar_c) @ Rc.T

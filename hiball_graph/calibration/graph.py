@@ -55,11 +55,14 @@ def sighting_factors(
 def led_prior_factors(
     data: CampaignData, led_ids: np.ndarray, sigma_m: float | np.ndarray
 ) -> gtsam.NonlinearFactorGraph:
-    """A prior at the nominal position on each LED of ``led_ids`` (sigma scalar or per LED)."""
+    """A prior at the nominal position on each LED of ``led_ids``: ``sigma_m`` (m) a number
+    (isotropic, the same for all) or per axis (3,) (the same for all)."""
     graph = gtsam.NonlinearFactorGraph()
-    sig = np.broadcast_to(np.asarray(sigma_m, dtype=float), (len(led_ids),))
-    for j, s in zip(led_ids, sig):
-        graph.add(led_prior(L(int(j)), data.nominal_leds[int(j)], float(s)))
+    sig = np.asarray(sigma_m, dtype=float)
+    if sig.ndim == 0 or np.all(sig == sig.reshape(-1)[0]):
+        sig = float(sig.reshape(-1)[0])
+    for j in led_ids:
+        graph.add(led_prior(L(int(j)), data.nominal_leds[int(j)], sig))
     return graph
 
 

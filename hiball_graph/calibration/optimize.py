@@ -64,7 +64,9 @@ class PassResult:
         return self.termination.startswith("converged")
 
 
-def make_optimizer(graph, values, options: CalibrationOptions, relative_tolerance: float):
+def make_optimizer(
+    graph, values, options: CalibrationOptions, relative_tolerance: float, max_iterations: int
+):
     """GTSAM's Dog-Leg (Δ0 = ``delta_initial``) or Levenberg-Marquardt optimizer."""
     if options.optimizer == "dogleg":
         params = gtsam.DoglegParams()
@@ -73,7 +75,7 @@ def make_optimizer(graph, values, options: CalibrationOptions, relative_toleranc
         params = gtsam.LevenbergMarquardtParams()
     params.setRelativeErrorTol(relative_tolerance)
     params.setAbsoluteErrorTol(options.absolute_tolerance)
-    params.setMaxIterations(options.max_iterations)
+    params.setMaxIterations(max_iterations)
     if options.optimizer == "dogleg":
         return gtsam.DoglegOptimizer(graph, values, params)
     return gtsam.LevenbergMarquardtOptimizer(graph, values, params)
@@ -100,11 +102,14 @@ def iterate(
     t0: float,
     progress: Progress | None,
     relative_tolerance: float | None = None,
+    max_iterations: int | None = None,
 ) -> PassResult:
     """Run the optimizer one iteration at a time (elapsed times from ``t0``) until the cost's
-    relative decrease is below ``relative_tolerance`` (default ``options.relative_tolerance``).
-    Raises ``Indeterminate`` or ``CalibrationFailed`` (module docstring)."""
+    relative decrease is below ``relative_tolerance`` (default ``options.relative_tolerance``),
+    at most ``max_iterations`` (default ``options.max_iterations``) times. Raises
+    ``Indeterminate`` or ``CalibrationFailed`` (module docstring)."""
     rel_tol = options.relative_tolerance if relative_tolerance is None else relative_tolerance
+    max_it = options.max_iterations if max_iterations is None else max_iterations
     err = graph.error(values)
     records = [IterationRecord(solve_pass, 0, err, time.perf_counter() - t0)]
     if not math.isfinite(err):
@@ -112,13 +117,13 @@ def iterate(
             f"non-finite cost ({err}) at the start of solve pass {solve_pass}", tuple(records)
         )
     try:
-        opt = make_optimizer(graph, values, options, rel_tol)
+        opt = make_optimizer(graph, values, options, rel_tol, max_it)
     except RuntimeError as exc:
         raise _solver_error(exc, values, records) from None
     if progress:
         progress(f"solve {solve_pass}", 0, err)
-    termination = f"maximum iterations ({options.max_iterations})"
-    for it in range(1, options.max_iterations + 1):
+    termination = f"maximum iterations ({max_it})"
+    for it in range(1, max_it + 1):
         try:
             opt.iterate()
         except RuntimeError as exc:  # the optimizer still holds the last accepted values

@@ -56,6 +56,7 @@ class CalibrationOptions:
     predict_poses: int = 200  # synthetic validation poses of the predicted pose error (0: none)
     predict_draws: int = 200  # draws of the map's error for it
     led_prior_sigma_m: float = LED_PRIOR_SIGMA_M  # 12.7 mm taken as 3 sigma
+    led_prior_from_data: bool = True  # widen it to the installation scatter the data show
     pose_prior_sigma_rot_rad: float = math.radians(2.0)
     pose_prior_sigma_trans_m: float = 0.02
     bar_sigma_rot_rad: float = 1e-6  # constrained bar: 1e-6 makes eq. 4.26 a hard constraint
@@ -64,6 +65,7 @@ class CalibrationOptions:
     max_iterations: int = 100
     relative_tolerance: float = 1e-8
     robust_relative_tolerance: float = 1e-4  # the robust first pass only has to find outliers
+    robust_max_iterations: int = 30  # ... and need not run long when the model does not fit
     absolute_tolerance: float = 1e-9
     delta_initial: float = 1.0  # Dog-Leg initial trust region (thesis: 1)
     covariance: str = "schur"  # "schur", "gtsam" or "none"
@@ -102,6 +104,8 @@ class CalibrationOptions:
             raise ValueError("CalibrationOptions.reject_sigma must be >= 0 (0: no rejection)")
         if self.max_iterations < 1:
             raise ValueError("CalibrationOptions.max_iterations must be >= 1")
+        if self.robust_max_iterations < 1:
+            raise ValueError("CalibrationOptions.robust_max_iterations must be >= 1")
         if self.max_passes < 1:
             raise ValueError("CalibrationOptions.max_passes must be >= 1")
         if self.gate_sigma is not None and self.gate_sigma < 0:
@@ -169,6 +173,8 @@ class CalibrationSummary:
     n_passes: int = 0
     bar_scale_reason: str = ""  # why the scale was (not) applied
     bar_positions: int = 0  # bar positions with at least one complete station pair
+    led_prior_sigma_m: tuple[float, float, float] | None = None  # per axis, as used at the end
+    led_prior_widened: bool = False  # widened to the installation scatter of the data
 
 
 @dataclass(frozen=True)
@@ -179,7 +185,7 @@ class CalibrationResult:
     summary: CalibrationSummary
     leds: np.ndarray  # (n, 3) m
     led_cov: np.ndarray  # (n, 3, 3) m², in the ceiling frame (its definition's uncertainty in)
-    led_cov_shape: np.ndarray  # (n, 3, 3) m², relative to the best rigid fit (NaN: not seen)
+    led_cov_shape: np.ndarray  # (n, 3, 3) m², after the best rigid fit (solve.shape_members)
     led_seen: np.ndarray  # (n,) bool: had at least one used sighting
     led_flags: dict[int, str]  # LED id -> why it is flagged
     R: np.ndarray  # (P, 3, 3) world_from_head
@@ -205,6 +211,7 @@ class CalibrationResult:
     scale_parts: dict[str, float] = field(default_factory=dict)  # Var(eta) by source
     bar_evidence: object | None = None  # scale.BarEvidence after the final scale
     prediction: object | None = None  # prediction.PosePrediction (None: not computed)
+    shape_members: np.ndarray | None = None  # (n,) bool, the LEDs whose rigid fit is the shape
 
     @property
     def led_sigma_shape(self) -> np.ndarray:

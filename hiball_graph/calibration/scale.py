@@ -10,12 +10,19 @@ has three parts:
 - the bar's translation play: each placement puts the head within ``play`` (peak to peak, per
   axis, taken as uniform: variance play²/12 per axis) of where the station is; independent per
   pose, so Var = Σ_i |∂eta/∂t_i|² play²/12;
-- what the bar's own distances show beyond that model: with v_k the predicted variance of the
-  k-th distance (poses + play), χ²/dof = Σ (eta d_k - L_k)² / v_k / (K - 1); when it exceeds 1
-  the whole variance is multiplied by it (Birge ratio), and when an *affine* scale (eta along the
-  bar's direction φ: 1 + a cos 2φ + b sin 2φ) fits the relative errors significantly better than
-  the isotropic one, the anisotropy a² + b² (less its own noise) is added: an isotropic eta
-  cannot be right along every direction by more than that.
+- what the bar's own distances show beyond that model:
+  - the bar's own lengths: a station a little off its nominal place makes every distance to it
+    wrong by the same amount at every placement, so the errors' mean per station pair shows the
+    stations' errors; under a random model of them (each station off by N(0, σ²), σ estimated
+    from those means) their effect on eta, which no averaging over placements removes, is
+    added (``_station_lengths``);
+  - with v_k the predicted variance of the k-th distance (poses + play), χ²/dof of the errors
+    less their station-pair means; when it exceeds 1 the variance above is multiplied by it
+    (Birge ratio);
+  - when an *affine* scale (eta along the bar's direction φ: 1 + a cos 2φ + b sin 2φ) fits the
+    relative errors significantly better than the isotropic one, the anisotropy a² + b² (less
+    its own noise) is added: an isotropic eta cannot be right along every direction by more
+    than that.
 
 The scale is applied only when it is plausible: |eta - 1| <= ``SCALE_LIMIT`` (the nominal map and
 the head's focal lengths fix the scale to far better than 1 %: beyond, the head model, the bar
@@ -48,8 +55,9 @@ BAR_EXCESS_LIMIT = 0.25e-3  # m, unexplained bar RMS above this: the bar's fit i
 class BarEvidence:
     """What the bar's distances say, after a scale ``eta``: errors e_k = eta d_k - L_k (K,) m,
     their predicted variance v_k (K,) m² (poses + play), chi²/dof, the unexplained RMS
-    (m, play and pose noise removed in quadrature), the affine anisotropy (relative) and the
-    number of bar positions with a complete pair."""
+    (m, play and pose noise removed in quadrature), the affine anisotropy (relative), the
+    number of bar positions with a complete pair, and the bar's own station errors (their
+    estimated sigma, m, and the variance of eta they cause) (``bar_evidence``)."""
 
     errors_m: np.ndarray
     predicted_var_m2: np.ndarray
@@ -58,6 +66,8 @@ class BarEvidence:
     anisotropy: float
     anisotropy_sigma: float
     n_positions: int
+    station_sigma_m: float = 0.0  # the bar's stations off their nominal places (estimated)
+    station_var_eta: float = 0.0  # what that does to eta (relative²)
 
     @property
     def rms_m(self) -> float:
@@ -74,6 +84,7 @@ class BarEvidence:
             "anisotropy": self.anisotropy,
             "anisotropy_sigma": self.anisotropy_sigma,
             "n_positions": self.n_positions,
+            "station_sigma_mm": 1e3 * self.station_sigma_m,
         }
 
 
@@ -136,35 +147,92 @@ def unexplained_rms(e: np.ndarray, v: np.ndarray, k_eff: int) -> float:
     return math.sqrt(hi)
 
 
+def _station_lengths(metric: BarMetric, e: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """The bar's own length errors, seen in the distances' errors e (K,) m (module docstring):
+    (the systematic error of each station pair, (K,) m, the stations' estimated error
+    variance σ² m² and the variance it gives eta, relative²). A station s sits δ_s off its
+    nominal place, δ_s ~ N(0, σ²): pair (a, b) is off by δ_b - δ_a at every placement. After
+    eta (Σ e_k / L_k = 0) the pair means are m = M δ + noise, M = D - L gᵀ (D the difference
+    operator, g = Σ_pairs n D / L / N), and eta is biased by gᵀ δ: σ² from E|m|² =
+    σ² tr(MᵀM) + Σ se², Var = σ² |g|². A bar whose errors are proportional to the station
+    positions (a long bar) is a scale error nothing shows; the random model infers its size
+    from the rest."""
+    pairs = list(zip(metric.station_a.tolist(), metric.station_b.tolist()))
+    types = sorted(set(pairs))
+    stations = sorted({s for ab in types for s in ab})
+    T, S = len(types), len(stations)
+    idx = np.array([types.index(ab) for ab in pairs])
+    n = np.bincount(idx, minlength=T).astype(float)
+    m = np.bincount(idx, weights=e, minlength=T) / n
+    resid = e - m[idx]
+    se2 = np.bincount(idx, weights=resid**2, minlength=T) / np.maximum(n * (n - 1), 1)
+    L = np.array([metric.known_m[idx == k][0] for k in range(T)])
+    D = np.zeros((T, S))
+    for k, (a, b) in enumerate(types):
+        D[k, stations.index(b)] += 1.0
+        D[k, stations.index(a)] -= 1.0
+    g = (n / L) @ D / n.sum()
+    M = D - np.outer(L, g)
+    tr = float(np.trace(M.T @ M))
+    if tr <= 1e-12 or T < 2:  # one station pair: nothing to compare
+        return m[idx], 0.0, 0.0
+    var_st = max(0.0, float(m @ m - se2.sum())) / tr
+    return m[idx], var_st, var_st * float(g @ g)
+
+
+ANISOTROPY_CHI2 = 9.21  # chi-square, 2 dof, 1 %: the affine terms are significant beyond it
+
+
+def _anisotropy(metric: BarMetric, r: np.ndarray, v: np.ndarray, t: np.ndarray, chi2: float):
+    """(A, var): the significant anisotropy of the relative errors r / L, A² the part of
+    a² + b² (the weighted least-squares fit of 1, cos 2φ, sin 2φ, φ the bar's direction) beyond
+    its own noise (tr of its covariance, scaled by the Birge ratio), when the pair (a, b) is
+    significant (chi-square with its covariance > ``ANISOTROPY_CHI2``), else 0; var = that
+    noise. A direction no bar lies along (a cross of two directions: sin 2φ = 0) has a huge
+    variance and adds nothing."""
+    K = len(r)
+    rel = r / metric.known_m
+    w = metric.known_m**2 / v
+    phi = _direction_angles(metric, t)
+    X = np.stack([np.ones(K), np.cos(2 * phi), np.sin(2 * phi)], axis=1)
+    try:
+        cov = np.linalg.pinv(X.T @ (X * w[:, None])) * max(chi2, 1.0)
+    except np.linalg.LinAlgError:
+        return 0.0, 0.0
+    coef = cov @ (X.T @ (w * rel)) / max(chi2, 1.0)
+    ab, C = coef[1:], cov[1:, 1:]
+    q = float(ab @ np.linalg.pinv(C) @ ab)
+    noise = float(np.trace(C))
+    if q <= ANISOTROPY_CHI2:
+        return 0.0, noise
+    return math.sqrt(max(0.0, float(ab @ ab) - noise)), noise
+
+
 def bar_evidence(
     metric: BarMetric, eta: float, t: np.ndarray, R: np.ndarray, info, play_m: float
 ) -> BarEvidence:
     """``BarEvidence`` of ``metric`` (poses t (P, 3), R (P, 3, 3) of the solver, unscaled)
-    after the scale ``eta``; ``info`` (LedInformation or None) for the poses' covariance."""
+    after the scale ``eta``; ``info`` (LedInformation or None) for the poses' covariance. The
+    chi-square, the unexplained RMS and the affine fit use the errors less each station pair's
+    systematic part (``_station_lengths``: the bar's own length errors, not the map's)."""
     K = metric.n_pairs
     n_pos = len(set(metric.bar_position.tolist()))
     if K == 0:
         e = np.zeros(0)
-        return BarEvidence(e, e, float("nan"), float("nan"), float("nan"), float("nan"), n_pos)
+        nan = float("nan")
+        return BarEvidence(e, e, nan, nan, nan, nan, n_pos)
     e = eta * metric.estimated_m - metric.known_m
     v = eta**2 * _distance_variances(metric, t, R, info) + 2 * play_m**2 / 12
-    chi2 = float(np.sum(e**2 / v) / max(K - 1, 1))
+    sysm, var_st, var_eta_st = _station_lengths(metric, e)
+    r = e - sysm
+    n_types = len(set(zip(metric.station_a.tolist(), metric.station_b.tolist())))
+    chi2 = float(np.sum(r**2 / v) / max(K - n_types, 1))
     n_placements = len(set(zip(metric.bar_position.tolist(), metric.orientation_deg.tolist())))
-    excess = unexplained_rms(e, v, max(3 * n_placements - 1, 1))
-    # affine: relative errors against 1, cos 2φ, sin 2φ (weighted least squares)
-    rel = e / metric.known_m
-    w = metric.known_m**2 / v
-    phi = _direction_angles(metric, t)
-    X = np.stack([np.ones(K), np.cos(2 * phi), np.sin(2 * phi)], axis=1)
-    A = X.T @ (X * w[:, None])
-    try:
-        cov = np.linalg.inv(A) * max(chi2, 1.0)
-        coef = cov @ (X.T @ (w * rel)) / max(chi2, 1.0)
-        aniso = float(np.hypot(coef[1], coef[2]))
-        aniso_sigma = float(np.sqrt(max(0.5 * (cov[1, 1] + cov[2, 2]), 0.0)))
-    except np.linalg.LinAlgError:  # every bar along one direction: no anisotropy to see
-        aniso, aniso_sigma = 0.0, float("inf")
-    return BarEvidence(e, v, chi2, excess, aniso, aniso_sigma, n_pos)
+    excess = unexplained_rms(r, v, max(3 * n_placements - n_types, 1))
+    aniso, aniso_var = _anisotropy(metric, r, v, t, chi2)
+    return BarEvidence(
+        e, v, chi2, excess, aniso, math.sqrt(aniso_var), n_pos, math.sqrt(var_st), var_eta_st
+    )
 
 
 def decide_scale(
@@ -187,9 +255,11 @@ def decide_scale(
     if ev.chi2_dof > 1:
         parts["birge"] = var * (ev.chi2_dof - 1)
         var *= ev.chi2_dof
-    extra = ev.anisotropy**2 - 4 * ev.anisotropy_sigma**2
-    if np.isfinite(extra) and extra > 0:  # significant at 2 sigma: what an affine fit shows
-        parts["anisotropy"] = ev.anisotropy**2 - ev.anisotropy_sigma**2
+    if ev.station_var_eta > 0:
+        parts["bar lengths"] = ev.station_var_eta
+        var += ev.station_var_eta
+    if np.isfinite(ev.anisotropy) and ev.anisotropy > 0:  # significant: what an affine fit shows
+        parts["anisotropy"] = ev.anisotropy**2
         var += parts["anisotropy"]
     sigma = math.sqrt(var) if var_prop is not None else None
     problems = []

@@ -121,6 +121,9 @@ KERNEL_RESCALE_SPREAD = (
     1.25  # robust spread of the whitened residuals above which the kernel widens
 )
 MAX_KERNEL_RESCALES = 2
+SHAPE_SIGMA_RATIO = 3.0  # LEDs with a larger sigma (times the median) do not define the shape
+INSTALL_MIN_LEDS = 100  # well-determined LEDs needed to measure the installation's scatter
+INSTALL_WIDEN = 1.05  # the prior is widened when the scatter exceeds it by more than this
 
 
 # -- 2. graph -------------------------------------------------------------------------------------
@@ -131,14 +134,17 @@ def build_graph(
     used: np.ndarray,
     robust: str | None = None,
     kernel_scale: float = 1.0,
+    prior_sigma: np.ndarray | None = None,
 ) -> tuple[gtsam.NonlinearFactorGraph, np.ndarray]:
     """(graph, LED ids with a used sighting) of the sightings ``used`` (N,) (module docstring);
     ``robust``: the kernel of the sightings (default ``options.robust``), its threshold
-    ``options.robust_threshold`` times ``kernel_scale``."""
+    ``options.robust_threshold`` times ``kernel_scale``; ``prior_sigma`` (3,) m: the LED prior
+    per axis (default ``options.led_prior_sigma_m``)."""
     robust = options.robust if robust is None else robust
     seen = np.unique(data.led_id[used])
     g = G.sighting_factors(data, cameras, used, robust, options.robust_threshold * kernel_scale)
-    g.push_back(G.led_prior_factors(data, seen, options.led_prior_sigma_m))
+    prior = options.led_prior_sigma_m if prior_sigma is None else prior_sigma
+    g.push_back(G.led_prior_factors(data, seen, prior))
     g.push_back(
         G.pose_prior_factors(
             data, options.pose_prior_sigma_rot_rad, options.pose_prior_sigma_trans_m
@@ -175,6 +181,7 @@ class SolveState:
     flags: dict[int, str]
     n_recoveries: int = 0
     kernel_scale: float = 1.0  # the robust kernel's threshold, in units of robust_threshold
+    prior_sigma: np.ndarray | None = None  # (3,) m, the LED prior per axis
 
 
 def _extract(values: gtsam.Values, data: CampaignData, seen, R, t, leds):
@@ -250,13 +257,17 @@ def solve_pass(
     held by nothing but hard constraints): the pass is solved again without it. Returns (pass
     result, graph, LEDs seen)."""
     while True:
-        graph, seen = build_graph(data, options, cameras, state.used, robust, state.kernel_scale)
+        graph, seen = build_graph(
+            data, options, cameras, state.used, robust, state.kernel_scale, state.prior_sigma
+        )
         values = G.initial_values(data, seen, state.R, state.t, state.leds, state.T_est)
-        tol = None
+        tol = max_it = None
         if robust != "none" and options.reject_sigma:  # plain passes follow: find the outliers
             tol = max(options.robust_relative_tolerance, options.relative_tolerance)
+            max_it = min(options.robust_max_iterations, options.max_iterations)
         try:
-            return iterate(graph, values, options, n_pass, t0, progress, tol), graph, seen
+            result = iterate(graph, values, options, n_pass, t0, progress, tol, max_it)
+            return result, graph, seen
         except Indeterminate as exc:
             if state.n_recoveries >= options.max_indeterminate_retries:
                 raise CalibrationFailed(
@@ -314,6 +325,62 @@ def review_sightings(
     return SightingReview(fits & ~excluded, threshold, spread, w)
 
 
+def installation_scatter(
+    data: CampaignData, leds: np.ndarray, n_poses: np.ndarray
+) -> np.ndarray | None:
+    """(3,) m: RMS per axis of the well-determined LEDs (seen from at least 3 poses) about the
+    nominal map, after the map's rigid fit onto it: what the installation's scatter is, as the
+    calibration measures it (its own errors, microns, are negligible against millimetres).
+    None with fewer than ``INSTALL_MIN_LEDS`` such LEDs. When it exceeds the LED prior (the
+    ½ in tolerance as 3 sigma) the prior understates the installation, and so would the sigmas
+    of every LED that the prior holds (seen from one or two poses, or not at all): the prior is
+    widened to it and the problem solved again (``led_prior_from_data``; never narrowed)."""
+    good = n_poses >= 3
+    if np.count_nonzero(good) < INSTALL_MIN_LEDS:
+        return None
+    R, t = nominal_fit_frame(leds, data.nominal_leds)
+    dev = (leds @ R.T + t - data.nominal_leds)[good]
+    return np.sqrt(np.mean(dev**2, axis=0))
+
+
+def refit_unseen_leds(
+    data: CampaignData,
+    state: SolveState,
+    seen: np.ndarray,
+    prior_sigma_m: np.ndarray,
+    iterations: int = 6,
+) -> np.ndarray:
+    """``state.leds`` with every LED that has candidate sightings (not removed by a recovery)
+    but none in the last pass re-estimated from them at the solved poses: Gauss-Newton on the
+    point alone, its prior at the nominal position included (so one pose is enough). So a
+    sighting held out at the initial guess (an LED installed beyond its tolerance, say) can be
+    asked whether it fits the solution, like every other one."""
+    leds = state.leds.copy()
+    in_pass = np.zeros(data.n_leds, dtype=bool)
+    in_pass[seen] = True
+    rows = np.flatnonzero(~state.excluded & ~in_pass[data.led_id])
+    if not len(rows):
+        return leds
+    lj = data.led_id[rows]
+    ids, local = np.unique(lj, return_inverse=True)
+    pi = data.pose_index[rows]
+    w = 1.0 / data.sigma[rows]
+    p = data.nominal_leds[ids].copy()
+    for _ in range(iterations):
+        pr = project(data.head, data.view[rows], state.R[pi], state.t[pi], p[local], True)
+        front = pr.depth > MIN_DEPTH_M
+        r = np.where(front[:, None], (pr.uv - data.uv[rows]) * w, 0.0)
+        J = np.where(front[:, None, None], pr.J_point * w[:, :, None], 0.0)
+        info = 1.0 / np.broadcast_to(np.asarray(prior_sigma_m, dtype=float), (3,)) ** 2
+        H = np.zeros((len(ids), 3, 3)) + np.diag(info)
+        g = (p - data.nominal_leds[ids]) * info
+        np.add.at(H, local, np.einsum("nai,naj->nij", J, J))
+        np.add.at(g, local, np.einsum("nai,na->ni", J, r))
+        p = p - np.linalg.solve(H, g[:, :, None])[:, :, 0]
+    leds[ids] = p
+    return leds
+
+
 @dataclass(frozen=True)
 class BundleAdjustment:
     """The solution in the solver's gauge after the last pass: the graph and values it was
@@ -339,6 +406,8 @@ class BundleAdjustment:
     n_readmitted: int = 0
     n_recovered: int = 0
     settled: bool = True
+    prior_sigma: np.ndarray | None = None  # (3,) m, the LED prior of the last pass
+    installation_scatter: np.ndarray | None = None  # (3,) m when it widened the prior
 
     @property
     def history(self) -> tuple[IterationRecord, ...]:
@@ -392,6 +461,7 @@ def bundle_adjust(
         np.zeros(N, dtype=bool),
         reasons,
         {},
+        prior_sigma=np.full(3, float(options.led_prior_sigma_m)),
     )
     ever_out = gate.bad.copy()
     rejecting = bool(options.reject_sigma)
@@ -415,16 +485,21 @@ def bundle_adjust(
         if not rejecting:
             settled = True
             break
+        # LEDs none of whose sightings were in the pass have no estimate: place them where the
+        # solved poses see them (with their prior) before asking whether their sightings fit
+        state.leds = refit_unseen_leds(data, state, seen, state.prior_sigma)
+        res, depth = sighting_residuals(data, state.R, state.t, state.leds)
         rev = review_sightings(data, res, depth, state.used, state.excluded, options.reject_sigma)
-        widen = rev.spread > max(KERNEL_RESCALE_SPREAD, 1.1 * state.kernel_scale)
+        spread_used = 1.4826 * float(np.median(np.abs(rev.whitened[state.used])))
+        widen = spread_used > max(KERNEL_RESCALE_SPREAD, 1.1 * state.kernel_scale)
         if robust != "none" and widen and n_rescaled < MAX_KERNEL_RESCALES:
             n_rescaled += 1
             # the whitened residuals are wider than N(0, 1): a kernel at k sigma would treat the
             # body of the distribution as outliers; solve robustly again, the kernel widened
-            state.kernel_scale = rev.spread
+            state.kernel_scale = spread_used
             if progress:
                 progress(
-                    f"after pass {n_pass}: whitened residuals {rev.spread:.2f} x wider than "
+                    f"after pass {n_pass}: whitened residuals {spread_used:.2f} x wider than "
                     "their sigmas: the robust pass again with the kernel widened as much",
                     0,
                     0.0,
@@ -456,6 +531,31 @@ def bundle_adjust(
                 0,
                 0.0,
             )
+    widened = None
+    if options.led_prior_from_data:
+        scatter = installation_scatter(data, state.leds, poses_per_led(data, state.used))
+        if scatter is not None and np.any(scatter > INSTALL_WIDEN * state.prior_sigma):
+            widened = scatter
+            state.prior_sigma = np.maximum(state.prior_sigma, scatter)
+            if progress:
+                progress(
+                    "the LEDs scatter about the nominal map by "
+                    f"{'/'.join(f'{1e3 * x:.2f}' for x in scatter)} mm (x/y/z), more than the "
+                    "prior: solving again with that prior",
+                    0,
+                    0.0,
+                )
+            t0 = time.perf_counter()
+            result, graph, seen = solve_pass(
+                data, options, cameras, state, len(passes), "none", t_start, progress
+            )
+            runtime[f"solve_{len(passes)}"] = time.perf_counter() - t0
+            passes.append(result)
+            state.R, state.t, state.leds = _extract(
+                result.values, data, seen, state.R, state.t, state.leds
+            )
+            state.T_est = {k: result.values.atPoint3(keys.T(*k)) for k in state.T_est}
+            res, depth = sighting_residuals(data, state.R, state.t, state.leds)
     used = state.used.copy()
     return BundleAdjustment(
         graph,
@@ -475,6 +575,8 @@ def bundle_adjust(
         int(np.count_nonzero(ever_out & used)),
         int(np.count_nonzero(state.excluded)),
         settled,
+        state.prior_sigma.copy(),
+        widened,
     )
 
 
@@ -493,7 +595,8 @@ def led_covariances(
 ) -> Covariances:
     """Stage 5: marginal covariance of every seen LED (``options.covariance``). Raises
     ``CalibrationFailed`` when the information matrix is singular."""
-    cov = np.tile(np.eye(3) * options.led_prior_sigma_m**2, (data.n_leds, 1, 1))
+    prior = ba.prior_sigma if ba.prior_sigma is not None else np.full(3, options.led_prior_sigma_m)
+    cov = np.tile(np.diag(np.asarray(prior) ** 2), (data.n_leds, 1, 1))
     info = None
     try:
         if options.covariance == "schur" and len(ba.seen):
@@ -506,6 +609,19 @@ def led_covariances(
             f"the covariances could not be computed (singular information: {exc})", ba.history
         ) from None
     return Covariances(cov, info)
+
+
+def shape_members(seen: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """(n,) bool: the LEDs whose best rigid fit (equal weights) defines the map's *shape*: the
+    seen LEDs whose largest marginal sigma (``cov`` (n, 3, 3), solver frame) is at most
+    ``SHAPE_SIGMA_RATIO`` times the median over the seen ones. An LED that one, two or three
+    poses barely determine has mm-sized errors (its depth rests on its prior); in the fit they
+    would move the reference of every other LED by more than those LEDs' own sigmas. Every seen
+    LED when fewer than 10 qualify."""
+    seen = np.asarray(seen, dtype=bool)
+    smax = np.sqrt(np.max(np.einsum("nii->ni", cov), axis=1))
+    good = seen & (smax <= SHAPE_SIGMA_RATIO * np.median(smax[seen])) if seen.any() else seen
+    return good if np.count_nonzero(good) >= 10 else seen
 
 
 def poses_per_led(data: CampaignData, used: np.ndarray) -> np.ndarray:
@@ -562,6 +678,7 @@ class FramedSolution:
     scale: ScaleDecision
     scale_applied: float
     scale_centre: np.ndarray
+    shape_members: np.ndarray  # (n,) bool, the LEDs whose rigid fit defines the shape
 
 
 def _bar_metric(data: CampaignData, R: np.ndarray, t: np.ndarray) -> BarMetric:
@@ -610,6 +727,7 @@ def express_in_world_frame(
     else:
         Rc, o = ceiling_frame(q, data.layout)
         frame_R, frame_o, R_out = Rc, o, Rc.T
+    members = shape_members(seen_mask, covs.cov)
     leds_W = (q - frame_o) @ frame_R
     t_W = (t_q - frame_o) @ frame_R
     R_W = np.einsum("ji,njk->nik", frame_R, ba.R)
@@ -618,12 +736,12 @@ def express_in_world_frame(
     else:
         groups = np.where(seen_mask, -1, data.layout.strip_of(np.arange(n)))
         model = ScaledErrors(info, covs.cov, ba.leds - centre, eta, cross, var_eta, groups)
-        shape = aligned_covariance(model, q, seen_mask, R_out)
+        shape = aligned_covariance(model, q, members, R_out)
         cov_shape[seen_mask] = shape[seen_mask]
         if options.frame == "nominal":
             everything = np.ones(n, dtype=bool)
             cov_w = aligned_covariance(model, q, everything, R_out)
-            frame_cov = fit_motion_covariance(model, q, everything, seen_mask, frame_o, R_out)
+            frame_cov = fit_motion_covariance(model, q, everything, members, frame_o, R_out)
         else:  # thesis frame: LED 0, first row and column; the scale about LED 0
             cov_w = ceiling_frame_covariance(ba.leds, data.layout, covs.cov, info)
             if cross is not None or var_eta:
@@ -633,12 +751,25 @@ def express_in_world_frame(
                     cov_w, p_c, ceiling_frame_cross(ba.leds, data.layout, c), var_eta, eta
                 )
                 frame_cov = frame_relative_covariance(
-                    ba.leds, data.layout, covs.cov, info, (eta, c[info.seen], var_eta)
+                    ba.leds, data.layout, covs.cov, info, (eta, c[info.seen], var_eta), members
                 )
             else:
-                frame_cov = frame_relative_covariance(ba.leds, data.layout, covs.cov, info)
+                frame_cov = frame_relative_covariance(
+                    ba.leds, data.layout, covs.cov, info, members=members
+                )
     return FramedSolution(
-        leds_W, R_W, t_W, frame_R, frame_o, cov_w, cov_shape, frame_cov, decision, eta, centre
+        leds_W,
+        R_W,
+        t_W,
+        frame_R,
+        frame_o,
+        cov_w,
+        cov_shape,
+        frame_cov,
+        decision,
+        eta,
+        centre,
+        members,
     )
 
 
@@ -752,6 +883,8 @@ def summarize(
         n_passes=len(ba.passes),
         bar_scale_reason=final.scale.reason,
         bar_positions=n_positions,
+        led_prior_sigma_m=None if ba.prior_sigma is None else tuple(map(float, ba.prior_sigma)),
+        led_prior_widened=ba.installation_scatter is not None,
     )
 
 
@@ -834,4 +967,5 @@ def calibrate(
         scale_parts=dict(final.scale.var_parts),
         bar_evidence=evidence,
         prediction=prediction,
+        shape_members=final.shape_members,
     )
