@@ -79,7 +79,7 @@ def test_isam2_second_gate_test_keeps_outliers_out():
     rng = np.random.default_rng(5)
     bad = rng.choice(np.arange(200, len(s)), 30, replace=False)  # after initialization
     uv[bad, 0] += 0.05
-    tr = Isam2Tracker(sim.head_model, LedMap(sim.calibrated_map, sim.calibrated_sigma))
+    tr = Isam2Tracker(sim.head_model, LedMap(sim.reference_map, sim.reference_sigma))
     back = []
     orig = tr._regate
 

@@ -20,6 +20,7 @@ import time
 import numpy as np
 
 from hiball_graph.commands.common import add_output_arguments, print_warnings, progress_printer
+from hiball_graph.intrinsics import DEFAULT_MODEL, MODELS
 
 HELP = "intrinsic calibration of the head from goniometer readings (thesis §3.3, §5.3)"
 
@@ -31,8 +32,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--model",
-        choices=("unc", "revised", "revised+axis"),
-        default="revised+axis",
+        choices=MODELS,
+        default=DEFAULT_MODEL,
         help="head model to fit: the UNC model, the revised model, or revised with the "
         "goniometer's axis offset",
     )
@@ -73,7 +74,11 @@ def _truth(truth, data):
     dist = Distortion.from_dict(meta["distortion"]) if "distortion" in meta else Distortion.none()
     p = data.led_positions(delta_true)
     clean = dist.apply(data.view, project_head(true_model, data.view, p).uv)
-    return IntrinsicsTruth(true_model, delta_true, clean)
+
+    def measure(views, p_H):  # the true (distorted) measurement, at any LED position
+        return dist.apply(views, project_head(true_model, views, p_H).uv)
+
+    return IntrinsicsTruth(true_model, delta_true, clean, measure)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -32,8 +32,13 @@ from hiball_graph.intrinsics.calibrate import (
     predict,
     residual_stats,
 )
+from hiball_graph.intrinsics.downstream import (
+    compare_at_tracking_distances,
+    tracking_distance_markdown,
+)
 
 __all__ = [
+    "MODEL_LABELS",
     "HoldoutResult",
     "IntrinsicsReport",
     "IntrinsicsTruth",
@@ -45,7 +50,7 @@ __all__ = [
     "truth_section",
 ]
 
-_LABELS = {
+MODEL_LABELS = {
     "unc": "UNC K Rθ Rcap Tcp (eq. 3.17)",
     "revised": "revised K' R'cap T'cp (eq. 5.11)",
     "revised+axis": "revised + goniometer axis offset",
@@ -130,7 +135,7 @@ def table57_markdown(
             "—" if with_t is None else f"{with_t / floor:.3f}"
         )
         lines.append(
-            f"| {_LABELS.get(m, m)} | {_f(r.stats_no_tables.rms)} | {_f(with_t)} | {_f(hold)} | "
+            f"| {MODEL_LABELS.get(m, m)} | {_f(r.stats_no_tables.rms)} | {_f(with_t)} | {_f(hold)} | "
             f"{hd_txt} | {ratio} |"
         )
     note = (
@@ -145,7 +150,7 @@ def table57_markdown(
 def per_view_markdown(results: dict[str, IntrinsicsResult]) -> str:
     """Per-view RMS (1e-4 sensor units) without / with tables for each model."""
     names = list(results)
-    head = "| view (lens→sensor) | " + " | ".join(f"{_LABELS.get(m, m)}" for m in names) + " |"
+    head = "| view (lens→sensor) | " + " | ".join(f"{MODEL_LABELS.get(m, m)}" for m in names) + " |"
     lines = [head, "|---|" + "---|" * len(names)]
     for v in range(N_VIEWS):
         cells = []
@@ -162,11 +167,13 @@ def per_view_markdown(results: dict[str, IntrinsicsResult]) -> str:
 @dataclass(frozen=True)
 class IntrinsicsTruth:
     """A simulation's truth, for comparison only: the true head model, the goniometer's true
-    axis offset (m) and the noise-free (distorted) measurement of every reading (N, 2)."""
+    axis offset (m), the noise-free (distorted) measurement of every reading (N, 2) and, when
+    known, the true measurement function (views, p_H) -> (u, v) (for the tracking distances)."""
 
     head: HeadModel
     axis_offset_m: float
     clean_uv: np.ndarray
+    measure: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None
 
 
 def truth_section(
@@ -282,6 +289,10 @@ def intrinsics_report(
     truth_md, truth_json, true_floor = "", {}, None
     if truth is not None:
         truth_md, truth_json, true_floor = truth_section(result, data, truth)
+    heads = {m: r.head for m, r in results.items()}
+    downstream = compare_at_tracking_distances(
+        heads, model, None if truth is None else truth.measure
+    )
     md = [
         f"# Intrinsic calibration report: {names['dataset']}",
         "",
@@ -295,6 +306,7 @@ def intrinsics_report(
         "## Per view (1e-4 sensor units, without / with tables)",
         "",
         per_view_markdown(results),
+        tracking_distance_markdown(downstream, model, MODEL_LABELS),
         truth_md,
     ]
     if result.axis_offset_m is not None and truth is None:
@@ -318,6 +330,9 @@ def intrinsics_report(
                 "distance_holdout": None if holdouts.get(m) is None else holdouts[m].__dict__,
             }
             for m, r in results.items()
+        },
+        "tracking_distances": {
+            g: {m: d.to_dict() for m, d in x.items()} for g, x in downstream.items()
         },
         "truth": truth_json or None,
         "input_warnings": list(input_warnings or []),

@@ -31,8 +31,6 @@ from hiball_graph.head import (
     head_to_dict,
     load_head,
     model_from_geometry,
-    nominal_geometry,
-    ray_plane_measurement,
 )
 from hiball_graph.output import new_run_id
 from hiball_graph.resection import resect
@@ -48,7 +46,14 @@ from hiball_graph.simulate.bar import (
     thesis_positions,
 )
 from hiball_graph.simulate.ceiling_truth import simulated_real_ceiling
+from hiball_graph.simulate.head_truth import (
+    Distortion,
+    TrueHead,
+    nominal_true_head,
+    true_head_metadata,
+)
 from hiball_graph.simulate.output import MEASUREMENTS, TRUTH, simulation_output
+from hiball_graph.simulate.scene import Scene
 from hiball_graph.visibility import visible_sightings_batch
 
 STREAMS = ("ceiling", "head", "bar", "placement", "poses", "lepd")
@@ -77,6 +82,9 @@ class StaticOptions:
     # true head = that of a goniometer simulation (its truth dir); overrides `head` (docs/system.md: intrinsics)
     true_head_path: str | None = None
     lepd_config: lepd.LepdConfig = field(default_factory=lepd.LepdConfig)
+    # the world of an earlier simulation (``simulate.scene``): its true ceiling, true head and
+    # user head model replace the ones this seed would draw; the layout must be the scene's
+    scene: Scene | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in ("campaign", "validation"):
@@ -99,6 +107,12 @@ class StaticOptions:
             raise ValueError(
                 "true_head_path (--head-truth-from) replaces head (--head-truth): leave it nominal"
             )
+        if self.scene is not None:
+            self.scene.check_layout(self.layout)
+            if self.true_head_path is not None or self.head != "nominal":
+                raise ValueError(
+                    "the scene fixes the true head: leave out --head-truth / --head-truth-from"
+                )
 
 
 @dataclass(frozen=True)
@@ -128,22 +142,30 @@ class StaticSimulation:
     true_t: np.ndarray  # (P, 3)
     bar: Bar | None
     dropped_sightings: int  # rejected by the LEPD (too dark, saturated)
+    true_distortion: Distortion = field(default_factory=Distortion.none)
 
 
-def _true_head(options: StaticOptions, rng: np.random.Generator):
-    """(geometry, measure function) of the true head."""
+def _true_head(options: StaticOptions, rng: np.random.Generator) -> TrueHead:
+    """The true head: the scene's, a goniometer simulation's, perturbed, or nominal."""
+    if options.scene is not None:
+        return options.scene.true_head
     if options.true_head_path is not None:
         from hiball_graph.simulate.head_truth import load_goniometer_truth
 
         gonio = load_goniometer_truth(options.true_head_path)
-        return gonio.geometry, gonio.measure
+        return TrueHead(gonio.geometry, gonio.distortion)
     if options.head == "perturbed":
         from hiball_graph.simulate.head_truth import perturbed_head
 
-        true_head = perturbed_head(rng)
-        return true_head.geometry, true_head.measure
-    geometry = nominal_geometry()
-    return geometry, lambda views, p_H: ray_plane_measurement(geometry, views, p_H)
+        return perturbed_head(rng)
+    return nominal_true_head()
+
+
+def _true_ceiling(options: StaticOptions, rng: np.random.Generator) -> np.ndarray:
+    """True LED positions: the scene's, or drawn from the 'ceiling' stream."""
+    if options.scene is not None:
+        return options.scene.true_leds
+    return simulated_real_ceiling(options.layout, rng)
 
 
 def _true_poses(
@@ -190,18 +212,47 @@ def _true_poses(
     )
 
 
-def simulate_static(options: StaticOptions, progress=None) -> StaticSimulation:
-    """Simulate a campaign or validation set; ``progress(step: str)`` is called between stages."""
+@dataclass(frozen=True)
+class StaticTruth:
+    """Steps 1-2 of a static simulation (module docstring): the truth, the visible set and the
+    ideal measurements, plus the still unused 'lepd' random stream. ``simulate_static`` turns it
+    into measurements; the simulated controller (``simulate.controller``) serves the same raw
+    readings through the device protocol."""
+
+    options: StaticOptions
+    rngs: dict
+    true_leds: np.ndarray
+    geometry: HeadGeometry
+    measure: object  # (views, p_H) -> measured (u, v) through the true head
+    true_pinhole: HeadModel
+    head_model: HeadModel
+    bar: Bar | None
+    true_R: np.ndarray
+    true_t: np.ndarray
+    bar_position: np.ndarray
+    station: np.ndarray
+    orientation_deg: np.ndarray
+    seen: object  # visibility.Sightings on the true ceiling, sorted by pose, view, LED
+    uv_true: np.ndarray  # (N, 2) what the LEPD would measure without noise
+    distance: np.ndarray  # (N,) LED to lens centre, m
+    distortion: Distortion = field(default_factory=Distortion.none)  # of the true head
+
+
+def static_truth(options: StaticOptions, progress=None) -> StaticTruth:
+    """Truth, visibility and noise-free measurements (steps 1-2), ``progress(step)`` between."""
     say = progress or (lambda step: None)
     seeds = np.random.SeedSequence(options.seed).spawn(len(STREAMS))
     rngs = {name: np.random.default_rng(s) for name, s in zip(STREAMS, seeds, strict=True)}
     layout = options.layout
 
     say("truth: ceiling, head, bar, poses")
-    true_leds = simulated_real_ceiling(layout, rngs["ceiling"])
-    geometry, measure = _true_head(options, rngs["head"])
+    true_leds = _true_ceiling(options, rngs["ceiling"])
+    true_head = _true_head(options, rngs["head"])
+    geometry, measure = true_head.geometry, true_head.measure
     true_pinhole = model_from_geometry(geometry, description="true head pinhole model (simulation)")
     head_model = load_head(options.user_head_path) if options.user_head_path else true_pinhole
+    if options.scene is not None and not options.user_head_path:
+        head_model = options.scene.user_head
     bar = None
     if options.kind == "campaign" or options.validation == "bar" or options.placements:
         imperfections = BarImperfections() if options.bar_imperfect else BarImperfections.perfect()
@@ -210,13 +261,43 @@ def simulate_static(options: StaticOptions, progress=None) -> StaticSimulation:
 
     say(f"visibility: {len(true_t)} poses x 26 views")
     seen = visible_sightings_batch(true_pinhole, true_R, true_t, true_leds, layout)
-
-    say(f"measurements: {len(seen.led_ids)} sightings x {options.n_readings} DLD readings")
     p_W = true_leds[seen.led_ids]
     R = true_R[seen.pose_index]
     p_H = np.einsum("nji,nj->ni", R, p_W - true_t[seen.pose_index])
     uv_true = measure(seen.views, p_H)
     distance = np.linalg.norm(p_H - geometry.lens_centres[VIEW_LENS[seen.views]], axis=1)
+    return StaticTruth(
+        options,
+        rngs,
+        true_leds,
+        geometry,
+        measure,
+        true_pinhole,
+        head_model,
+        bar,
+        true_R,
+        true_t,
+        bar_pos,
+        station,
+        orient,
+        seen,
+        uv_true,
+        distance,
+        true_head.distortion,
+    )
+
+
+def simulate_static(options: StaticOptions, progress=None) -> StaticSimulation:
+    """Simulate a campaign or validation set; ``progress(step: str)`` is called between stages."""
+    say = progress or (lambda step: None)
+    truth = static_truth(options, progress)
+    rngs, layout, seen = truth.rngs, options.layout, truth.seen
+    uv_true, distance = truth.uv_true, truth.distance
+    true_R, true_t, bar = truth.true_R, truth.true_t, truth.bar
+    head_model, true_leds, geometry = truth.head_model, truth.true_leds, truth.geometry
+    bar_pos, station, orient = truth.bar_position, truth.station, truth.orientation_deg
+
+    say(f"measurements: {len(seen.led_ids)} sightings x {options.n_readings} DLD readings")
     avg = lepd.measure_sightings(
         uv_true[:, 0],
         uv_true[:, 1],
@@ -260,6 +341,7 @@ def simulate_static(options: StaticOptions, progress=None) -> StaticSimulation:
         true_t=true_t,
         bar=bar,
         dropped_sightings=int(np.count_nonzero(~keep)),
+        true_distortion=truth.distortion,
     )
 
 
@@ -390,45 +472,85 @@ def write_static_datasets(
             w.add_file(
                 "head", json.dumps(head_to_dict(sim.head_model), indent=1).encode(), "head.json"
             )
-        truth_meta = {
-            "true_head": opts.head if opts.true_head_path is None else "goniometer truth",
-            "bar_imperfect": opts.bar_imperfect,
-        }
-        if opts.true_head_path is not None:
-            truth_meta["true_head_source"] = str(opts.true_head_path)
-        if sim.bar is not None:
-            truth_meta["bar"] = {
-                "station_x_m": sim.bar.station_x_m.tolist(),
-                "station_yaw_rad": sim.bar.station_yaw_rad.tolist(),
-                "station_tilt_rad": sim.bar.station_tilt_rad.tolist(),
-                "imperfections": sim.bar.imperfections.to_dict(),
-            }
-        with DatasetWriter(
+        write_static_truth(
             tmp / TRUTH,
-            "truth",
-            f"{dataset_id}-truth",
+            opts,
+            dataset_id,
             created_by,
-            measurement_dataset_id=dataset_id,
-        ) as w:
-            w.set_metadata(truth_meta)
-            w.add_table(
-                "truth_poses", {"pose_id": pose_ids, **_pose_columns(sim.true_R, sim.true_t)}
-            )
-            w.add_table(
-                "truth_ceiling",
-                {
-                    "led_id": np.arange(n),
-                    "x": sim.true_leds[:, 0],
-                    "y": sim.true_leds[:, 1],
-                    "z": sim.true_leds[:, 2],
-                },
-            )
-            true_model = model_from_geometry(
-                sim.true_geometry, description="true head (simulation)"
-            )
-            w.add_file(
-                "head_truth",
-                json.dumps(head_to_dict(true_model), indent=1).encode(),
-                "head_truth.json",
-            )
+            sim.true_R,
+            sim.true_t,
+            sim.true_leds,
+            sim.true_geometry,
+            sim.bar,
+            true_distortion=sim.true_distortion,
+        )
     return Path(out)
+
+
+def write_static_truth(
+    path: str | Path,
+    opts: StaticOptions,
+    dataset_id: str,
+    created_by: str,
+    true_R: np.ndarray,
+    true_t: np.ndarray,
+    true_leds: np.ndarray,
+    true_geometry: HeadGeometry,
+    bar: Bar | None,
+    pose_ids: np.ndarray | None = None,
+    overwrite: bool = False,
+    true_distortion: Distortion | None = None,
+) -> None:
+    """The truth dataset of a static campaign (poses ``pose_ids``, default all) at ``path``.
+    With ``true_distortion`` the true head (geometry and distortion) is recorded, so that the
+    output can be a scene (``simulate.scene``); without it, it cannot."""
+    from hiball_graph.dataset import DatasetWriter
+
+    pose_ids = np.arange(len(true_t)) if pose_ids is None else np.asarray(pose_ids)
+    n = opts.layout.n_leds
+    truth_meta = {
+        "true_head": opts.head if opts.true_head_path is None else "goniometer truth",
+        "bar_imperfect": opts.bar_imperfect,
+    }
+    if opts.true_head_path is not None:
+        truth_meta["true_head_source"] = str(opts.true_head_path)
+    if true_distortion is not None:
+        truth_meta.update(true_head_metadata(TrueHead(true_geometry, true_distortion)))
+    if opts.scene is not None:
+        truth_meta["true_head"] = "scene"
+        truth_meta["scene"] = opts.scene.metadata()
+    if bar is not None:
+        truth_meta["bar"] = {
+            "station_x_m": bar.station_x_m.tolist(),
+            "station_yaw_rad": bar.station_yaw_rad.tolist(),
+            "station_tilt_rad": bar.station_tilt_rad.tolist(),
+            "imperfections": bar.imperfections.to_dict(),
+        }
+    with DatasetWriter(
+        path,
+        "truth",
+        f"{dataset_id}-truth",
+        created_by,
+        measurement_dataset_id=dataset_id,
+        overwrite=overwrite,
+    ) as w:
+        w.set_metadata(truth_meta)
+        w.add_table(
+            "truth_poses",
+            {"pose_id": pose_ids, **_pose_columns(true_R[pose_ids], true_t[pose_ids])},
+        )
+        w.add_table(
+            "truth_ceiling",
+            {
+                "led_id": np.arange(n),
+                "x": true_leds[:, 0],
+                "y": true_leds[:, 1],
+                "z": true_leds[:, 2],
+            },
+        )
+        true_model = model_from_geometry(true_geometry, description="true head (simulation)")
+        w.add_file(
+            "head_truth",
+            json.dumps(head_to_dict(true_model), indent=1).encode(),
+            "head_truth.json",
+        )
