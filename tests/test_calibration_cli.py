@@ -42,6 +42,7 @@ def test_calibrate_command_writes_readable_outputs(campaign, tmp_path):
     frame = report["leds"]["frame"]
     assert len(frame["origin_sigma_mm"]) == 3 and len(frame["axes_sigma_mrad"]) == 3
     assert "leds_shape" in report["truth"]  # truth found beside the measurements
+    assert report["prediction"]["n_poses"] > 50 and report["bar"]["in_sample"]["n_positions"] == 14
 
     ids, xyz, sig = read_ceiling_csv(out / "ceiling.csv", require_contiguous=True)
     _, xyz_s, sig_s = read_ceiling_csv(out / "ceiling_shape_sigma.csv", require_contiguous=True)
@@ -103,6 +104,56 @@ def test_calibrate_command_writes_readable_outputs(campaign, tmp_path):
     first = report["review"]["worst_sightings"][0]["sighting_id"]
     rb = chunks["/review/worst_sightings"][0].to_record_batch()
     assert rb.column("WorstSighting:sighting_id").to_pylist()[0][0] == first
+
+
+def test_a_calibration_that_is_not_usable_leaves_no_map_unless_forced(campaign, tmp_path):
+    """The user's head model is not the head that measured (machined differently by ~0.2 mm,
+    1 % in scale): the calibration cannot fit, it is not usable, and no map is written, only
+    the report saying why; --force writes the map with every covariance inflated by the misfit
+    (k = whitened RMS), and the report still says not usable."""
+    from hiball_graph.head import model_from_geometry, save_head
+    from hiball_graph.simulate.head_truth import perturbed_head
+
+    wrong = model_from_geometry(perturbed_head(np.random.default_rng(1)).geometry)
+    save_head(wrong, tmp_path / "wrong_head.json")
+    out = tmp_path / "cal"
+    argv = ["calibrate", str(campaign), "-o", str(out), "-q", "--no-plots", "--no-rrd"]
+    argv += ["--head", str(tmp_path / "wrong_head.json")]
+    assert main(argv) == 1
+    report = json.loads((out / "report.json").read_text())
+    assert not report["usable"] and report["grade"] == "D"
+    assert report["map_written"]["written"] is False
+    for name in ("ceiling.csv", "ceiling_shape_sigma.csv", "ceiling_covariance.csv", "ceiling.ply"):
+        assert not (out / name).exists(), name
+    assert main([*argv, "--force", "--overwrite"]) == 1
+    report = json.loads((out / "report.json").read_text())
+    k = report["map_written"]["covariance_inflation"]
+    assert not report["usable"] and report["map_written"]["written"] and k > 2
+    assert k == pytest.approx(report["sightings"]["whitened_rms"])
+    _, _, sig = read_ceiling_csv(out / "ceiling.csv")
+    _, _, sig_s = read_ceiling_csv(out / "ceiling_shape_sigma.csv")
+    assert np.all(sig >= sig_s) and np.median(sig_s) > 2e-5
+
+
+def test_a_failed_solve_writes_its_report_with_the_reason(campaign, tmp_path, monkeypatch, capsys):
+    from hiball_graph.calibration import solve
+    from hiball_graph.calibration.optimize import CalibrationFailed
+    from hiball_graph.calibration.result import IterationRecord
+
+    def failing(data, options, progress=None):
+        raise CalibrationFailed(
+            "non-finite cost (inf) at solve pass 0, iteration 3", (IterationRecord(0, 0, 1.0, 0.0),)
+        )
+
+    monkeypatch.setattr(solve, "calibrate", failing)
+    out = tmp_path / "cal"
+    assert main(["calibrate", str(campaign), "-o", str(out), "-q"]) == 1
+    report = json.loads((out / "report.json").read_text())
+    assert report["grade"] == "D" and not report["usable"]
+    assert "non-finite cost" in report["failed"] and report["solver"]["cost_per_iteration"]
+    assert sorted(p.name for p in out.iterdir() if not p.name.startswith(".")) == ["report.json"]
+    err = capsys.readouterr().err
+    assert "solver failed: non-finite cost" in err and "Traceback" not in err
 
 
 class _WithMeasuredUV:

@@ -904,6 +904,27 @@ def test_ceiling_csv_contiguity_and_writer_errors(tmp_path):
     assert sorted(os.listdir(tmp_path)) == ["map.csv"]
 
 
+def test_ceiling_covariance_round_trip_and_refusals(tmp_path):
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(4, 3, 3)) * 1e-5
+    shape = A @ np.swapaxes(A, 1, 2) + np.eye(3) * 1e-12
+    world = 2 * shape
+    p = tmp_path / "ceiling_covariance.csv"
+    ds.write_ceiling_covariance_csv(p, np.arange(4), [1, 5, 0, 9], shape, world)
+    ids, n, s, w = ds.read_ceiling_covariance_csv(p)
+    assert ids.tolist() == [0, 1, 2, 3] and n.tolist() == [1, 5, 0, 9]
+    np.testing.assert_array_equal(s, shape)
+    np.testing.assert_array_equal(w, world)
+    bad = shape.copy()
+    bad[2] = -np.eye(3) * 1e-10
+    ds.write_ceiling_covariance_csv(p, np.arange(4), [1, 5, 0, 9], bad, world)
+    with pytest.raises(ds.DatasetError, match=r"line 4, field 'shape_xx'.*positive definite"):
+        ds.read_ceiling_covariance_csv(p)
+    p.write_text(p.read_text().replace("led_id,n_poses", "led_id,n_pose"))
+    with pytest.raises(ds.DatasetError, match="n_pose"):
+        ds.read_ceiling_covariance_csv(p)
+
+
 def test_truth_ceiling_is_a_valid_ceiling_map(tmp_path):
     path = write(tmp_path / "t", "truth")
     ids, xyz, sigma = ds.read_ceiling_csv(path / "truth_ceiling.csv")

@@ -359,3 +359,40 @@ def test_any_world_frame_and_missing_readings(leds):
     assert res.converged and res.n_used == len(v) - 3
     assert not res.inliers[[0, 5, 9]].any()
     assert np.linalg.norm(res.t - t) < 1e-9
+
+
+def test_full_2x2_covariances_whiten_and_weight(leds):
+    """(N, 2, 2) covariances per sighting: diagonal ones give the (N, 2) sigma answer; the
+    whitener maps each covariance to the identity; a correlated covariance is not its
+    diagonal (the fit changes), and a sighting with a huge covariance weighs nothing."""
+    from hiball_graph.resection import whitener
+
+    model = head.nominal_head()
+    rng = np.random.default_rng(21)
+    R, t = random_pose(rng, 20.0)
+    v, uv, p, _ = sightings(model, leds, R, t)
+    uv_n = uv + rng.normal(scale=SIGMA, size=uv.shape)
+    n = len(v)
+    diag = np.zeros((n, 2, 2))
+    diag[:, 0, 0] = diag[:, 1, 1] = SIGMA**2
+    a = resect(model, v, uv_n, SIGMA, p)
+    b = resect(model, v, uv_n, diag, p)
+    np.testing.assert_allclose(b.t, a.t, atol=1e-12)
+    np.testing.assert_allclose(b.covariance, a.covariance, rtol=1e-9)
+    A = rng.normal(size=(n, 2, 2)) * SIGMA
+    S = A @ np.swapaxes(A, 1, 2) + np.eye(2) * SIGMA**2
+    W = whitener(S)
+    np.testing.assert_allclose(
+        W @ S @ np.swapaxes(W, 1, 2), np.broadcast_to(np.eye(2), S.shape), atol=1e-9
+    )
+    c = resect(model, v, uv_n, S, p)
+    d = resect(model, v, uv_n, np.sqrt(np.einsum("nii->ni", S)), p)
+    assert np.linalg.norm(c.t - d.t) > 1e-9  # the correlations matter
+    S2 = diag.copy()
+    S2[0] *= 1e12
+    uv_bad = uv_n.copy()
+    uv_bad[0] += 0.05
+    w = resect(model, v, uv_bad, S2, p)
+    assert np.linalg.norm(w.t - t) < 10 * np.sqrt(np.trace(w.covariance[3:, 3:]))
+    with pytest.raises(ValueError, match="positive definite"):
+        whitener(np.zeros((1, 2, 2)))

@@ -238,3 +238,30 @@ def test_full_size_validation_set_true_vs_nominal_map():
     # the nominal map is off by up to ~11 mm: mm-level pose errors
     assert e_nom.position["rms"] > 2e-3
     assert e_nom.orientation["max"] > val.REQUIREMENT_ORIENTATION_RAD
+
+
+def test_full_led_covariance_and_the_pose_count_choice(random_set):
+    """Full 3 x 3 LED covariances: diagonal ones give the per-axis sigma answer exactly; with
+    the campaign pose counts, LEDs seen from fewer than K poses are left out (counted), and the
+    poses still solve."""
+    sim = random_set
+    ids = np.arange(LAYOUT.n_leds)
+    leds = sim.true_leds
+    sigma = np.full((LAYOUT.n_leds, 3), 3e-5)
+    sigma[::7] = 2e-3
+    cov = np.einsum("ni,ij->nij", sigma**2, np.eye(3))
+    a = val.solve_poses(sim.head_model, _sightings(sim), ids, leds, map_sigma=sigma)
+    b = val.solve_poses(sim.head_model, _sightings(sim), ids, leds, map_cov=cov)
+    np.testing.assert_allclose(b.t, a.t, atol=1e-12)
+    counts = np.full(LAYOUT.n_leds, 10)
+    counts[::7] = 1
+    c = val.solve_poses(
+        sim.head_model, _sightings(sim), ids, leds, map_cov=cov, led_n_poses=counts, min_led_poses=3
+    )
+    few = np.isin(sim.sighting_led, ids[::7])
+    assert c.n_left_out == np.count_nonzero(few) and c.n_left_out > 0
+    assert c.converged.all() and c.n_sightings.sum() == len(sim.sighting_led) - c.n_left_out
+    e = val.pose_errors(c.R, c.t, sim.true_R, sim.true_t)
+    assert e.position["max"] < 1e-4
+    with pytest.raises(ValueError, match="covariance"):
+        val.solve_poses(sim.head_model, _sightings(sim), ids, leds, map_cov=cov[:5])

@@ -173,13 +173,14 @@ def main() -> int:
     t_full = time.perf_counter() - t0
     s = r.summary
     rt = s.runtime_s
-    solve_s = sum(v for k, v in rt.items() if k.startswith(("build_", "optimize_")))
+    solve_s = sum(v for k, v in rt.items() if k.startswith(("build_", "optimize_", "solve_")))
     cov_s = rt.get("covariance", 0.0) + rt.get("frame_covariance", 0.0)
     print(
         f"GTSAM Dog-Leg + rejection + covariances: {t_full:.2f} s "
-        f"(build + solve {solve_s:.2f} s, {s.iterations} it, {s.n_removed} rejected; "
-        f"covariances {cov_s:.2f} s = marginals {rt.get('covariance', 0.0):.2f} s + frame and "
-        f"shape {rt.get('frame_covariance', 0.0):.2f} s); "
+        f"(gate {rt.get('gate', 0.0):.2f} s; build + solve {solve_s:.2f} s, {s.iterations} it, "
+        f"{s.n_removed} rejected; covariances {cov_s:.2f} s = marginals "
+        f"{rt.get('covariance', 0.0):.2f} s + frame and shape {rt.get('frame_covariance', 0.0):.2f}"
+        f" s; predicted pose error {rt.get('prediction', 0.0):.2f} s); "
         f"{'under' if t_full < 30 else 'OVER'} 30 s; bar max {1e3 * s.bar_max_m:.4f} mm; "
         f"cost {s.final_error:.8g}"
     )

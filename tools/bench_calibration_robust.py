@@ -18,7 +18,10 @@ untouched):
   fewer than 50 % of its LEDs outside 3 sigma;
 - ``planned``: the planner's 22 positions instead of the thesis's cross and diagonals;
 - ``thesis frame``: the clean campaign in the thesis's frame (LED 0, first row and column),
-  for comparison with the default nominal-fit frame.
+  for comparison with the default nominal-fit frame;
+- ``positions14``: the thesis's 14-position cross only (poorly covered corners), its validation
+  solved four ways: per-axis or full 3 x 3 shape covariance, every LED or only those seen from
+  at least 3 campaign poses (``hiball validate``'s default: full, >= 3).
 
 Validation poses max <= 0.25 mm in the world frame without alignment (both designs, default
 frame); the grade: A reached on the clean worlds (a real, imperfect bar), never A when the
@@ -64,7 +67,7 @@ def _inside(err: np.ndarray, cov: np.ndarray) -> float:
     return float(np.mean(np.all(np.abs(err) < 3 * sig, axis=1)))
 
 
-def run_case(world, options: CalibrationOptions) -> dict:
+def run_case(world, options: CalibrationOptions, weightings: bool = False) -> dict:
     d = world.data
     t0 = time.perf_counter()
     try:
@@ -132,6 +135,32 @@ def run_case(world, options: CalibrationOptions) -> dict:
         "rms_mm": 1e3 * e.position["rms"],
         "rot_max_deg": float(np.degrees(e.orientation["max"])),
     }
+    if weightings:  # the validation's choices side by side (hiball validate's default last)
+        out["validation_weighting"] = {}
+        choices = {
+            "per-axis shape sigma, every LED": {"map_sigma": r.led_sigma_shape},
+            "full shape covariance, every LED": {"map_cov": shape},
+            "per-axis shape sigma, LEDs seen from >= 3 poses": {
+                "map_sigma": r.led_sigma_shape,
+                "led_n_poses": r.led_n_poses,
+                "min_led_poses": 3,
+            },
+            "full shape covariance, LEDs seen from >= 3 poses (default)": {
+                "map_cov": shape,
+                "led_n_poses": r.led_n_poses,
+                "min_led_poses": 3,
+            },
+        }
+        for label, kw in choices.items():
+            sp = solve_poses(
+                d.head, S, np.arange(d.n_leds), r.leds, np.arange(len(world.val_t)), **kw
+            )
+            ok = sp.converged
+            e = pose_errors(sp.R[ok], sp.t[ok], vR[ok], vt[ok])
+            out["validation_weighting"][label] = {
+                "max_mm": 1e3 * e.position["max"],
+                "rms_mm": 1e3 * e.position["rms"],
+            }
     return out
 
 
@@ -141,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--cases",
         nargs="+",
-        default=["clean", "reflections", "wrong_head", "planned", "thesis_frame"],
+        default=["clean", "reflections", "wrong_head", "planned", "thesis_frame", "positions14"],
     )
     ap.add_argument("--json", help="write every figure here")
     args = ap.parse_args(argv)
@@ -155,6 +184,7 @@ def main(argv: list[str] | None = None) -> int:
             "wrong_head": (base.with_(head="wrong"), CalibrationOptions()),
             "planned": (base.with_(design="planned"), CalibrationOptions()),
             "thesis_frame": (base, CalibrationOptions(frame="thesis")),
+            "positions14": (base.with_(n_positions=14), CalibrationOptions()),
         }
         rows[seed] = {"variant": var}
         worlds: dict = {}
@@ -162,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
             wo, opts = cases[name]
             if wo not in worlds:
                 worlds[wo] = make_world(wo)
-            res = run_case(worlds[wo], opts)
+            res = run_case(worlds[wo], opts, weightings=name == "positions14")
             rows[seed][name] = res
             brief = {
                 k2: (round(v, 4) if isinstance(v, float) else v)
@@ -236,7 +266,13 @@ def summary_text(rows: dict) -> str:
                 f"{w['map_written']}; LED RMS {w['led_rms_mm']:.1f} mm; outside 3 sigma if it "
                 f"were written {100 * w['outside_3sigma_if_written']:.1f} %"
             )
-        for name in ("clean", "planned", "thesis_frame"):
+        if "positions14" in c and "validation_weighting" in c["positions14"]:
+            for label, v in c["positions14"]["validation_weighting"].items():
+                lines.append(
+                    f"  seed {seed} 14 positions, validation with {label}: max "
+                    f"{v['max_mm']:.3f} mm, RMS {v['rms_mm']:.3f} mm"
+                )
+        for name in ("clean", "planned", "thesis_frame", "positions14"):
             if name in c and "validation" in c[name]:
                 r = c[name]
                 lines.append(

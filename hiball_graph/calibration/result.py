@@ -1,7 +1,8 @@
 """Types of the ceiling calibration: options, per-iteration records, summary and result.
 
-Units: SI (m, rad); residuals in normalized LEPD units; covariances in m². Poses world_from_head
-in the ceiling frame (``ceiling.ceiling_frame``); the map's frame definition is in
+Units: SI (m, rad); residuals in normalized LEPD units; covariances in m². Map and poses
+(world_from_head) in the world frame of ``CalibrationOptions.frame`` (``ceiling.nominal_fit_frame``
+by default, or the thesis's ``ceiling.ceiling_frame``); the transform from the solver's frame is
 ``CalibrationResult.frame_R`` / ``frame_o`` (``calibration.solve``).
 """
 
