@@ -1,6 +1,7 @@
 """Calibration on data the product did not simulate: reflections, a wrong head, both designs.
 
     .venv/bin/python tools/bench_calibration_robust.py --seeds 101 102 103 [--json out.json]
+        [--set sigma_uv=2e-4 ...]   (override simulator settings for every seed)
 
 Worlds come from ``tools/independent_world.py`` (its own ceiling with strips displaced and
 turned and a sagging ceiling, its own imperfect bar with station positions off their nominal
@@ -172,11 +173,24 @@ def main(argv: list[str] | None = None) -> int:
         nargs="+",
         default=["clean", "reflections", "wrong_head", "planned", "thesis_frame", "positions14"],
     )
+    ap.add_argument(
+        "--set",
+        nargs="+",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override simulator settings (WorldOptions fields, floats), e.g. sigma_uv=2e-4",
+    )
     ap.add_argument("--json", help="write every figure here")
     args = ap.parse_args(argv)
+    overrides = {}
+    for item in args.set:
+        key, _, value = item.partition("=")
+        if key not in WorldOptions.__dataclass_fields__ or not value:
+            ap.error(f"--set {item!r}: not a WorldOptions field=value")
+        overrides[key] = float(value)
     rows: dict = {}
     for k, seed in enumerate(args.seeds):
-        var = VARIANTS[k % len(VARIANTS)]
+        var = {**VARIANTS[k % len(VARIANTS)], **overrides}
         base = WorldOptions(seed=seed, **var)
         cases = {
             "clean": (base, CalibrationOptions()),
