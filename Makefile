@@ -2,7 +2,8 @@
 #   make demo   set up, then calibrate and validate the dataset shipped in datasets/
 #   make test   set up, then run the default (fast) test suite
 SHELL := /bin/bash
-VENV := .venv
+PYTHON ?= python3
+VENV ?= .venv
 PY := $(VENV)/bin/python
 APT_PACKAGES := libusb-1.0-0 libudev1 libegl1 libgl1 libx11-6 libidn2-0 libgomp1
 DEMO_OUT ?= out/demo
@@ -15,7 +16,7 @@ $(VENV)/.installed: pyproject.toml constraints.txt
 	  echo "installing Debian packages:$$missing"; \
 	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing; \
 	fi
-	test -x $(PY) || python3 -m venv $(VENV)
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -c constraints.txt -e '.[dev]'
 	touch $@
@@ -25,10 +26,14 @@ setup: $(VENV)/.installed
 demo: setup
 	bash tools/demo.sh $(DEMO_OUT)
 
-# a simulated rig tracked live for a minute: a status line a second on the terminal, every pose
-# as OSC on 127.0.0.1:9000 (watch it with: .venv/bin/python tools/pose_listener.py)
+# live, in one command: calibrate datasets/demo (or reuse make demo's map), then track a simulated
+# rig under that same world on that map for LIVE_SECONDS; a status line a second, every pose as
+# OSC on 127.0.0.1:9000 (watch it with: .venv/bin/python tools/pose_listener.py);
+# LIVE_ARGS=--spawn adds the rerun viewer
+LIVE_SECONDS ?= 20
+LIVE_ARGS ?=
 live: setup
-	$(VENV)/bin/hiball track --device sim --duration 60
+	bash tools/live.sh $(LIVE_SECONDS) $(LIVE_ARGS)
 
 test: setup
 	$(PY) -m pytest -m "not slow" -q

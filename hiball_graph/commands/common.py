@@ -90,6 +90,28 @@ def print_warnings(command: str, findings: Iterable[Finding]) -> list[dict]:
     return out
 
 
+def add_motion_arguments(p: argparse.ArgumentParser) -> None:
+    """The trackers' motion model (white-noise accelerations) and iSAM2's state spacing."""
+    p.add_argument("--q-v", type=float, default=0.03, help="white acceleration, (m/s)^2/s")
+    p.add_argument(
+        "--q-omega", type=float, default=0.05, help="white angular acceleration, (rad/s)^2/s"
+    )
+    p.add_argument(
+        "--sightings-per-state", type=int, default=4, help="iSAM2: sightings per pose state"
+    )
+    p.add_argument("--lag", type=float, default=0.05, help="iSAM2 smoother lag, s")
+
+
+def add_rig_head_argument(p: argparse.ArgumentParser) -> None:
+    """``--head FILE`` of the commands that read a controller."""
+    p.add_argument(
+        "--head",
+        metavar="FILE",
+        help="head model JSON (required with a real controller; default with a simulated rig: "
+        "the rig's head)",
+    )
+
+
 def add_live_arguments(p: argparse.ArgumentParser) -> None:
     """``--spawn`` / ``--connect [URL]``: stream the rerun recording to a viewer as the work
     proceeds (the .rrd file is still written unless ``--no-rrd``)."""
@@ -122,3 +144,24 @@ def live_viewer(args: argparse.Namespace):
     live = LiveViewer("connect", url)
     check_live(live)
     return live
+
+
+def layout_and_scene(args: argparse.Namespace, default_rows: int = 35, default_strips: int = 10):
+    """(layout, scene or None) from ``args.scene`` (a simulation output, read with
+    ``simulate.scene.load_scene``), ``args.rows`` and ``args.strips`` (None: the scene's, or the
+    defaults): with a scene, its layout, refused if --rows/--strips ask for another."""
+    from hiball_graph.ceiling import CeilingLayout
+
+    rows, strips = getattr(args, "rows", None), getattr(args, "strips", None)
+    if getattr(args, "scene", None) is None:
+        rows = default_rows if rows is None else rows
+        strips = default_strips if strips is None else strips
+        return CeilingLayout(n_rows=rows, strips_per_row=strips), None
+    from hiball_graph.simulate.scene import load_scene
+
+    scene = load_scene(args.scene)
+    if rows is not None or strips is not None:
+        rows = scene.layout.n_rows if rows is None else rows
+        strips = scene.layout.strips_per_row if strips is None else strips
+        scene.check_layout(CeilingLayout(n_rows=rows, strips_per_row=strips))
+    return scene.layout, scene

@@ -2,7 +2,9 @@
 
 Tracks live (the tracker chooses the LEDs to read, as in ``hiball track --device``) and records
 every sighting with its raw DLD phases into a trajectory dataset, DIR/measurements (journal
-DIR/record.journal while recording: crash-safe). With a simulated rig DIR/truth holds its truth.
+DIR/record.journal while recording: crash-safe), with the map it tracked on (``--ceiling``, the
+user's). With a simulated rig DIR/truth holds its truth, and there, labelled as such, the
+truth-reference map for benchmarks (reference_ceiling.csv).
 ``--finalize`` turns the journal of an interrupted recording into the dataset. Poses still go to
 the OSC stream (``--osc``) and the viewer (``--spawn``). Docs: docs/live_tracking.md.
 """
@@ -16,7 +18,12 @@ HELP = "record a live stream (raw DLD included) into a trajectory dataset"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from hiball_graph.commands.common import add_live_arguments, add_output_arguments
+    from hiball_graph.commands.common import (
+        add_live_arguments,
+        add_motion_arguments,
+        add_output_arguments,
+        add_rig_head_argument,
+    )
     from hiball_graph.commands.track_live import add_device_live_arguments
 
     add_output_arguments(
@@ -25,29 +32,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--ceiling",
         metavar="FILE",
-        help="ceiling map CSV (required with a real controller; default with a simulated rig: "
-        "the rig's calibrated map)",
+        help="ceiling map CSV to track on, e.g. from `hiball calibrate`, stored with the recording "
+        "as the map used (no default: required, except with --finalize)",
     )
-    parser.add_argument(
-        "--head",
-        metavar="FILE",
-        help="head model JSON (required with a real controller; default with a simulated rig: "
-        "the rig's head)",
-    )
+    add_rig_head_argument(parser)
     parser.add_argument(
         "--method",
         choices=("isam2", "scaat"),
         default="scaat",
         help="tracker that chooses the LEDs (SCAAT: the lightest)",
     )
-    parser.add_argument("--q-v", type=float, default=0.03, help="white acceleration, (m/s)^2/s")
-    parser.add_argument(
-        "--q-omega", type=float, default=0.05, help="white angular acceleration, (rad/s)^2/s"
-    )
-    parser.add_argument(
-        "--sightings-per-state", type=int, default=4, help="iSAM2: sightings per pose state"
-    )
-    parser.add_argument("--lag", type=float, default=0.05, help="iSAM2 smoother lag, s")
+    add_motion_arguments(parser)
     parser.add_argument(
         "--finalize",
         action="store_true",
@@ -74,6 +69,8 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if not args.device:
         raise ValueError("--device DEVICE is required")
+    if not args.ceiling:
+        raise ValueError("--ceiling MAP is required: the map to track on (`hiball calibrate`)")
     if working_state(out, "record") == "working":
         raise ValueError(f"{out}: holds an interrupted recording; --finalize it first")
     return run_session(args, record_dir=out, session_out=None)

@@ -15,8 +15,6 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
 __all__ = ["add_device_live_arguments", "run_session"]
 
 
@@ -48,6 +46,14 @@ def add_device_live_arguments(parser: argparse.ArgumentParser, record: bool = Fa
         help="send every pose as OSC over UDP to HOST:PORT ('off': do not)",
     )
     g.add_argument(
+        "--predict",
+        action="store_true",
+        help="also publish a pose the moment each read of the controller returns: the latest "
+        "estimate extrapolated to the newest frame's time (flag 4 'predicted'; it does not "
+        "include the frames read; the tracker's estimate follows); device only "
+        "(docs/pose_stream.md)",
+    )
+    g.add_argument(
         "--view-file",
         metavar="FILE",
         help="write the live view to a rerun recording file (default: unused)",
@@ -57,8 +63,18 @@ def add_device_live_arguments(parser: argparse.ArgumentParser, record: bool = Fa
         type=float,
         help="stop after this many seconds of device time (default: run until Ctrl-C)",
     )
-    g.add_argument("--rows", type=int, default=35, help="LED rows of the ceiling")
-    g.add_argument("--strips", type=int, default=10, help="strips of 8 LEDs per row")
+    g.add_argument(
+        "--rows",
+        type=int,
+        help="LED rows of the ceiling (default: 35, with --scene the scene's, with --replay the "
+        "recording's)",
+    )
+    g.add_argument(
+        "--strips",
+        type=int,
+        help="strips of 8 LEDs per row (default: 10, with --scene the scene's, with --replay "
+        "the recording's)",
+    )
     g.add_argument(
         "--sim-clock",
         choices=("realtime", "virtual"),
@@ -126,7 +142,13 @@ def run_session(
         writing,
     )
 
-    inputs = [replay, args.ceiling, args.head]
+    inputs = [replay, args.ceiling, args.head, getattr(args, "scene", None)]
+    if not replay and not args.ceiling:
+        raise ValueError(
+            "--ceiling MAP is required to track from a device: a map calibrated for its ceiling "
+            "(`hiball calibrate`; with --device sim --scene SIM_OUT, one calibrated from that "
+            "world's campaign, e.g. `make live`)"
+        )
     out_target = rec_target = None
     if session_out is not None:
         out_target = prepare_output(session_out, "track", overwrite=args.overwrite, inputs=inputs)
@@ -137,7 +159,6 @@ def run_session(
             overwrite=getattr(args, "overwrite", False) and session_out is None,
             inputs=inputs,
         )
-    layout = CeilingLayout(n_rows=args.rows, strips_per_row=args.strips)
     rig = controller = None
     map_data = None
     head_src = args.head
@@ -155,19 +176,29 @@ def run_session(
             head_src = str(ds.file_path("head"))
         else:
             raise ValueError(f"{meas}: no head.json; give --head")
-        if map_data is None:
+        if map_data is None:  # the map the recording was tracked on (given to `hiball record`)
             map_data = _map_from_dataset(ds)
             if map_data is None:
                 raise ValueError(f"{meas}: no ceiling.csv attachment; give --ceiling")
-        if "layout" in ds.metadata:
-            layout = CeilingLayout.from_dict(ds.metadata["layout"])
+        if args.rows is not None or args.strips is not None or getattr(args, "scene", None):
+            raise ValueError("--replay takes the layout from the recording: leave out "
+                             "--rows/--strips/--scene")  # fmt: skip
+        if "layout" not in ds.metadata:
+            raise ValueError(f"{ds.path}: manifest.json, field 'metadata.layout': missing")
+        layout = CeilingLayout.from_dict(ds.metadata["layout"])
         source = ReplaySource(ds, realtime=args.realtime)
         origin = f"replay of {meas}" + (" (realtime)" if args.realtime else "")
     else:
-        from hiball_graph.commands.device_options import connect, device_spec, sim_faults
+        from hiball_graph.commands.device_options import (
+            connect,
+            device_layout,
+            device_spec,
+            sim_faults,
+        )
         from hiball_graph.tracking.sources import DeviceSource, DeviceSourceOptions
 
         spec = device_spec(args)
+        layout, scene = device_layout(args, spec)
         if spec.kind == "sim":
             from hiball_graph.simulate.rig import motion_rig
 
@@ -177,31 +208,42 @@ def run_session(
                 hold_s=args.sim_hold,
                 realtime=args.sim_clock == "realtime",
                 faults=sim_faults(args),
+                scene=scene,
             )
             model = load_head(args.head) if args.head else rig.user_head
-            if map_data is None:
-                pos, sig = rig.user_map
-                map_data = (np.arange(len(pos)), pos, sig)
-                head_src = head_src or "the simulated rig's head"
+            if not args.head:
+                head_src = "the simulated rig's head model" + (
+                    f" (the scene's, {scene.source})" if scene is not None else ""
+                )
         else:
-            if not (args.head and args.ceiling):
-                raise ValueError("--head and --ceiling are required with a real controller")
+            if not args.head:
+                raise ValueError("--head is required with a real controller")
             model = load_head(args.head)
         controller = connect(args, spec, rig)
-        origin = f"{controller.transport.description} ({spec})"
+        origin = f"{controller.transport.description} ({spec})" + (
+            f" in the scene of {scene.source}" if scene is not None else ""
+        )
     ids, xyz, sig = map_data
     leds = LedMap.from_ids(ids, xyz, sig)
     if len(leds.positions) != layout.n_leds:
+        hint = (
+            "; --scene SIM_OUT runs the simulated rig in the world the map was calibrated in"
+            if rig is not None and rig.scene is None
+            else ""
+        )
         raise ValueError(
-            f"the map has {len(leds.positions)} LEDs but the layout {layout.n_leds} "
-            "(--rows/--strips)"
+            f"{args.ceiling or 'the map'}: {len(leds.positions)} LEDs but the layout has "
+            f"{layout.n_leds} (--rows/--strips){hint}"
         )
     opts = {"q_v": args.q_v, "q_omega": args.q_omega}
     if args.method == "isam2":
         opts.update(sightings_per_state=args.sightings_per_state, lag_s=args.lag)
     tracker = make_tracker(args.method, model, leds, **opts)
     if controller is not None:
-        source = DeviceSource(controller, model, leds, layout, DeviceSourceOptions())
+        virtual = rig is not None and args.sim_clock == "virtual"
+        # the latency guard measures wall-clock waits: off on a virtual device clock
+        opts_src = DeviceSourceOptions(max_unread_s=None) if virtual else DeviceSourceOptions()
+        source = DeviceSource(controller, model, leds, layout, opts_src)
     pose_sinks = []
     if args.osc and args.osc != "off":
         host, port = parse_endpoint(args.osc)
@@ -219,6 +261,13 @@ def run_session(
         from hiball_graph.tracking.publish import StatusLine
 
         pose_sinks.append(StatusLine(sys.stderr))
+    meter = None
+    if rig is not None:  # a report against the rig's truth, after the fact: never fed back
+        from hiball_graph.simulate.rig import TruthErrorMeter
+        from hiball_graph.tracking.live import FLAG_PREDICTED
+
+        meter = TruthErrorMeter(rig, split_flag=FLAG_PREDICTED)
+        pose_sinks.append(meter)
     sighting_sinks = []
     dataset_id = None
     if record_dir is not None:
@@ -239,7 +288,14 @@ def run_session(
     names = ", ".join(type(x).__name__ for x in pose_sinks) or "nowhere"
     say(f"tracking live from {origin} with {args.method}; poses to {names}; Ctrl-C to stop")
     try:
-        summary = run_live(tracker, source, pose_sinks, sighting_sinks, args.duration)
+        summary = run_live(
+            tracker,
+            source,
+            pose_sinks,
+            sighting_sinks,
+            args.duration,
+            predict=getattr(args, "predict", False),
+        )
     finally:
         for s in pose_sinks + sighting_sinks:
             s.close()
@@ -250,12 +306,15 @@ def run_session(
         source=origin,
         method=args.method,
         head=head_src,
-        ceiling=str(args.ceiling) if args.ceiling else "from the source",
+        ceiling=str(args.ceiling) if args.ceiling else "the recording's",
+        scene=rig.scene.source if rig is not None and rig.scene is not None else None,
         tracker=dict(tracker.summary().__dict__),
         osc={"sent": pose_sinks[0].sent, "errors": pose_sinks[0].errors}
         if pose_sinks and isinstance(pose_sinks[0], OscPoseStream)
         else None,
     )
+    if meter is not None:
+        result["errors_vs_rig_truth"] = meter.summary()
     if controller is not None:
         result["controller"] = dict(controller.counters)
         result["device_source"] = dict(source.counters)
@@ -281,6 +340,25 @@ def run_session(
         f"{summary.gaps_by_cause}; memory {result['memory_mb']['start']:.0f} -> "
         f"{result['memory_mb']['end']:.0f} MB"
     )
+    if summary.predicted:
+        lp = summary.latency_predicted
+        print(
+            f"predicted poses (--predict, flag 4): {summary.predicted}; frame-to-pose latency "
+            f"p50 {lp['p50_ms']:.3f} / p99 {lp['p99_ms']:.3f} ms"
+        )
+    err = result.get("errors_vs_rig_truth") or {}
+    fl = err.get("flagged") or {}
+    if fl.get("poses"):
+        print(
+            f"predicted poses vs the rig's truth: position RMS {fl['rms_pos_mm']:.3f} mm, "
+            f"orientation RMS {fl['rms_rot_deg']:.4f} deg"
+        )
+    if err.get("poses"):
+        print(
+            f"vs the simulated rig's truth (a report; the tracker never sees it): position RMS "
+            f"{err['rms_pos_mm']:.3f} mm (max {err['max_pos_mm']:.3f}), orientation RMS "
+            f"{err['rms_rot_deg']:.4f} deg over {err['poses']} poses"
+        )
     if record_dir is not None:
         print(
             f"recorded {result['recording']['sightings']} sightings to {record_dir}/measurements"
