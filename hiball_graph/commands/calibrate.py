@@ -212,7 +212,8 @@ def run(args: argparse.Namespace) -> int:
     last = {"stage": None}
 
     def progress(stage: str, it: int, cost: float) -> None:
-        line = f"{stage} iteration {it}: cost {cost:.8g}"
+        # "solve N" stages carry an iteration's cost; any other stage is a notice
+        line = f"{stage} iteration {it}: cost {cost:.8g}" if stage.startswith("solve ") else stage
         if stage != last["stage"]:
             last["stage"] = stage
             say(line)
