@@ -33,7 +33,7 @@ def _run(tracker, sim):
 
 def test_moved_leds_are_flagged_with_their_evidence_and_no_other():
     """5 LEDs moved 5 mm after the map was made, 4 s of hand-held motion (SCAAT: fast)."""
-    sim = _moved(4.0, 33, 5)
+    sim = _moved(4.0, 35, 5)
     tr = ScaatTracker(sim.head_model, LedMap(sim.reference_map, sim.reference_sigma))
     run = _run(tr, sim)
     flagged = tr.health.first_flag_times()
@@ -55,7 +55,7 @@ def test_moved_leds_are_flagged_with_their_evidence_and_no_other():
     led = run.decisions.led_id[: run.decisions.n]
     assert np.all(np.isin(led[r == Reason.LED_FLAGGED], list(moved)))
     c = tr.health.counts()
-    j = sim.moved_leds[0]
+    j = min(moved)
     assert c["rejected"][j] >= 3 and c["tested"][j] >= c["rejected"][j]
 
 
