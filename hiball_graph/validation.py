@@ -148,6 +148,14 @@ def _view_distances(model, views, leds_W, R, t) -> np.ndarray:
     return np.linalg.norm(p_H - model.view_centres[views], axis=1)
 
 
+def _apparent(model, views, leds_W, k, R, t) -> np.ndarray:
+    """Apparent points (N, 3) of LEDs with coefficients k (N,) seen from pose (R, t)."""
+    from hiball_graph.emission import apparent_points
+
+    lens = model.view_centres[views] @ R.T + t
+    return apparent_points(leds_W, k, lens).a
+
+
 def solve_poses(
     model: head_mod.HeadModel,
     sightings: Sightings,
@@ -160,6 +168,7 @@ def solve_poses(
     map_cov: np.ndarray | None = None,
     led_n_poses: np.ndarray | None = None,
     min_led_poses: int = 0,
+    map_k: np.ndarray | None = None,
 ) -> SolvedPoses:
     """Solve every pose from its own sightings on the map (map_ids (M,), map_xyz (M, 3) m, in W).
 
@@ -172,6 +181,11 @@ def solve_poses(
     every LED together and is not independent per sighting. ``led_n_poses`` (M,) with
     ``min_led_poses`` K > 0: sightings of LEDs that fewer than K campaign poses saw are left
     out (a pose keeps them when fewer than 8 sightings would remain).
+
+    ``map_k`` (M,), optional: the LEDs' non-point coefficients (m, ``hiball_graph.emission``).
+    Each sighting then sees its LED's apparent point from the lens centre at a first solution,
+    and the pose is solved again, twice (a fixed point: the apparent point moves by ~k / range
+    per radian of the pose, so its dependence on the pose is left out of the Jacobian).
 
     Measured (u, v) go through ``model.ideal_from_measured`` first; with correction tables at
     several distances, a first solution uses the tables at the middle of their distances, then
@@ -208,6 +222,12 @@ def solve_poses(
             raise ValueError(f"LED pose counts: expected ({len(map_ids)},), got {n_poses.shape}")
         counts = _lookup(map_ids, n_poses[:, None], sightings.led_id)[0][:, 0]
         few = found & (counts < min_led_poses)
+    k_all = None
+    if map_k is not None:
+        map_k = np.asarray(map_k, dtype=float)
+        if map_k.shape != map_ids.shape or not np.all(np.isfinite(map_k)):
+            raise ValueError(f"map k: expected finite {map_ids.shape}, got {map_k.shape}")
+        k_all = _lookup(map_ids, np.column_stack([map_k] * 3), sightings.led_id)[0][:, 0]
     ids = (
         np.unique(sightings.pose_id)
         if pose_ids is None
@@ -245,11 +265,16 @@ def solve_poses(
         sig = sightings.sigma[idx]
         uv = model.ideal_from_measured(views, sightings.uv[idx], mid_distance)
         res = resect(model, views, uv, sig, leds, huber_k=huber_k, reject_k=reject_k)
-        for _ in range(2 if multi_distance else 0):  # the tables at each LED's distance
+        physical = leds
+        # the tables at each LED's distance; on a non-point map the apparent points
+        for _ in range(2 if multi_distance or k_all is not None else 0):
             if not res.converged:
                 break
-            dist = _view_distances(model, views, leds, res.R, res.t)
-            uv = model.ideal_from_measured(views, sightings.uv[idx], dist)
+            if k_all is not None:
+                leds = _apparent(model, views, physical, k_all[idx], res.R, res.t)
+            if multi_distance:
+                dist = _view_distances(model, views, leds, res.R, res.t)
+                uv = model.ideal_from_measured(views, sightings.uv[idx], dist)
             res = resect(model, views, uv, sig, leds, (res.R, res.t), huber_k, reject_k)
         if res.converged and led_cov_all is not None:
             J = head_mod.project(model, views, res.R, res.t, leds, jacobians=True).J_point

@@ -30,11 +30,15 @@ from hiball_graph.keys import L, parse
 METHODS = ("schur", "gtsam")
 
 
+# tangent dimension of each kind of variable that is not 3-dimensional (Point3, Rot3)
+_DIMS = {"pose": 6, "view_calibration": 5, "led_coefficient": 1}
+
+
 def _column_layout(values: gtsam.Values, keys: list[int]) -> dict[int, tuple[int, int]]:
     """(offset, dim) of each key in GTSAM's default ordering (sorted keys)."""
     layout, offset = {}, 0
     for key in sorted(keys):
-        dim = 6 if parse(key)[0] == "pose" else 3
+        dim = _DIMS.get(parse(key)[0], 3)
         layout[key] = (offset, dim)
         offset += dim
     return layout
@@ -69,6 +73,8 @@ class LedInformation:
     W: sp.csr_matrix  # (3m, n_p) C^-1 H_lp
     Sigma_pp: np.ndarray  # (n_p, n_p) covariance of the non-LED variables
     pose_offsets: dict[int, int] = field(default_factory=dict)  # pose index -> row in Sigma_pp
+    # every non-LED key -> (row in Sigma_pp, dim): e.g. the head's or the LED coefficients'
+    offsets: dict[int, tuple[int, int]] = field(default_factory=dict)
     S_chol: np.ndarray | None = None  # lower Cholesky factor of S = Sigma_pp^-1 (for draws)
 
     def sample(self, rng: np.random.Generator, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -89,12 +95,23 @@ class LedInformation:
         return xp.T, el
 
     def marginals(self) -> np.ndarray:
-        """(m, 3, 3) marginal covariance of every LED of ``seen``."""
-        M = self.W @ self.Sigma_pp  # dense (3m, n_p)
+        """(m, 3, 3) marginal covariance of every LED of ``seen``: C_j⁻¹ + W_j Σ_pp W_jᵀ, each
+        W_j restricted to the few columns (its poses, and whatever else its sightings touch)
+        where it is not zero."""
+        W = self.W.tocsr()
+        W.sort_indices()
         out = self.C_inv.copy()
-        for a in range(3):
-            for b in range(3):
-                out[:, a, b] += np.asarray(self.W[b::3].multiply(M[a::3]).sum(axis=1)).ravel()
+        indptr, indices, data = W.indptr, W.indices, W.data
+        for b in range(len(self.seen)):
+            lo, hi = indptr[3 * b], indptr[3 * b + 3]
+            if hi == lo:
+                continue
+            cols = np.unique(indices[lo:hi])
+            Wb = np.zeros((3, len(cols)))
+            for r in range(3):
+                a, z = indptr[3 * b + r], indptr[3 * b + r + 1]
+                Wb[r, np.searchsorted(cols, indices[a:z])] = data[a:z]
+            out[b] += Wb @ self.Sigma_pp[np.ix_(cols, cols)] @ Wb.T
         return 0.5 * (out + np.swapaxes(out, 1, 2))
 
     def solve(self, rhs: np.ndarray) -> np.ndarray:
@@ -109,6 +126,16 @@ class LedInformation:
         x_p = -self.Sigma_pp @ (self.W.T @ r_l)
         return cr - self.W @ x_p
 
+    def solve_full(self, r_l: np.ndarray, r_p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """H^-1 r for one right-hand side on every variable: r_l (3m,) on the LEDs (order of
+        ``seen``), r_p (n_p,) on the others (order of ``Sigma_pp``); returns (x_l, x_p).
+        With H = [[C, B], [Bᵀ, D]]: x_p = Σ_pp (r_p - Wᵀ r_l), x_l = C⁻¹ r_l - W x_p."""
+        r_l = np.asarray(r_l, dtype=float).reshape(-1)
+        m = len(self.seen)
+        x_p = self.Sigma_pp @ (np.asarray(r_p, dtype=float) - self.W.T @ r_l)
+        cr = np.einsum("bij,bj->bi", self.C_inv, r_l.reshape(m, 3)).reshape(-1)
+        return cr - self.W @ x_p, x_p
+
     def led_cross_pose_functional(self, g: np.ndarray) -> tuple[np.ndarray, float]:
         """For a scalar s = gᵀ δx_p, linear in the non-LED variables (``g`` (n_p,) in the
         order of ``Sigma_pp``): (Cov(LED_b, s) (m, 3), Var(s)). Σ_lp = -W Σ_pp."""
@@ -122,7 +149,7 @@ def led_information(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> 
     H = (J.T @ J).tocsc()
     is_led = np.zeros(H.shape[0], dtype=bool)
     seen = []
-    pose_offsets, other = {}, 0
+    pose_offsets, offsets, other = {}, {}, 0
     for key in sorted(layout):
         kind, index = parse(key)
         off, dim = layout[key]
@@ -132,6 +159,7 @@ def led_information(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> 
         else:
             if kind == "pose":
                 pose_offsets[index] = other
+            offsets[key] = (other, dim)
             other += dim
     led_cols = np.flatnonzero(is_led)  # sorted keys: LED blocks of 3 in ascending id order
     other_cols = np.flatnonzero(~is_led)
@@ -147,7 +175,9 @@ def led_information(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> 
     S = 0.5 * (S + S.T)
     L_S = scipy.linalg.cholesky(S, lower=True)
     Sigma_pp = scipy.linalg.cho_solve((L_S, True), np.eye(S.shape[0]))
-    return LedInformation(np.array(seen, dtype=np.int64), C_inv, W, Sigma_pp, pose_offsets, L_S)
+    return LedInformation(
+        np.array(seen, dtype=np.int64), C_inv, W, Sigma_pp, pose_offsets, offsets, L_S
+    )
 
 
 def led_covariances_schur(

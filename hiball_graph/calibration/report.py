@@ -32,6 +32,12 @@ import numpy as np
 
 from hiball_graph.bar import REQUIREMENT_ORIENTATION_RAD, REQUIREMENT_POSITION_M
 from hiball_graph.calibration.metrics import per_view_rms
+from hiball_graph.calibration.model_report import (
+    head_lines,
+    head_refinement_fields,
+    led_model_fields,
+    led_model_lines,
+)
 from hiball_graph.calibration.problem import CampaignData
 from hiball_graph.calibration.solve import CalibrationResult
 
@@ -248,6 +254,8 @@ def build_report(
         "held_out": held_out,
         "runtime_s": s.runtime_s,
     }
+    report["led_model"] = led_model_fields(result)
+    report["head_refinement"] = head_refinement_fields(result)
     if truth_comparison:
         report["truth"] = {k: v for k, v in truth_comparison.items() if not k.startswith("_")}
     return report
@@ -328,6 +336,9 @@ def human_summary(report: dict) -> str:
                 f"    vs truth (report only): position max {ho['truth_position_max_mm']:.4f} "
                 f"mm, RMS {ho['truth_position_rms_mm']:.4f} mm"
             )
+    if report.get("led_model"):
+        lines += led_model_lines(report["led_model"])
+    lines += head_lines(report.get("head_refinement"))
     t = report.get("truth", {})
     if "leds_ceiling_frame" in t:
         c, sh = t["leds_ceiling_frame"], t["leds_shape"]

@@ -44,6 +44,8 @@ The estimator reads only ``CampaignData``: never the simulator, never truth.
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import time
 from dataclasses import dataclass
 
@@ -53,6 +55,7 @@ import numpy as np
 from hiball_graph import keys
 from hiball_graph.bar import BarMetric, bar_metric
 from hiball_graph.calibration import graph as G
+from hiball_graph.calibration import sighting_model as SM
 from hiball_graph.calibration.covariance import (
     LedInformation,
     led_covariances_gtsam,
@@ -69,7 +72,8 @@ from hiball_graph.calibration.frame import (
     scaled_covariance,
 )
 from hiball_graph.calibration.gate import MIN_DEPTH_M, Gate, initial_gate
-from hiball_graph.calibration.metrics import sighting_residuals
+from hiball_graph.calibration.head_refinement import head_change, head_covariance
+from hiball_graph.calibration.led_model import likelihood_ratio, nonpoint_residuals, score_test
 from hiball_graph.calibration.optimize import CalibrationFailed, Indeterminate, PassResult, iterate
 from hiball_graph.calibration.problem import CampaignData
 from hiball_graph.calibration.result import (
@@ -88,6 +92,7 @@ from hiball_graph.calibration.scale import ScaleDecision, bar_evidence, decide_s
 from hiball_graph.ceiling import ceiling_frame, nominal_fit_frame
 from hiball_graph.factors.projection import ViewCameras, view_cameras
 from hiball_graph.head import project
+from hiball_graph.keys import E
 
 __all__ = [
     "BAR_MODES",
@@ -135,14 +140,23 @@ def build_graph(
     robust: str | None = None,
     kernel_scale: float = 1.0,
     prior_sigma: np.ndarray | None = None,
+    model: SM.SightingModel | None = None,
+    state: SM.ModelState | None = None,
 ) -> tuple[gtsam.NonlinearFactorGraph, np.ndarray]:
     """(graph, LED ids with a used sighting) of the sightings ``used`` (N,) (module docstring);
     ``robust``: the kernel of the sightings (default ``options.robust``), its threshold
     ``options.robust_threshold`` times ``kernel_scale``; ``prior_sigma`` (3,) m: the LED prior
-    per axis (default ``options.led_prior_sigma_m``)."""
+    per axis (default ``options.led_prior_sigma_m``). ``model`` (default: from ``options``) and
+    ``state``: how sightings are modelled (``sighting_model``: point LEDs through the fixed head
+    unless asked otherwise)."""
     robust = options.robust if robust is None else robust
     seen = np.unique(data.led_id[used])
-    g = G.sighting_factors(data, cameras, used, robust, options.robust_threshold * kernel_scale)
+    model = model or SM.SightingModel.from_options(options)
+    state = state or SM.initial_state(data, model)
+    g = SM.sighting_factors(
+        data, model, state, cameras, used, robust, options.robust_threshold * kernel_scale
+    )
+    g.push_back(SM.model_factors(data, model, state, seen))
     prior = options.led_prior_sigma_m if prior_sigma is None else prior_sigma
     g.push_back(G.led_prior_factors(data, seen, prior))
     g.push_back(
@@ -182,6 +196,7 @@ class SolveState:
     n_recoveries: int = 0
     kernel_scale: float = 1.0  # the robust kernel's threshold, in units of robust_threshold
     prior_sigma: np.ndarray | None = None  # (3,) m, the LED prior per axis
+    mstate: SM.ModelState | None = None  # the sighting model's own unknowns (coefficients, head)
 
 
 def _extract(values: gtsam.Values, data: CampaignData, seen, R, t, leds):
@@ -249,18 +264,32 @@ def solve_pass(
     robust: str,
     t0: float,
     progress: Progress | None,
+    model: SM.SightingModel | None = None,
 ) -> tuple[PassResult, gtsam.NonlinearFactorGraph, np.ndarray]:
     """Build and solve the graph of ``state.used``; on an indeterminate system remove the
     offending sightings (``_recover``) and solve again, at most ``max_indeterminate_retries``
     times. When nothing can be removed and the pass is robust, the kernel itself is the cause
     (a redescending kernel gives a gross residual almost no weight, which can leave a variable
     held by nothing but hard constraints): the pass is solved again without it. Returns (pass
-    result, graph, LEDs seen)."""
+    result, graph, LEDs seen). ``model``: the sighting model (default: from ``options``), its
+    state ``state.mstate``."""
+    model = model or SM.SightingModel.from_options(options)
+    if state.mstate is None:
+        state.mstate = SM.initial_state(data, model)
     while True:
         graph, seen = build_graph(
-            data, options, cameras, state.used, robust, state.kernel_scale, state.prior_sigma
+            data,
+            options,
+            cameras,
+            state.used,
+            robust,
+            state.kernel_scale,
+            state.prior_sigma,
+            model,
+            state.mstate,
         )
         values = G.initial_values(data, seen, state.R, state.t, state.leds, state.T_est)
+        SM.insert_model_values(values, model, state.mstate, seen)
         tol = max_it = None
         if robust != "none" and options.reject_sigma:  # plain passes follow: find the outliers
             tol = max(options.robust_relative_tolerance, options.relative_tolerance)
@@ -387,7 +416,8 @@ class BundleAdjustment:
     solved with, poses R (P, 3, 3), t (P, 3), LEDs (n, 3) (nominal where unseen), the LEDs seen,
     bar translations {(o, s): T}, per-sighting residuals (N, 2) and depths (N,) at the solution,
     the used mask, the sightings left out with their reasons, every pass's record, the LED
-    flags of the recoveries, the gate, and the counts of re-admitted and recovered sightings."""
+    flags of the recoveries, the gate, the counts of re-admitted and recovered sightings, and
+    the sighting model's state (coefficients, head)."""
 
     graph: gtsam.NonlinearFactorGraph
     values: gtsam.Values
@@ -408,6 +438,7 @@ class BundleAdjustment:
     settled: bool = True
     prior_sigma: np.ndarray | None = None  # (3,) m, the LED prior of the last pass
     installation_scatter: np.ndarray | None = None  # (3,) m when it widened the prior
+    state: SM.ModelState | None = None  # the sighting model's state after the last pass
 
     @property
     def history(self) -> tuple[IterationRecord, ...]:
@@ -451,6 +482,7 @@ def bundle_adjust(
     reasons = np.full(N, "", dtype=object)
     for n in np.flatnonzero(gate.bad):
         reasons[n] = gate.reason(int(n))
+    model = SM.SightingModel.from_options(options)
     T_est = G.initial_bar_translations(data) if options.bar == "constrained" else {}
     state = SolveState(
         gate.R.copy(),
@@ -462,6 +494,7 @@ def bundle_adjust(
         reasons,
         {},
         prior_sigma=np.full(3, float(options.led_prior_sigma_m)),
+        mstate=SM.initial_state(data, model),
     )
     ever_out = gate.bad.copy()
     rejecting = bool(options.reject_sigma)
@@ -470,10 +503,21 @@ def bundle_adjust(
     graph = seen = result = None
     robust = options.robust
     n_rescaled = 0
+    if not model.is_default:  # a model beyond point LEDs starts from the point-LED solution
+        t0 = time.perf_counter()
+        warm, _, seen = solve_pass(
+            data, options, cameras, state, 0, robust, t_start, progress, SM.SightingModel()
+        )
+        passes.append(warm)
+        state.R, state.t, state.leds = _extract(
+            warm.values, data, seen, state.R, state.t, state.leds
+        )
+        state.T_est = {k: warm.values.atPoint3(keys.T(*k)) for k in state.T_est}
+        runtime["warm_start_point_leds"] = time.perf_counter() - t0
     for n_pass in range(options.max_passes):
         t0 = time.perf_counter()
         result, graph, seen = solve_pass(
-            data, options, cameras, state, n_pass, robust, t_start, progress
+            data, options, cameras, state, n_pass, robust, t_start, progress, model
         )
         runtime[f"solve_{n_pass}"] = time.perf_counter() - t0
         passes.append(result)
@@ -481,14 +525,15 @@ def bundle_adjust(
             result.values, data, seen, state.R, state.t, state.leds
         )
         state.T_est = {k: result.values.atPoint3(keys.T(*k)) for k in state.T_est}
-        res, depth = sighting_residuals(data, state.R, state.t, state.leds)
+        state.mstate = SM.read_model_state(result.values, model, state.mstate, seen, data.head)
+        res, depth = SM.state_residuals(data, state.mstate, state.R, state.t, state.leds)
         if not rejecting:
             settled = True
             break
         # LEDs none of whose sightings were in the pass have no estimate: place them where the
         # solved poses see them (with their prior) before asking whether their sightings fit
         state.leds = refit_unseen_leds(data, state, seen, state.prior_sigma)
-        res, depth = sighting_residuals(data, state.R, state.t, state.leds)
+        res, depth = SM.state_residuals(data, state.mstate, state.R, state.t, state.leds)
         rev = review_sightings(data, res, depth, state.used, state.excluded, options.reject_sigma)
         spread_used = 1.4826 * float(np.median(np.abs(rev.whitened[state.used])))
         widen = spread_used > max(KERNEL_RESCALE_SPREAD, 1.1 * state.kernel_scale)
@@ -547,7 +592,7 @@ def bundle_adjust(
                 )
             t0 = time.perf_counter()
             result, graph, seen = solve_pass(
-                data, options, cameras, state, len(passes), "none", t_start, progress
+                data, options, cameras, state, len(passes), "none", t_start, progress, model
             )
             runtime[f"solve_{len(passes)}"] = time.perf_counter() - t0
             passes.append(result)
@@ -555,7 +600,8 @@ def bundle_adjust(
                 result.values, data, seen, state.R, state.t, state.leds
             )
             state.T_est = {k: result.values.atPoint3(keys.T(*k)) for k in state.T_est}
-            res, depth = sighting_residuals(data, state.R, state.t, state.leds)
+            state.mstate = SM.read_model_state(result.values, model, state.mstate, seen, data.head)
+            res, depth = SM.state_residuals(data, state.mstate, state.R, state.t, state.leds)
     used = state.used.copy()
     return BundleAdjustment(
         graph,
@@ -577,7 +623,81 @@ def bundle_adjust(
         settled,
         state.prior_sigma.copy(),
         widened,
+        state.mstate,
     )
+
+
+def refit_point_leds(
+    data: CampaignData,
+    options: CalibrationOptions,
+    ba: BundleAdjustment,
+    t_start: float,
+    progress: Progress | None,
+) -> PassResult:
+    """The same used sightings solved again with point LEDs (the head refined or held as in
+    ``ba``), warm-started at ``ba``'s solution, as its last pass was (plain least squares, its
+    LED prior): the null model of the likelihood-ratio test (``led_model``)."""
+    point = dataclasses.replace(SM.SightingModel.from_options(options), led_model="point")
+    robust = "none" if options.reject_sigma else options.robust
+    graph, seen = build_graph(
+        data, options, view_cameras(data.head), ba.used, robust, 1.0, ba.prior_sigma, point,
+        ba.state,
+    )  # fmt: skip
+    values = G.initial_values(data, seen, ba.R, ba.t, ba.leds, ba.bar_translations)
+    SM.insert_model_values(values, point, ba.state, seen)
+    return iterate(graph, values, options, len(ba.passes), t_start, progress)
+
+
+def led_tests(
+    data: CampaignData,
+    options: CalibrationOptions,
+    ba: BundleAdjustment,
+    info: LedInformation | None,
+    t_start: float,
+    progress: Progress | None,
+) -> dict:
+    """The non-point LED tests (``led_model``): the residuals along the non-point direction
+    (for the figure); with point LEDs the score test of a shared coefficient (needs the Schur
+    information and a held head); with a non-point model the likelihood ratio against point
+    LEDs on the same sightings."""
+    state = ba.state
+    res = nonpoint_residuals(data, state.head, ba.R, ba.t, ba.leds, ba.used, state.led_k)
+    out = {"residuals": res, "score": None, "likelihood_ratio": None}
+    if not np.any(ba.used):
+        return out
+    if options.led_model == "point":
+        plain = options.robust == "none" or bool(options.reject_sigma)  # the last pass's kernel
+        if info is not None and not options.refine_head and plain:
+            out["score"] = score_test(data, res, info, options.led_test_alpha)
+        return out
+    null = refit_point_leds(data, options, ba, t_start, progress)
+    w = ba.residuals[ba.used] / data.sigma[ba.used]
+    q = len(np.unique(state.groups[ba.seen][state.groups[ba.seen] >= 0]))
+    n_par = 3 * len(ba.seen) + 6 * data.n_poses + q + (166 if options.refine_head else 0)
+    out["likelihood_ratio"] = likelihood_ratio(
+        options.led_model,
+        float(null.records[-1].error),
+        float(ba.passes[-1].records[-1].error),
+        q,
+        float(np.sum(w**2)),
+        int(w.size),
+        n_par,
+        options.led_test_alpha,
+    )
+    return out
+
+
+def _coefficient_sigmas(state: SM.ModelState, info) -> np.ndarray | None:
+    """(n_groups,) 1-sigma of each group's coefficient from the Schur information (NaN for a
+    group without a seen LED; None without information or coefficients)."""
+    if info is None or len(state.coefficients) == 0:
+        return None
+    out = np.full(len(state.coefficients), np.nan)
+    for g in range(len(out)):
+        hit = info.offsets.get(E(g))
+        if hit is not None:
+            out[g] = math.sqrt(max(info.Sigma_pp[hit[0], hit[0]], 0.0))
+    return out
 
 
 # -- 5. covariances and flags ---------------------------------------------------------------------
@@ -934,6 +1054,17 @@ def calibrate(
     if options.predict_poses and covs.info is not None:
         prediction = predict_pose_errors(data, options, ba, covs, final)
     runtime["prediction"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    tests = led_tests(data, options, ba, covs.info, t_start, progress)
+    runtime["led_tests"] = time.perf_counter() - t0
+    state = ba.state.scaled(final.scale_applied)
+    k_sigma = _coefficient_sigmas(ba.state, covs.info)
+    change = None
+    if options.refine_head:
+        prior = SM.SightingModel.from_options(options).head_prior
+        change = head_change(
+            data.head, state.head, head_covariance(covs.info), prior, options.head_test_alpha
+        )
     runtime["total"] = time.perf_counter() - t_start
 
     summary = summarize(
@@ -968,4 +1099,13 @@ def calibrate(
         bar_evidence=evidence,
         prediction=prediction,
         shape_members=final.shape_members,
+        led_k=state.led_k,
+        led_k_sigma=None
+        if k_sigma is None
+        else np.where(state.groups >= 0, k_sigma[np.maximum(state.groups, 0)], np.nan)
+        * final.scale_applied,
+        led_groups=state.groups if options.led_model != "point" else None,
+        led_tests=tests,
+        head=state.head if options.refine_head else None,
+        head_change=change,
     )

@@ -3,7 +3,9 @@
 Reads a campaign dataset (DATASET or DATASET/measurements), checks it for plausibility
 (``hiball_graph.plausibility``: pose guesses in the room and consistent with their sightings,
 bar lengths, sigmas, enough bar positions; refused before solving, exit 2), calibrates, and
-writes into DIR: ceiling.csv (led_id,x,y,z,sx,sy,sz in m, world frame), ceiling_shape_sigma.csv
+writes into DIR: ceiling.csv (led_id,x,y,z,sx,sy,sz in m, world frame; with ``--led-model``
+other than point, the non-point coefficients k, sk too), with ``--refine-head`` the refined
+head.json, ceiling_shape_sigma.csv
 (same map, sigma of the shape after a rigid fit), ceiling_covariance.csv (per LED: campaign
 poses that saw it, full shape and world covariances), report.json (docs/calibration_report.md),
 PNG plots, calibration.rrd (rerun, with its review layout) and ceiling.ply (LED ids and sigmas
@@ -130,6 +132,37 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="head-model JSON to use (default: the dataset's head.json)",
     )
     p.add_argument(
+        "--led-model",
+        choices=("point", "shared", "strip", "led"),
+        default="point",
+        help="LEDs that are not points (docs/led_model.md): a coefficient k (m) per group moves "
+        "each LED's apparent point toward the viewer; one shared by all LEDs, one per strip, one "
+        "per LED, or none (point LEDs). The map then carries k, sk columns",
+    )
+    p.add_argument(
+        "--led-prior-m",
+        type=float,
+        default=0.01,
+        help="1-sigma (m) of each non-point coefficient's prior, mean 0",
+    )
+    p.add_argument(
+        "--refine-head",
+        action="store_true",
+        help="refine the head's lens centres, sensor rotations and per-view intrinsics with the "
+        "ceiling (correction tables held), the head given as a prior; writes the refined "
+        "head.json and the change of each parameter (docs/head_refinement.md)",
+    )
+    p.add_argument(
+        "--head-prior",
+        nargs=5,
+        type=float,
+        metavar=("LENS_M", "ROT_RAD", "FOCAL_REL", "SKEW", "PRINCIPAL"),
+        default=(1e-4, 1e-3, 1e-4, 1e-4, 1e-4),
+        help="--refine-head: 1-sigma of how much the head may have changed since it was "
+        "calibrated: lens centres (m), sensor rotations (rad), focal lengths (relative), skew "
+        "and principal point (sensor units)",
+    )
+    p.add_argument(
         "--truth", help="truth dataset to compare with (default: DATASET/../truth if present)"
     )
     p.add_argument("--no-plots", action="store_true", help="do not write PNG plots")
@@ -137,10 +170,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_live_arguments(p)
 
 
-def _write_ceiling_csv(path: Path, leds: np.ndarray, sigma: np.ndarray) -> None:
+def _write_ceiling_csv(path: Path, leds: np.ndarray, sigma: np.ndarray, result=None) -> None:
+    """A map file; with a non-point LED model (``result.led_k``) its k, sk columns too."""
     from hiball_graph.dataset import write_ceiling_csv
 
-    write_ceiling_csv(path, np.arange(len(leds)), leds, sigma)
+    k = sk = None
+    if result is not None and result.led_k is not None and result.led_groups is not None:
+        k = result.led_k
+        prior = result.options.led_coefficient_prior_m
+        sk = prior if result.led_k_sigma is None else result.led_k_sigma
+        sk = np.where(np.isfinite(sk), np.maximum(sk, 1e-15), prior)
+        sk = np.broadcast_to(sk, k.shape)
+    write_ceiling_csv(path, np.arange(len(leds)), leds, sigma, k, sk)
 
 
 def written_uncertainty(result) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
@@ -184,6 +225,11 @@ def run(args: argparse.Namespace) -> int:
     live = live_viewer(args)
     dataset = load_dataset(mdir, expected_kind=("campaign", "validation"))
     head, head_source = head_for(args.head, dataset)
+    if args.refine_head and (head.model != "revised" or np.any(head.roll != 0.0)):
+        raise ValueError(
+            f"{head_source}, field 'model': --refine-head refines a revised-model head (no "
+            f"per-view roll); this one is {head.model!r}"
+        )
     data = campaign_from_dataset(dataset, head=head)
     warnings = print_warnings(
         "calibrate", refuse_or_warnings(campaign_findings(data, bar=args.bar != "off"))
@@ -203,10 +249,19 @@ def run(args: argparse.Namespace) -> int:
         bar_play_m=args.bar_play_mm * 1e-3,
         covariance=args.covariance,
         max_iterations=args.max_iterations,
+        led_model=args.led_model,
+        led_coefficient_prior_m=args.led_prior_m,
+        refine_head=args.refine_head,
+        head_prior_lens_m=args.head_prior[0],
+        head_prior_rotation_rad=args.head_prior[1],
+        head_prior_focal_rel=args.head_prior[2],
+        head_prior_skew=args.head_prior[3],
+        head_prior_principal=args.head_prior[4],
     )
     say(
         f"calibrate: {mdir}: {data.n_poses} poses, {data.n_sightings} sightings, "
-        f"{data.n_leds} LEDs; bar {args.bar}, {args.optimizer}"
+        f"{data.n_leds} LEDs; bar {args.bar}, {args.optimizer}; LEDs {args.led_model}"
+        + ("; head refined" if args.refine_head else "")
     )
     detail = progress_printer(args, detail=True)
     last = {"stage": None}
@@ -372,12 +427,16 @@ def _write(
             from hiball_graph.dataset import write_ceiling_covariance_csv
 
             ids = np.arange(len(result.leds))
-            _write_ceiling_csv(tmp / "ceiling.csv", result.leds, world_sig)
-            _write_ceiling_csv(tmp / "ceiling_shape_sigma.csv", result.leds, shape_sig)
+            _write_ceiling_csv(tmp / "ceiling.csv", result.leds, world_sig, result)
+            _write_ceiling_csv(tmp / "ceiling_shape_sigma.csv", result.leds, shape_sig, result)
             write_ceiling_covariance_csv(
                 tmp / "ceiling_covariance.csv", ids, result.led_n_poses, shape_cov, world_cov
             )
             vc.write_ply(tmp / "ceiling.ply", result.leds, world_sig, result.led_seen, shape_sig)
+            if result.head is not None:  # the refined head goes with the map it was solved with
+                from hiball_graph.head import save_head
+
+                save_head(result.head, tmp / "head.json")
         if not args.no_plots:
             views = per_view_rms(data, np.nan_to_num(result.residuals), result.used)
             vc.plot_residual_histogram(rv, tmp / "residual_histogram.png")
@@ -397,6 +456,10 @@ def _write(
             vc.plot_cost(
                 [(r.solve_pass, r.iteration, r.error) for r in result.history], tmp / "cost.png"
             )
+            if result.led_tests is not None:
+                from hiball_graph.viz.led_model import plot_nonpoint_residuals
+
+                plot_nonpoint_residuals(result.led_tests, tmp / "led_model_residuals.png")
             if comparison and "_aligned_errors_m" in comparison:
                 seen = result.led_seen & np.all(
                     np.isfinite(comparison["_aligned_errors_m"]), axis=1
@@ -454,6 +517,7 @@ def _finish(args, target, result, report: dict) -> int:
     )
     print(
         f"  written to {target.path}/ ({maps}report.json"
+        f"{', head.json' if result.head is not None and report['map_written']['written'] else ''}"
         f"{'' if args.no_plots else ', *.png'}"
         f"{'' if args.no_rrd else ', calibration.rrd'})"
     )

@@ -66,7 +66,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from hiball_graph import plausibility as pl
     from hiball_graph.dataset import load_dataset, resolve_dataset, truth_dataset
-    from hiball_graph.inputs import head_for, read_map, read_map_uncertainty
+    from hiball_graph.inputs import head_for, read_map, read_map_coefficients, read_map_uncertainty
     from hiball_graph.output import prepare_output, writing
     from hiball_graph.validation_report import validate_map
 
@@ -95,6 +95,7 @@ def run(args: argparse.Namespace) -> int:
     ds = load_dataset(meas_dir, expected_kind=("campaign", "validation"))
     model, head_source = head_for(args.head, ds)
     map_ids, map_xyz, _ = read_map(args.ceiling)
+    map_k = read_map_coefficients(args.ceiling, map_ids)
     map_cov, map_sigma, n_poses, sigma_source = read_map_uncertainty(
         args.led_sigma, args.ceiling, map_ids
     )
@@ -120,6 +121,7 @@ def run(args: argparse.Namespace) -> int:
         map_cov=map_cov,
         led_n_poses=n_poses,
         min_led_poses=args.min_led_poses,
+        map_k=map_k,
     )
     lines = list(result.lines)
     report = result.report

@@ -46,17 +46,19 @@ from hiball_graph.simulate.bar import (
     thesis_positions,
 )
 from hiball_graph.simulate.ceiling_truth import simulated_real_ceiling
+from hiball_graph.simulate.head_change import HeadChange, changed_head
 from hiball_graph.simulate.head_truth import (
     Distortion,
     TrueHead,
     nominal_true_head,
     true_head_metadata,
 )
+from hiball_graph.simulate.led_emission import LedEmission, apparent_truth
 from hiball_graph.simulate.output import MEASUREMENTS, TRUTH, simulation_output
 from hiball_graph.simulate.scene import Scene
-from hiball_graph.visibility import visible_sightings_batch
+from hiball_graph.visibility import Sightings, visible_sightings_batch
 
-STREAMS = ("ceiling", "head", "bar", "placement", "poses", "lepd")
+STREAMS = ("ceiling", "head", "bar", "placement", "poses", "lepd", "emission")
 
 
 @dataclass(frozen=True)
@@ -85,6 +87,10 @@ class StaticOptions:
     # the world of an earlier simulation (``simulate.scene``): its true ceiling, true head and
     # user head model replace the ones this seed would draw; the layout must be the scene's
     scene: Scene | None = None
+    # beyond the thesis (docs/led_model.md, docs/head_refinement.md): LEDs that are not points,
+    # and a head that changed after its goniometer calibration (both off by default)
+    emission: LedEmission = field(default_factory=LedEmission)
+    head_change: HeadChange = field(default_factory=HeadChange)
 
     def __post_init__(self) -> None:
         if self.kind not in ("campaign", "validation"):
@@ -113,6 +119,18 @@ class StaticOptions:
                 raise ValueError(
                     "the scene fixes the true head: leave out --head-truth / --head-truth-from"
                 )
+            if self.head_change.active and self.scene.head_change.active:
+                raise ValueError(
+                    "the scene's true head changed already (its truth's head_change): leave out "
+                    "--head-change"
+                )
+
+    @property
+    def true_head_change(self) -> HeadChange:
+        """The true head's change: this simulation's, else its scene's (inactive: none)."""
+        if self.head_change.active or self.scene is None:
+            return self.head_change
+        return self.scene.head_change
 
 
 @dataclass(frozen=True)
@@ -143,6 +161,51 @@ class StaticSimulation:
     bar: Bar | None
     dropped_sightings: int  # rejected by the LEPD (too dark, saturated)
     true_distortion: Distortion = field(default_factory=Distortion.none)
+    true_pinhole: HeadModel | None = None  # after the head change, when there is one
+    true_led_k: np.ndarray | None = None  # (n,) non-point coefficients (m), when active
+
+
+def _changed(pinhole: HeadModel, distortion: Distortion, change: HeadChange):
+    """(changed pinhole model, measure function) of a true head after ``change``
+    (``simulate.head_change``): its lens centres and sensor rotations changed, its
+    calibrations and its distortion (a function of the ideal sensor point) kept."""
+    from hiball_graph.head import project_head
+
+    changed = changed_head(pinhole, change, "true head pinhole model, changed after the goniometer")
+
+    def measure(views, p_H):
+        uv = project_head(changed, views, p_H).uv
+        return uv if distortion.is_identity else distortion.apply(views, uv)
+
+    return changed, measure
+
+
+def _apparent_sightings(
+    options: StaticOptions,
+    pinhole: HeadModel,
+    R: np.ndarray,
+    t: np.ndarray,
+    leds: np.ndarray,
+    led_k: np.ndarray,
+) -> tuple[Sightings, np.ndarray]:
+    """Visibility and the points seen when LEDs are not points (``simulate.led_emission``):
+    candidates from the physical positions with a margin on the usable square, then every
+    candidate's apparent point projected and held to the usable square. Returns the sightings
+    (uv, depth of the apparent points) and the apparent points (N, 3)."""
+    from hiball_graph.head import project
+
+    emission = options.emission
+    lim = pinhole.usable_limit
+    margin = 4.0 * float(np.max(pinhole.fx)) * emission.max_offset_m(led_k) / 0.5
+    cand = visible_sightings_batch(pinhole, R, t, leds, options.layout, limit=lim + margin)
+    Ri, ti = R[cand.pose_index], t[cand.pose_index]
+    lens_W = np.einsum("nij,nj->ni", Ri, pinhole.view_centres[cand.views]) + ti
+    axis = np.array([0.0, 0.0, -1.0])
+    a = apparent_truth(leds[cand.led_ids], lens_W, axis, led_k[cand.led_ids], emission.normal_m)
+    pr = project(pinhole, cand.views, Ri, ti, a)
+    ok = (pr.depth > 0) & np.all(np.abs(pr.uv) <= lim, axis=1)
+    seen = Sightings(cand.pose_index[ok], cand.led_ids[ok], cand.views[ok], pr.uv[ok], pr.depth[ok])
+    return seen, a[ok]
 
 
 def _true_head(options: StaticOptions, rng: np.random.Generator) -> TrueHead:
@@ -236,6 +299,7 @@ class StaticTruth:
     uv_true: np.ndarray  # (N, 2) what the LEPD would measure without noise
     distance: np.ndarray  # (N,) LED to lens centre, m
     distortion: Distortion = field(default_factory=Distortion.none)  # of the true head
+    led_k: np.ndarray | None = None  # (n,) true non-point coefficients (m), when active
 
 
 def static_truth(options: StaticOptions, progress=None) -> StaticTruth:
@@ -250,6 +314,10 @@ def static_truth(options: StaticOptions, progress=None) -> StaticTruth:
     true_head = _true_head(options, rngs["head"])
     geometry, measure = true_head.geometry, true_head.measure
     true_pinhole = model_from_geometry(geometry, description="true head pinhole model (simulation)")
+    change = options.true_head_change
+    if change.active:
+        true_pinhole, measure = _changed(true_pinhole, true_head.distortion, change)
+    led_k = options.emission.coefficients(layout.n_leds, rngs["emission"])
     head_model = load_head(options.user_head_path) if options.user_head_path else true_pinhole
     if options.scene is not None and not options.user_head_path:
         head_model = options.scene.user_head
@@ -260,12 +328,15 @@ def static_truth(options: StaticOptions, progress=None) -> StaticTruth:
     true_R, true_t, bar_pos, station, orient = _true_poses(options, bar, rngs, head_model)
 
     say(f"visibility: {len(true_t)} poses x 26 views")
-    seen = visible_sightings_batch(true_pinhole, true_R, true_t, true_leds, layout)
-    p_W = true_leds[seen.led_ids]
+    if options.emission.active:
+        seen, p_W = _apparent_sightings(options, true_pinhole, true_R, true_t, true_leds, led_k)
+    else:
+        seen = visible_sightings_batch(true_pinhole, true_R, true_t, true_leds, layout)
+        p_W = true_leds[seen.led_ids]
     R = true_R[seen.pose_index]
     p_H = np.einsum("nji,nj->ni", R, p_W - true_t[seen.pose_index])
     uv_true = measure(seen.views, p_H)
-    distance = np.linalg.norm(p_H - geometry.lens_centres[VIEW_LENS[seen.views]], axis=1)
+    distance = np.linalg.norm(p_H - true_pinhole.lens_centres[VIEW_LENS[seen.views]], axis=1)
     return StaticTruth(
         options,
         rngs,
@@ -284,6 +355,7 @@ def static_truth(options: StaticOptions, progress=None) -> StaticTruth:
         uv_true,
         distance,
         true_head.distortion,
+        led_k if options.emission.active else None,
     )
 
 
@@ -342,6 +414,8 @@ def simulate_static(options: StaticOptions, progress=None) -> StaticSimulation:
         bar=bar,
         dropped_sightings=int(np.count_nonzero(~keep)),
         true_distortion=truth.distortion,
+        true_pinhole=truth.true_pinhole,
+        true_led_k=truth.led_k,
     )
 
 
@@ -483,6 +557,8 @@ def write_static_datasets(
             sim.true_geometry,
             sim.bar,
             true_distortion=sim.true_distortion,
+            true_model=sim.true_pinhole if opts.true_head_change.active else None,
+            led_k=sim.true_led_k,
         )
     return Path(out)
 
@@ -500,10 +576,15 @@ def write_static_truth(
     pose_ids: np.ndarray | None = None,
     overwrite: bool = False,
     true_distortion: Distortion | None = None,
+    true_model: HeadModel | None = None,
+    led_k: np.ndarray | None = None,
 ) -> None:
     """The truth dataset of a static campaign (poses ``pose_ids``, default all) at ``path``.
     With ``true_distortion`` the true head (geometry and distortion) is recorded, so that the
-    output can be a scene (``simulate.scene``); without it, it cannot."""
+    output can be a scene (``simulate.scene``); without it, it cannot. ``true_model``: the true
+    pinhole model when it is not that of ``true_geometry`` (a head changed after the goniometer;
+    the recorded geometry is the head before the change, which ``head_change`` reproduces);
+    ``led_k``: the true non-point coefficients (metadata)."""
     from hiball_graph.dataset import DatasetWriter
 
     pose_ids = np.arange(len(true_t)) if pose_ids is None else np.asarray(pose_ids)
@@ -519,6 +600,12 @@ def write_static_truth(
     if opts.scene is not None:
         truth_meta["true_head"] = "scene"
         truth_meta["scene"] = opts.scene.metadata()
+    if opts.emission.active:
+        truth_meta["led_emission"] = opts.emission.to_dict(led_k)
+    if opts.true_head_change.active:
+        truth_meta["head_change"] = opts.true_head_change.to_dict(
+            model_from_geometry(true_geometry)
+        )
     if bar is not None:
         truth_meta["bar"] = {
             "station_x_m": bar.station_x_m.tolist(),
@@ -548,7 +635,8 @@ def write_static_truth(
                 "z": true_leds[:, 2],
             },
         )
-        true_model = model_from_geometry(true_geometry, description="true head (simulation)")
+        if true_model is None:
+            true_model = model_from_geometry(true_geometry, description="true head (simulation)")
         w.add_file(
             "head_truth",
             json.dumps(head_to_dict(true_model), indent=1).encode(),

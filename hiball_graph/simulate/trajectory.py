@@ -55,6 +55,7 @@ from hiball_graph.simulate.head_truth import (
     true_head_metadata,
 )
 from hiball_graph.simulate.jerk_motion import JerkMotion, make_jerk_motion
+from hiball_graph.simulate.led_emission import LedEmission, apparent_truth
 from hiball_graph.simulate.scene import Scene
 from hiball_graph.visibility import Sightings, build_index, visible_sightings_batch
 
@@ -70,7 +71,7 @@ __all__ = [
     "write_trajectory_datasets",
 ]
 
-STREAMS = ("ceiling", "motion", "selection", "noise", "map", "conditions")
+STREAMS = ("ceiling", "motion", "selection", "noise", "map", "conditions", "emission")
 MOTIONS = ("handheld", "agile", "jerk")
 CREATED_BY = "hiball simulate trajectory 0.1"
 # A selector picks one of the (view, LED) pairs seen at time t: it gets t, the visible set at that
@@ -99,6 +100,10 @@ class TrajectoryOptions:
     truth_rate_hz: float = 500.0
     stationary: bool = False  # the head does not move (tests)
     lepd_config: lepd.LepdConfig = field(default_factory=lepd.LepdConfig)
+    # LEDs that are not points (docs/led_model.md; off): the stream sees their apparent points
+    # and the reference map carries their coefficients (k, sk columns)
+    emission: LedEmission = field(default_factory=LedEmission)
+    map_k_sigma_m: float = 1.5e-5  # noise of the reference map's coefficients
     # motion profile: "handheld" (sinusoids 0.05-0.35 Hz), "agile" (0.2-1.2 Hz, reaching the
     # speed and rate limits), "jerk" (``jerk_motion``: piecewise-constant jerk, another build)
     motion: str = "handheld"
@@ -285,10 +290,13 @@ def simulate_stream(
     selector: Selector | None = None,
     progress: bool = False,
     distortion: Distortion | None = None,
+    led_k: np.ndarray | None = None,
 ) -> SightingStream:
     """Sightings at ``times`` on the true map through the true head (module docstring, 2-3):
     ``model`` is the true head's pinhole model, ``distortion`` its distortion (None: none; then
-    the model's correction tables, if any, map ideal to measured)."""
+    the model's correction tables, if any, map ideal to measured). ``led_k`` (n,): LEDs that
+    are not points (``simulate.led_emission``, ``options.emission``): each chosen sighting sees
+    its LED's apparent point (chosen on the physical point; the two project ~k / range apart)."""
     index = build_index(leds_true, layout)
     chunk = 1000
     sel_t, sel_led, sel_view, sel_uv, sel_dist = [], [], [], [], []
@@ -325,7 +333,19 @@ def simulate_stream(
         sel_t.append(tc[ok])
         sel_led.append(vis.led_ids[idx])
         sel_view.append(vis.views[idx])
-        sel_uv.append(vis.uv[idx])
+        uv_sel = vis.uv[idx]
+        if led_k is not None and len(idx):
+            from hiball_graph.head import project
+
+            a = apparent_truth(
+                leds_true[vis.led_ids[idx]],
+                lens_W,
+                np.array([0.0, 0.0, -1.0]),
+                led_k[vis.led_ids[idx]],
+                options.emission.normal_m,
+            )
+            uv_sel = project(model, vis.views[idx], R[pi], p[pi], a).uv
+        sel_uv.append(uv_sel)
         sel_dist.append(np.linalg.norm(leds_true[vis.led_ids[idx]] - lens_W, axis=1))
         if bar is not None:
             bar.update(len(tc))
@@ -383,6 +403,8 @@ class TrajectorySimulation:
     moved_leds: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # ids
     moved_from: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # where they were
     reflected: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))  # (N,) per sighting
+    reference_k: np.ndarray | None = None  # (n,) the reference map's non-point coefficients
+    true_k: np.ndarray | None = None  # (n,) the true ones
 
     def truth_samples(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(R, p, v, omega) at ``truth_t``."""
@@ -473,6 +495,9 @@ def simulate_trajectory(
     leds_true = np.asarray(leds_true, dtype=float)
     motion = make_motion(options, layout, rngs["motion"])
     times = sighting_times(options)
+    led_k = None
+    if options.emission.active:
+        led_k = options.emission.coefficients(layout.n_leds, rngs["emission"])
     # the map is made before any LED moved; the stream sees the ceiling as it is now
     leds_before = leds_true
     leds_true, moved = move_leds(
@@ -494,6 +519,7 @@ def simulate_trajectory(
         selector,
         progress,
         None if true_head is None else true_head.distortion,
+        led_k,
     )
     stream, reflected = add_reflections(
         stream, options.reflections, options.reflections_first_burst, rngs["conditions"]
@@ -501,6 +527,9 @@ def simulate_trajectory(
     # the reference map is made before any LED moved (it stands for the user's calibration)
     ref = leds_before + options.map_sigma_m * rngs["map"].standard_normal(leds_true.shape)
     ref_sigma = np.full(leds_true.shape, max(options.map_sigma_m, 1e-9))
+    ref_k = None
+    if led_k is not None:
+        ref_k = led_k + options.map_k_sigma_m * rngs["map"].standard_normal(len(led_k))
     truth_t = np.arange(math.floor(options.duration_s * options.truth_rate_hz) + 1)
     truth_t = truth_t / options.truth_rate_hz
     return TrajectorySimulation(
@@ -519,6 +548,8 @@ def simulate_trajectory(
         moved,
         leds_before[moved],
         reflected,
+        ref_k,
+        led_k,
     )
 
 
@@ -627,7 +658,12 @@ def _write_trajectory_truth(sim: TrajectorySimulation, path: Path, ds_id: str, i
         ) as w,
     ):
         reference = Path(scratch) / "reference_ceiling.csv"
-        write_ceiling_csv(reference, ids, sim.reference_map, sim.reference_sigma)
+        k_sigma = None
+        if sim.reference_k is not None:
+            k_sigma = np.full(len(ids), max(o.map_k_sigma_m, 1e-9))
+        write_ceiling_csv(
+            reference, ids, sim.reference_map, sim.reference_sigma, sim.reference_k, k_sigma
+        )
         w.add_file("reference_ceiling", reference, "reference_ceiling.csv")
         w.add_table(
             "truth_trajectory",
@@ -660,6 +696,8 @@ def _write_trajectory_truth(sim: TrajectorySimulation, path: Path, ds_id: str, i
         extra = {} if sim.true_head is None else true_head_metadata(sim.true_head)
         if sim.scene is not None:
             extra["scene"] = sim.scene
+        if o.emission.active:
+            extra["led_emission"] = o.emission.to_dict(sim.true_k)
         w.set_metadata(
             layout=layout.to_dict(),
             n_leds=layout.n_leds,

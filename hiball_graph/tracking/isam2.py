@@ -69,6 +69,7 @@ from hiball_graph.head import HeadModel
 from hiball_graph.kernels import (
     TableConstants,
     ViewConstants,
+    apparent_one,
     ideal_one,
     project_one,
     quat_exp_mul,
@@ -261,6 +262,7 @@ class Isam2Tracker:
         self.options = o = options or Isam2Options()
         self.leds = leds.positions.copy()
         self._leds = self.leds.tolist()
+        self._led_k = None if leds.k is None else leds.k.tolist()  # non-point LEDs
         self.views_c = ViewConstants(model)
         self._centres = [list(map(float, c)) for c in model.view_centres]
         self._tables = TableConstants(model)
@@ -448,6 +450,8 @@ class Isam2Tracker:
         q = quat_exp_mul(self._g_q, tau * w0, tau * w1, tau * w2) if tau else self._g_q
         x = [p[0] + tau * v0, p[1] + tau * v1, p[2] + tau * v2]
         d = self._leds[s.led_id]
+        if self._led_k is not None:  # a non-point LED: the point this view sees of it
+            d = apparent_one(self.views_c, s.view, q, x, d, self._led_k[s.led_id])
         (pu, pv), depth, Hl = project_one(self.views_c, s.view, q, x, d)
         u, v = s.u, s.v
         if self.model.tables:  # the tables at the LED's distance from the lens
@@ -576,6 +580,21 @@ class Isam2Tracker:
             )
 
     # -- adding a state -------------------------------------------------------------------
+    def _led_points(self, sightings: list[Sighting]) -> np.ndarray:
+        """(N, 3) the points the sightings see: their LEDs, or on a non-point map the apparent
+        points from the latest state (``kernels.apparent_one``; they move by ~k / range per
+        radian of the pose, so the window's corrections leave them unchanged)."""
+        pts = self.leds[[s.led_id for s in sightings]]
+        if self._led_k is None:
+            return pts
+        q, p = self._g_q, self._g_p
+        return np.array(
+            [
+                apparent_one(self.views_c, s.view, q, p, pts[n].tolist(), self._led_k[s.led_id])
+                for n, s in enumerate(sightings)
+            ]
+        )
+
     def _late_graph(self) -> gtsam.NonlinearFactorGraph:
         """The re-accepted sightings (``late``) as interpolated factors on the intervals they
         belong to; clears the list."""
@@ -586,7 +605,7 @@ class Isam2Tracker:
                 interpolated_graph(
                     self.views_c,
                     ss,
-                    self.leds[[x.led_id for x in ss]],
+                    self._led_points(ss),
                     np.array([[e[1], e[2]] for e in late]),
                     li,
                     lj,
@@ -613,7 +632,7 @@ class Isam2Tracker:
         g = motion_graph(i, j, dt, self.q * self.noise.lam)
         if fixed:
             ss = [e[0] for e in fixed]
-            leds = self.leds[[s.led_id for s in ss]]
+            leds = self._led_points(ss)
             uv = np.array([[e[1], e[2]] for e in fixed])
             if self.t_state < t_new:
                 offsets = np.maximum(np.array([s.t - t_new for s in ss]) + dt, 1e-9)
@@ -713,7 +732,11 @@ class Isam2Tracker:
 
     def refined_map(self) -> LedMap:
         """The LED map after online refinement (the input map if it is off)."""
-        return LedMap(self.leds.copy(), self.led_sigma.copy())
+        return LedMap(
+            self.leds.copy(),
+            self.led_sigma.copy(),
+            None if self._led_k is None else np.array(self._led_k),
+        )
 
     # -- public ---------------------------------------------------------------------------
     def process(self, s: Sighting) -> PoseEstimate | None:

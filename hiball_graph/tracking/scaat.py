@@ -70,6 +70,7 @@ from hiball_graph.head import HeadModel
 from hiball_graph.kernels import (
     TableConstants,
     ViewConstants,
+    apparent_one,
     ideal_one,
     project_one,
     quat_exp_mul,
@@ -200,6 +201,7 @@ class ScaatTracker:
         self._tables = TableConstants(model)
         self.leds = leds.positions.copy()
         self._leds = self.leds.tolist()  # per-LED [x, y, z]: scalar access without numpy
+        self._led_k = None if leds.k is None else leds.k.tolist()  # non-point LEDs
         base = leds.sigma if leds.sigma is not None else np.full(self.leds.shape, o.led_sigma_m)
         self.led_sigma = base.copy()
         self.active: dict[int, list] = {}  # LED under re-estimation -> [P_d, before, t0, n]
@@ -380,7 +382,10 @@ class ScaatTracker:
         led = s.led_id
         view = s.view
         x = self._x
-        uv, depth, Hl = project_one(self.views, view, self._q, x, self._leds[led])
+        d = self._leds[led]
+        if self._led_k is not None:  # a non-point LED: the point this view sees of it
+            d = apparent_one(self.views, view, self._q, x, d, self._led_k[led])
+        uv, depth, Hl = project_one(self.views, view, self._q, x, d)
         # H on internal columns 0..5 ([p, dtheta]): [J_t | J_theta], J_t = -J_p
         u, v = self._ideal(s)
         du = u - uv[0]
@@ -577,7 +582,7 @@ class ScaatTracker:
         sig = self.led_sigma.copy()
         for j, act in self.active.items():
             sig[j] = np.sqrt(np.maximum(np.diag(act[0]), 1e-30))
-        return LedMap(self.leds.copy(), sig)
+        return LedMap(self.leds.copy(), sig, None if self._led_k is None else np.array(self._led_k))
 
     def summary(self) -> ScaatSummary:
         usable = self.n_accepted > 0 and self.ok
