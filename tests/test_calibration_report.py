@@ -93,3 +93,17 @@ def test_human_summary_prints_the_fractions_it_is_given():
     text = human_summary(report)
     assert "99.73 % inside 3 sigma on all axes" in text
     assert "99.80 % inside 3 sigma on all axes, 99.85 % Mahalanobis" in text
+    # without covariances the written sigmas are the prior: no 'inside 3 sigma' claim, said so
+    text = human_summary(report | {"options": {"covariance": "none"}})
+    assert "inside 3 sigma" not in text and "Mahalanobis" not in text
+    assert "LED sigmas not computed (--covariance none)" in text
+
+
+def test_no_covariances_flag_no_led_for_its_prior_sigma():
+    """--covariance none leaves every σ at the prior (mm): flagging every LED for it would say
+    nothing; only the unseen and the weakly seen are flagged."""
+    scene = make_scene(seed=12)
+    r = calibrate(scene.data, CalibrationOptions(covariance="none"))
+    assert r.led_flags, "the scene has unseen or weakly seen LEDs"
+    assert not any("flag limit" in why for why in r.led_flags.values())
+    assert len(r.led_flags) < scene.data.n_leds // 2

@@ -280,6 +280,11 @@ def human_summary(report: dict) -> str:
         f"  LEDs {report['leds']['seen']}/{report['leds']['total']} seen, "
         f"{len(report['leds']['flagged'])} flagged",
     ]
+    if report.get("options", {}).get("covariance") == "none":
+        lines.append(
+            "  LED sigmas not computed (--covariance none): the map's sx, sy, sz are the "
+            "installation prior"
+        )
     if b["max_mm"] is not None:
         ins = b.get("in_sample") or {}
         lines.append(
@@ -343,7 +348,11 @@ def human_summary(report: dict) -> str:
     if "leds_ceiling_frame" in t:
         c, sh = t["leds_ceiling_frame"], t["leds_shape"]
 
+        no_cov = report.get("options", {}).get("covariance") == "none"
+
         def pct(x, what):
+            if no_cov:
+                return ""
             return "" if x is None else f", {100 * x:.2f} % {what}"
 
         lines.append(

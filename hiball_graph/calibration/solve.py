@@ -761,7 +761,8 @@ def flag_leds(
     flags: dict[int, str],
 ) -> dict[int, str]:
     """{LED id: why} of the LEDs to distrust (sorted), added to ``flags`` (the solver's): unseen,
-    seen from fewer than ``min_poses_per_led`` poses, or 1-sigma above ``flag_sigma_m``."""
+    seen from fewer than ``min_poses_per_led`` poses, or 1-sigma above ``flag_sigma_m`` (not
+    tested without covariances: the σ is then the prior)."""
     flags = dict(flags)
     n_poses_per_led = poses_per_led(data, used)
     for j in range(data.n_leds):
@@ -771,7 +772,9 @@ def flag_leds(
             flags[j] = "unseen: nominal position and prior sigma"
         elif n_poses_per_led[j] < options.min_poses_per_led:
             flags[j] = f"seen from {n_poses_per_led[j]} pose(s) only: depth held by the prior"
-        elif np.sqrt(np.max(np.diag(cov[j]))) > options.flag_sigma_m:
+        elif (
+            options.covariance != "none" and np.sqrt(np.max(np.diag(cov[j]))) > options.flag_sigma_m
+        ):
             flags[j] = (
                 f"1-sigma {1e3 * np.sqrt(np.max(np.diag(cov[j]))):.2f} mm above the flag limit"
             )
