@@ -306,11 +306,15 @@ def human_summary(report: dict) -> str:
             f"(ceiling_shape_sigma.csv), {_xyz(lf['sigma_median_mm'])} mm in the world frame "
             "(ceiling.csv), which adds the frame's own uncertainty:"
         )
-        lines.append(
-            f"    frame ({f.get('name', 'thesis')}: {f['defined_by']}): origin "
-            f"{_xyz(f['origin_sigma_mm'])} mm, axes {_xyz(f['axes_sigma_mrad'])} mrad "
-            f"(= {f['rotation_sigma_at_max_lever_arm_mm']:.3f} mm at {f['max_lever_arm_m']:.1f} m)"
-        )
+        if max(*f["origin_sigma_mm"], *f["axes_sigma_mrad"]) < 1e-9:
+            own = "no uncertainty of its own relative to the shape (the map defines it)"
+        else:
+            own = (
+                f"origin {_xyz(f['origin_sigma_mm'])} mm, axes {_xyz(f['axes_sigma_mrad'])} mrad "
+                f"(= {f['rotation_sigma_at_max_lever_arm_mm']:.3f} mm at "
+                f"{f['max_lever_arm_m']:.1f} m)"
+            )
+        lines.append(f"    frame ({f.get('name', 'thesis')}: {f['defined_by']}): {own}")
     if b.get("scale_sigma") is not None:
         lines.append(
             f"  bar scale factor sigma {1e6 * b['scale_sigma']:.1f} ppm (in the LED sigmas)"
