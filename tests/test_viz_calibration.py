@@ -9,7 +9,6 @@ import json
 import signal
 import socket
 import subprocess
-import sys
 import time
 import warnings
 from pathlib import Path
@@ -215,11 +214,17 @@ def test_connect_streams_to_a_running_server_and_still_writes_the_file(campaign,
     """A headless ``rerun --serve`` that saves what it receives stands in for a viewer."""
     port = _free_port()
     received = tmp_path / "received.rrd"
-    rerun_exe = Path(sys.executable).parent / "rerun"
+    import rerun_cli
+
+    # the viewer binary itself (the `rerun` script in front of it would not pass Ctrl-C on),
+    # with Ctrl-C at its default even when this run was started in the background (where a
+    # shell ignores SIGINT for its children)
+    rerun_exe = Path(rerun_cli.__file__).parent / "rerun"
     server = subprocess.Popen(
         [str(rerun_exe), "--port", str(port), "--save", str(received)],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     try:
         deadline = time.monotonic() + 20
