@@ -10,8 +10,9 @@ import pytest
 
 from hiball_graph.calibration.problem import campaign_from_dataset
 from hiball_graph.calibration.solve import CalibrationOptions, calibrate
+from hiball_graph.ceiling import CeilingLayout, nominal_map
 from hiball_graph.cli import main
-from hiball_graph.dataset import load_dataset, read_ceiling_csv
+from hiball_graph.dataset import load_dataset, read_ceiling_covariance_csv, read_ceiling_csv
 from hiball_graph.head import N_VIEWS, CorrectionTable, load_head
 
 
@@ -41,14 +42,26 @@ def test_calibrate_command_writes_readable_outputs(campaign, tmp_path):
     frame = report["leds"]["frame"]
     assert len(frame["origin_sigma_mm"]) == 3 and len(frame["axes_sigma_mrad"]) == 3
     assert "leds_shape" in report["truth"]  # truth found beside the measurements
+    assert report["prediction"]["n_poses"] > 50 and report["bar"]["in_sample"]["n_positions"] == 14
 
     ids, xyz, sig = read_ceiling_csv(out / "ceiling.csv", require_contiguous=True)
     _, xyz_s, sig_s = read_ceiling_csv(out / "ceiling_shape_sigma.csv", require_contiguous=True)
     assert len(ids) == n and sig is not None and np.all(sig > 0)
+    assert np.all(sig >= sig_s)  # a world sigma is never below the shape sigma
     np.testing.assert_array_equal(xyz_s, xyz)  # same map, other sigma
-    np.testing.assert_allclose(xyz[ids == 0], 0.0, atol=1e-12)  # LED 0 is the origin
+    # the default world frame is the rigid fit onto the nominal map: no mean offset left
+    nominal = nominal_map(CeilingLayout(n_rows=16, strips_per_row=4))
+    np.testing.assert_allclose(xyz[np.argsort(ids)].mean(axis=0), nominal.mean(axis=0), atol=1e-9)
     seen = np.median(sig_s, axis=0)
     assert np.all(seen < 1e-3)  # sub-mm shape sigma
+    cids, n_poses, shape_cov, world_cov = read_ceiling_covariance_csv(
+        out / "ceiling_covariance.csv"
+    )
+    np.testing.assert_array_equal(cids, ids)
+    np.testing.assert_allclose(np.sqrt(np.einsum("nii->ni", shape_cov)), sig_s, rtol=1e-12)
+    assert np.all(np.sqrt(np.einsum("nii->ni", world_cov)) <= sig * (1 + 1e-12))
+    few, many = n_poses <= 1, n_poses >= 3  # LEDs that one pose saw are the weakest
+    assert few.any() and np.median(sig_s[few, 2]) > 3 * np.median(sig_s[many, 2])
     names = ("residual_histogram", "residual_review", "per_view_rms", "per_pose_rms")
     for name in (*names, "led_sigma_z", "cost", "truth_error_map"):
         assert (out / f"{name}.png").stat().st_size > 1000, name
@@ -91,6 +104,56 @@ def test_calibrate_command_writes_readable_outputs(campaign, tmp_path):
     first = report["review"]["worst_sightings"][0]["sighting_id"]
     rb = chunks["/review/worst_sightings"][0].to_record_batch()
     assert rb.column("WorstSighting:sighting_id").to_pylist()[0][0] == first
+
+
+def test_a_calibration_that_is_not_usable_leaves_no_map_unless_forced(campaign, tmp_path):
+    """The user's head model is not the head that measured (machined differently by ~0.2 mm,
+    1 % in scale): the calibration cannot fit, it is not usable, and no map is written, only
+    the report saying why; --force writes the map with every covariance inflated by the misfit
+    (k = whitened RMS), and the report still says not usable."""
+    from hiball_graph.head import model_from_geometry, save_head
+    from hiball_graph.simulate.head_truth import perturbed_head
+
+    wrong = model_from_geometry(perturbed_head(np.random.default_rng(1)).geometry)
+    save_head(wrong, tmp_path / "wrong_head.json")
+    out = tmp_path / "cal"
+    argv = ["calibrate", str(campaign), "-o", str(out), "-q", "--no-plots", "--no-rrd"]
+    argv += ["--head", str(tmp_path / "wrong_head.json")]
+    assert main(argv) == 1
+    report = json.loads((out / "report.json").read_text())
+    assert not report["usable"] and report["grade"] == "D"
+    assert report["map_written"]["written"] is False
+    for name in ("ceiling.csv", "ceiling_shape_sigma.csv", "ceiling_covariance.csv", "ceiling.ply"):
+        assert not (out / name).exists(), name
+    assert main([*argv, "--force", "--overwrite"]) == 1
+    report = json.loads((out / "report.json").read_text())
+    k = report["map_written"]["covariance_inflation"]
+    assert not report["usable"] and report["map_written"]["written"] and k > 2
+    assert k == pytest.approx(report["sightings"]["whitened_rms"])
+    _, _, sig = read_ceiling_csv(out / "ceiling.csv")
+    _, _, sig_s = read_ceiling_csv(out / "ceiling_shape_sigma.csv")
+    assert np.all(sig >= sig_s) and np.median(sig_s) > 2e-5
+
+
+def test_a_failed_solve_writes_its_report_with_the_reason(campaign, tmp_path, monkeypatch, capsys):
+    from hiball_graph.calibration import solve
+    from hiball_graph.calibration.optimize import CalibrationFailed
+    from hiball_graph.calibration.result import IterationRecord
+
+    def failing(data, options, progress=None):
+        raise CalibrationFailed(
+            "non-finite cost (inf) at solve pass 0, iteration 3", (IterationRecord(0, 0, 1.0, 0.0),)
+        )
+
+    monkeypatch.setattr(solve, "calibrate", failing)
+    out = tmp_path / "cal"
+    assert main(["calibrate", str(campaign), "-o", str(out), "-q"]) == 1
+    report = json.loads((out / "report.json").read_text())
+    assert report["grade"] == "D" and not report["usable"]
+    assert "non-finite cost" in report["failed"] and report["solver"]["cost_per_iteration"]
+    assert sorted(p.name for p in out.iterdir() if not p.name.startswith(".")) == ["report.json"]
+    err = capsys.readouterr().err
+    assert "solver failed: non-finite cost" in err and "Traceback" not in err
 
 
 class _WithMeasuredUV:

@@ -17,8 +17,7 @@ from hiball_graph.calibration.problem import CampaignData
 from hiball_graph.ceiling import (
     EMISSION_HALF_ANGLE_RAD,
     CeilingLayout,
-    ceiling_frame,
-    express_in_ceiling_frame,
+    nominal_fit_frame,
     nominal_map,
 )
 from hiball_graph.geometry import compose_perturbation, rot_z
@@ -27,7 +26,7 @@ from hiball_graph.geometry import compose_perturbation, rot_z
 @dataclass(frozen=True)
 class Scene:
     data: CampaignData
-    true_leds: np.ndarray  # (n, 3) in their own ceiling frame
+    true_leds: np.ndarray  # (n, 3) in the world frame (their own fit onto the nominal map)
     true_R: np.ndarray
     true_t: np.ndarray
     outlier_ids: np.ndarray  # sighting ids of the injected 40-sigma outliers
@@ -45,17 +44,22 @@ def make_scene(
     pose_error: tuple[float, float] = (0.003, 0.002),
     outliers: int = 0,
     noise: bool = True,
+    strip_offset: tuple[int, tuple[float, float, float]] | None = None,
 ) -> Scene:
-    """A campaign on a small ceiling. ``placements``: (x, y, yaw) of each bar (station 0)."""
+    """A campaign on a small ceiling. ``placements``: (x, y, yaw) of each bar (station 0).
+    ``strip_offset`` (strip, (dx, dy, dz) m): that strip installed off its nominal place."""
     rng_truth, rng_noise, rng_pose, rng_out = (
         np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(4)
     )
     layout = CeilingLayout(n_rows=n_rows, strips_per_row=strips_per_row)
     nominal = nominal_map(layout)
-    # truth in the nominal frame first (where the vendor's pose guesses live), expressed in its
-    # own ceiling frame (as the simulator's truth) at the end
+    # truth in the nominal frame first (where the vendor's pose guesses live), expressed in the
+    # world frame (its own rigid fit onto the nominal map, as the simulator's truth) at the end
     true_leds_nominal_frame = nominal + rng_truth.normal(scale=install_error_m, size=nominal.shape)
     true_leds = true_leds_nominal_frame
+    if strip_offset is not None:
+        strip, offset = strip_offset
+        true_leds[layout.strip_of(np.arange(layout.n_leds)) == strip] += np.asarray(offset)
     ex, ey = layout.extent_m()
     if placements is None:  # a 3 x 3 grid of bar positions, each with its own yaw
         grid = [(x, y) for x in (0.15, 0.5, 0.85) for y in (0.15, 0.5, 0.85)]
@@ -116,12 +120,12 @@ def make_scene(
         sighting_ids=np.arange(N) + 1000,
         source="synthetic scene",
     )
-    Rc, o = ceiling_frame(true_leds, layout)
+    Rw, tw = nominal_fit_frame(true_leds, nominal)
     return Scene(
         data,
-        express_in_ceiling_frame(true_leds, layout),
-        np.einsum("ji,njk->nik", Rc, true_R),
-        (true_t - o) @ Rc,
+        true_leds @ Rw.T + tw,
+        np.einsum("ij,njk->nik", Rw, true_R),
+        true_t @ Rw.T + tw,
         bad + 1000,
     )
 

@@ -9,7 +9,6 @@ import json
 import signal
 import socket
 import subprocess
-import sys
 import time
 import warnings
 from pathlib import Path
@@ -175,7 +174,9 @@ def test_ply_has_ids_and_sigmas_on_a_robust_scale(solved, tmp_path):
     colours = np.stack([v["red"], v["green"], v["blue"]], 1)
     np.testing.assert_array_equal(colours, sigma_rgb(1e3 * sigma[:, 2], lim))
     _, counts = np.unique(colours, axis=0, return_counts=True)
-    assert len(counts) >= 30 and counts.max() < 0.1 * len(colours)  # spread, not one colour
+    # spread, not one colour (measured: 32 colours, the largest 10 % of the LEDs: the world-frame
+    # sigmas of the nominal frame are more uniform than the thesis frame's, which grew from LED 0)
+    assert len(counts) >= 30 and counts.max() < 0.15 * len(colours)
 
     pc = o3d.t.io.read_point_cloud(str(path))
     np.testing.assert_array_equal(pc.point.led_id.numpy().ravel(), v["led_id"])
@@ -213,11 +214,17 @@ def test_connect_streams_to_a_running_server_and_still_writes_the_file(campaign,
     """A headless ``rerun --serve`` that saves what it receives stands in for a viewer."""
     port = _free_port()
     received = tmp_path / "received.rrd"
-    rerun_exe = Path(sys.executable).parent / "rerun"
+    import rerun_cli
+
+    # the viewer binary itself (the `rerun` script in front of it would not pass Ctrl-C on),
+    # with Ctrl-C at its default even when this run was started in the background (where a
+    # shell ignores SIGINT for its children)
+    rerun_exe = Path(rerun_cli.__file__).parent / "rerun"
     server = subprocess.Popen(
         [str(rerun_exe), "--port", str(port), "--save", str(received)],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     try:
         deadline = time.monotonic() + 20

@@ -1,7 +1,8 @@
 """Types of the ceiling calibration: options, per-iteration records, summary and result.
 
-Units: SI (m, rad); residuals in normalized LEPD units; covariances in m². Poses world_from_head
-in the ceiling frame (``ceiling.ceiling_frame``); the map's frame definition is in
+Units: SI (m, rad); residuals in normalized LEPD units; covariances in m². Map and poses
+(world_from_head) in the world frame of ``CalibrationOptions.frame`` (``ceiling.nominal_fit_frame``
+by default, or the thesis's ``ceiling.ceiling_frame``); the transform from the solver's frame is
 ``CalibrationResult.frame_R`` / ``frame_o`` (``calibration.solve``).
 """
 
@@ -23,6 +24,7 @@ from hiball_graph.head import HeadModel
 
 __all__ = [
     "BAR_MODES",
+    "FRAMES",
     "GAUGES",
     "OPTIMIZERS",
     "CalibrationOptions",
@@ -36,6 +38,7 @@ __all__ = [
 BAR_MODES = ("free", "constrained", "off")
 OPTIMIZERS = ("dogleg", "lm")
 GAUGES = ("led-priors", "first-pose")
+FRAMES = ("nominal", "thesis")
 
 Progress = Callable[[str, int, float], None]
 
@@ -46,11 +49,18 @@ class CalibrationOptions:
 
     bar: str = "free"
     optimizer: str = "dogleg"
-    robust: str = "none"
+    robust: str = "cauchy"  # kernel of the first solve (later passes are plain least squares)
     robust_threshold: float = 3.0  # kernel parameter, in sigma
-    reject_sigma: float | None = 4.0  # None or 0: no rejection pass
+    gate_sigma: float | None = 5.0  # initial gate, installation sigmas (None or 0: no gate)
+    reject_sigma: float | None = 4.0  # None or 0: no rejection (the kernel stays on)
+    max_passes: int = 5  # solve passes in all: robust first, then rejection / re-admission
     gauge: str = "led-priors"
+    frame: str = "nominal"  # world frame: fit onto the nominal map, or the thesis's LED 0 frame
+    bar_play_m: float = 0.03e-3  # the bar's translation play per placement, peak to peak
+    predict_poses: int = 200  # synthetic validation poses of the predicted pose error (0: none)
+    predict_draws: int = 200  # draws of the map's error for it
     led_prior_sigma_m: float = LED_PRIOR_SIGMA_M  # 12.7 mm taken as 3 sigma
+    led_prior_from_data: bool = True  # widen it to the installation scatter the data show
     pose_prior_sigma_rot_rad: float = math.radians(2.0)
     pose_prior_sigma_trans_m: float = 0.02
     bar_sigma_rot_rad: float = 1e-6  # constrained bar: 1e-6 makes eq. 4.26 a hard constraint
@@ -58,12 +68,14 @@ class CalibrationOptions:
     bar_range_sigma_m: float | None = 1e-6  # constrained bar: known lengths (None: not used)
     max_iterations: int = 100
     relative_tolerance: float = 1e-8
+    robust_relative_tolerance: float = 1e-4  # the robust first pass only has to find outliers
+    robust_max_iterations: int = 30  # ... and need not run long when the model does not fit
     absolute_tolerance: float = 1e-9
     delta_initial: float = 1.0  # Dog-Leg initial trust region (thesis: 1)
     covariance: str = "schur"  # "schur", "gtsam" or "none"
     min_poses_per_led: int = 2  # LEDs seen from fewer distinct poses are flagged
     flag_sigma_m: float = 0.5e-3  # LEDs with a larger 1-sigma (any axis) are flagged
-    max_indeterminate_retries: int = 20
+    max_indeterminate_retries: int = 20  # indeterminate systems recovered (sightings removed)
     # beyond the thesis (docs/led_model.md, docs/head_refinement.md): LEDs that are not points
     # ("point", "shared", "strip", "led"), the head's parameters refined with the ceiling
     led_model: str = "point"
@@ -84,6 +96,7 @@ class CalibrationOptions:
             ("optimizer", OPTIMIZERS),
             ("robust", ROBUST_KINDS),
             ("gauge", GAUGES),
+            ("frame", FRAMES),
             ("covariance", (*METHODS, "none")),
             ("led_model", LED_MODELS),
         )
@@ -116,6 +129,16 @@ class CalibrationOptions:
             raise ValueError("CalibrationOptions.reject_sigma must be >= 0 (0: no rejection)")
         if self.max_iterations < 1:
             raise ValueError("CalibrationOptions.max_iterations must be >= 1")
+        if self.robust_max_iterations < 1:
+            raise ValueError("CalibrationOptions.robust_max_iterations must be >= 1")
+        if self.max_passes < 1:
+            raise ValueError("CalibrationOptions.max_passes must be >= 1")
+        if self.gate_sigma is not None and self.gate_sigma < 0:
+            raise ValueError("CalibrationOptions.gate_sigma must be >= 0 (0: no gate)")
+        if not self.bar_play_m >= 0:
+            raise ValueError("CalibrationOptions.bar_play_m must be >= 0")
+        if self.predict_poses < 0 or self.predict_draws < 2:
+            raise ValueError("CalibrationOptions: predict_poses >= 0 and predict_draws >= 2")
         for name in ("led_test_alpha", "head_test_alpha"):
             if not 0 < getattr(self, name) < 1:
                 raise ValueError(f"CalibrationOptions.{name} must be in (0, 1)")
@@ -171,6 +194,15 @@ class CalibrationSummary:
     bar_rms_m: float | None
     bar_max_initial_m: float | None  # with the initial poses
     runtime_s: dict[str, float] = field(default_factory=dict)
+    frame: str = "nominal"
+    n_gated: int = 0  # held out by the initial gate and never re-admitted
+    n_readmitted: int = 0  # held out at some point, used at the end
+    n_recovered: int = 0  # removed to recover from an indeterminate system
+    n_passes: int = 0
+    bar_scale_reason: str = ""  # why the scale was (not) applied
+    bar_positions: int = 0  # bar positions with at least one complete station pair
+    led_prior_sigma_m: tuple[float, float, float] | None = None  # per axis, as used at the end
+    led_prior_widened: bool = False  # widened to the installation scatter of the data
 
 
 @dataclass(frozen=True)
@@ -181,7 +213,7 @@ class CalibrationResult:
     summary: CalibrationSummary
     leds: np.ndarray  # (n, 3) m
     led_cov: np.ndarray  # (n, 3, 3) m², in the ceiling frame (its definition's uncertainty in)
-    led_cov_shape: np.ndarray  # (n, 3, 3) m², relative to the best rigid fit (NaN: not seen)
+    led_cov_shape: np.ndarray  # (n, 3, 3) m², after the best rigid fit (solve.shape_members)
     led_seen: np.ndarray  # (n,) bool: had at least one used sighting
     led_flags: dict[int, str]  # LED id -> why it is flagged
     R: np.ndarray  # (P, 3, 3) world_from_head
@@ -194,13 +226,20 @@ class CalibrationResult:
     history: tuple[IterationRecord, ...]
     bar_initial: BarMetric
     bar_final: BarMetric
-    frame_R: np.ndarray  # ceiling frame of the solution: p_W = frame_R^T (p - frame_o), then ·eta
+    # world frame of the solution: p_W = frame_R^T (p' - frame_o), p' the solver's map scaled by
+    # eta (about LED 0 in the thesis frame, about the LEDs' centroid in the nominal frame)
+    frame_R: np.ndarray
     frame_o: np.ndarray
     scale: float  # eta applied (1 if none)
     scale_sigma: float | None = None  # 1-sigma of eta (free bar with covariances), propagated
     frame_cov: np.ndarray | None = None  # (6, 6) frame vs shape [origin m, axes rad] (frame.py)
     residuals_all: np.ndarray | None = None  # (N, 2) every sighting at the solution, used or not
     depth: np.ndarray | None = None  # (N,) m, each sighting's LED depth in its camera
+    led_n_poses: np.ndarray | None = None  # (n,) distinct poses with a used sighting of the LED
+    scale_parts: dict[str, float] = field(default_factory=dict)  # Var(eta) by source
+    bar_evidence: object | None = None  # scale.BarEvidence after the final scale
+    prediction: object | None = None  # prediction.PosePrediction (None: not computed)
+    shape_members: np.ndarray | None = None  # (n,) bool, the LEDs whose rigid fit is the shape
     # non-point LEDs (docs/led_model.md): each LED's coefficient (m, after the bar scale), its
     # 1-sigma, its group (-1: point LEDs); the tests {"residual_pattern", "likelihood_ratio"}
     led_k: np.ndarray | None = None
@@ -221,9 +260,12 @@ class CalibrationResult:
 
     @property
     def frame_sigma(self) -> tuple[np.ndarray, np.ndarray] | None:
-        """(origin 1-sigma (3,) m, axes 1-sigma (3,) rad) of the ceiling frame's definition
-        (LED 0, first row, first column) relative to the map's shape, on the ceiling axes
-        (``frame.frame_relative_covariance``); None without covariances."""
+        """(origin 1-sigma (3,) m, axes 1-sigma (3,) rad) of the world frame's definition
+        relative to the map's shape, on the world axes: the thesis frame's (LED 0, first row,
+        first column; origin at LED 0, ``frame.frame_relative_covariance``) or the nominal
+        frame's (the fit onto the nominal map over every LED against the fit over the seen ones;
+        origin at the origin of W, ``frame.fit_motion_covariance``); None without
+        covariances."""
         if self.frame_cov is None:
             return None
         s = np.sqrt(np.maximum(np.diag(self.frame_cov), 0.0))

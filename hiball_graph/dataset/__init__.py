@@ -28,9 +28,11 @@ from hiball_graph.dataset.maps import (
     parse_ceiling_coefficients,
     parse_ceiling_csv,
     read_ceiling_coefficients,
+    read_ceiling_covariance_csv,
     read_ceiling_csv,
     resolve_dataset,
     schema_markdown,
+    write_ceiling_covariance_csv,
     write_ceiling_csv,
 )
 from hiball_graph.dataset.reader import (
@@ -78,6 +80,7 @@ __all__ = [
     "parse_ceiling_coefficients",
     "parse_ceiling_csv",
     "read_ceiling_coefficients",
+    "read_ceiling_covariance_csv",
     "read_ceiling_csv",
     "resolve_dataset",
     "schema_markdown",
@@ -85,5 +88,6 @@ __all__ = [
     "truth_dataset",
     "truth_poses",
     "validate_dataset",
+    "write_ceiling_covariance_csv",
     "write_ceiling_csv",
 ]

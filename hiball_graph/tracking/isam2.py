@@ -38,7 +38,9 @@ measured, relinearization changes the errors in the 4th digit at most and triple
 latency (the periodic relinearization pass re-eliminates the whole window).
 
 Gating and lost track: each sighting's innovation against the prediction from the latest state,
-with S = H C(tau) H^T + sigma^2 I, C(tau) = Sigma_XX + tau (Sigma_XV + Sigma_VX) + tau^2 Sigma_VV
+with S = H C(tau) H^T + sigma^2 I (+ H_L Sigma_L H_L^T, the LED's own covariance, for an LED being
+re-estimated with ``refine_map``: it may sit as far off as its prior says),
+C(tau) = Sigma_XX + tau (Sigma_XV + Sigma_VX) + tau^2 Sigma_VV
 + |tau|^3/3 diag(q) from the latest state's joint pose-twist marginal
 (``jointMarginalCovariance``, refreshed at every state for ``settle_states`` after a (re)start,
 then every ``covariance_every``), is chi-square gated (``gate_chi2``, 13.8 = 99.9 % for 2 dof).
