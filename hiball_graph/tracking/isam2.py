@@ -30,7 +30,7 @@ Graph (keys from ``hiball_graph.keys``; factors in ``factors.motion``, ``factors
 
 Fixed lag: ``gtsam.IncrementalFixedLagSmoother`` (``lag_s``, default 0.05 s) marginalizes the
 variables older than the lag, so time per update and memory stay flat (``window_variables``:
-52 for a fixed map). ISAM2Params: ``findUnusedFactorSlots`` (reuse marginalized factors'
+52 for a fixed map, 78 with ``ca``). ISAM2Params: ``findUnusedFactorSlots`` (reuse marginalized factors'
 slots), ``factorization`` (CHOLESKY; QR for very short state intervals with small q, where
 Cholesky reports an indeterminate system), relinearization off by default (``relinearize``):
 new factors are linearized at the constant-velocity prediction, micrometres from the optimum;
