@@ -7,7 +7,6 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -285,29 +284,18 @@ def test_record_then_replay(tmp_path):
     ) in (0, 1)
     s = json.loads((out / "summary.json").read_text())
     assert s["errors_vs_truth"]["rms_pos_mm"] < 1.5
-    # realtime replay runs at the recording's pace
-    t0 = time.perf_counter()
-    assert (
-        main(
-            [
-                "track",
-                "--replay",
-                str(rec),
-                "--realtime",
-                "--duration",
-                "1",
-                "--osc",
-                "off",
-                "--method",
-                "scaat",
-                "-o",
-                str(tmp_path / "rt"),
-            ]
-        )
-        == 0
-    )
-    wall = time.perf_counter() - t0
-    assert 1.0 <= wall < 3.0
+    # --realtime plays the recording at its own pace (device time per wall second <= 1, with
+    # the pacing's 5 % slack); the same replay unpaced runs ahead of it (SCAAT on 1 s of a
+    # 2,000/s recording needs a small part of a second even on a starved machine)
+    factors = {}
+    for name, extra in (("rt", ["--realtime"]), ("fast", [])):
+        argv = ["track", "--replay", str(rec), *extra, "--duration", "1", "--osc", "off"]
+        assert main([*argv, "--method", "scaat", "-o", str(tmp_path / name)]) == 0
+        summary = json.loads((tmp_path / name / "summary.json").read_text())
+        assert summary["device_span_s"] > 0.9
+        factors[name] = summary["real_time_factor"]
+    assert factors["rt"] <= 1.05
+    assert factors["fast"] > 1.5 * factors["rt"], factors
 
 
 def test_live_needs_a_map(tmp_path, capsys):
