@@ -101,7 +101,82 @@ def test_constant_acceleration_model_beats_constant_velocity_on_agile_motion():
         late = run.t > 0.5
         rms[model] = np.sqrt(np.mean(np.sum(e[late] ** 2, axis=1)))
         if model == "ca":
-            assert tr.summary().losses == 0 and tr.window_variables() > 52  # A(i) in the window
+            # ~13 states of (X, V, A), 4 ms apart, over the 0.05 s lag: A(i) in the window
+            assert tr.summary().losses == 0 and 36 <= tr.window_variables() <= 42
             z2 = np.sum((e[late] / run.sigma_p[late]) ** 2, axis=1)
             assert 0.93 < np.mean(z2 <= 9.0) < 0.999, np.mean(z2 <= 9.0)
     assert rms["ca"] < 0.85 * rms["cv"], rms
+
+
+def _agile(duration: float, seed: int):
+    return _sim(
+        duration, seed, motion="agile", max_speed_mps=2.55, max_rate_rad_s=5 * math.pi / 0.98
+    )
+
+
+def test_isam2_default_is_constant_acceleration_on_cholesky_without_failure():
+    """The default iSAM2 holds A(i) in 4 ms states (8 sightings) and factors them by Cholesky;
+    every start is determinate (at 2 ms states Cholesky failed after every start, measured)."""
+    from hiball_graph.tracking.isam2 import Isam2Tracker
+
+    sim = _sim(0.5, 3, reflections=0.03, reflections_first_burst=2)
+    tr, run, _ = _track_opts(sim)
+    assert isinstance(tr, Isam2Tracker) and tr.ca and tr.sightings_per_state == 8
+    params = tr.smoother.getISAM2().params()
+    assert "CHOLESKY" in str(params.getFactorization()).upper()
+    summ = tr.summary()
+    assert summ.gtsam_failures == 0 and summ.initializations == 1 and summ.losses == 0
+    assert summ.states >= (len(sim.stream) - 60) // 8 - 10  # one state per 8 accepted
+
+
+def test_constant_acceleration_sigma_is_honest_on_agile_motion():
+    """Tuning seed 2 (3 s agile, the default iSAM2): 95-99.5 % of the errors inside the 3-sigma
+    ellipsoid, the issue's band (measured 97.1 %; with the 0.25 s half-life of the shared
+    adaptation 95.4 % here and 92.8 % over 30 s), no loss, RMS under 0.7 mm (measured 0.62)."""
+    sim = _agile(3.0, 2)
+    tr, run, e = _track_opts(sim)
+    late = run.t > 0.5
+    z2 = np.sum((e[late] / run.sigma_p[late]) ** 2, axis=1)
+    rms = np.sqrt(np.mean(np.sum(e[late] ** 2, axis=1)))
+    assert tr.summary().losses == 0
+    assert 0.95 <= np.mean(z2 <= 9.0) <= 0.995 and rms < 0.7e-3, (np.mean(z2 <= 9.0), rms)
+
+
+def test_constant_acceleration_adaptation_is_not_ratcheted_by_reflections():
+    """3 % reflections (d2 1e4) among honest innovations (chi-square 2 dof) at 2,000/s for 3 s:
+    the "ca" adaptation (1 s half-life, d2 capped at 30) keeps lam near 1; with the cap of the
+    shared adaptation (100) the slow decay lets the outliers push lam up (the start-up streams
+    showed lam ~2000 and an accepted reflection 3 sigma off)."""
+    from dataclasses import replace
+
+    from hiball_graph.tracking.adaptive import MotionNoise
+    from hiball_graph.tracking.isam2 import default_adaptive
+
+    rng = np.random.default_rng(7)
+    n = 6000
+    d2 = rng.chisquare(2, n)
+    d2[rng.random(n) < 0.03] = 1e4
+    peaks = {}
+    for cap in (30.0, 100.0):
+        noise = MotionNoise(replace(default_adaptive("ca"), cap_d2=cap))
+        for k in range(n):
+            noise.update(float(d2[k]), k / 2000.0)
+        peaks[cap] = noise.lam_peak
+    assert peaks[30.0] < 3 and peaks[100.0] > 10 * peaks[30.0], peaks
+
+
+def test_a_start_is_declared_tracking_only_after_its_sigma_settled():
+    """``confirm_after_s`` (0.1 s): the start-up check alone confirms after 32 tested sightings
+    (16 ms), when the sigma is still ~1.5 times its settled value; the declared estimate is
+    within 1 mm (tuning seeds 1-6: max 0.77 mm, 1.34 mm without the wait)."""
+    sim = _sim(0.5, 2, reflections=0.03, reflections_first_burst=2)
+    for wait in (0.0, 0.1):
+        tr, run, e = _track_opts(sim, confirm_after_s=wait)
+        st = run.status
+        k = int(np.argmax(st == "tracking"))
+        ev = [x for x in tr.events if x.kind in ("initialized", "confirmed")]
+        assert [x.kind for x in ev] == ["initialized", "confirmed"]
+        assert ev[1].t - ev[0].t >= wait - 0.02  # the start's state is at the burst's mean time
+        if wait:
+            assert np.linalg.norm(e[k]) < 1.0e-3, np.linalg.norm(e[k])
+            assert np.linalg.norm(run.sigma_p[k]) < 0.8 * np.linalg.norm(run.sigma_p[0])

@@ -68,13 +68,13 @@ def case_options(case: str, seed: int, duration: float, generator: str):
 
 
 def method_options(method: str) -> tuple[str, dict]:
-    """ "isam2-ca" (the constant-acceleration motion model) or "NAME:key=value,..." (tracker
-    options, numbers as floats, "a/b" pairs, "adaptive.KEY" the adaptation's) -> (tracker name,
-    options)."""
+    """ "isam2-ca" / "isam2-cv" (iSAM2 with the constant-acceleration model, its default, or the
+    constant-velocity one) or "NAME:key=value,..." (tracker options, numbers as floats, "a/b"
+    pairs, "adaptive.KEY" the adaptation's) -> (tracker name, options)."""
     name, _, spec = method.partition(":")
     opts: dict = {}
-    if name == "isam2-ca":
-        name, opts["motion_model"] = "isam2", "ca"
+    if name in ("isam2-ca", "isam2-cv"):
+        name, opts["motion_model"] = "isam2", name.removeprefix("isam2-")
     adaptive: dict = {}
     for item in filter(None, spec.split(",")):
         k, _, v = item.partition("=")
@@ -288,7 +288,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--methods",
         default="scaat,isam2",
-        help="comma-separated (scaat, isam2, isam2-ca), or ';'-separated with tracker options: "
+        help="comma-separated (scaat, isam2, isam2-ca, isam2-cv), or ';'-separated with tracker options: "
         "'isam2;isam2-ca:q_jerk_v=50,q_jerk_omega=200'",
     )
     ap.add_argument("--json", help="write the figures to this JSON file")

@@ -108,7 +108,7 @@ NAN = math.nan
 class Isam2Options:
     """Settings of the iSAM2 tracker (module docstring)."""
 
-    sightings_per_state: int = 4
+    sightings_per_state: int = 0  # 0: the motion model's (``MODEL_DEFAULTS``: cv 4, ca 8)
     lag_s: float = 0.05
     q_v: float = 0.03  # (m/s)^2/s (tuned on a simulated hand-held stream, docs/tracking.md)
     q_omega: float = 0.05  # (rad/s)^2/s
@@ -117,8 +117,8 @@ class Isam2Options:
     max_gap_s: float = 0.1
     burst: int = 30
     relinearize: bool = False  # measured: no accuracy change, p99 x3 (docs/tracking.md)
-    factorization: str = "auto"  # CHOLESKY or QR; auto: CHOLESKY for "cv", QR for "ca"
-    covariance_every: int = 8  # gate covariance refresh (states) once settled
+    factorization: str = "auto"  # CHOLESKY or QR; auto: CHOLESKY (QR for "ca" below 8 per state)
+    covariance_every: int = 0  # gate covariance refresh (states) once settled; 0: cv 8, ca 2
     settle_states: int = 64  # after a (re)start the covariance is refreshed at every state
     refine_map: bool = False  # re-estimate flagged and suspect LEDs (``refinement``)
     led_sigma_m: float = 5e-4  # map sigma when the map has none
@@ -130,16 +130,17 @@ class Isam2Options:
     initial_velocity_sigma: tuple[float, float] = (1.0, math.pi)  # m/s, rad/s (initial_pose)
     max_speed_mps: float = 3.0  # the burst fit's twist prior (1-sigma; not a limit)
     max_rate_rad_s: float = 6 * math.pi
-    motion_model: str = "cv"  # "cv" constant velocity, "ca" constant acceleration (white jerk)
+    motion_model: str = "ca"  # "ca" constant acceleration (white jerk), "cv" constant velocity
     q_jerk_v: float = 10.0  # (m/s^3)^2/s, "ca" only (tuned as q_v, docs/tracking.md)
     q_jerk_omega: float = 30.0  # (rad/s^3)^2/s, "ca" only
     initial_acceleration_sigma: tuple[float, float] = (5.0, 15.0)  # m/s^2, rad/s^2 ("ca")
+    confirm_after_s: float = 0.1  # a (re)start is declared tracking no sooner (its sigma settles)
     adaptive: AdaptiveOptions | None = None  # None: ``default_adaptive(motion_model)``
     health: HealthOptions = field(default_factory=HealthOptions)
 
     def __post_init__(self) -> None:
-        if self.sightings_per_state < 1 or self.covariance_every < 1:
-            raise ValueError("sightings_per_state and covariance_every must be >= 1")
+        if self.sightings_per_state < 0 or self.covariance_every < 0:
+            raise ValueError("sightings_per_state and covariance_every must be >= 1 (0: auto)")
         if not (self.lag_s > 0 and self.q_v > 0 and self.q_omega > 0 and self.gate_chi2 > 0):
             raise ValueError("lag_s, q_v, q_omega and gate_chi2 must be > 0")
         if self.burst < 6 or self.max_rejects < 1:
@@ -152,6 +153,8 @@ class Isam2Options:
             raise ValueError("q_jerk_v and q_jerk_omega must be > 0")
         if not min(self.initial_acceleration_sigma) > 0:
             raise ValueError("initial_acceleration_sigma must be > 0")
+        if not 0 <= self.confirm_after_s <= 0.15:  # the start-up check refuses at 400 tested
+            raise ValueError("confirm_after_s must be in [0, 0.15] s")
 
 
 @dataclass(frozen=True)
@@ -177,13 +180,29 @@ class Isam2Summary:
     lam_peak: float = 1.0
 
 
+# per motion model: (sightings per state, covariance refresh every N states) when the options
+# say 0. "ca" puts 8 sightings (4 ms) in a state: over 2 ms the white-jerk information spans
+# so many orders of magnitude that Cholesky reports an indeterminate system (measured: every
+# start fails at 4 and 6 per state, none at 8 on the tuning seeds); its gate covariance is
+# refreshed every 2 states (8 ms, as "cv"'s 8 states of 2 ms would be too stale: agile RMS
+# 0.573 -> 0.562 mm from 4 to 2, tuning seed 2).
+MODEL_DEFAULTS = {"cv": (4, 8), "ca": (8, 2)}
+
+
 def default_adaptive(motion_model: str) -> AdaptiveOptions:
     """The process-noise adaptation of a motion model: the shared defaults for "cv"; for "ca"
-    a wider range and a faster rise (lam_max 3000, up_gain 0.3): its white-jerk densities are
-    tuned on slow motion, and agile motion needs them ~1000 times larger within a few sightings
-    (measured on the tuning seeds, docs/tracking.md)."""
+    a wider range, a faster rise (lam_max 3000, up_gain 0.3) and a slower decay (halving_s
+    1 s) with d2 capped at 30: its white-jerk densities are tuned on slow motion, agile motion
+    needs them ~10-1000 times larger within a few sightings, and the innovations are a weak
+    signal of a too small q (they are dominated by the sensor noise): with the shared 0.25 s
+    half-life lam falls back between the accelerations and sigma is optimistic (agile tuning
+    seed 2: 92.8 % inside 3 sigma at 0.25 s, 96.8 % at 1 s; hand-held RMS unchanged). The slower
+    decay lets reflections ratchet lam up (start-up seed 5, 3 % reflections: lam ~2000, two
+    estimates 3 sigma off after an accepted reflection); the cap of 30 (a reflection moves the
+    statistic by at most alpha ln 30 = 0.11) removes that and changes nothing on agile motion
+    (docs/tracking.md)."""
     if motion_model == "ca":
-        return AdaptiveOptions(up_gain=0.3, lam_max=3000.0)
+        return AdaptiveOptions(up_gain=0.3, lam_max=3000.0, halving_s=1.0, cap_d2=30.0)
     return AdaptiveOptions()
 
 
@@ -347,6 +366,9 @@ class Isam2Tracker:
         self._centres = [list(map(float, c)) for c in model.view_centres]
         self._tables = TableConstants(model)
         self.ca = o.motion_model == "ca"
+        sps, cov_every = MODEL_DEFAULTS[o.motion_model]
+        self.sightings_per_state = o.sightings_per_state or sps
+        self.covariance_every = o.covariance_every or cov_every
         if self.ca:  # white-jerk densities; the gate's process term is then |tau|^5/20 q
             self.q = np.array([o.q_jerk_omega] * 3 + [o.q_jerk_v] * 3)
             self._q_gate = np.diag([o.q_jerk_v] * 3 + [o.q_jerk_omega] * 3)
@@ -388,6 +410,7 @@ class Isam2Tracker:
         self.X = gtsam.Pose3()
         self.V = np.zeros(6)
         self.t_state = -math.inf
+        self.t_started = -math.inf  # time of the latest (re)start's state
         self.cov_X = np.eye(6)
         self.cov_V = np.eye(6)
         self.cov_XV = np.zeros((6, 6))
@@ -436,8 +459,8 @@ class Isam2Tracker:
         params.enablePartialRelinearizationCheck = False
         params.findUnusedFactorSlots = True  # reuse the marginalized factors' slots (flat memory)
         fact = o.factorization
-        if fact == "auto":  # the white-jerk information at 2 ms intervals defeats Cholesky
-            fact = "QR" if self.ca else "CHOLESKY"
+        if fact == "auto":  # the white-jerk information at 2-3 ms intervals defeats Cholesky
+            fact = "QR" if self.ca and self.sightings_per_state < 8 else "CHOLESKY"
         params.setFactorization(fact)
         return gtsam.IncrementalFixedLagSmoother(o.lag_s, params)
 
@@ -469,6 +492,7 @@ class Isam2Tracker:
             self.cov_full[:6, :6], self.cov_full[6:12, 6:12] = cov_X, cov_V
             self.cov_full[12:, 12:] = np.diag(self._sigma_A**2)
         self.t_state = -math.inf if t0 is None else float(t0)
+        self.t_started = self.t_state
         self.cov_X, self.cov_V = np.array(cov_X, dtype=float), np.array(cov_V, dtype=float)
         self.cov_XV = np.zeros((6, 6))
         self._gate_state()
@@ -800,7 +824,7 @@ class Isam2Tracker:
             self.states_since_cov += 1
             self.states_since_start += 1
             if (
-                self.states_since_cov >= o.covariance_every
+                self.states_since_cov >= self.covariance_every
                 or self.states_since_start <= o.settle_states
             ):
                 ks = [keys.X(j), keys.V(j)] + ([keys.A(j)] if self.ca else [])
@@ -901,7 +925,7 @@ class Isam2Tracker:
         rejected = reason != Reason.ACCEPTED
         if self.status != "tracking" and reason != Reason.INVALID:
             verdict = self.check.add(self.last_d2, rejected)
-            if verdict == "confirmed":
+            if verdict == "confirmed" and s.t - self.t_started >= o.confirm_after_s:
                 self.status = "tracking"
                 self._event(s.t, "confirmed", "start-up confirmed: " + self.check.summary())
             elif verdict == "refused":
@@ -920,7 +944,7 @@ class Isam2Tracker:
         self.rejects = 0
         self.n_accepted += 1
         self.pending.append(entry)
-        if len(self.pending) < o.sightings_per_state:
+        if len(self.pending) < self.sightings_per_state:
             return None
         est = self._add_state()
         if est is None and not self.ok:

@@ -82,26 +82,25 @@ def tracker_options(
     method: str,
     q_v: float,
     q_omega: float,
-    sightings_per_state: int = 4,
+    sightings_per_state: int = 0,
     lag_s: float = 0.05,
     refine_map: bool = False,
     relinearize: bool = False,
     autocalibrate: bool = False,
-    motion_model: str = "cv",
+    motion_model: str = "ca",
 ) -> dict:
     """The options of ``make_tracker(method, ...)`` from the command's settings. The map
     refinement (re-estimation of flagged and suspect LEDs) is ``refine_map`` for iSAM2 and
     ``autocalibrate`` for SCAAT; either flag turns it on for either method. ``motion_model``
-    (iSAM2 only): "cv" or "ca" (``Isam2Options``)."""
+    (iSAM2 only): "ca" or "cv"; ``sightings_per_state`` 0: the motion model's (``Isam2Options``)."""
     opts: dict = {"q_v": q_v, "q_omega": q_omega}
     if method == "isam2":
         opts.update(sightings_per_state=sightings_per_state, lag_s=lag_s)
+        opts.update(motion_model=motion_model)
         if refine_map:
             opts.update(refine_map=True)
         if relinearize:
             opts.update(relinearize=True)
-        if motion_model != "cv":
-            opts.update(motion_model=motion_model)
     else:
         if refine_map or autocalibrate:  # SCAAT's form of the map refinement
             opts.update(autocalibrate=True)
