@@ -120,7 +120,7 @@ def test_isam2_default_is_constant_acceleration_on_cholesky_without_failure():
     from hiball_graph.tracking.isam2 import Isam2Tracker
 
     sim = _sim(0.5, 3, reflections=0.03, reflections_first_burst=2)
-    tr, run, _ = _track_opts(sim)
+    tr, _run, _ = _track_opts(sim)
     assert isinstance(tr, Isam2Tracker) and tr.ca and tr.sightings_per_state == 8
     params = tr.smoother.getISAM2().params()
     assert "CHOLESKY" in str(params.getFactorization()).upper()
