@@ -180,3 +180,23 @@ def test_a_start_is_declared_tracking_only_after_its_sigma_settled():
         if wait:
             assert np.linalg.norm(e[k]) < 1.0e-3, np.linalg.norm(e[k])
             assert np.linalg.norm(run.sigma_p[k]) < 0.8 * np.linalg.norm(run.sigma_p[0])
+
+
+def test_constant_acceleration_adaptation_decays_fast_only_when_innovations_are_small():
+    """From lam 1000, 0.5 s: innovations at half their expected size (d2 = chi-square / 2)
+    bring lam down with the fast 0.2 s half-life (1000 / 2^2.5 = 177; measured 179), honest
+    ones mostly with the slow 1 s one (707 if only slow; measured 486: the statistic's spread,
+    0.16, puts it under its mean - 0.1 about a quarter of the time)."""
+    from hiball_graph.tracking.adaptive import MotionNoise
+    from hiball_graph.tracking.isam2 import default_adaptive
+
+    rng = np.random.default_rng(8)
+    d2 = rng.chisquare(2, 1000)
+    out = {}
+    for scale in (0.5, 1.0):
+        noise = MotionNoise(default_adaptive("ca"))
+        noise.lam = 1000.0
+        for k in range(1000):  # 0.5 s at 2,000/s
+            noise.update(float(d2[k] * scale), k / 2000.0)
+        out[scale] = noise.lam
+    assert out[0.5] < 200 and 400 < out[1.0] < 800, out

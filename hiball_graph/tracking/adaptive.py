@@ -44,10 +44,14 @@ class AdaptiveOptions:
     halving_s: float = 0.25
     lam_max: float = 1000.0
     cap_d2: float = 100.0
+    fast_halving_s: float = 0.0  # > 0: this half-life while m < 0.116 + fast_below
+    fast_below: float = 0.0
 
     def __post_init__(self) -> None:
         if not (0 < self.alpha <= 1 and self.halving_s > 0 and self.lam_max >= 1):
             raise ValueError("0 < alpha <= 1, halving_s > 0 and lam_max >= 1 required")
+        if self.fast_halving_s < 0:
+            raise ValueError("fast_halving_s must be >= 0 (0: off)")
 
 
 class MotionNoise:
@@ -60,6 +64,9 @@ class MotionNoise:
         self.t = -math.inf
         self.lam_peak = 1.0
         self._decay = math.log(2.0) / self.o.halving_s
+        fast = self.o.fast_halving_s
+        self._fast = math.log(2.0) / fast if fast > 0 else self._decay
+        self._low = LOG_CHI2_2_MEAN + self.o.fast_below
         self._up = LOG_CHI2_2_MEAN + self.o.up_threshold
         self._cap = math.log(self.o.cap_d2)
 
@@ -74,7 +81,7 @@ class MotionNoise:
         self.m += o.alpha * (x - self.m)
         lam = self.lam
         if t > self.t and self.t > -math.inf and lam > 1.0:
-            lam *= math.exp(-self._decay * (t - self.t))
+            lam *= math.exp(-(self._fast if self.m < self._low else self._decay) * (t - self.t))
         self.t = t
         if self.m > self._up:
             lam *= math.exp(o.up_gain * (self.m - self._up))

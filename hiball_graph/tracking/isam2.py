@@ -191,18 +191,30 @@ MODEL_DEFAULTS = {"cv": (4, 8), "ca": (8, 2)}
 
 def default_adaptive(motion_model: str) -> AdaptiveOptions:
     """The process-noise adaptation of a motion model: the shared defaults for "cv"; for "ca"
-    a wider range, a faster rise (lam_max 3000, up_gain 0.3) and a slower decay (halving_s
-    1 s) with d2 capped at 30: its white-jerk densities are tuned on slow motion, agile motion
-    needs them ~10-1000 times larger within a few sightings, and the innovations are a weak
-    signal of a too small q (they are dominated by the sensor noise): with the shared 0.25 s
-    half-life lam falls back between the accelerations and sigma is optimistic (agile tuning
-    seed 2: 92.8 % inside 3 sigma at 0.25 s, 96.8 % at 1 s; hand-held RMS unchanged). The slower
-    decay lets reflections ratchet lam up (start-up seed 5, 3 % reflections: lam ~2000, two
-    estimates 3 sigma off after an accepted reflection); the cap of 30 (a reflection moves the
-    statistic by at most alpha ln 30 = 0.11) removes that and changes nothing on agile motion
-    (docs/tracking.md)."""
+    (tuned on agile seeds 1-2 of both generators, hand-held seed 2, start-up seeds 1-6;
+    docs/tracking.md):
+    - a wider range and a faster rise (lam_max 3000, up_gain 0.3): the white-jerk densities
+      are tuned on slow motion and agile motion needs them ~10-1000 times larger within a few
+      sightings;
+    - a slow decay (half-life 1 s) while the innovations are not clearly smaller than expected,
+      a fast one (0.2 s) once they are (statistic under its mean - 0.1): the innovations are a
+      weak signal of a too small q (the sensor noise dominates them), so with the shared 0.25 s
+      lam falls back between the sinusoid's accelerations and sigma is optimistic (agile seed 2,
+      30 s: 92.8 % inside 3 sigma; 96.9 % at 1 s), while on the jerk generator a slow decay
+      alone keeps a corner's lam for too long (seed 1: RMS 0.63 -> 0.71 mm; 0.61 with the fast
+      decay);
+    - d2 capped at 30: with the slow decay reflections ratcheted lam up (start-up seed 5, 3 %
+      reflections: lam ~2000 and two estimates 3 sigma off after an accepted reflection); a
+      reflection now moves the statistic by at most alpha ln 30 = 0.11."""
     if motion_model == "ca":
-        return AdaptiveOptions(up_gain=0.3, lam_max=3000.0, halving_s=1.0, cap_d2=30.0)
+        return AdaptiveOptions(
+            up_gain=0.3,
+            lam_max=3000.0,
+            halving_s=1.0,
+            cap_d2=30.0,
+            fast_halving_s=0.2,
+            fast_below=-0.1,
+        )
     return AdaptiveOptions()
 
 
