@@ -193,9 +193,10 @@ def default_adaptive(motion_model: str) -> AdaptiveOptions:
     """The process-noise adaptation of a motion model: the shared defaults for "cv"; for "ca"
     (tuned on agile seeds 1-2 of both generators, hand-held seed 2, start-up seeds 1-6;
     docs/tracking.md):
-    - a wider range and a faster rise (lam_max 3000, up_gain 0.3): the white-jerk densities
-      are tuned on slow motion and agile motion needs them ~10-1000 times larger within a few
-      sightings;
+    - a wider range, a faster and earlier rise (lam_max 3000, up_gain 0.3, up_threshold 0.35):
+      the white-jerk densities are tuned on slow motion and agile motion needs them ~10-1000
+      times larger within a few sightings (threshold 0.4 -> 0.35: agile seed 2 95.7 -> 96.2 %
+      inside 3 sigma, RMS +1-2 %; 0.3 costs 4 % RMS);
     - a slow decay (half-life 1 s) while the innovations are not clearly smaller than expected,
       a fast one (0.2 s) once they are (statistic under its mean - 0.1): the innovations are a
       weak signal of a too small q (the sensor noise dominates them), so with the shared 0.25 s
@@ -214,6 +215,7 @@ def default_adaptive(motion_model: str) -> AdaptiveOptions:
             cap_d2=30.0,
             fast_halving_s=0.2,
             fast_below=-0.1,
+            up_threshold=0.35,
         )
     return AdaptiveOptions()
 
