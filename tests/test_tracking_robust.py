@@ -114,13 +114,13 @@ def _agile(duration: float, seed: int):
     )
 
 
-def test_isam2_default_is_constant_acceleration_on_cholesky_without_failure():
-    """The default iSAM2 holds A(i) in 4 ms states (8 sightings) and factors them by Cholesky;
-    every start is determinate (at 2 ms states Cholesky failed after every start, measured)."""
+def test_constant_acceleration_runs_on_cholesky_without_failure():
+    """iSAM2 "ca" holds A(i) in 4 ms states (8 sightings) and factors them by Cholesky; every
+    start is determinate (at 2 ms states Cholesky failed after every start, measured)."""
     from hiball_graph.tracking.isam2 import Isam2Tracker
 
     sim = _sim(0.5, 3, reflections=0.03, reflections_first_burst=2)
-    tr, _run, _ = _track_opts(sim)
+    tr, _run, _ = _track_opts(sim, motion_model="ca")
     assert isinstance(tr, Isam2Tracker) and tr.ca and tr.sightings_per_state == 8
     params = tr.smoother.getISAM2().params()
     assert "CHOLESKY" in str(params.getFactorization()).upper()
@@ -130,11 +130,11 @@ def test_isam2_default_is_constant_acceleration_on_cholesky_without_failure():
 
 
 def test_constant_acceleration_sigma_is_honest_on_agile_motion():
-    """Tuning seed 2 (3 s agile, the default iSAM2): 95-99.5 % of the errors inside the 3-sigma
+    """Tuning seed 2 (3 s agile, iSAM2 "ca"): 95-99.5 % of the errors inside the 3-sigma
     ellipsoid, the issue's band (measured 97.1 %; with the 0.25 s half-life of the shared
     adaptation 95.4 % here and 92.8 % over 30 s), no loss, RMS under 0.7 mm (measured 0.62)."""
     sim = _agile(3.0, 2)
-    tr, run, e = _track_opts(sim)
+    tr, run, e = _track_opts(sim, motion_model="ca")
     late = run.t > 0.5
     z2 = np.sum((e[late] / run.sigma_p[late]) ** 2, axis=1)
     rms = np.sqrt(np.mean(np.sum(e[late] ** 2, axis=1)))
@@ -172,7 +172,7 @@ def test_a_start_is_declared_tracking_only_after_its_sigma_settled():
     within 1 mm (tuning seeds 1-6: max 0.77 mm, 1.34 mm without the wait)."""
     sim = _sim(0.5, 2, reflections=0.03, reflections_first_burst=2)
     for wait in (0.0, 0.1):
-        tr, run, e = _track_opts(sim, confirm_after_s=wait)
+        tr, run, e = _track_opts(sim, motion_model="ca", confirm_after_s=wait)
         st = run.status
         k = int(np.argmax(st == "tracking"))
         ev = [x for x in tr.events if x.kind in ("initialized", "confirmed")]

@@ -68,8 +68,8 @@ def case_options(case: str, seed: int, duration: float, generator: str):
 
 
 def method_options(method: str) -> tuple[str, dict]:
-    """ "isam2-ca" / "isam2-cv" (iSAM2 with the constant-acceleration model, its default, or the
-    constant-velocity one) or "NAME:key=value,..." (tracker options, numbers as floats, "a/b"
+    """ "isam2-ca" / "isam2-cv" (iSAM2 with the constant-acceleration model or the
+    constant-velocity one, its default) or "NAME:key=value,..." (tracker options, numbers as floats, "a/b"
     pairs, "adaptive.KEY" the adaptation's) -> (tracker name, options)."""
     name, _, spec = method.partition(":")
     opts: dict = {}

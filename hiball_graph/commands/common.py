@@ -100,15 +100,15 @@ def add_motion_arguments(p: argparse.ArgumentParser) -> None:
         "--sightings-per-state",
         type=int,
         default=0,
-        help="iSAM2: sightings per pose state (default 0: the motion model's, ca 8, cv 4)",
+        help="iSAM2: sightings per pose state (default 0: the motion model's, cv 4, ca 8)",
     )
     p.add_argument("--lag", type=float, default=0.05, help="iSAM2 smoother lag, s")
     p.add_argument(
         "--motion-model",
         choices=("cv", "ca"),
-        default="ca",
-        help="iSAM2 motion model: ca constant acceleration (default; white jerk, its own "
-        "densities; docs/tracking.md); cv constant velocity (white acceleration, --q-v, --q-omega)",
+        default="cv",
+        help="iSAM2 motion model: cv constant velocity (white acceleration, --q-v, --q-omega); "
+        "ca constant acceleration (white jerk, its own densities; docs/tracking.md)",
     )
 
 

@@ -19,20 +19,22 @@ Graph (keys from ``hiball_graph.keys``; factors in ``factors.motion``, ``factors
 - the first state of a (re)start, at the burst's mean time, gets priors on its pose and twist
   from the robust burst fit (``initialization``); the burst is not replayed.
 - the motion factors' densities are scaled by the learnt factor lam (``adaptive.MotionNoise``).
-- ``motion_model="ca"`` (an option, ``--motion-model ca``): each state also holds A(i) = [alpha
-  (body, rad/s^2), a (W, m/s^2)]; the motion factor is a white jerk (``q_jerk_omega``,
-  ``q_jerk_v``; ``factors.motion.constant_acceleration_factor_world``), the sightings are
-  interpolated with the accelerations (``projection_factor_interp_ca``), the prediction and the
-  gate use them (C(tau) from the joint (X, V, A) marginal, process term |tau|^5/20 q), the start
-  puts a zero-mean prior on A, the solver is QR, the adaptation its own
-  (``default_adaptive``). The first interval of a start and the LEDs under re-estimation keep
-  the constant-velocity extrapolation from the later state.
+- ``motion_model="ca"`` (an option, ``--motion-model ca``; the default ``"cv"`` is the
+  constant-velocity model above): each
+  state also holds A(i) = [alpha (body, rad/s^2), a (W, m/s^2)]; the motion factor is a white
+  jerk (``q_jerk_omega``, ``q_jerk_v``; ``factors.motion.constant_acceleration_factor_world``),
+  the sightings are interpolated with the accelerations (``projection_factor_interp_ca``), the
+  prediction and the gate use them (C(tau) from the joint (X, V, A) marginal, process term
+  |tau|^5/20 q), the start puts a zero-mean prior on A, a state holds 8 sightings (4 ms; at
+  2-3 ms the white-jerk information defeats Cholesky, ``MODEL_DEFAULTS``), the adaptation is its
+  own (``default_adaptive``). The first interval of a start and the LEDs under re-estimation
+  keep the constant-velocity extrapolation from the later state.
 
 Fixed lag: ``gtsam.IncrementalFixedLagSmoother`` (``lag_s``, default 0.05 s) marginalizes the
-variables older than the lag, so time per update and memory stay flat (``window_variables``:
-52 for a fixed map, 78 with ``ca``). ISAM2Params: ``findUnusedFactorSlots`` (reuse marginalized factors'
-slots), ``factorization`` (CHOLESKY; QR for very short state intervals with small q, where
-Cholesky reports an indeterminate system), relinearization off by default (``relinearize``):
+variables older than the lag, so time per update and memory stay flat (``window_variables``
+for a fixed map: ~39 with ``ca``, 52 with ``cv``). ISAM2Params: ``findUnusedFactorSlots`` (reuse
+marginalized factors' slots), ``factorization`` (CHOLESKY; QR for ``ca`` below 8 sightings
+per state, where Cholesky reports an indeterminate system), relinearization off by default (``relinearize``):
 new factors are linearized at the constant-velocity prediction, micrometres from the optimum;
 measured, relinearization changes the errors in the 4th digit at most and triples the p99
 latency (the periodic relinearization pass re-eliminates the whole window).
@@ -49,7 +51,8 @@ the sightings around it; if it passes it joins the next update as an interpolate
 interval it belongs to (a filter has no past state left to attach it to; outliers stay out,
 tested). ``max_rejects`` consecutive rejections, a gap longer than ``max_gap_s``, a start its
 innovations refuse (``adaptive.StartupCheck``: the track is ``initializing`` until they confirm
-it), or a GTSAM failure (an indeterminate system raises ``RuntimeError``; the smoother is then
+it, and no sooner than ``confirm_after_s`` after the start's state, when its sigma has
+settled), or a GTSAM failure (an indeterminate system raises ``RuntimeError``; the smoother is then
 rebuilt) start a re-initialization from a fresh burst. The LED health test (``health``) sees
 every tested sighting; a flagged LED's sightings are recorded but not used (without
 ``refine_map``) or it becomes a variable (with it). Every decision is visible (``decisions``:
@@ -130,7 +133,7 @@ class Isam2Options:
     initial_velocity_sigma: tuple[float, float] = (1.0, math.pi)  # m/s, rad/s (initial_pose)
     max_speed_mps: float = 3.0  # the burst fit's twist prior (1-sigma; not a limit)
     max_rate_rad_s: float = 6 * math.pi
-    motion_model: str = "ca"  # "ca" constant acceleration (white jerk), "cv" constant velocity
+    motion_model: str = "cv"  # "cv" constant velocity, "ca" constant acceleration (white jerk)
     q_jerk_v: float = 10.0  # (m/s^3)^2/s, "ca" only (tuned as q_v, docs/tracking.md)
     q_jerk_omega: float = 30.0  # (rad/s^3)^2/s, "ca" only
     initial_acceleration_sigma: tuple[float, float] = (5.0, 15.0)  # m/s^2, rad/s^2 ("ca")

@@ -87,12 +87,12 @@ def tracker_options(
     refine_map: bool = False,
     relinearize: bool = False,
     autocalibrate: bool = False,
-    motion_model: str = "ca",
+    motion_model: str = "cv",
 ) -> dict:
     """The options of ``make_tracker(method, ...)`` from the command's settings. The map
     refinement (re-estimation of flagged and suspect LEDs) is ``refine_map`` for iSAM2 and
     ``autocalibrate`` for SCAAT; either flag turns it on for either method. ``motion_model``
-    (iSAM2 only): "ca" or "cv"; ``sightings_per_state`` 0: the motion model's (``Isam2Options``)."""
+    (iSAM2 only): "cv" or "ca"; ``sightings_per_state`` 0: the motion model's (``Isam2Options``)."""
     opts: dict = {"q_v": q_v, "q_omega": q_omega}
     if method == "isam2":
         opts.update(sightings_per_state=sightings_per_state, lag_s=lag_s)
