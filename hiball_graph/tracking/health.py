@@ -56,8 +56,21 @@ class LedHealth:
     """Counts and the test for ``n_leds`` LEDs (module docstring). ``observe`` once per tested
     sighting; ``flagged[j]``; ``flag_times`` {LED: first flag time}."""
 
-    def __init__(self, n_leds: int, options: HealthOptions | None = None) -> None:
+    def __init__(
+        self,
+        n_leds: int,
+        options: HealthOptions | None = None,
+        led_sigma: np.ndarray | None = None,
+    ) -> None:
+        """``led_sigma`` (n_leds, 3): the map's per-axis 1-sigma (m, W), or None (map exact)."""
         self.o = options or HealthOptions()
+        if led_sigma is not None and np.shape(led_sigma) != (n_leds, 3):
+            raise ValueError(f"led_sigma must be ({n_leds}, 3), got {np.shape(led_sigma)}")
+        self._var: list[np.ndarray | None] = (
+            [None] * n_leds
+            if led_sigma is None
+            else [np.asarray(s, dtype=float) ** 2 for s in np.asarray(led_sigma)]
+        )
         self.tested = [0] * n_leds
         self.rejected = [0] * n_leds
         self.flagged = [False] * n_leds
@@ -73,8 +86,11 @@ class LedHealth:
         e = self._eps
         return [[e, 0.0, 0.0, e, 0.0, e], [0.0, 0.0, 0.0], 0, 0, 0, 0]
 
-    def reset(self, led: int) -> None:
-        """Start the LED's record afresh (its map position changed)."""
+    def reset(self, led: int, sigma: np.ndarray | None = None) -> None:
+        """Start the LED's record afresh (its map position changed; ``sigma`` (3,) m its new
+        per-axis 1-sigma, if the map now holds one)."""
+        if sigma is not None:
+            self._var[led] = np.asarray(sigma, dtype=float) ** 2
         if led in self._rec:
             self._rec[led] = self._new_record()
         self.last_T[led] = 0.0
@@ -129,6 +145,9 @@ class LedHealth:
         else:
             rec[4] += 1
         T = _quad_inv(A, b)
+        var = self._var[led]
+        if var is not None and T > o.heal_chi2:  # the map's sigma only lowers T
+            T = _with_map_sigma(A, b, var)
         self.last_T[led] = T
         if self.flagged[led]:
             rec[5] += 1
@@ -185,6 +204,17 @@ class LedHealth:
 
 def _sym(A: list) -> np.ndarray:
     return np.array([[A[0], A[1], A[2]], [A[1], A[3], A[4]], [A[2], A[4], A[5]]])
+
+
+def _with_map_sigma(A: list, b: list, var: np.ndarray) -> float:
+    """b^T (A + A diag(var) A)^-1 b (module docstring: the map's own uncertainty)."""
+    As = _sym(A)
+    M = As + As @ (var[:, None] * As)
+    bb = np.asarray(b)
+    try:
+        return float(bb @ np.linalg.solve(M, bb))
+    except np.linalg.LinAlgError:
+        return 0.0
 
 
 def _quad_inv(A: list, b: list) -> float:

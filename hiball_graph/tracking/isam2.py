@@ -378,7 +378,7 @@ class Isam2Tracker:
             if o.refine_map
             else None
         )
-        self.health = LedHealth(len(self.leds), o.health)
+        self.health = LedHealth(len(self.leds), o.health, leds.sigma)
         self.noise = MotionNoise(o.adaptive or default_adaptive(o.motion_model))
         self.check = StartupCheck()
         self.ok = False
@@ -692,7 +692,7 @@ class Isam2Tracker:
     def _reestimated(self, changes: list[MapChange]) -> None:
         for c in changes:
             self.health.flagged[c.led_id] = False
-            self.health.reset(c.led_id)
+            self.health.reset(c.led_id, c.sigma)
             self._event(
                 c.t,
                 "led_reestimated",

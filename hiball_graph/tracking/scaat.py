@@ -210,7 +210,7 @@ class ScaatTracker:
             for j in np.flatnonzero(np.max(base, axis=1) > o.suspect_sigma_m):
                 self.active[int(j)] = [np.diag(base[j] ** 2), self.leds[j].copy(), 0.0, 0]
         self.led_touched = np.zeros(len(self.leds), dtype=bool)
-        self.health = LedHealth(len(self.leds), o.health)
+        self.health = LedHealth(len(self.leds), o.health, leds.sigma)
         self.noise = MotionNoise(o.adaptive)
         self.check = StartupCheck()
         self.init = BurstInitializer(
@@ -495,7 +495,7 @@ class ScaatTracker:
         self.led_sigma[led] = sig
         del self.active[led]
         self.health.flagged[led] = False
-        self.health.reset(led)
+        self.health.reset(led, sig)
         self._event(
             t,
             "led_reestimated",
