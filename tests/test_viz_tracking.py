@@ -47,7 +47,9 @@ def test_track_review(occluded, method, tmp_path):
     tested += dec["burst_outlier"] + dec["led_flagged"] + dec["reaccepted"]
     diag = summary["diagnosis"]
     assert diag["losses"] == 1 and not diag["map_does_not_fit"]
-    assert len(diag["no_track_periods_s"]) == 2 and 0.2 < diag["no_track_s"] < 0.3
+    # iSAM2 declares each of its two starts tracking no sooner than 0.1 s (confirm_after_s)
+    wait = 0.2 if method == "isam2" else 0.0
+    assert len(diag["no_track_periods_s"]) == 2 and 0.2 + wait < diag["no_track_s"] < 0.3 + wait
     rows_csv = (out / "decisions.csv").read_text().splitlines()
     assert len(rows_csv) == 1 + summary["sightings"] and rows_csv[0].startswith("t,view,led_id")
     poses = (out / "poses.csv").read_text().splitlines()
