@@ -109,6 +109,8 @@ class ScaatOptions:
     released_sigma_m: float = 0.01  # P_d of a flagged LED when its re-estimation starts
     suspect_sigma_m: float = 5e-4  # LEDs whose map sigma exceeds this are re-estimated
     heal_sigma_m: float = 1.5e-4  # re-estimated LEDs go back to the map at this sigma
+    joint_leds: int = 32  # LEDs under re-estimation held jointly with the pose (module doc.)
+    joint_lag_s: float = 2.0  # a joint LED not sighted for this long leaves the joint state
     initial_velocity_sigma: tuple[float, float] = (1.0, math.pi)  # m/s, rad/s (initial_pose)
     max_speed_mps: float = 3.0  # the burst fit's twist prior (1-sigma; not a limit)
     max_rate_rad_s: float = 6 * math.pi
@@ -120,6 +122,8 @@ class ScaatOptions:
             raise ValueError("q_v, q_omega and gate_chi2 must be > 0")
         if self.burst < 6 or self.output_every < 1 or self.max_rejects < 1:
             raise ValueError("burst >= 6, output_every >= 1 and max_rejects >= 1 required")
+        if self.joint_leds < 0 or not self.joint_lag_s > 0:
+            raise ValueError("joint_leds >= 0 and joint_lag_s > 0 required")
 
 
 @dataclass(frozen=True)
@@ -210,6 +214,12 @@ class ScaatTracker:
             for j in np.flatnonzero(np.max(base, axis=1) > o.suspect_sigma_m):
                 self.active[int(j)] = [np.diag(base[j] ** 2), self.leds[j].copy(), 0.0, 0]
         self.led_touched = np.zeros(len(self.leds), dtype=bool)
+        # LEDs under re-estimation held jointly with the pose: LED self._joint[i] is P's rows and
+        # columns 12 + 3 i .. 15 + 3 i (its P_d there, act[0] stale while it is joint)
+        self._joint: list[int] = []
+        self._jcol: dict[int, int] = {}
+        self._jids = np.zeros(0, dtype=np.int64)
+        self._jlast: dict[int, float] = {}  # joint LED -> time last sighted (s)
         self.health = LedHealth(len(self.leds), o.health)
         self.noise = MotionNoise(o.adaptive)
         self.check = StartupCheck()
@@ -261,7 +271,7 @@ class ScaatTracker:
 
     def covariance(self) -> np.ndarray:
         """P (12, 12) in the thesis's order."""
-        return self.P[np.ix_(_PERM, _PERM)]
+        return self.P[0:12, 0:12][np.ix_(_PERM, _PERM)]
 
     @property
     def map_changes(self) -> list[MapChange]:
@@ -270,6 +280,8 @@ class ScaatTracker:
 
     # -- state handling --------------------------------------------------------------------
     def _start_state(self, R, p, v, omega, P, t0) -> None:
+        for j in list(self._joint):  # a new pose: the joint LEDs keep their own covariance
+            self._leave(j)
         self._q = tuple(quat_from_rotation(np.asarray(R, dtype=float)).tolist())
         self._x = [float(p[0]), float(p[1]), float(p[2]), 0.0, 0.0, 0.0]
         self._x += [float(v[0]), float(v[1]), float(v[2])]
@@ -336,12 +348,18 @@ class ScaatTracker:
             Q[i6, i6 + 6] = Q[i6 + 6, i6] = dt**2 / 2 * qd
             Q[i6 + 6, i6 + 6] = dt * qd
             self._dt, self._A, self._AT, self._Q = dt, A, np.ascontiguousarray(A.T), Q
-        P = self._A @ self.P @ self._AT
         lam = self.noise.lam
-        if lam == 1.0:
-            P += self._Q
+        if self._joint:  # A = [[I6, dt I6], [0, I6]] on the pose, I on the joint LEDs
+            P = self.P
+            P[0:6, :] += dt * P[6:12, :]
+            P[:, 0:6] += dt * P[:, 6:12]
+            P[0:12, 0:12] += lam * self._Q
         else:
-            P += lam * self._Q
+            P = self._A @ self.P @ self._AT
+            if lam == 1.0:
+                P += self._Q
+            else:
+                P += lam * self._Q
         self._since_sym += 1
         if self._since_sym >= _SYMMETRIZE_EVERY:  # A P A^T is symmetric only up to rounding
             P += P.T
@@ -382,6 +400,15 @@ class ScaatTracker:
         led = s.led_id
         view = s.view
         x = self._x
+        act = self.active.get(led)
+        c = None  # the LED's first column in P when it is held jointly with the pose
+        if act is not None:
+            c = self._jcol.get(led)
+            if c is None and len(self._joint) < self.options.joint_leds:
+                c = self._join(led)
+            if c is not None:
+                self._leds[led] = self.leds[led].tolist()
+                self._jlast[led] = s.t
         d = self._leds[led]
         if self._led_k is not None:  # a non-point LED: the point this view sees of it
             d = apparent_one(self.views, view, self._q, x, d, self._led_k[led])
@@ -391,9 +418,12 @@ class ScaatTracker:
         du = u - uv[0]
         dv = v - uv[1]
         H = np.array(Hl).reshape(2, 6)
-        PHt = self.P[:, 0:6] @ H.T  # (12, 2)
-        act = self.active.get(led)
-        if act is not None:
+        PHt = self.P[:, 0:6] @ H.T  # (n, 2)
+        if c is not None:  # joint: H gains d h / d LED = -J_t on the LED's columns
+            Jd = -H[:, 0:3]
+            PHt += self.P[:, c : c + 3] @ Jd.T
+            S = H @ PHt[0:6] + Jd @ PHt[c : c + 3]
+        elif act is not None:  # not joint (too many): the LED-pose correlation is dropped
             Jd = -H[:, 0:3]
             Pd = act[0]
             S = H @ PHt[0:6] + Jd @ Pd @ Jd.T
@@ -435,10 +465,18 @@ class ScaatTracker:
         i11 = 1.0 / l11
         Lit = np.array([[i00, -l10 * i00 * i11], [0.0, i11]])  # L^-T
         W = PHt @ Lit
-        dx = (W @ (e0, e1)).tolist()
+        dxa = W @ (e0, e1)
         P = self.P
         P -= W @ W.T
-        if act is not None:
+        if self._joint:  # every sighting corrects the joint LEDs through their correlation
+            self.leds[self._jids] += dxa[12:].reshape(-1, 3)
+            dxa = dxa[0:12]
+        dx = dxa.tolist()
+        if c is not None:
+            self._leds[led] = self.leds[led].tolist()
+            act[3] += 1
+            self.led_touched[led] = True
+        elif act is not None:
             PdH = Pd @ Jd.T  # (3, 2)
             Si = np.linalg.inv(np.array([[s00, s01], [s01, s11]]))
             Gd = PdH @ Si
@@ -448,13 +486,18 @@ class ScaatTracker:
             act[0] = Pd - Gd @ PdH.T
             act[3] += 1
             self.led_touched[led] = True
-            self._maybe_commit(led, s.t)
         for k in range(12):
             x[k] += dx[k]
         # quaternion reset (eq. 2.22-2.24)
         self._q = quat_exp_mul(self._q, x[3], x[4], x[5])
         x[3] = x[4] = x[5] = 0.0
         self.n_accepted += 1
+        if act is not None:
+            self._maybe_commit(led, s.t)
+        if self._joint and self.n_processed % 64 == 0:  # joint LEDs out of sight leave
+            cutoff = s.t - self.options.joint_lag_s
+            for j in [j for j in self._joint if self._jlast[j] < cutoff]:
+                self._leave(j)
         return Reason.ACCEPTED
 
     def _reject(self, reason: Reason) -> Reason:
@@ -483,12 +526,50 @@ class ScaatTracker:
             text += f"; re-estimating it (prior released to {o.released_sigma_m * 1e3:g} mm)"
         self._event(t, "led_flagged", text, led, ev)
 
+    def _join(self, led: int) -> int:
+        """Hold ``led`` (under re-estimation) jointly with the pose: P grows by its P_d, no
+        correlation yet; returns its first column."""
+        n = len(self.P)
+        P = np.zeros((n + 3, n + 3))
+        P[:n, :n] = self.P
+        P[n:, n:] = self.active[led][0]
+        self.P = P
+        self._joint.append(led)
+        self._jlast[led] = self.t
+        self._reindex()
+        return n
+
+    def _leave(self, led: int) -> None:
+        """``led`` leaves the joint state: its marginal covariance is kept (act[0]), its
+        correlation with the pose dropped (marginalized out of P)."""
+        c = self._jcol[led]
+        self.active[led][0] = self.P[c : c + 3, c : c + 3].copy()
+        keep = np.r_[0:c, c + 3 : len(self.P)]
+        self.P = np.ascontiguousarray(self.P[np.ix_(keep, keep)])
+        self._joint.remove(led)
+        del self._jlast[led]
+        self._leds[led] = self.leds[led].tolist()
+        self._reindex()
+
+    def _reindex(self) -> None:
+        self._jcol = {j: 12 + 3 * i for i, j in enumerate(self._joint)}
+        self._jids = np.array(self._joint, dtype=np.int64)
+
+    def _led_cov(self, led: int) -> np.ndarray:
+        """P_d (3, 3) of an LED under re-estimation."""
+        c = self._jcol.get(led)
+        if c is None:
+            return self.active[led][0]
+        return self.P[c : c + 3, c : c + 3].copy()
+
     def _maybe_commit(self, led: int, t: float) -> None:
         """A re-estimated LED whose sigma is at most heal_sigma_m goes back to the map."""
         act = self.active[led]
-        sig = np.sqrt(np.maximum(np.diag(act[0]), 0.0))
+        sig = np.sqrt(np.maximum(np.diag(self._led_cov(led)), 0.0))
         if act[3] < 10 or sig.max() > self.options.heal_sigma_m:
             return
+        if led in self._jcol:
+            self._leave(led)
         before = act[1]
         after = self.leds[led].copy()
         self.changes.append(MapChange(t, led, before, after, after - before, sig, act[3]))
@@ -569,9 +650,9 @@ class ScaatTracker:
 
     def finish(self) -> None:
         """End of stream: the LEDs still under re-estimation are logged as "unfinished"."""
-        for j, (Pd, before, _t0, n) in sorted(self.active.items()):
+        for j, (_Pd, before, _t0, n) in sorted(self.active.items()):
             after = self.leds[j].copy()
-            sig = np.sqrt(np.maximum(np.diag(Pd), 0.0))
+            sig = np.sqrt(np.maximum(np.diag(self._led_cov(j)), 0.0))
             self.changes.append(
                 MapChange(self.t, j, before, after, after - before, sig, n, "unfinished")
             )
@@ -580,8 +661,8 @@ class ScaatTracker:
         """The LED map with the re-estimated LEDs (those still under way at their current
         estimate and sigma); the input map if nothing was re-estimated."""
         sig = self.led_sigma.copy()
-        for j, act in self.active.items():
-            sig[j] = np.sqrt(np.maximum(np.diag(act[0]), 1e-30))
+        for j in self.active:
+            sig[j] = np.sqrt(np.maximum(np.diag(self._led_cov(j)), 1e-30))
         return LedMap(self.leds.copy(), sig, None if self._led_k is None else np.array(self._led_k))
 
     def summary(self) -> ScaatSummary:
