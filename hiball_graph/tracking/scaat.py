@@ -110,7 +110,7 @@ class ScaatOptions:
     suspect_sigma_m: float = 5e-4  # LEDs whose map sigma exceeds this are re-estimated
     heal_sigma_m: float = 1.5e-4  # re-estimated LEDs go back to the map at this sigma
     joint_leds: int = 32  # LEDs under re-estimation held jointly with the pose (module doc.)
-    joint_lag_s: float = 2.0  # a joint LED not sighted for this long leaves the joint state
+    joint_lag_s: float = 0.5  # a joint LED not sighted for this long leaves the joint state
     initial_velocity_sigma: tuple[float, float] = (1.0, math.pi)  # m/s, rad/s (initial_pose)
     max_speed_mps: float = 3.0  # the burst fit's twist prior (1-sigma; not a limit)
     max_rate_rad_s: float = 6 * math.pi
@@ -492,12 +492,13 @@ class ScaatTracker:
         self._q = quat_exp_mul(self._q, x[3], x[4], x[5])
         x[3] = x[4] = x[5] = 0.0
         self.n_accepted += 1
-        if act is not None:
+        if act is not None and c is None:
             self._maybe_commit(led, s.t)
         if self._joint and self.n_processed % 64 == 0:  # joint LEDs out of sight leave
             cutoff = s.t - self.options.joint_lag_s
             for j in [j for j in self._joint if self._jlast[j] < cutoff]:
                 self._leave(j)
+                self._maybe_commit(j, s.t)
         return Reason.ACCEPTED
 
     def _reject(self, reason: Reason) -> Reason:
