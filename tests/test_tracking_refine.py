@@ -124,3 +124,78 @@ def test_moved_leds_are_reestimated_to_their_new_place(method):
     assert err.max() < (0.5e-3 if method == "isam2" else 1.0e-3), err
     others = np.setdiff1d(np.arange(len(sim.leds_true)), moved)
     assert np.array_equal(tr.leds[others], sim.reference_map[others])
+
+
+def _dense_step(tr, s, joint):
+    """One SCAAT step on the full joint state [pose (12, internal order), joint LEDs (3 each)],
+    written densely: P <- A P A^T + lam Q (A the identity on the LEDs), K = P H^T S^-1 with H
+    non-zero on the pose and, for a joint LED, -d h / d p_W on its columns."""
+    from hiball_graph.kernels import project_one, quat_exp_mul
+
+    n = 12 + 3 * len(joint)
+    dt = s.t - tr.t
+    A = np.eye(n)
+    A[0:6, 6:12] += dt * np.eye(6)
+    qd = np.array([tr.options.q_v] * 3 + [tr.options.q_omega] * 3)
+    Q = np.zeros((n, n))
+    i6 = np.arange(6)
+    Q[i6, i6] = dt**3 / 3 * qd
+    Q[i6, i6 + 6] = Q[i6 + 6, i6] = dt**2 / 2 * qd
+    Q[i6 + 6, i6 + 6] = dt * qd
+    P = A @ tr.P @ A.T + tr.noise.lam * Q
+    x = np.array(tr._x) @ A[0:12, 0:12].T
+    q = quat_exp_mul(tr._q, *x[3:6])
+    x[3:6] = 0.0
+    d = np.concatenate([tr.leds[j] for j in joint]) if joint else np.zeros(0)
+    led = tr.leds[s.led_id] if s.led_id not in joint else d[3 * joint.index(s.led_id) :][:3]
+    uv, _depth, Hl = project_one(tr.views, s.view, q, x.tolist(), led.tolist())
+    H = np.zeros((2, n))
+    H[:, 0:6] = np.array(Hl).reshape(2, 6)
+    if s.led_id in joint:
+        c = 12 + 3 * joint.index(s.led_id)
+        H[:, c : c + 3] = -H[:, 0:3]
+    S = H @ P @ H.T + np.eye(2) * s.sigma**2
+    K = P @ H.T @ np.linalg.inv(S)
+    dz = np.array([s.u, s.v]) - np.array(uv)
+    xa = np.concatenate([x, d]) + K @ dz
+    return xa, P - K @ S @ K.T, quat_exp_mul(q, *xa[3:6])
+
+
+def test_scaat_joint_leds_update_as_one_kalman_filter_with_the_pose():
+    """With the refinement on, SCAAT holds the LEDs under re-estimation in its state with their
+    correlation with the pose: each step (a sighting of such an LED or of a fixed one) equals a
+    dense Kalman step on the joint state, and a fixed LED's sighting moves the joint LEDs
+    through that correlation."""
+    sim = simulate_trajectory(TrajectoryOptions(duration_s=1.0, seed=31))
+    s = sim.stream
+    ids, counts = np.unique(s.led_id, return_counts=True)
+    suspects = [int(j) for j in ids[np.argsort(counts)[-3:]]]  # the 3 most sighted LEDs
+    pos, sig = sim.reference_map.copy(), sim.reference_sigma.copy()
+    pos[suspects] += 0.001
+    sig[suspects] = 0.002
+    tr = ScaatTracker(sim.head_model, LedMap(pos, sig), ScaatOptions(autocalibrate=True))
+    checked = {"joint": 0, "fixed": 0}
+    from hiball_graph.tracking.decisions import Reason
+
+    for sg in iter_sightings(s.t, s.led_id, s.view, s.uv, s.sigma):
+        joint = list(tr._joint)
+        ready = tr.ok and tr.t > -np.inf and sg.t > tr.t and joint
+        kind = "joint" if sg.led_id in joint else "fixed"
+        if ready and checked[kind] < 20 and tr.noise.lam == 1.0:
+            xa, P, q = _dense_step(tr, sg, joint)
+            before = tr.leds[joint].copy()
+            tr.process(sg)
+            if tr.last_reason == Reason.ACCEPTED and list(tr._joint) == joint:
+                checked[kind] += 1
+                np.testing.assert_allclose(tr.P, P, rtol=1e-6, atol=1e-15)
+                x = np.array(tr._x)
+                np.testing.assert_allclose(
+                    x[[0, 1, 2, 6, 7, 8, 9, 10, 11]], xa[[0, 1, 2, 6, 7, 8, 9, 10, 11]], atol=1e-9
+                )
+                np.testing.assert_allclose(tr._q, q, atol=1e-9)
+                np.testing.assert_allclose(tr.leds[joint].reshape(-1), xa[12:], atol=1e-12)
+                if kind == "fixed":  # the correlation moved the joint LEDs
+                    assert np.abs(tr.leds[joint] - before).max() > 0
+            continue
+        tr.process(sg)
+    assert checked == {"joint": 20, "fixed": 20}, checked
