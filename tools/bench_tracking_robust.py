@@ -25,7 +25,10 @@ Figures (position errors in W against the truth; "sigma" the tracker's reported 
   delay from its first sighting to its flag, the same counting only the time over the LED
   (intervals between its sightings of at most 0.5 s; target <= 10 s), the sightings it took,
   the other LEDs flagged (target: none); with refinement (``moved-refine``) the distance of each moved LED from its new place at
-  the end (target <= 0.5 mm within 60 s) and the CPU throughput (target >= 2,000 sightings/s).
+  the end (target <= 0.5 mm within 60 s), the honesty of their refined sigma (mean of
+  sum_k (e_k / sigma_k)^2, 3 if honest; share inside 3 sigma), the LEDs still unfinished at the
+  end, and the CPU throughput (target >= 2,000 sightings/s). ``scaat:joint_leds=0`` runs SCAAT's
+  earlier refinement (each LED updated alone, its correlation with the pose dropped) side by side.
 """
 
 from __future__ import annotations
@@ -207,6 +210,13 @@ def _led_figures(tracker, sim, refine: bool) -> dict:
         d = np.linalg.norm(ref.positions[moved] - sim.leds_true[moved], axis=1)
         out["moved_final_err_mm"] = [float(x * 1e3) for x in d]
         out["moved_final_err_max_mm"] = float(d.max() * 1e3)
+        # honesty of the refined map's sigma: z2 = sum_k (e_k / sigma_k)^2 per moved LED (mean 3
+        # and 97.1 % under 9, i.e. inside 3 sigma, for an honest Gaussian)
+        z2 = np.sum(((ref.positions[moved] - sim.leds_true[moved]) / ref.sigma[moved]) ** 2, 1)
+        out["moved_final_z2"] = [float(x) for x in z2]
+        out["moved_final_z2_mean"] = float(z2.mean())
+        out["moved_inside_3sigma"] = float(np.mean(z2 <= 9.0))
+        out["moved_unfinished"] = sum(c.kind == "unfinished" for c in tracker.map_changes)
         others = np.setdiff1d(np.arange(len(sim.leds_true)), moved)
         dm = np.linalg.norm(ref.positions[others] - sim.reference_map[others], axis=1)
         out["others_moved_max_mm"] = float(dm.max() * 1e3)
@@ -246,6 +256,9 @@ def _print(case: str, rows: list[dict], methods: list[str]) -> None:
             "flag_delay_max_s",
             "false_flags",
             "moved_final_err_max_mm",
+            "moved_final_z2_mean",
+            "moved_inside_3sigma",
+            "moved_unfinished",
             "others_moved_max_mm",
             "rms_pos_mm",
             "cpu_sightings_per_s",
