@@ -108,9 +108,12 @@ def test_refine_map_is_off_by_default_and_leaves_the_map_alone():
 @pytest.mark.slow
 @pytest.mark.parametrize("method", ["isam2", "scaat"])
 def test_moved_leds_are_reestimated_to_their_new_place(method):
-    """20 LEDs moved 5 mm, 60 s: each flagged, re-estimated, within 0.5 mm of its new place
-    (measured, seed 1 of tools/bench_tracking_robust.py: iSAM2 0.29 mm, SCAAT 0.61 mm max; this
-    seed: see the assertion), no other LED moved."""
+    """20 LEDs moved 5 mm, 60 s: each flagged, re-estimated, within 0.5 mm of its new place, no
+    other LED moved. Measured on this seed: SCAAT 0.35 mm max (0.58 mm with its earlier
+    refinement, each LED updated alone: ``joint_leds=0``). The refined sigma is honest: the
+    mean over the 20 LEDs of sum_k (e_k / sigma_k)^2 is 3 +- 0.55 for an honest Gaussian
+    (measured 3.6; 6.6 with ``joint_leds=0``, whose sigma is too small); the bound 5 leaves
+    room for the heavier tail of the real errors."""
     sim = _moved(60.0, 34, 20)
     leds = LedMap(sim.reference_map, sim.reference_sigma)
     if method == "isam2":
@@ -120,8 +123,12 @@ def test_moved_leds_are_reestimated_to_their_new_place(method):
     _run(tr, sim)
     moved = sim.moved_leds
     assert set(tr.health.first_flag_times()) == set(moved.tolist())
-    err = np.linalg.norm(tr.refined_map().positions[moved] - sim.leds_true[moved], axis=1)
-    assert err.max() < (0.5e-3 if method == "isam2" else 1.0e-3), err
+    ref = tr.refined_map()
+    err = np.linalg.norm(ref.positions[moved] - sim.leds_true[moved], axis=1)
+    assert err.max() < 0.5e-3, err
+    if method == "scaat":
+        z2 = np.sum(((ref.positions[moved] - sim.leds_true[moved]) / ref.sigma[moved]) ** 2, 1)
+        assert z2.mean() < 5.0, z2
     others = np.setdiff1d(np.arange(len(sim.leds_true)), moved)
     assert np.array_equal(tr.leds[others], sim.reference_map[others])
 

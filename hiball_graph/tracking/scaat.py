@@ -24,15 +24,25 @@ Step for a sighting at time t (eq. 2.14-2.24):
 4. gain G = P H^T S^-1 (eq. 2.19), x <- x + G dz (eq. 2.20), P <- (I - G H) P (eq. 2.21);
 5. quaternion reset: R <- R Exp(dtheta), dtheta <- 0 (eq. 2.22-2.24).
 
-LED auto-calibration (eq. 2.25-2.28, ``autocalibrate``): the sighted LED's position d and its
-3x3 covariance P_d join the state for the step (A_d = I, Q_d ~ 0), H gains the block d h / d d,
-and d, P_d are written back afterwards. Only LEDs under re-estimation take part (docs/tracking.md:
-LED health): those flagged by the LED health test (``health``; P_d released to
-``released_sigma_m``) and those whose map sigma exceeds ``suspect_sigma_m`` (P_d = their map
-sigma^2); the gate of their sightings includes P_d, so it is as wide as their uncertainty. An LED
-is committed back to the map (logged as a ``MapChange``: before, after, sigma) once its sigma is
-at most ``heal_sigma_m``; the others stay fixed. Without ``autocalibrate`` a flagged LED's
-sightings are tested and recorded but not used, until the test says it is healed.
+LED auto-calibration (eq. 2.25-2.28, ``autocalibrate``): the sighted LED's position d joins the
+state (A_d = I, Q_d = 0) and H gains the block d h / d d = -d h / d p. Only LEDs under
+re-estimation take part (docs/tracking.md: LED health): those flagged by the LED health test
+(``health``; P_d released to ``released_sigma_m``) and those whose map sigma exceeds
+``suspect_sigma_m`` (P_d = their map sigma^2); the gate of their sightings includes P_d, so it is
+as wide as their uncertainty. The thesis writes d, P_d back after the step and drops their
+correlation with the pose; then the error of the pose at each sighting leaks into d while P_d
+shrinks as if it did not (measured: moved LEDs 0.5-0.7 mm off with sigma 0.15 mm). Here an LED
+stays in the state while it is sighted: P grows to 12 + 3 k rows for k such *joint* LEDs (at most
+``joint_leds``), every step keeps the LED-pose cross-covariance, so a later sighting of any LED
+that corrects the pose corrects the joint LEDs too (one Kalman filter on the joint state; A is
+the identity on the LEDs, so the prediction touches the pose rows and columns only). A joint
+LED not sighted for ``joint_lag_s`` leaves the state (its marginal P_d kept, its correlation
+dropped, as the iSAM2 tracker's LED variables leave its window) and re-enters when sighted
+again; beyond ``joint_leds`` LEDs, or with ``joint_leds`` 0, an LED is updated alone as in the
+thesis. An LED is committed back to the map (logged as a ``MapChange``: before, after, sigma)
+once its sigma is at most ``heal_sigma_m`` when it leaves the state (after its pass of
+sightings); the others stay fixed. Without ``autocalibrate`` a flagged LED's sightings are tested
+and recorded but not used, until the test says it is healed.
 
 Process noise: Q(dt) is scaled by the factor lam of ``adaptive.MotionNoise``, learnt from the
 innovations (lam = 1 is the tuned q_v, q_omega; fast motion raises it, slow motion brings it back).
