@@ -230,7 +230,7 @@ class ScaatTracker:
         self._jcol: dict[int, int] = {}
         self._jids = np.zeros(0, dtype=np.int64)
         self._jlast: dict[int, float] = {}  # joint LED -> time last sighted (s)
-        self.health = LedHealth(len(self.leds), o.health)
+        self.health = LedHealth(len(self.leds), o.health, leds.sigma)
         self.noise = MotionNoise(o.adaptive)
         self.check = StartupCheck()
         self.init = BurstInitializer(
@@ -587,7 +587,7 @@ class ScaatTracker:
         self.led_sigma[led] = sig
         del self.active[led]
         self.health.flagged[led] = False
-        self.health.reset(led)
+        self.health.reset(led, sig)
         self._event(
             t,
             "led_reestimated",
