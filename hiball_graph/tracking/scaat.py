@@ -292,6 +292,7 @@ class ScaatTracker:
     def _start_state(self, R, p, v, omega, P, t0) -> None:
         for j in list(self._joint):  # a new pose: the joint LEDs keep their own covariance
             self._leave(j)
+            self._maybe_commit(j, self.t)
         self._q = tuple(quat_from_rotation(np.asarray(R, dtype=float)).tolist())
         self._x = [float(p[0]), float(p[1]), float(p[2]), 0.0, 0.0, 0.0]
         self._x += [float(v[0]), float(v[1]), float(v[2])]
@@ -660,7 +661,11 @@ class ScaatTracker:
         return self.ok
 
     def finish(self) -> None:
-        """End of stream: the LEDs still under re-estimation are logged as "unfinished"."""
+        """End of stream: the joint LEDs leave the state (committed if they meet the rule), the
+        LEDs still under re-estimation are logged as "unfinished"."""
+        for j in list(self._joint):
+            self._leave(j)
+            self._maybe_commit(j, self.t)
         for j, (_Pd, before, _t0, n) in sorted(self.active.items()):
             after = self.leds[j].copy()
             sig = np.sqrt(np.maximum(np.diag(self._led_cov(j)), 0.0))
