@@ -109,10 +109,10 @@ def test_refine_map_is_off_by_default_and_leaves_the_map_alone():
 @pytest.mark.parametrize("method", ["isam2", "scaat"])
 def test_moved_leds_are_reestimated_to_their_new_place(method):
     """20 LEDs moved 5 mm, 60 s: each flagged, re-estimated, within 0.5 mm of its new place, no
-    other LED moved. Measured on this seed: SCAAT 0.35 mm max (0.58 mm with its earlier
+    other LED moved. Measured on this seed: SCAAT 0.34 mm max (0.56 mm with its earlier
     refinement, each LED updated alone: ``joint_leds=0``). The refined sigma is honest: the
     mean over the 20 LEDs of sum_k (e_k / sigma_k)^2 is 3 +- 0.55 for an honest Gaussian
-    (measured 3.6; 6.6 with ``joint_leds=0``, whose sigma is too small); the bound 5 leaves
+    (measured 3.6; 6.9 with ``joint_leds=0``, whose sigma is too small); the bound 5 leaves
     room for the heavier tail of the real errors."""
     sim = _moved(60.0, 34, 20)
     leds = LedMap(sim.reference_map, sim.reference_sigma)
