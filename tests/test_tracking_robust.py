@@ -201,3 +201,21 @@ def test_constant_acceleration_adaptation_decays_fast_only_when_innovations_are_
             noise.update(float(d2[k] * scale), k / 2000.0)
         out[scale] = noise.lam
     assert out[0.5] < 200 and 400 < out[1.0] < 800, out
+
+
+def test_a_lone_rejection_does_not_feed_the_adaptation():
+    """With skip_isolated_rejections, one rejected sighting between accepted ones (a
+    reflection) leaves lam alone; a run of rejections (a lag) raises it as before."""
+    from hiball_graph.tracking.adaptive import AdaptiveOptions, MotionNoise
+
+    o = AdaptiveOptions(cap_d2=30.0, skip_isolated_rejections=True)
+    lone, plain = MotionNoise(o), MotionNoise(AdaptiveOptions(cap_d2=30.0))
+    for k in range(400):  # one reflection (d2 = 500) every 10 sightings, the rest nominal
+        d2, rej = (500.0, True) if k % 10 == 0 else (1.39, False)
+        lone.update(d2, 1e-3 * k, rej)
+        plain.update(d2, 1e-3 * k, rej)
+    assert lone.lam_peak == 1.0 and plain.lam_peak > 1.0
+    run = MotionNoise(o)
+    for k in range(60):  # a lag: every sighting rejected
+        run.update(500.0, 1e-3 * k, True)
+    assert run.lam > 10.0

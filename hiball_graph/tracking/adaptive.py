@@ -46,6 +46,7 @@ class AdaptiveOptions:
     cap_d2: float = 100.0
     fast_halving_s: float = 0.0  # > 0: this half-life while m < 0.116 + fast_below
     fast_below: float = 0.0
+    skip_isolated_rejections: bool = False  # a rejected sighting counts only after another one
 
     def __post_init__(self) -> None:
         if not (0 < self.alpha <= 1 and self.halving_s > 0 and self.lam_max >= 1):
@@ -69,12 +70,20 @@ class MotionNoise:
         self._low = LOG_CHI2_2_MEAN + self.o.fast_below
         self._up = LOG_CHI2_2_MEAN + self.o.up_threshold
         self._cap = math.log(self.o.cap_d2)
+        self._last_rejected = False
 
-    def update(self, d2: float, t: float) -> float:
-        """One tested sighting's d2 at time t; returns the new lam."""
+    def update(self, d2: float, t: float, rejected: bool = False) -> float:
+        """One tested sighting's d2 at time t (``rejected`` by the gate); returns the new lam.
+        With ``skip_isolated_rejections`` the first rejected sighting of a run is left out of
+        the statistic: a lone reflection says nothing about the motion, a lag rejects several
+        in a row."""
         o = self.o
         if not o.enabled:
             return 1.0
+        isolated = rejected and not self._last_rejected
+        self._last_rejected = rejected
+        if isolated and o.skip_isolated_rejections:
+            return self.lam
         x = math.log(d2) if d2 > 1e-12 else -27.6
         if x > self._cap:
             x = self._cap
@@ -97,6 +106,7 @@ class MotionNoise:
         self.m = LOG_CHI2_2_MEAN
         self.lam = 1.0
         self.t = -math.inf
+        self._last_rejected = False
 
 
 class StartupCheck:

@@ -209,7 +209,11 @@ def default_adaptive(motion_model: str) -> AdaptiveOptions:
       decay);
     - d2 capped at 30: with the slow decay reflections ratcheted lam up (start-up seed 5, 3 %
       reflections: lam ~2000 and two estimates 3 sigma off after an accepted reflection); a
-      reflection now moves the statistic by at most alpha ln 30 = 0.11."""
+      reflection now moves the statistic by at most alpha ln 30 = 0.11;
+    - a lone rejected sighting is left out of the statistic (``skip_isolated_rejections``): with
+      3 % reflections the rejected ones still lifted lam between real lags (start-up seed 5:
+      two estimates over 3 sigma -> 0; seeds 1-6: worst error in the first second 0.99-1.40
+      mm, was 1.10-1.52; agile seeds 1-2 of both generators: RMS within 1.5 %)."""
     if motion_model == "ca":
         return AdaptiveOptions(
             up_gain=0.3,
@@ -219,6 +223,7 @@ def default_adaptive(motion_model: str) -> AdaptiveOptions:
             fast_halving_s=0.2,
             fast_below=-0.1,
             up_threshold=0.35,
+            skip_isolated_rejections=True,
         )
     return AdaptiveOptions()
 
@@ -680,7 +685,7 @@ class Isam2Tracker:
                 self._led_verdict(led, verdict, s.t)
             if flagged or (verdict == "flagged" and ref is None):
                 return Reason.LED_FLAGGED, None
-        self.noise.update(d2, s.t)
+        self.noise.update(d2, s.t, gated)
         entry = (s, u, v, self.n_processed)
         return (Reason.GATED if gated else Reason.ACCEPTED), entry
 
