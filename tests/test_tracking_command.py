@@ -60,8 +60,8 @@ def test_track_command_refine_map_writes_the_change_log(tmp_path):
     pos[j, 0] += 0.002
     sig[j] = 0.002
     write_ceiling_csv(tmp_path / "map.csv", np.arange(len(pos)), pos, sig)
-    ca = ["--motion-model", "ca"]  # the constant-acceleration states refine the map too
-    for method, extra in (("isam2", []), ("scaat", []), ("isam2", ca)):
+    cv = ["--motion-model", "cv"]  # the constant-velocity states refine the map too
+    for method, extra in (("isam2", []), ("scaat", []), ("isam2", cv)):
         out = tmp_path / f"track_refine_{method}{len(extra)}"
         args = ["track", str(tmp_path / "sim"), "--ceiling", str(tmp_path / "map.csv"), *extra]
         assert main([*args, "--method", method, "-o", str(out), "--refine-map", "--no-rrd"]) == 0
@@ -72,7 +72,7 @@ def test_track_command_refine_map_writes_the_change_log(tmp_path):
         summary = json.loads((out / "summary.json").read_text())
         assert summary["map_refinement"]["changes"] == 1
         if method == "isam2":
-            assert summary["options"]["motion_model"] == ("ca" if extra else "cv")
+            assert summary["options"]["motion_model"] == ("cv" if extra else "ca")  # default ca
         assert (out / "ceiling_refined.csv").stat().st_size > 1000
         leds = (out / "leds.csv").read_text().splitlines()
         assert len(leds) == 1 + len(pos) and leds[0].startswith("led_id,sightings,tested")

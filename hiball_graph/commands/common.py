@@ -106,9 +106,10 @@ def add_motion_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--motion-model",
         choices=("cv", "ca"),
-        default="cv",
-        help="iSAM2 motion model: cv constant velocity (white acceleration, --q-v, --q-omega); "
-        "ca constant acceleration (white jerk, its own densities; docs/tracking.md)",
+        default="ca",
+        help="iSAM2 motion model (default ca): ca constant acceleration (white jerk, its own "
+        "densities, adapted to the motion); cv constant velocity (white acceleration, --q-v, "
+        "--q-omega; the earlier default) (docs/tracking.md)",
     )
 
 

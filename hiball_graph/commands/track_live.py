@@ -242,7 +242,7 @@ def run_session(
     opts = {"q_v": args.q_v, "q_omega": args.q_omega}
     if args.method == "isam2":
         opts.update(sightings_per_state=args.sightings_per_state, lag_s=args.lag)
-        opts.update(motion_model=getattr(args, "motion_model", "cv"))
+        opts.update(motion_model=getattr(args, "motion_model", "ca"))
     tracker = make_tracker(args.method, model, leds, **opts)
     if controller is not None:
         virtual = rig is not None and args.sim_clock == "virtual"

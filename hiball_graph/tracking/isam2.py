@@ -19,8 +19,8 @@ Graph (keys from ``hiball_graph.keys``; factors in ``factors.motion``, ``factors
 - the first state of a (re)start, at the burst's mean time, gets priors on its pose and twist
   from the robust burst fit (``initialization``); the burst is not replayed.
 - the motion factors' densities are scaled by the learnt factor lam (``adaptive.MotionNoise``).
-- ``motion_model="ca"`` (an option, ``--motion-model ca``; the default ``"cv"`` is the
-  constant-velocity model above): each
+- ``motion_model="ca"`` (the default; ``"cv"``, ``--motion-model cv``, is the
+  constant-velocity model above alone): each
   state also holds A(i) = [alpha (body, rad/s^2), a (W, m/s^2)]; the motion factor is a white
   jerk (``q_jerk_omega``, ``q_jerk_v``; ``factors.motion.constant_acceleration_factor_world``),
   the sightings are interpolated with the accelerations (``projection_factor_interp_ca``), the
@@ -133,7 +133,7 @@ class Isam2Options:
     initial_velocity_sigma: tuple[float, float] = (1.0, math.pi)  # m/s, rad/s (initial_pose)
     max_speed_mps: float = 3.0  # the burst fit's twist prior (1-sigma; not a limit)
     max_rate_rad_s: float = 6 * math.pi
-    motion_model: str = "cv"  # "cv" constant velocity, "ca" constant acceleration (white jerk)
+    motion_model: str = "ca"  # "ca" constant acceleration (white jerk), "cv" constant velocity
     q_jerk_v: float = 10.0  # (m/s^3)^2/s, "ca" only (tuned as q_v, docs/tracking.md)
     q_jerk_omega: float = 30.0  # (rad/s^3)^2/s, "ca" only
     initial_acceleration_sigma: tuple[float, float] = (5.0, 15.0)  # m/s^2, rad/s^2 ("ca")

@@ -87,7 +87,7 @@ def tracker_options(
     refine_map: bool = False,
     relinearize: bool = False,
     autocalibrate: bool = False,
-    motion_model: str = "cv",
+    motion_model: str = "ca",
 ) -> dict:
     """The options of ``make_tracker(method, ...)`` from the command's settings. The map
     refinement (re-estimation of flagged and suspect LEDs) is ``refine_map`` for iSAM2 and
