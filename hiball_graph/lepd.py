@@ -67,7 +67,7 @@ fewer than ``min_valid_readings`` valid readings is flagged invalid.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -77,6 +77,7 @@ __all__ = [
     "Currents",
     "DldReadings",
     "LepdConfig",
+    "average_currents",
     "average_readings",
     "centroid_from_currents",
     "centroid_sigma",
@@ -566,6 +567,37 @@ def average_readings(
     )
 
 
+def average_currents(
+    cur: Currents, valid: np.ndarray, min_valid: int = 10
+) -> AveragedSighting:
+    """Average the valid readings of each sighting as the centroid of the summed currents.
+
+    cur: corrected currents (N, R); valid: (N, R) bool. u = Σ(x+ − x−) / Σ(x+ + x−) over the
+    valid readings (v likewise): the ratio of the mean currents. The mean of the per-reading
+    centroids (``average_readings``) is biased: with independent noise of σ_c on x+ and x−
+    (this module's noise model), E[(a − b) / (a + b)] = u (1 + 2σ_c²/S²) to second order, a
+    magnification of the sensor coordinate by 1 + σ_u²/(1 + u²) that grows as the fourth power
+    of the distance (3.6e-5 at 3 m) and that no averaging removes; the ratio of the sums has
+    that bias divided by the number of readings. The sigmas are those of the per-reading
+    centroids (``average_readings``; equal to first order). Invalid sightings: NaN, as there.
+    """
+    valid = np.asarray(valid, dtype=bool)
+    ur, vr = cur.centroid()
+    out = average_readings(ur, vr, valid, min_valid)
+    ok_r = valid & np.isfinite(ur) & np.isfinite(vr)
+
+    def ratio(minus: np.ndarray, plus: np.ndarray) -> np.ndarray:
+        m = np.where(ok_r, minus, 0.0).astype(np.float64)
+        q = np.where(ok_r, plus, 0.0).astype(np.float64)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return (q - m).sum(axis=1) / (q + m).sum(axis=1)
+
+    nan = np.float64(np.nan)
+    u = np.where(out.valid, ratio(cur.x_minus, cur.x_plus), nan)
+    v = np.where(out.valid, ratio(cur.y_minus, cur.y_plus), nan)
+    return replace(out, u=u, v=v)
+
+
 def _concat(parts: list[AveragedSighting]) -> AveragedSighting:
     fields = AveragedSighting.__dataclass_fields__
     return AveragedSighting(**{f: np.concatenate([getattr(p, f) for p in parts]) for f in fields})
@@ -600,6 +632,5 @@ def measure_sightings(
         raw = simulate_dld_readings(u[sl], v[sl], d[sl], i[sl], n_readings, rng, cfg)
         cur = dld_combine(raw)
         ok = reading_valid(raw, cfg, cur)
-        ur, vr = cur.centroid()
-        parts.append(average_readings(ur, vr, ok, cfg.min_valid_readings))
+        parts.append(average_currents(cur, ok, cfg.min_valid_readings))
     return _concat(parts)

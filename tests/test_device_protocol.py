@@ -154,7 +154,7 @@ def test_frame_readings_match_lepd_and_the_scalar_path():
     )
     a = average_burst(g)
     c = lepd.dld_combine(burst)
-    b = lepd.average_readings(*c.centroid(), lepd.reading_valid(burst), 10)
+    b = lepd.average_currents(c, lepd.reading_valid(burst), 10)
     assert a.u[0] == b.u[0] and a.sem_v[0] == b.sem_v[0] and a.n_used[0] == 100
 
 

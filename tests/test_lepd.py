@@ -364,3 +364,25 @@ def test_reproducible_with_seed():
     b = measure_sightings([0.1, -0.3], [0.2, 0.0], 1.5, 1.0, 50, np.random.default_rng(16))
     np.testing.assert_array_equal(a.u, b.u)
     np.testing.assert_array_equal(a.sigma_v, b.sigma_v)
+
+
+def test_average_currents_removes_the_ratio_bias_of_the_mean_centroid():
+    """Far away (4 m: sigma 0.011 per reading) the mean of the per-reading centroids is
+    magnified by 1 + sigma²/(1 + u²) (5.7e-5 at u = 0.9), the centroid of the summed currents
+    is not: 20,000 sightings of 100 readings give a standard error of 7.6e-6 on the mean, so
+    the old average is 7 SE off and the new one within 4 SE of the truth."""
+    rng = np.random.default_rng(11)
+    n, u0, d = 20000, 0.9, 4.0
+    raw = lepd.simulate_dld_readings(np.full(n, u0), np.full(n, -u0), d, 1.0, 100, rng)
+    cur = lepd.dld_combine(raw)
+    ok = lepd.reading_valid(raw, None, cur)
+    old = average_readings(*cur.centroid(), ok, 10)
+    new = lepd.average_currents(cur, ok, 10)
+    assert new.valid.all() and np.array_equal(new.sem_u, old.sem_u)
+    s = lepd.reading_sigma(d, 1.0)
+    predicted = u0 * s**2 / (1 + u0**2)
+    se = np.std(new.u) / np.sqrt(n)
+    assert abs(np.mean(old.u) - u0 - predicted) < 4 * se
+    assert np.mean(old.u) - u0 > 5 * se
+    assert abs(np.mean(new.u) - u0) < 4 * se
+    assert abs(np.mean(new.v) + u0) < 4 * se

@@ -90,13 +90,12 @@ def frame_readings(
 
 def average_burst(data: np.ndarray, config: lepd.LepdConfig | None = None) -> lepd.AveragedSighting:
     """Average of the readings of one sighting (frames in repeat order): DLD, rejection and
-    ``lepd.average_readings`` exactly as the simulator applies them (one sighting)."""
+    ``lepd.average_currents`` exactly as the simulator applies them (one sighting)."""
     cfg = config or lepd.LepdConfig()
     raw = dld_of_frames(data, as_burst=True)
     cur = lepd.dld_combine(raw)
     ok = lepd.reading_valid(raw, cfg, cur)
-    u, v = cur.centroid()
-    return lepd.average_readings(u, v, ok, cfg.min_valid_readings)
+    return lepd.average_currents(cur, ok, cfg.min_valid_readings)
 
 
 def frame_reading_one(
