@@ -567,9 +567,7 @@ def average_readings(
     )
 
 
-def average_currents(
-    cur: Currents, valid: np.ndarray, min_valid: int = 10
-) -> AveragedSighting:
+def average_currents(cur: Currents, valid: np.ndarray, min_valid: int = 10) -> AveragedSighting:
     """Average the valid readings of each sighting as the centroid of the summed currents.
 
     cur: corrected currents (N, R); valid: (N, R) bool. u = Σ(x+ − x−) / Σ(x+ + x−) over the

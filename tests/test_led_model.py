@@ -109,6 +109,32 @@ def test_point_leds_score_test_does_not_fire():
     assert not score.fires and abs(score.z) < 3.3
 
 
+def test_model_selection_keeps_points_without_evidence(nonpoint):
+    """Point LEDs with --led-model shared: the likelihood ratio does not fire, so the map is
+    the point calibration itself (bit for bit), with the fitted k and its test reported; with
+    the model kept on purpose the map carries the fitted k. Non-point LEDs keep the model."""
+    from hiball_graph.calibration.model_report import led_model_fields, led_model_lines
+
+    sim = simulate_static(StaticOptions(layout=SMALL, n_bar_positions=14, seed=22))
+    data = campaign_data(sim)
+    point = calibrate(data)
+    chosen = calibrate(data, CalibrationOptions(led_model="shared"))
+    kept = calibrate(data, CalibrationOptions(led_model="shared", led_model_select=False))
+    sel = chosen.led_selection
+    assert sel.selected == "point" and not sel.kept and not sel.test.fires
+    assert chosen.led_k is None and chosen.options.led_model == "shared"
+    assert np.array_equal(chosen.leds, point.leds) and np.array_equal(chosen.t, point.t)
+    assert kept.led_selection is None and kept.led_k is not None
+    assert sel.k_median_m == pytest.approx(kept.led_k[0], abs=1e-12)
+    assert abs(sel.k_median_m) < 4 * sel.k_sigma_m
+    assert chosen.led_tests["likelihood_ratio"].statistic == sel.test.statistic
+    fields = led_model_fields(chosen)
+    assert fields["selection"]["selected"] == "point" and "coefficients" not in fields
+    assert any("not kept" in line for line in led_model_lines(fields))
+    _, _, _, shared = nonpoint
+    assert shared.led_selection.kept and shared.led_k is not None
+
+
 @pytest.mark.parametrize("method", ["scaat", pytest.param("isam2", marks=pytest.mark.slow)])
 def test_trackers_use_the_maps_coefficients(method):
     """A 2 s stream of a moving head under LEDs with k = 2 mm: with the map's coefficients

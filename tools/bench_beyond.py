@@ -4,10 +4,12 @@ with the ceiling (docs/led_model.md, docs/head_refinement.md). Side by side in o
 Part A, non-point LEDs (thesis scale by default: 2,800 LEDs, 22 bar positions, 1000 random
 validation poses under the same ceiling): point LEDs calibrated with point LEDs (the baseline),
 LEDs with k = --led-k calibrated as points (today's calibration) and with ``--led-model
-shared``, and point LEDs calibrated with the shared model (what turning the model on costs).
-Reported: the calibration's own bar metric (max, RMS), the validation poses' position error
-(max, RMS; raw, and after the rigid alignment of the map onto the truth), max orientation error,
-the coefficient, the tests.
+shared``, and point LEDs calibrated with the shared model (what turning the model on costs):
+as the CLI does it (the model kept only when its likelihood ratio fires, else the point map) and
+with the fit kept (``--keep-led-model``). Reported: the calibration's own bar metric (max, RMS),
+the validation poses' position error (max, RMS; raw, and after the rigid alignment of the map
+onto the truth), orientation error (max, RMS; also with its constant part removed, and that
+part), the coefficient (fitted, and whether the map keeps it), the tests.
 
 Part B, false alarms: --far-seeds small point-LED campaigns (--far-rows x --far-strips, 14
 positions), each calibrated with point LEDs (score test) and with the shared model (likelihood
@@ -113,11 +115,18 @@ def validate(val, head, result, true_leds) -> dict:
         pe = pose_errors(sol.R[ok], sol.t[ok], val.true_R[ids], val.true_t[ids])
         pos = 1e3 * np.linalg.norm(pe.position_m, axis=1)
         rot = np.degrees(np.linalg.norm(pe.rotation_rad, axis=1))
+        # the constant part of the body-frame rotation error (a rotation of the head's body
+        # frame against the truth's: the ceiling cannot see it) and what is left without it
+        mean_rot = pe.rotation_rad.mean(axis=0)
+        rest = np.degrees(np.linalg.norm(pe.rotation_rad - mean_rot, axis=1))
         out[label] = {
             "pos_max_mm": float(pos.max()),
             "pos_rms_mm": float(np.sqrt(np.mean(pos**2))),
             "rot_max_deg": float(rot.max()),
             "rot_rms_deg": float(np.sqrt(np.mean(rot**2))),
+            "rot_mean_urad": [1e6 * float(x) for x in mean_rot],
+            "rot_max_demeaned_deg": float(rest.max()),
+            "rot_rms_demeaned_deg": float(np.sqrt(np.mean(rest**2))),
             "failed": int((~ok).sum()),
         }
     return out
@@ -136,6 +145,7 @@ def summary(result) -> dict:
         "k_sigma_mm": None
         if result.led_k_sigma is None
         else 1e3 * float(np.nanmedian(result.led_k_sigma)),
+        "selection": None if result.led_selection is None else result.led_selection.to_dict(),
         "score": None if score is None else score.to_dict(),
         "likelihood_ratio": None if lr is None else lr.to_dict(),
         "runtime_s": s.runtime_s.get("total"),
@@ -161,14 +171,16 @@ def part_a(args) -> dict:
         StaticOptions(kind="validation", n_random_poses=args.poses, emission=em, **common)
     )
     rows = {}
-    for name, camp, val, model in (
-        ("point LEDs, point model", camp_p, val_p, "point"),
-        ("non-point LEDs, point model", camp_k, val_k, "point"),
-        ("non-point LEDs, shared model", camp_k, val_k, "shared"),
-        ("point LEDs, shared model", camp_p, val_p, "shared"),
+    for name, camp, val, model, select in (
+        ("point LEDs, point model", camp_p, val_p, "point", True),
+        ("non-point LEDs, point model", camp_k, val_k, "point", True),
+        ("non-point LEDs, shared model", camp_k, val_k, "shared", True),
+        ("point LEDs, shared model", camp_p, val_p, "shared", True),
+        ("point LEDs, shared model kept (--keep-led-model)", camp_p, val_p, "shared", False),
     ):
         say(f"A: {name}")
-        r, wall, cpu = timed_calibrate(campaign_data(camp), CalibrationOptions(led_model=model))
+        options = CalibrationOptions(led_model=model, led_model_select=select)
+        r, wall, cpu = timed_calibrate(campaign_data(camp), options)
         rows[name] = {
             **summary(r),
             "validation": validate(val, camp.head_model, r, camp.true_leds),
@@ -184,11 +196,7 @@ def part_a(args) -> dict:
         return a / b
 
     checks = {}
-    for name in (
-        "non-point LEDs, point model",
-        "non-point LEDs, shared model",
-        "point LEDs, shared model",
-    ):
+    for name in list(rows)[1:]:
         checks[name] = {
             "bar_max": ratio(name, "bar_max_mm"),
             "val_pos_max": ratio(name, "validation", "raw", "pos_max_mm"),
@@ -204,16 +212,20 @@ def part_a(args) -> dict:
 
 def part_b(args) -> dict:
     layout = CeilingLayout(n_rows=args.far_rows, strips_per_row=args.far_strips)
-    out = {"seeds": [], "score_fires": 0, "lr_fires": 0, "score_z": [], "lr": []}
+    out = {"seeds": [], "score_fires": 0, "lr_fires": 0, "model_kept": 0, "score_z": [], "lr": []}
+    out["fitted_k_mm"] = []
     for seed in args.far_seeds:
         say(f"B: false alarms, seed {seed}")
         sim = simulate_static(StaticOptions(layout=layout, seed=seed, n_bar_positions=14))
         data = campaign_data(sim)
         score = calibrate(data).led_tests["score"]
-        lr = calibrate(data, CalibrationOptions(led_model="shared")).led_tests["likelihood_ratio"]
+        shared = calibrate(data, CalibrationOptions(led_model="shared"))
+        lr = shared.led_tests["likelihood_ratio"]
         out["seeds"].append(seed)
         out["score_fires"] += int(score.fires)
         out["lr_fires"] += int(lr.fires)
+        out["model_kept"] += int(shared.led_selection.kept)
+        out["fitted_k_mm"].append(shared.led_selection.to_dict()["fitted_k_median_mm"])
         out["score_z"].append(score.z)
         out["lr"].append(lr.statistic)
     n = len(out["seeds"])
@@ -222,6 +234,7 @@ def part_b(args) -> dict:
     z = np.array(out["score_z"])
     lrs = np.array(out["lr"])
     out["score_z_rms"] = float(np.sqrt(np.mean(z**2)))  # 1 if the score test is calibrated
+    out["score_z_mean"] = float(np.mean(z))  # 0 if k is not biased
     out["lr_mean"] = float(np.mean(lrs))  # 1 if the likelihood ratio is chi-square(1)
     out["fraction_above_chi2_1_90"] = float(np.mean(lrs > 2.706))  # 0.10 expected
     return out

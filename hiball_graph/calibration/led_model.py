@@ -29,6 +29,13 @@ Two tests say whether the data show non-point LEDs (``docs/led_model.md``):
 
 Both fire at ``alpha`` (default 1e-3); their false-alarm rates, measured on simulated point-LED
 campaigns, are in docs/led_model.md (``tools/bench_beyond.py``).
+
+Model selection (``LedModelSelection``, ``CalibrationOptions.led_model_select``, on by default):
+a non-point model is kept only when its likelihood ratio fires. Otherwise the data do not show
+non-point LEDs at the stated level, and the map is the point-LED calibration of the same data:
+its coefficients would only add their noise (σ ≈ 13 µm for a shared k at thesis scale) to every
+LED's apparent point. The fitted coefficient, its sigma and the test are reported either way.
+Under point LEDs the model is then kept with probability alpha (the test's false-alarm rate).
 """
 
 from __future__ import annotations
@@ -45,6 +52,7 @@ from hiball_graph.head import HeadModel, project
 
 __all__ = [
     "LED_MODELS",
+    "LedModelSelection",
     "LikelihoodRatio",
     "NonPointResiduals",
     "ScoreTest",
@@ -309,3 +317,40 @@ def likelihood_ratio(
     return LikelihoodRatio(
         model, float(stat), float(raw), int(dof), float(red), p_value, alpha, cost_point, cost_model
     )
+
+
+@dataclass(frozen=True)
+class LedModelSelection:
+    """Which LED model the map carries (module docstring): the ``requested`` non-point model,
+    the ``selected`` one ('point' when its likelihood ratio did not fire), the fitted
+    coefficients' median and median 1-sigma (m) and the test that decided."""
+
+    requested: str
+    selected: str
+    k_median_m: float | None
+    k_sigma_m: float | None
+    test: LikelihoodRatio
+
+    def __post_init__(self) -> None:
+        if self.requested not in LED_MODELS or self.selected not in (self.requested, "point"):
+            raise ValueError(
+                f"LedModelSelection: {self.selected!r} cannot be selected for {self.requested!r}"
+            )
+
+    @property
+    def kept(self) -> bool:
+        return self.selected == self.requested
+
+    def to_dict(self) -> dict:
+        mm = None if self.k_median_m is None else 1e3 * self.k_median_m
+        smm = None if self.k_sigma_m is None else 1e3 * self.k_sigma_m
+        return {
+            "requested": self.requested,
+            "selected": self.selected,
+            "kept": self.kept,
+            "fitted_k_median_mm": mm,
+            "fitted_k_sigma_median_mm": smm,
+            "likelihood_ratio": self.test.statistic,
+            "p_value": self.test.p_value,
+            "alpha": self.test.alpha,
+        }

@@ -38,6 +38,8 @@ def led_model_fields(result: CalibrationResult) -> dict:
     out["likelihood_ratio"] = None if lr is None else lr.to_dict()
     fired = [t.fires for t in (score, lr) if t is not None]
     out["non_point_evidence"] = None if not fired else bool(any(fired))
+    sel = result.led_selection
+    out["selection"] = None if sel is None else sel.to_dict()
     return out
 
 
@@ -63,6 +65,16 @@ def led_model_lines(fields: dict) -> list[str]:
         lines.append(
             f"  non-point LED test (likelihood ratio vs points): {lr['statistic']:.1f} on "
             f"{lr['dof']} dof, p {lr['p_value']:.2g} -> {verdict}"
+        )
+    sel = fields.get("selection")
+    if sel and not sel["kept"]:
+        k = sel["fitted_k_median_mm"]
+        sk = sel["fitted_k_sigma_median_mm"]
+        fit = "" if k is None else f" (fitted k {k:.4f}" + ("" if sk is None else f" ± {sk:.4f}")
+        lines.append(
+            f"  LED model {sel['requested']} not kept{fit and fit + ' mm)'}: the likelihood ratio "
+            f"does not show non-point LEDs at the {sel['alpha']:g} level, so the map keeps "
+            "point LEDs (k = 0); --keep-led-model keeps the fitted model"
         )
     return lines
 

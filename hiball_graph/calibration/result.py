@@ -81,6 +81,9 @@ class CalibrationOptions:
     led_model: str = "point"
     led_coefficient_prior_m: float = 0.01  # 1-sigma of each coefficient's prior, mean 0
     led_test_alpha: float = 1e-3  # level of the non-point LED tests
+    # a non-point model is kept only when its likelihood-ratio test fires at led_test_alpha;
+    # otherwise the map is the point-LED calibration of the same data (docs/led_model.md)
+    led_model_select: bool = True
     refine_head: bool = False
     head_prior_lens_m: float = 1e-4  # how much the head may have changed: lens centres (per axis)
     head_prior_rotation_rad: float = 1e-3  # sensor rotations (per axis)
@@ -246,6 +249,7 @@ class CalibrationResult:
     led_k_sigma: np.ndarray | None = None
     led_groups: np.ndarray | None = None
     led_tests: dict | None = None
+    led_selection: object | None = None  # led_model.LedModelSelection (non-point model asked)
     # the head refined with the ceiling (docs/head_refinement.md); None when it was held
     head: HeadModel | None = None
     head_change: HeadChange | None = None

@@ -73,7 +73,12 @@ from hiball_graph.calibration.frame import (
 )
 from hiball_graph.calibration.gate import MIN_DEPTH_M, Gate, initial_gate
 from hiball_graph.calibration.head_refinement import head_change, head_covariance
-from hiball_graph.calibration.led_model import likelihood_ratio, nonpoint_residuals, score_test
+from hiball_graph.calibration.led_model import (
+    LedModelSelection,
+    likelihood_ratio,
+    nonpoint_residuals,
+    score_test,
+)
 from hiball_graph.calibration.optimize import CalibrationFailed, Indeterminate, PassResult, iterate
 from hiball_graph.calibration.problem import CampaignData
 from hiball_graph.calibration.result import (
@@ -1019,10 +1024,49 @@ def calibrate(
 ) -> CalibrationResult:
     """Calibrate the ceiling of ``data`` (see module docstring). ``progress(stage, it, cost)``
     is called after every iteration. Raises ``CalibrationFailed`` (the reason, the costs so
-    far) when the solve cannot go on."""
+    far) when the solve cannot go on.
+
+    With a non-point LED model and ``options.led_model_select``, the model is kept only when
+    its likelihood-ratio test fires; otherwise the result is the point-LED calibration of the
+    same data, with the fitted model's coefficient and test in ``led_selection``
+    (``led_model.LedModelSelection``)."""
+    options = options or CalibrationOptions()
+    result = _calibrate(data, options, progress)
+    if options.led_model == "point" or not options.led_model_select:
+        return result
+    lr = (result.led_tests or {}).get("likelihood_ratio")
+    if lr is None:
+        return result
+    seen = result.led_seen & (result.led_groups >= 0)
+    k = result.led_k[seen] if result.led_k is not None else np.zeros(0)
+    ks = result.led_k_sigma[seen] if result.led_k_sigma is not None else np.zeros(0)
+    med = float(np.median(k)) if k.size else None
+    smed = float(np.nanmedian(ks)) if ks.size and np.any(np.isfinite(ks)) else None
+    if lr.fires:
+        sel = LedModelSelection(options.led_model, options.led_model, med, smed, lr)
+        return dataclasses.replace(result, led_selection=sel)
+    sel = LedModelSelection(options.led_model, "point", med, smed, lr)
+    point = _calibrate(data, dataclasses.replace(options, led_model="point"), progress)
+    runtime = dict(point.summary.runtime_s)
+    fit_s = float(result.summary.runtime_s.get("total", 0.0))
+    runtime["led_model_fit"] = fit_s
+    runtime["total"] = runtime.get("total", 0.0) + fit_s
+    tests = {**(point.led_tests or {}), "likelihood_ratio": lr}
+    return dataclasses.replace(
+        point,
+        options=options,
+        summary=dataclasses.replace(point.summary, runtime_s=runtime),
+        led_tests=tests,
+        led_selection=sel,
+    )
+
+
+def _calibrate(
+    data: CampaignData, options: CalibrationOptions, progress: Progress | None
+) -> CalibrationResult:
+    """``calibrate`` with the LED model of ``options`` as it is (no model selection)."""
     from hiball_graph.calibration.prediction import predict_pose_errors
 
-    options = options or CalibrationOptions()
     t_start = time.perf_counter()
     runtime: dict[str, float] = {}
     ba = bundle_adjust(data, options, progress, t_start, runtime)

@@ -140,6 +140,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "per LED, or none (point LEDs). The map then carries k, sk columns",
     )
     p.add_argument(
+        "--keep-led-model",
+        action="store_true",
+        help="keep the --led-model fit even when its likelihood-ratio test does not show "
+        "non-point LEDs (by default the map then keeps point LEDs, k = 0, and the report gives "
+        "the fitted k and its sigma)",
+    )
+    p.add_argument(
         "--led-prior-m",
         type=float,
         default=0.01,
@@ -250,6 +257,7 @@ def run(args: argparse.Namespace) -> int:
         covariance=args.covariance,
         max_iterations=args.max_iterations,
         led_model=args.led_model,
+        led_model_select=not args.keep_led_model,
         led_coefficient_prior_m=args.led_prior_m,
         refine_head=args.refine_head,
         head_prior_lens_m=args.head_prior[0],
