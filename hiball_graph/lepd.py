@@ -2,7 +2,8 @@
 
 Simulates what the HiBall electronics report for one LED seen by one lateral-effect photodiode
 (LEPD), and turns raw readings into the averaged sensor coordinates used by calibration
-(docs/system.md: LEPD; thesis §2.2.1 eq. 2.1, §2.3 eq. 2.2-2.3, §4.2.3 for the 100-reading averages).
+(docs/system.md: LEPD; thesis §2.2.1 eq. 2.1, §2.3 eq. 2.2-2.3, §4.2.3 for the 100-reading averages;
+a sighting's average is the centroid of its summed currents, ``average_currents``).
 
 Units
 -----
