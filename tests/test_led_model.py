@@ -166,3 +166,35 @@ def test_trackers_use_the_maps_coefficients(method):
         late = run.t > 0.5
         rms[label] = float(np.sqrt(np.nanmean(ep[late] ** 2)))
     assert rms["model"] < 0.6e-3 < rms["points"]
+
+
+def test_a_scene_carries_the_leds_coefficients(tmp_path, capsys):
+    """A validation set and a trajectory simulated in the scene of a non-point campaign see the
+    same per-LED k (not drawn again from their own seeds) and record them; asking for --led-k
+    again in that scene is refused (exit 2)."""
+    import json
+
+    from hiball_graph.cli import main
+    from hiball_graph.simulate.scene import load_scene
+
+    small = ["--rows", "14", "--strips", "4"]
+    camp, val, traj = tmp_path / "camp", tmp_path / "val", tmp_path / "traj"
+    k = ["--led-k", "0.001", "--led-k-spread", "0.0002"]
+    args = ["simulate", "campaign", "-o", str(camp), *small, "--positions", "14", *k, "-q"]
+    assert main(args) == 0
+    scene = load_scene(camp)
+    assert scene.emission.k_m == 1e-3 and scene.led_k.shape == (448,)
+    assert np.std(scene.led_k) > 5e-5  # the spread was drawn
+    args = ["simulate", "validation", "-o", str(val), "--scene", str(camp), "--poses", "5"]
+    assert main([*args, "--seed", "9", "-q"]) == 0
+    meta = json.loads((val / "truth" / "manifest.json").read_text())["metadata"]
+    np.testing.assert_array_equal(meta["led_emission"]["per_led_k_m"], scene.led_k)
+    args = ["simulate", "trajectory", "-o", str(traj), "--scene", str(camp), "--duration", "0.2"]
+    assert main([*args, "--seed", "9", "-q"]) == 0
+    meta = json.loads((traj / "truth" / "manifest.json").read_text())["metadata"]
+    np.testing.assert_array_equal(meta["led_emission"]["per_led_k_m"], scene.led_k)
+    capsys.readouterr()
+    bad = ["simulate", "validation", "-o", str(tmp_path / "v2"), "--scene", str(camp), *k, "-q"]
+    assert main(bad) == 2
+    assert "not points already" in capsys.readouterr().err
+    assert not (tmp_path / "v2").exists()

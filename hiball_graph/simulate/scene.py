@@ -4,7 +4,8 @@ A scene is the world of one ``hiball simulate`` output ``OUT``: the installed (t
 positions of ``OUT/truth`` (table ``truth_ceiling``), the true head recorded in its metadata
 (physical geometry and distortion, ``head_truth.true_head_metadata``; and, when the head
 changed after its goniometer calibration, that change: ``simulate.head_change``, recorded as
-metadata ``head_change``), the ceiling layout and the head model the user has (``OUT/measurements``: ``metadata.layout`` and ``head.json``).
+metadata ``head_change``; and LEDs that are not points, ``simulate.led_emission``, recorded as
+metadata ``led_emission`` with every LED's coefficient), the ceiling layout and the head model the user has (``OUT/measurements``: ``metadata.layout`` and ``head.json``).
 ``hiball simulate campaign|validation|trajectory --scene OUT`` reads them from there, so a
 validation set or a tracking stream lives under the ceiling a campaign calibrates, whatever the
 seeds (the seeds still drive everything else: poses, motion, noise).
@@ -24,6 +25,7 @@ from hiball_graph.ceiling import CeilingLayout
 from hiball_graph.head import HeadModel, model_from_geometry
 from hiball_graph.simulate.head_change import HeadChange, changed_head
 from hiball_graph.simulate.head_truth import TrueHead, true_head_from_metadata
+from hiball_graph.simulate.led_emission import LedEmission
 
 __all__ = ["Scene", "load_scene"]
 
@@ -43,6 +45,10 @@ class Scene:
     # the true head's change after its goniometer calibration (inactive: none); the recorded
     # geometry is the head before the change
     head_change: HeadChange = field(default_factory=HeadChange)
+    # LEDs that are not points (``simulate.led_emission``; inactive: points) and each LED's
+    # true coefficient k_j (n_leds,) m, as the scene's truth recorded them
+    emission: LedEmission = field(default_factory=LedEmission)
+    led_k: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         leds = np.asarray(self.true_leds, dtype=float)
@@ -52,6 +58,29 @@ class Scene:
                 f"{self.layout.n_leds} LEDs"
             )
         object.__setattr__(self, "true_leds", leds)
+        if self.emission.active:
+            k = np.asarray(self.led_k, dtype=float).reshape(-1)
+            if k.shape != (self.layout.n_leds,) or not np.all(np.isfinite(k)):
+                raise ValueError(
+                    f"{self.source}: the scene's LEDs are not points but its truth does not give "
+                    f"one finite coefficient per LED ({k.size} for {self.layout.n_leds} LEDs)"
+                )
+            object.__setattr__(self, "led_k", k)
+        elif self.led_k is not None:
+            raise ValueError(f"{self.source}: per-LED coefficients for point LEDs")
+
+    def led_emission(self, requested: LedEmission) -> tuple[LedEmission, np.ndarray | None]:
+        """(emission, per-LED k or None) of a simulation in this scene that asked for
+        ``requested``: the scene's LEDs when they are not points (the same k_j, not drawn
+        again), else ``requested`` (None: draw from it). ``ValueError`` when both are set."""
+        if not self.emission.active:
+            return requested, None
+        if requested.active:
+            raise ValueError(
+                f"{self.source}: the scene's LEDs are not points already (its truth's "
+                "led_emission): leave out --led-k / --led-k-spread / --led-normal"
+            )
+        return self.emission, self.led_k
 
     @property
     def true_pinhole(self) -> HeadModel:
@@ -133,6 +162,16 @@ def load_scene(path: str | os.PathLike[str]) -> Scene:
             raise ValueError(
                 f"{tds.path}/manifest.json, field 'metadata.head_change': {exc}"
             ) from None
+    emission, led_k = LedEmission(), None
+    em = tds.metadata.get("led_emission")
+    if em is not None:
+        try:
+            emission = LedEmission(float(em["k_m"]), float(em["k_spread_m"]), float(em["normal_m"]))
+            led_k = np.asarray(em["per_led_k_m"], dtype=float) if emission.active else None
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(
+                f"{tds.path}/manifest.json, field 'metadata.led_emission': {exc}"
+            ) from None
     return Scene(
         layout=layout,
         true_leds=leds,
@@ -142,4 +181,6 @@ def load_scene(path: str | os.PathLike[str]) -> Scene:
         measurement_id=ds.dataset_id,
         truth_id=tds.dataset_id,
         head_change=change,
+        emission=emission,
+        led_k=led_k,
     )

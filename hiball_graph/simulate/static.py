@@ -15,6 +15,7 @@ measurement dataset and, apart, the truth dataset.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -309,6 +310,11 @@ def static_truth(options: StaticOptions, progress=None) -> StaticTruth:
     rngs = {name: np.random.default_rng(s) for name, s in zip(STREAMS, seeds, strict=True)}
     layout = options.layout
 
+    scene_k = None
+    if options.scene is not None:
+        emission, scene_k = options.scene.led_emission(options.emission)
+        options = dataclasses.replace(options, emission=emission)
+
     say("truth: ceiling, head, bar, poses")
     true_leds = _true_ceiling(options, rngs["ceiling"])
     true_head = _true_head(options, rngs["head"])
@@ -317,7 +323,10 @@ def static_truth(options: StaticOptions, progress=None) -> StaticTruth:
     change = options.true_head_change
     if change.active:
         true_pinhole, measure = _changed(true_pinhole, true_head.distortion, change)
-    led_k = options.emission.coefficients(layout.n_leds, rngs["emission"])
+    if scene_k is None:
+        led_k = options.emission.coefficients(layout.n_leds, rngs["emission"])
+    else:
+        led_k = scene_k.copy()
     head_model = load_head(options.user_head_path) if options.user_head_path else true_pinhole
     if options.scene is not None and not options.user_head_path:
         head_model = options.scene.user_head
@@ -363,6 +372,7 @@ def simulate_static(options: StaticOptions, progress=None) -> StaticSimulation:
     """Simulate a campaign or validation set; ``progress(step: str)`` is called between stages."""
     say = progress or (lambda step: None)
     truth = static_truth(options, progress)
+    options = truth.options  # a scene's non-point LEDs included
     rngs, layout, seen = truth.rngs, options.layout, truth.seen
     uv_true, distance = truth.uv_true, truth.distance
     true_R, true_t, bar = truth.true_R, truth.true_t, truth.bar

@@ -35,6 +35,7 @@ velocities: v of the head origin in W (m/s), omega the body rate in H (rad/s, R'
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import tempfile
@@ -496,7 +497,10 @@ def simulate_trajectory(
     motion = make_motion(options, layout, rngs["motion"])
     times = sighting_times(options)
     led_k = None
-    if options.emission.active:
+    if scene is not None:  # the scene's non-point LEDs, the same k_j
+        emission, led_k = scene.led_emission(options.emission)
+        options = dataclasses.replace(options, emission=emission)
+    if options.emission.active and led_k is None:
         led_k = options.emission.coefficients(layout.n_leds, rngs["emission"])
     # the map is made before any LED moved; the stream sees the ceiling as it is now
     leds_before = leds_true
