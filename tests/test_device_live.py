@@ -450,3 +450,60 @@ def test_predicted_poses(tmp_path):
     # extrapolated over <= a few ms of hand-held motion from a ~0.5 mm estimate
     assert np.sqrt(np.mean(err**2)) < 1.5e-3
     assert summary.latency_predicted["n"] == summary.predicted
+
+
+def test_motion_rig_under_non_point_leds():
+    """A scene whose LEDs are not points (k = 3 mm shared): every reading of the motion rig is
+    the projection of the LED's apparent point from the lens at the reading's pose. One reading
+    of every LED on every sensor at the held pose: the measured centroids sit on the apparent
+    points (mean offset within 4 standard errors of 0 along the in-plane direction of k) and
+    not on the physical ones (the offset k would make, ~100 sigma of that mean)."""
+    import dataclasses
+
+    from hiball_graph.head import VIEW_SENSOR, project
+    from hiball_graph.simulate.led_emission import LedEmission, apparent_truth
+    from hiball_graph.simulate.scene import load_scene
+
+    scene = load_scene(Path(__file__).resolve().parents[1] / "datasets" / "demo")
+    n = scene.layout.n_leds
+    scene = dataclasses.replace(scene, emission=LedEmission(3e-3), led_k=np.full(n, 3e-3))
+    w = motion_rig(3, realtime=False, scene=scene).world
+    assert w.led_k is not None
+    led, sensor = np.repeat(np.arange(n), 6), np.tile(np.arange(6), n)
+    N = len(led)
+    one = np.ones(N)
+    raw = w.readings(Readout(led, sensor, one, one, 0 * one, np.arange(N), 0 * one, one, one < 0))
+    f = np.zeros(N, dtype=P.FRAME_DTYPE)
+    f["dark1"], f["light"], f["dark2"] = raw[:, 0], raw[:, 1], raw[:, 2]
+    fr = frame_readings(f)
+    R, p = w.pose(np.zeros(N))
+    lit = fr.valid
+    # the view of each lit reading: the one whose apparent projection is nearest
+    best = np.full(N, -1)
+    err_a = np.full((N, 2), np.nan)
+    err_p = np.full((N, 2), np.nan)
+    for v in range(26):
+        rows = np.flatnonzero(lit & (VIEW_SENSOR[v] == sensor))
+        if not len(rows):
+            continue
+        lens = np.einsum("nij,j->ni", R[rows], w.model.view_centres[v]) + p[rows]
+        a = apparent_truth(w.leds_true[led[rows]], lens, np.array([0.0, 0.0, -1.0]), 3e-3, 0.0)
+        views = np.full(len(rows), v)
+        ua = project(w.model, views, R[rows], p[rows], a).uv
+        up = project(w.model, views, R[rows], p[rows], w.leds_true[led[rows]]).uv
+        if w.distortion is not None:  # the scene's true head distorts what it measures
+            ua, up = w.distortion.apply(views, ua), w.distortion.apply(views, up)
+        meas = np.column_stack([fr.u[rows], fr.v[rows]])
+        near = np.all(np.abs(ua) <= 1, axis=1) & (np.linalg.norm(meas - ua, axis=1) < 0.05)
+        rows, ua, up, meas = rows[near], ua[near], up[near], meas[near]
+        best[rows] = v
+        err_a[rows], err_p[rows] = meas - ua, meas - up
+    ok = best >= 0
+    assert ok.sum() > 20
+    shift = err_p[ok] - err_a[ok]  # ua - up: what k does on the sensor
+    unit = shift / np.linalg.norm(shift, axis=1, keepdims=True)
+    along_a = np.sum(err_a[ok] * unit, axis=1)
+    along_p = np.sum(err_p[ok] * unit, axis=1)
+    se = np.std(along_a) / np.sqrt(ok.sum())
+    assert abs(np.mean(along_a)) < 4 * se
+    assert np.mean(along_p) > 20 * se

@@ -15,6 +15,11 @@ Two worlds, both built from the simulator's own truth (truth first, seeded strea
   motion), held still for ``hold_s`` seconds at power-on so that the tracker can acquire, then
   started smoothly (``motion_time``); a reading is taken from the pose at its time.
 
+LEDs that are not points (``simulate.led_emission``): the static world inherits them from its
+truth (its sightings were found on the apparent points); the motion world takes each LED's
+coefficient ``led_k`` (and the axis term) and projects the apparent point seen from the lens
+centre at the reading's pose, held to the usable square as the trajectory simulator does.
+
 A sensor sees an LED only through a view whose visibility test passes (in front, inside the
 usable square, inside the LED's emission cone, as in ``hiball_graph.visibility``); otherwise the
 light phase holds only background (the reading is "too dark"). Sensor 0, for instance, can be
@@ -209,6 +214,8 @@ class MotionWorld:
         model: HeadModel | None = None,
         cfg: lepd.LepdConfig | None = None,
         distortion=None,
+        led_k: np.ndarray | None = None,
+        led_normal_m: float = 0.0,
     ) -> None:
         self.motion = motion
         self.leds_true = np.asarray(leds_true, dtype=float)
@@ -222,6 +229,10 @@ class MotionWorld:
         # correction tables, if any, map ideal to measured), as ``trajectory.simulate_stream``
         self.distortion = None if distortion is None or distortion.is_identity else distortion
         self._views = views_of_sensor()
+        self.led_k = None if led_k is None else np.asarray(led_k, dtype=float)
+        self.led_normal_m = float(led_normal_m)
+        if self.led_k is not None and self.led_k.shape != (len(self.leds_true),):
+            raise ValueError("MotionWorld.led_k: one coefficient per LED")
 
     def motion_time(self, t: np.ndarray) -> np.ndarray:
         """Time in the motion for world time t: still before ``hold_s``, then a smooth start
@@ -263,6 +274,8 @@ class MotionWorld:
         first = np.unique(rows, return_index=True)[1]
         rows, views = rows[first], seen.views[first]
         uv = seen.uv[first]
+        if self.led_k is not None and len(rows):
+            rows, views, uv = self._apparent(R, p, r.led, rows, views)
         if self.distortion is not None:
             uv = self.distortion.apply(views, uv) if len(views) else uv
         elif self.model.tables:
@@ -278,3 +291,17 @@ class MotionWorld:
         intensity = np.where(lit, r.intensity, 0.0)
         _fresh(u, v, d, intensity, r, np.arange(n), self.rng, self.cfg, out)
         return out
+
+    def _apparent(self, R, p, led, rows, views):
+        """The seen requests (rows, views) with the ideal (u, v) of their LEDs' apparent points
+        (module docstring); those whose apparent point leaves the usable square go dark."""
+        from hiball_graph.head import project
+        from hiball_graph.simulate.led_emission import apparent_truth
+
+        ids = led[rows]
+        lens_W = np.einsum("nij,nj->ni", R[rows], self.model.view_centres[views]) + p[rows]
+        axis = np.array([0.0, 0.0, -1.0])
+        a = apparent_truth(self.leds_true[ids], lens_W, axis, self.led_k[ids], self.led_normal_m)
+        pr = project(self.model, views, R[rows], p[rows], a)
+        ok = (pr.depth > 0) & np.all(np.abs(pr.uv) <= self.model.usable_limit, axis=1)
+        return rows[ok], views[ok], pr.uv[ok]

@@ -9,7 +9,9 @@ exactly as to hardware.
 
 A ``scene`` (``simulate.scene.Scene``, ``--scene SIM_OUT``) is the world of an earlier simulation:
 its true ceiling and true head (geometry and distortion) replace the ones the seed would draw,
-its head model is the user's; the seed still drives the motion, the poses and the noise.
+its head model is the user's, and its LEDs' non-point coefficients (when its truth has them,
+``simulate.led_emission``) are the LEDs' of both rigs; the seed still drives the motion, the
+poses and the noise.
 
 What the user of a rig gets (``user_head``) is what they would have in real life: the head model
 (as ``hiball simulate`` writes it). A map is not given: the user brings one (``hiball
@@ -193,6 +195,9 @@ def motion_rig(
     motion = make_motion(opts, layout, rngs["motion"])
     ref = leds_true + opts.map_sigma_m * rngs["map"].standard_normal(leds_true.shape)
     ref_sigma = np.full(leds_true.shape, max(opts.map_sigma_m, 1e-9))
+    led_k, normal = None, 0.0
+    if scene is not None and scene.emission.active:  # the scene's non-point LEDs
+        led_k, normal = scene.led_k, scene.emission.normal_m
     world = MotionWorld(
         motion,
         leds_true,
@@ -202,6 +207,8 @@ def motion_rig(
         model,
         opts.lepd_config,
         distortion,
+        led_k,
+        normal,
     )
     firmware = SimController(
         world, serial=f"SIM-{seed}", realtime=realtime, faults=faults, fault_seed=seed
