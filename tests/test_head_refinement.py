@@ -7,12 +7,20 @@ significant change (slow)."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import gtsam
 import numpy as np
 import pytest
 from sim_campaigns import SMALL, campaign_data
 
-from hiball_graph.calibration.head_refinement import head_change, tangent_change
+from hiball_graph.calibration.head_refinement import (
+    head_change,
+    head_frame_fix,
+    rigid_basis,
+    rotate_head_frame,
+    tangent_change,
+)
 from hiball_graph.calibration.solve import CalibrationOptions, calibrate
 from hiball_graph.factors.head_params import HeadPriorSigmas, head_from_values, insert_head_values
 from hiball_graph.head import nominal_head
@@ -65,6 +73,49 @@ def test_change_statistics_on_a_hand_made_covariance():
     assert hc.z_threshold == pytest.approx(3.09, abs=0.01)  # Bonferroni, 5 tests, 1 %
 
 
+def test_the_head_frame_fix_is_invisible_and_removes_the_rigid_rotation():
+    """Rotating the head's frame (and the poses with it) changes no projection; the fix of a
+    head changed by a non-rigid part plus a rigid rotation w0 finds w0 and leaves a change
+    without rigid rotation (in the prior's metric), its non-rigid part as it was."""
+    from hiball_graph.geometry import so3_exp
+    from hiball_graph.head import project
+
+    rng = np.random.default_rng(4)
+    head = nominal_head()
+    Q = so3_exp(np.array([2e-3, -1e-3, 3e-3]))
+    R = np.array([so3_exp(rng.normal(0, 0.3, 3)) for _ in range(50)])
+    t = rng.normal(0, 0.5, (50, 3))
+    views = rng.integers(0, 26, 50)
+    p = t + np.einsum("nij,nj->ni", R, head.view_centres[views])
+    p += np.einsum("nij,nj->ni", R, np.swapaxes(head.view_rotations[views], 1, 2)[:, :, 2]) * 1.5
+    a = project(head, views, R, t, p)
+    b = project(rotate_head_frame(head, Q), views, R @ Q.T, t, p)
+    np.testing.assert_allclose(b.uv, a.uv, atol=1e-12)
+    prior = HeadPriorSigmas()
+    s0 = prior.diagonal(head)
+    G = rigid_basis(head.lens_centres)
+    W = np.diag(1 / s0**2)
+    d = rng.normal(0, 1, 166) * s0 * 0.1
+    d[36:] = 0.0
+    d -= G @ np.linalg.solve(G.T @ W @ G, G.T @ W @ d)  # no rigid part
+    w0 = np.array([1e-5, -2e-5, 0.5e-5])
+    dd = d + G[:, :3] @ w0
+    changed = replace(
+        head,
+        lens_centres=head.lens_centres + dd[:18].reshape(6, 3),
+        sensor_rotations=np.array(
+            [head.sensor_rotations[i] @ so3_exp(dd[18 + 3 * i : 21 + 3 * i]) for i in range(6)]
+        ),
+    )
+    fix = head_frame_fix(head, changed, s0)
+    np.testing.assert_allclose(fix.w, w0, atol=1e-3 * np.linalg.norm(w0))
+    after = tangent_change(head, rotate_head_frame(changed, fix.Q))
+    fit = np.linalg.solve(G.T @ W @ G, G.T @ W @ after)
+    assert np.linalg.norm(fit[:3]) < 1e-3 * np.linalg.norm(w0)
+    np.testing.assert_allclose(after[:36], d[:36], atol=1e-3 * np.max(np.abs(d)))
+    np.testing.assert_allclose(fix.A @ dd, d, atol=1e-12)
+
+
 def _refine(change: HeadChange, seed: int):
     sim = simulate_static(
         StaticOptions(layout=SMALL, n_bar_positions=14, seed=seed, head_change=change)
@@ -83,6 +134,14 @@ def test_a_changed_head_is_recovered_within_its_sigma():
     assert np.mean(np.abs(err) < 3) > 0.98
     assert r.summary.usable and abs(r.summary.whitened_rms - 1.0) < 0.15
     assert hc.changed and hc.p_value < 1e-6
+    # the refined head's frame is the goniometer head's: no rigid rotation in its change
+    # (the solver's own was removed and reported), the poses turned with it
+    s0 = HeadPriorSigmas().diagonal(gonio)
+    G = rigid_basis(gonio.lens_centres)
+    W = np.diag(1 / s0**2)
+    fit = np.linalg.solve(G.T @ W @ G, G.T @ W @ hc.change)
+    assert np.linalg.norm(fit[:3]) < 1e-8 and hc.frame_rotation_rad.shape == (3,)
+    assert np.linalg.norm(hc.frame_rotation_rad) > 1e-8  # there was one to remove
     # the held head would not fit: the residuals are many sigma
     held = calibrate(campaign_data(sim, gonio))
     assert held.summary.whitened_rms > 3

@@ -44,7 +44,7 @@ from pathlib import Path
 import numpy as np
 import scipy.stats as sps
 
-from hiball_graph.calibration.head_refinement import tangent_change
+from hiball_graph.calibration.head_refinement import rigid_basis, tangent_change
 from hiball_graph.calibration.problem import CampaignData
 from hiball_graph.calibration.solve import CalibrationOptions, calibrate
 from hiball_graph.ceiling import CeilingLayout
@@ -240,21 +240,6 @@ def part_b(args) -> dict:
     return out
 
 
-def rigid_basis(lens_centres: np.ndarray) -> np.ndarray:
-    """(166, 6) tangent change of a rigid motion (w, tau) of the whole head: every lens centre
-    c -> c + w x c + tau, every sensor rotation R -> R Exp(-w), K' unchanged. The poses absorb
-    it exactly, only the prior holds it."""
-    G = np.zeros((166, 6))
-    for k, c in enumerate(lens_centres):
-        G[3 * k : 3 * k + 3, :3] = -np.array(
-            [[0.0, -c[2], c[1]], [c[2], 0.0, -c[0]], [-c[1], c[0], 0.0]]
-        )
-        G[3 * k : 3 * k + 3, 3:] = np.eye(3)
-    for s in range(6):
-        G[18 + 3 * s : 21 + 3 * s, :3] = -np.eye(3)
-    return G
-
-
 def gauge_free_recovery(hc, truth_delta: np.ndarray, lens_centres: np.ndarray) -> dict:
     """Recovery error of the refined head with the rigid head motion projected out (in the
     prior's metric), judged against the covariance of that projection: the raw marginal sigmas
@@ -365,6 +350,7 @@ def part_c(args) -> dict:
                     hc, truth_delta, gonio_head.lens_centres
                 )
                 row["significance"] = {k: v for k, v in hc.to_dict().items() if k != "parameters"}
+                row["frame_rotation_removed_urad"] = [1e6 * float(x) for x in hc.frame_rotation_rad]
             rows[name] = row
         ref = rows[heads[0][0]]["validation"]
         refined = rows["refined from the goniometer head"]["validation"]
@@ -373,7 +359,14 @@ def part_c(args) -> dict:
             "refined_over_reference": {
                 f"{v}_{k}": refined[v][k] / ref[v][k]
                 for v in ("raw", "aligned")
-                for k in ("pos_max_mm", "pos_rms_mm", "rot_max_deg", "rot_rms_deg")
+                for k in (
+                    "pos_max_mm",
+                    "pos_rms_mm",
+                    "rot_max_deg",
+                    "rot_rms_deg",
+                    "rot_max_demeaned_deg",
+                    "rot_rms_demeaned_deg",
+                )
             },
             "true_change": change.to_dict(),
         }

@@ -22,20 +22,44 @@ minus the start, normalized sensor units):
 - global test: chi2 = delta^T C^+ delta on the prior-whitened eigen-directions of C above
   ``informed_fraction``, chi-square with that many degrees of freedom: "the head changed" when
   its p-value is below alpha.
+
+The head's body frame (``head_frame_fix``). A rotation Q of the whole head's frame (every
+lens centre c -> Q c, every sensor rotation R_s -> R_s Q^T, every pose R -> R Q^T) changes no
+prediction: the ceiling cannot see it, only the prior holds it, and the solver leaves whatever
+small rotation its weak side constraints (pose priors, the bar's distances, the iterations'
+tolerance) give it: 5-12 µrad at thesis scale, a constant rotation error of every pose solved
+with the refined head. After the joint solve the refined head's frame is therefore rotated so
+that the rigid rotation part of its change, fitted in the prior's metric (lens centres c ->
+c + w x c, sensors phi -> phi - w, with a free translation), is zero: the refined head's body
+frame is the goniometer head's by definition (as a simulated change's rigid part is removed,
+``simulate.head_change``). The poses turn with it; the map, the residuals and the costs do not
+change. The covariance and the change follow the projection A = I - G_w F_w that this removal
+applies to the tangent change (G_w the rotation columns of the rigid basis, F_w their rows of
+the weighted least-squares fit).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy import stats as sps
 
 from hiball_graph.factors.head_params import HeadPriorSigmas, head_keys
-from hiball_graph.geometry import so3_log
+from hiball_graph.geometry import skew, so3_exp, so3_log
 from hiball_graph.head import N_LENSES, N_SENSORS, N_VIEWS, HeadModel
 
-__all__ = ["HeadChange", "head_change", "head_covariance", "parameter_names", "tangent_change"]
+__all__ = [
+    "HeadChange",
+    "HeadFrameFix",
+    "head_change",
+    "head_covariance",
+    "head_frame_fix",
+    "parameter_names",
+    "rigid_basis",
+    "rotate_head_frame",
+    "tangent_change",
+]
 
 
 def parameter_names() -> tuple[tuple[str, ...], tuple[str, ...]]:
@@ -60,6 +84,51 @@ def tangent_change(start: HeadModel, refined: HeadModel) -> np.ndarray:
     cal0 = np.stack([start.fx, start.fy, start.skew, start.u0, start.v0], axis=1)
     cal1 = np.stack([refined.fx, refined.fy, refined.skew, refined.u0, refined.v0], axis=1)
     return np.concatenate([dc, dr.reshape(-1), (cal1 - cal0).reshape(-1)])
+
+
+def rigid_basis(lens_centres: np.ndarray) -> np.ndarray:
+    """(166, 6) tangent change of a rigid motion (w, tau) of the whole head's frame: every lens
+    centre c -> c + w x c + tau, every sensor rotation phi -> phi - w, K' unchanged (module
+    docstring; first order)."""
+    G = np.zeros((166, 6))
+    for k, c in enumerate(np.asarray(lens_centres, dtype=float).reshape(N_LENSES, 3)):
+        G[3 * k : 3 * k + 3, :3] = -skew(c)  # w x c = -[c]x w
+        G[3 * k : 3 * k + 3, 3:] = np.eye(3)
+    for s in range(N_SENSORS):
+        G[3 * N_LENSES + 3 * s : 3 * N_LENSES + 3 * s + 3, :3] = -np.eye(3)
+    return G
+
+
+def rotate_head_frame(head: HeadModel, Q: np.ndarray) -> HeadModel:
+    """``head`` in its frame rotated by Q (3, 3): lens centres Q c, camera_from_head R_s Q^T
+    (every view sees the same rays of a point turned by Q with it)."""
+    Q = np.asarray(Q, dtype=float)
+    return replace(
+        head,
+        lens_centres=head.lens_centres @ Q.T,
+        sensor_rotations=head.sensor_rotations @ Q.T,
+    )
+
+
+@dataclass(frozen=True)
+class HeadFrameFix:
+    """The rotation Q (3, 3) that puts a refined head's frame back on its start's (module
+    docstring), the rigid rotation w (3,) rad it removes, and the projection A (166, 166) it
+    applies to the tangent change. Poses solved with the unrotated head turn as R -> R Q^T."""
+
+    Q: np.ndarray
+    w: np.ndarray
+    A: np.ndarray
+
+
+def head_frame_fix(start: HeadModel, refined: HeadModel, prior_sigma: np.ndarray) -> HeadFrameFix:
+    """The body-frame fix of ``refined`` against ``start`` under the prior sigmas (166,)."""
+    G = rigid_basis(start.lens_centres)
+    W = 1.0 / np.asarray(prior_sigma, dtype=float) ** 2
+    F = np.linalg.solve(G.T @ (W[:, None] * G), (G * W[:, None]).T)  # (6, 166)
+    delta = tangent_change(start, refined)
+    w = F[:3] @ delta
+    return HeadFrameFix(so3_exp(-w), w, np.eye(len(delta)) - G[:, :3] @ F[:3])
 
 
 def head_covariance(info) -> np.ndarray | None:
@@ -95,6 +164,8 @@ class HeadChange:
     p_value: float | None
     alpha: float
     covariance: np.ndarray | None = None  # (166, 166) marginal covariance P, tangent units
+    # the rigid rotation w (3,) rad removed from the solver's head (``head_frame_fix``)
+    frame_rotation_rad: np.ndarray | None = None
 
     @property
     def significant(self) -> np.ndarray:
@@ -126,6 +197,9 @@ class HeadChange:
             "global_dof": self.dof,
             "global_p_value": self.p_value,
             "head_changed": self.changed,
+            "frame_rotation_removed_rad": None
+            if self.frame_rotation_rad is None
+            else [float(x) for x in self.frame_rotation_rad],
             "parameters": [
                 {
                     "name": self.names[i],
@@ -149,9 +223,12 @@ def head_change(
     prior: HeadPriorSigmas,
     alpha: float = 0.01,
     informed_fraction: float = 1e-3,
+    projection: np.ndarray | None = None,
 ) -> HeadChange:
     """The change from ``start`` to ``refined`` with posterior covariance ``cov`` (166, 166)
-    (None: changes only) under the prior ``prior`` (module docstring)."""
+    (None: changes only) under the prior ``prior`` (module docstring). ``projection`` A: the
+    body-frame fix applied to the solution (``head_frame_fix``; ``refined`` is the fixed head):
+    the covariances become A P A^T and A C A^T."""
     names, units = parameter_names()
     delta = tangent_change(start, refined)
     s0 = prior.diagonal(start)
@@ -161,6 +238,10 @@ def head_change(
         )
     P = 0.5 * (cov + cov.T)
     C = P - P @ np.diag(1.0 / s0**2) @ P
+    if projection is not None:
+        P = projection @ P @ projection.T
+        C = projection @ C @ projection.T
+    P = 0.5 * (P + P.T)
     C = 0.5 * (C + C.T)
     c_diag = np.maximum(np.diag(C), 0.0)
     informed = c_diag > informed_fraction * s0**2

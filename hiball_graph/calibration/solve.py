@@ -72,7 +72,12 @@ from hiball_graph.calibration.frame import (
     scaled_covariance,
 )
 from hiball_graph.calibration.gate import MIN_DEPTH_M, Gate, initial_gate
-from hiball_graph.calibration.head_refinement import head_change, head_covariance
+from hiball_graph.calibration.head_refinement import (
+    head_change,
+    head_covariance,
+    head_frame_fix,
+    rotate_head_frame,
+)
 from hiball_graph.calibration.led_model import (
     LedModelSelection,
     likelihood_ratio,
@@ -1107,11 +1112,22 @@ def _calibrate(
     state = ba.state.scaled(final.scale_applied)
     k_sigma = _coefficient_sigmas(ba.state, covs.info)
     change = None
+    R_out = final.R
     if options.refine_head:
+        # the refined head's body frame put back on the goniometer head's (``head_refinement``)
         prior = SM.SightingModel.from_options(options).head_prior
+        fix = head_frame_fix(data.head, state.head, prior.diagonal(data.head))
+        state = dataclasses.replace(state, head=rotate_head_frame(state.head, fix.Q))
+        R_out = final.R @ fix.Q.T
         change = head_change(
-            data.head, state.head, head_covariance(covs.info), prior, options.head_test_alpha
+            data.head,
+            state.head,
+            head_covariance(covs.info),
+            prior,
+            options.head_test_alpha,
+            projection=fix.A,
         )
+        change = dataclasses.replace(change, frame_rotation_rad=fix.w)
     runtime["total"] = time.perf_counter() - t_start
 
     summary = summarize(
@@ -1125,7 +1141,7 @@ def _calibrate(
         led_cov_shape=final.led_cov_shape,
         led_seen=led_seen,
         led_flags=flags,
-        R=final.R,
+        R=R_out,
         t=final.t,
         bar_translations=ba.bar_translations,
         residuals=residuals,
