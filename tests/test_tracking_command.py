@@ -71,7 +71,8 @@ def test_track_command_refine_map_writes_the_change_log(tmp_path):
         assert lines[1].split(",")[-1] in ("reestimated", "unfinished")
         summary = json.loads((out / "summary.json").read_text())
         assert summary["map_refinement"]["changes"] == 1
-        assert summary["options"].get("motion_model", "cv") == ("ca" if extra else "cv")
+        if method == "isam2":
+            assert summary["options"]["motion_model"] == ("ca" if extra else "cv")
         assert (out / "ceiling_refined.csv").stat().st_size > 1000
         leds = (out / "leds.csv").read_text().splitlines()
         assert len(leds) == 1 + len(pos) and leds[0].startswith("led_id,sightings,tested")

@@ -97,7 +97,10 @@ def add_motion_arguments(p: argparse.ArgumentParser) -> None:
         "--q-omega", type=float, default=0.05, help="white angular acceleration, (rad/s)^2/s"
     )
     p.add_argument(
-        "--sightings-per-state", type=int, default=4, help="iSAM2: sightings per pose state"
+        "--sightings-per-state",
+        type=int,
+        default=0,
+        help="iSAM2: sightings per pose state (default 0: the motion model's, cv 4, ca 8)",
     )
     p.add_argument("--lag", type=float, default=0.05, help="iSAM2 smoother lag, s")
     p.add_argument(
