@@ -109,6 +109,32 @@ def test_point_leds_score_test_does_not_fire():
     assert not score.fires and abs(score.z) < 3.3
 
 
+def test_model_selection_keeps_points_without_evidence(nonpoint):
+    """Point LEDs with --led-model shared: the likelihood ratio does not fire, so the map is
+    the point calibration itself (bit for bit), with the fitted k and its test reported; with
+    the model kept on purpose the map carries the fitted k. Non-point LEDs keep the model."""
+    from hiball_graph.calibration.model_report import led_model_fields, led_model_lines
+
+    sim = simulate_static(StaticOptions(layout=SMALL, n_bar_positions=14, seed=22))
+    data = campaign_data(sim)
+    point = calibrate(data)
+    chosen = calibrate(data, CalibrationOptions(led_model="shared"))
+    kept = calibrate(data, CalibrationOptions(led_model="shared", led_model_select=False))
+    sel = chosen.led_selection
+    assert sel.selected == "point" and not sel.kept and not sel.test.fires
+    assert chosen.led_k is None and chosen.options.led_model == "shared"
+    assert np.array_equal(chosen.leds, point.leds) and np.array_equal(chosen.t, point.t)
+    assert kept.led_selection is None and kept.led_k is not None
+    assert sel.k_median_m == pytest.approx(kept.led_k[0], abs=1e-12)
+    assert abs(sel.k_median_m) < 4 * sel.k_sigma_m
+    assert chosen.led_tests["likelihood_ratio"].statistic == sel.test.statistic
+    fields = led_model_fields(chosen)
+    assert fields["selection"]["selected"] == "point" and "coefficients" not in fields
+    assert any("not kept" in line for line in led_model_lines(fields))
+    _, _, _, shared = nonpoint
+    assert shared.led_selection.kept and shared.led_k is not None
+
+
 @pytest.mark.parametrize("method", ["scaat", pytest.param("isam2", marks=pytest.mark.slow)])
 def test_trackers_use_the_maps_coefficients(method):
     """A 2 s stream of a moving head under LEDs with k = 2 mm: with the map's coefficients
@@ -140,3 +166,35 @@ def test_trackers_use_the_maps_coefficients(method):
         late = run.t > 0.5
         rms[label] = float(np.sqrt(np.nanmean(ep[late] ** 2)))
     assert rms["model"] < 0.6e-3 < rms["points"]
+
+
+def test_a_scene_carries_the_leds_coefficients(tmp_path, capsys):
+    """A validation set and a trajectory simulated in the scene of a non-point campaign see the
+    same per-LED k (not drawn again from their own seeds) and record them; asking for --led-k
+    again in that scene is refused (exit 2)."""
+    import json
+
+    from hiball_graph.cli import main
+    from hiball_graph.simulate.scene import load_scene
+
+    small = ["--rows", "14", "--strips", "4"]
+    camp, val, traj = tmp_path / "camp", tmp_path / "val", tmp_path / "traj"
+    k = ["--led-k", "0.001", "--led-k-spread", "0.0002"]
+    args = ["simulate", "campaign", "-o", str(camp), *small, "--positions", "14", *k, "-q"]
+    assert main(args) == 0
+    scene = load_scene(camp)
+    assert scene.emission.k_m == 1e-3 and scene.led_k.shape == (448,)
+    assert np.std(scene.led_k) > 5e-5  # the spread was drawn
+    args = ["simulate", "validation", "-o", str(val), "--scene", str(camp), "--poses", "5"]
+    assert main([*args, "--seed", "9", "-q"]) == 0
+    meta = json.loads((val / "truth" / "manifest.json").read_text())["metadata"]
+    np.testing.assert_array_equal(meta["led_emission"]["per_led_k_m"], scene.led_k)
+    args = ["simulate", "trajectory", "-o", str(traj), "--scene", str(camp), "--duration", "0.2"]
+    assert main([*args, "--seed", "9", "-q"]) == 0
+    meta = json.loads((traj / "truth" / "manifest.json").read_text())["metadata"]
+    np.testing.assert_array_equal(meta["led_emission"]["per_led_k_m"], scene.led_k)
+    capsys.readouterr()
+    bad = ["simulate", "validation", "-o", str(tmp_path / "v2"), "--scene", str(camp), *k, "-q"]
+    assert main(bad) == 2
+    assert "not points already" in capsys.readouterr().err
+    assert not (tmp_path / "v2").exists()
