@@ -60,19 +60,27 @@ def _reference_map_csv(directory: Path, seed: int) -> str:
     return str(path)
 
 
+def _sweep(world, n: int):
+    """One reading of every one of the n LEDs on all six sensors, at time 0: (LED, sensor,
+    frame_readings)."""
+    led, sensor = np.repeat(np.arange(n), 6), np.tile(np.arange(6), n)
+    N = len(led)
+    one = np.ones(N)
+    raw = world.readings(
+        Readout(led, sensor, one, one, 0 * one, np.arange(N), 0 * one, one, one < 0)
+    )
+    f = np.zeros(N, dtype=P.FRAME_DTYPE)
+    f["dark1"], f["light"], f["dark2"] = raw[:, 0], raw[:, 1], raw[:, 2]
+    return led, sensor, frame_readings(f)
+
+
 @pytest.mark.parametrize("seed", [2, 5])
 def test_acquisition_from_one_sweep(seed):
     """No prior pose: one reading of every LED on all six sensors finds the head."""
     rig = motion_rig(seed, realtime=False)
     w = rig.world
     n = rig.layout.n_leds
-    led, sensor = np.repeat(np.arange(n), 6), np.tile(np.arange(6), n)
-    N = len(led)
-    one = np.ones(N)
-    raw = w.readings(Readout(led, sensor, one, one, 0 * one, np.arange(N), 0 * one, one, one < 0))
-    f = np.zeros(N, dtype=P.FRAME_DTYPE)
-    f["dark1"], f["light"], f["dark2"] = raw[:, 0], raw[:, 1], raw[:, 2]
-    fr = frame_readings(f)
+    led, sensor, fr = _sweep(w, n)
     ok = fr.valid & (np.abs(fr.u) <= 1) & (np.abs(fr.v) <= 1)
     found = acquire_pose(
         rig.user_head, rig.reference_map[0], led[ok], sensor[ok], np.column_stack([fr.u, fr.v])[ok]
@@ -469,13 +477,8 @@ def test_motion_rig_under_non_point_leds():
     scene = dataclasses.replace(scene, emission=LedEmission(3e-3), led_k=np.full(n, 3e-3))
     w = motion_rig(3, realtime=False, scene=scene).world
     assert w.led_k is not None
-    led, sensor = np.repeat(np.arange(n), 6), np.tile(np.arange(6), n)
+    led, sensor, fr = _sweep(w, n)
     N = len(led)
-    one = np.ones(N)
-    raw = w.readings(Readout(led, sensor, one, one, 0 * one, np.arange(N), 0 * one, one, one < 0))
-    f = np.zeros(N, dtype=P.FRAME_DTYPE)
-    f["dark1"], f["light"], f["dark2"] = raw[:, 0], raw[:, 1], raw[:, 2]
-    fr = frame_readings(f)
     R, p = w.pose(np.zeros(N))
     lit = fr.valid
     # the view of each lit reading: the one whose apparent projection is nearest
