@@ -16,7 +16,9 @@ the OSC pose stream to a local UDP port, exactly as ``hiball track --device sim`
 
 Variants (``--variants``, side by side in one run, each a fresh rig of the same seed):
 
-- ``scaat``, ``isam2``: the live loop as ``hiball track --device sim`` runs it;
+- ``scaat``, ``isam2``: the live loop as ``hiball track --device sim`` runs it (iSAM2 with its
+  default constant-acceleration states); ``isam2-cv``: the same with the constant-velocity
+  states (``--motion-model cv``);
 - ``isam2-before``: iSAM2 in the loop as it was before the latency work (every pose sink before
   the latency is taken, the generic OSC encoder, no ``gc.freeze``, always 48 readings in
   flight): the baseline;
@@ -60,11 +62,13 @@ from hiball_graph.tracking.publish import POSE_ADDRESS, POSE_TYPES, OscPoseStrea
 from hiball_graph.tracking.sources import DeviceSource, DeviceSourceOptions
 
 NO_GUARD = {"max_unread_s": None}  # always 48 readings in flight
+TRACKER_OPTIONS = {"isam2-cv": {"motion_model": "cv"}}  # the earlier constant-velocity states
 VARIANTS = {  # name: (method, predict, before, DeviceSourceOptions overrides)
     "scaat": ("scaat", False, False, {}),
     "isam2-before": ("isam2", False, True, NO_GUARD),
     "isam2-noguard": ("isam2", False, False, NO_GUARD),
     "isam2": ("isam2", False, False, {}),
+    "isam2-cv": ("isam2", False, False, {}),
     "isam2+predict": ("isam2", True, False, {}),
 }
 
@@ -138,7 +142,7 @@ def run_one(variant: str, seconds: float, seed: int, realtime: bool, hold_s: flo
     c.connect()
     pos, sig = rig.reference_map  # the truth-reference map: a benchmark of the loop, not the map
     leds = LedMap(pos, sig)
-    tracker = make_tracker(method, rig.user_head, leds)
+    tracker = make_tracker(method, rig.user_head, leds, **TRACKER_OPTIONS.get(variant, {}))
     if not realtime:  # the guard measures wall-clock waits: meaningless on a virtual clock
         source_options = {**source_options, **NO_GUARD}
     src = DeviceSource(c, rig.user_head, leds, rig.layout, DeviceSourceOptions(**source_options))
