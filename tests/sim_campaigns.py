@@ -1,40 +1,29 @@
 """Small simulated campaigns for the tests of the models beyond the thesis (not a test module).
 
-``campaign_data`` turns an in-memory ``StaticSimulation`` into the ``CampaignData`` the
-calibration reads (what ``campaign_from_dataset`` gives from its files), with the head the
-user has (``head``, default the simulation's).
+``campaign_data`` (tools/sim_campaign.py, shared with the benchmarks) turns an in-memory
+``StaticSimulation`` into the ``CampaignData`` the calibration reads (what
+``campaign_from_dataset`` gives from its files), with the head the user has (``head``, default
+the simulation's).
 """
 
 from __future__ import annotations
 
+import importlib.util
+from pathlib import Path
+
 import numpy as np
 
-from hiball_graph.calibration.problem import CampaignData
 from hiball_graph.ceiling import CeilingLayout
 from hiball_graph.validation import Sightings, pose_errors, solve_poses
 
+_spec = importlib.util.spec_from_file_location(
+    "sim_campaign", Path(__file__).resolve().parents[1] / "tools" / "sim_campaign.py"
+)
+_mod = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(_mod)
+campaign_data = _mod.campaign_data  # the benchmarks' conversion (tools/sim_campaign.py)
+
 SMALL = CeilingLayout(n_rows=14, strips_per_row=4)
-
-
-def campaign_data(sim, head=None) -> CampaignData:
-    head = sim.head_model if head is None else head
-    return CampaignData(
-        head=head,
-        layout=sim.options.layout,
-        nominal_leds=sim.nominal_leds,
-        pose_ids=np.arange(len(sim.true_t)),
-        initial_R=sim.initial_R,
-        initial_t=sim.initial_t,
-        bar_position=sim.pose_bar_position,
-        station=sim.pose_station,
-        orientation_deg=sim.pose_orientation_deg,
-        bar_lengths={(a, b): length for a, b, length in sim.bar_lengths},
-        pose_index=sim.sighting_pose,
-        led_id=sim.sighting_led,
-        view=sim.sighting_view,
-        uv=head.ideal_from_measured(sim.sighting_view, sim.uv),
-        sigma=sim.sem,
-    )
 
 
 def validation_errors(val, head, leds, sigma=None, k=None) -> tuple[float, float]:

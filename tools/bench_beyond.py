@@ -43,9 +43,9 @@ from pathlib import Path
 
 import numpy as np
 import scipy.stats as sps
+from sim_campaign import campaign_data  # tools/, beside this script
 
 from hiball_graph.calibration.head_refinement import rigid_basis, tangent_change
-from hiball_graph.calibration.problem import CampaignData
 from hiball_graph.calibration.solve import CalibrationOptions, calibrate
 from hiball_graph.ceiling import CeilingLayout
 from hiball_graph.compare import align_maps
@@ -68,32 +68,6 @@ from hiball_graph.validation import Sightings, pose_errors, solve_poses
 
 def say(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
-
-
-def campaign_data(sim, head=None) -> CampaignData:
-    """The campaign as ``hiball calibrate`` reads it: measured (u, v) through the head's
-    correction tables at each LED's distance from its pose's initial position."""
-    head = sim.head_model if head is None else head
-    dist = np.linalg.norm(
-        sim.nominal_leds[sim.sighting_led] - sim.initial_t[sim.sighting_pose], axis=1
-    )
-    return CampaignData(
-        head=head,
-        layout=sim.options.layout,
-        nominal_leds=sim.nominal_leds,
-        pose_ids=np.arange(len(sim.true_t)),
-        initial_R=sim.initial_R,
-        initial_t=sim.initial_t,
-        bar_position=sim.pose_bar_position,
-        station=sim.pose_station,
-        orientation_deg=sim.pose_orientation_deg,
-        bar_lengths={(a, b): length for a, b, length in sim.bar_lengths},
-        pose_index=sim.sighting_pose,
-        led_id=sim.sighting_led,
-        view=sim.sighting_view,
-        uv=head.ideal_from_measured(sim.sighting_view, sim.uv, dist),
-        sigma=sim.sem,
-    )
 
 
 def validate(val, head, result, true_leds) -> dict:

@@ -135,30 +135,15 @@ def main() -> int:
     ap.add_argument("--tol", type=float, default=1e-12, help="scipy ftol = xtol = gtol")
     ap.add_argument("--no-scipy", action="store_true")
     args = ap.parse_args()
+    from sim_campaign import campaign_data  # tools/, beside this script
+
     from hiball_graph.simulate.static import StaticOptions, simulate_static
 
     t0 = time.perf_counter()
     sim = simulate_static(
         StaticOptions(n_bar_positions=args.positions, seed=args.seed, head_depth_m=args.depth)
     )
-    data = CampaignData(
-        head=sim.head_model,
-        layout=sim.options.layout,
-        nominal_leds=sim.nominal_leds,
-        pose_ids=np.arange(len(sim.initial_t)),
-        initial_R=sim.initial_R,
-        initial_t=sim.initial_t,
-        bar_position=sim.pose_bar_position,
-        station=sim.pose_station,
-        orientation_deg=sim.pose_orientation_deg,
-        bar_lengths={(a, b): length for a, b, length in sim.bar_lengths},
-        pose_index=sim.sighting_pose,
-        led_id=sim.sighting_led,
-        view=sim.sighting_view,
-        uv=sim.uv,
-        sigma=sim.sem,
-        source="bench simulation",
-    )  # the nominal head without tables: measured == ideal
+    data = campaign_data(sim, source="bench simulation")
     n_seen = len(np.unique(data.led_id))
     print(
         f"simulated {data.n_poses} poses ({args.positions} bar positions x 16) at "
