@@ -519,10 +519,7 @@ def bundle_adjust(
             data, options, cameras, state, 0, robust, t_start, progress, SM.SightingModel()
         )
         passes.append(warm)
-        state.R, state.t, state.leds = _extract(
-            warm.values, data, seen, state.R, state.t, state.leds
-        )
-        state.T_est = {k: warm.values.atPoint3(keys.T(*k)) for k in state.T_est}
+        _take_poses_leds(state, warm.values, data, seen)
         runtime["warm_start_point_leds"] = time.perf_counter() - t0
     for n_pass in range(options.max_passes):
         t0 = time.perf_counter()
@@ -531,12 +528,7 @@ def bundle_adjust(
         )
         runtime[f"solve_{n_pass}"] = time.perf_counter() - t0
         passes.append(result)
-        state.R, state.t, state.leds = _extract(
-            result.values, data, seen, state.R, state.t, state.leds
-        )
-        state.T_est = {k: result.values.atPoint3(keys.T(*k)) for k in state.T_est}
-        state.mstate = SM.read_model_state(result.values, model, state.mstate, seen, data.head)
-        res, depth = SM.state_residuals(data, state.mstate, state.R, state.t, state.leds)
+        res, depth = _take_pass(state, result.values, data, seen, model)
         if not rejecting:
             settled = True
             break
@@ -606,12 +598,7 @@ def bundle_adjust(
             )
             runtime[f"solve_{len(passes)}"] = time.perf_counter() - t0
             passes.append(result)
-            state.R, state.t, state.leds = _extract(
-                result.values, data, seen, state.R, state.t, state.leds
-            )
-            state.T_est = {k: result.values.atPoint3(keys.T(*k)) for k in state.T_est}
-            state.mstate = SM.read_model_state(result.values, model, state.mstate, seen, data.head)
-            res, depth = SM.state_residuals(data, state.mstate, state.R, state.t, state.leds)
+            res, depth = _take_pass(state, result.values, data, seen, model)
     used = state.used.copy()
     return BundleAdjustment(
         graph,
@@ -635,6 +622,20 @@ def bundle_adjust(
         widened,
         state.mstate,
     )
+
+
+def _take_poses_leds(state: SolveState, values: gtsam.Values, data: CampaignData, seen) -> None:
+    """Poses, LEDs and bar translations of a pass's solution into ``state``."""
+    state.R, state.t, state.leds = _extract(values, data, seen, state.R, state.t, state.leds)
+    state.T_est = {k: values.atPoint3(keys.T(*k)) for k in state.T_est}
+
+
+def _take_pass(state: SolveState, values: gtsam.Values, data: CampaignData, seen, model):
+    """A pass's solution into ``state`` (poses, LEDs, bar translations, sighting model); returns
+    the residuals and depths of every sighting at it."""
+    _take_poses_leds(state, values, data, seen)
+    state.mstate = SM.read_model_state(values, model, state.mstate, seen, data.head)
+    return SM.state_residuals(data, state.mstate, state.R, state.t, state.leds)
 
 
 def refit_point_leds(
