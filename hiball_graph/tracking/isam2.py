@@ -128,6 +128,7 @@ class Isam2Options:
     released_sigma_m: float = 0.01  # prior of a flagged LED when its re-estimation starts
     suspect_sigma_m: float = 5e-4  # LEDs whose map sigma exceeds this are re-estimated
     heal_sigma_m: float = 1.5e-4  # re-estimated LEDs go back to the map at this sigma
+    pass_gap_s: float = 0.5  # ... checked once not sighted for this long (0: as it leaves the window)
     regate: bool = True  # a gated sighting gets one more test against the next state
     robust_k: float | None = None  # Huber on the projection factors (in sigmas), off by default
     initial_velocity_sigma: tuple[float, float] = (1.0, math.pi)  # m/s, rad/s (initial_pose)
@@ -156,6 +157,8 @@ class Isam2Options:
             raise ValueError("q_jerk_v and q_jerk_omega must be > 0")
         if not min(self.initial_acceleration_sigma) > 0:
             raise ValueError("initial_acceleration_sigma must be > 0")
+        if not self.pass_gap_s >= 0:
+            raise ValueError("pass_gap_s must be >= 0")
         if not 0 <= self.confirm_after_s <= 0.15:  # the start-up check refuses at 400 tested
             raise ValueError("confirm_after_s must be in [0, 0.15] s")
 
@@ -418,6 +421,7 @@ class Isam2Tracker:
                 o.released_sigma_m,
                 o.suspect_sigma_m,
                 o.heal_sigma_m,
+                pass_gap_s=o.pass_gap_s,
             )
             if o.refine_map
             else None
@@ -486,10 +490,11 @@ class Isam2Tracker:
         params.setFactorization(fact)
         return gtsam.IncrementalFixedLagSmoother(o.lag_s, params)
 
-    def _commit_leds(self) -> None:
-        """Map refinement: read back and drop every LED variable (end, restart, loss)."""
+    def _commit_leds(self, final: bool = False) -> None:
+        """Map refinement: read back and drop every LED variable (end, restart, loss); those
+        whose pass is over (or, ``final``, the stream ended) and meet the rule go back."""
         if self.refinement is not None:
-            self._reestimated(self.refinement.commit(self.smoother, self.t_state))
+            self._reestimated(self.refinement.commit(self.smoother, self.t_state, final))
 
     def _start(self, R, p, V, cov_X, cov_V, t0) -> None:
         self._commit_leds()  # a restart drops the window: keep what it learnt
@@ -838,7 +843,9 @@ class Isam2Tracker:
         try:
             self.smoother.update(g, values, stamps)
             if self.refinement is not None:
-                self._reestimated(self.refinement.apply_gone(self.smoother, leaving, self.t_state))
+                self.refinement.apply_gone(self.smoother, leaving, self.t_state)
+                if self.refinement.active:
+                    self._reestimated(self.refinement.due(self.t_state))
             X = self.smoother.calculateEstimatePose3(keys.X(j))
             V = self.smoother.calculateEstimateVector(keys.V(j))
             if self.ca:
@@ -909,7 +916,7 @@ class Isam2Tracker:
     def finish(self) -> None:
         """End of stream: read back the LEDs still in the window; the LEDs still under
         re-estimation are logged as "unfinished" changes (map refinement)."""
-        self._commit_leds()
+        self._commit_leds(final=True)
         if self.refinement is not None:
             self.refinement.changes.extend(self.refinement.unfinished(self.t_state))
 

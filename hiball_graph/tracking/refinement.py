@@ -10,10 +10,13 @@ N(current estimate, current covariance) when it enters, its timestamp refreshed 
 sighting; when the smoother is about to marginalize it (last seen more than the lag ago) its
 estimate and marginal covariance are read back (the next time it is seen it re-enters with that
 as its prior: the LED-pose correlation is dropped then, as SCAAT's auto-calibration does). Once
-its sigma is at most ``heal_sigma_m`` (after at least ``min_sightings``) it goes back to the map
-as a fixed point with its new position and sigma, logged as a ``MapChange`` (before, after,
-sigma). Its sightings are gated with S including its covariance: a gate as wide as its
-uncertainty.
+its pass of sightings is over (not sighted for ``pass_gap_s``) and its sigma is at most
+``heal_sigma_m`` (after at least ``min_sightings``) it goes back to the map as a fixed point with
+its new position and sigma, logged as a ``MapChange`` (before, after, sigma). The rule is checked
+at the end of a pass, as SCAAT checks it when its joint LED leaves the state, not each time the
+LED leaves the window: checked there, an LED went back mid-pass the first time its sigma crossed
+the threshold, from fewer sightings than SCAAT's (docs/tracking.md). Its sightings are gated with
+S including its covariance: a gate as wide as its uncertainty.
 """
 
 from __future__ import annotations
@@ -62,6 +65,7 @@ class MapRefinement:
         suspect_sigma_m: float = 5e-4,
         heal_sigma_m: float = 1.5e-4,
         min_sightings: int = 10,
+        pass_gap_s: float = 0.5,
     ) -> None:
         self.positions = positions
         self.positions_list = positions_list
@@ -69,18 +73,20 @@ class MapRefinement:
         self.released_sigma_m = released_sigma_m
         self.heal_sigma_m = heal_sigma_m
         self.min_sightings = min_sightings
+        self.pass_gap_s = pass_gap_s
         self.cov = np.zeros((len(positions), 3, 3))
         self.cov[:, [0, 1, 2], [0, 1, 2]] = sigma**2
-        self.active: dict[int, list] = {}  # LED -> [before (3,), start time, sightings]
+        # LED -> [before (3,), start time, sightings, time last sighted]
+        self.active: dict[int, list] = {}
         for j in np.flatnonzero(np.max(sigma, axis=1) > suspect_sigma_m):
-            self.active[int(j)] = [positions[j].copy(), 0.0, 0]
+            self.active[int(j)] = [positions[j].copy(), 0.0, 0, -np.inf]
         self.window: dict[int, list] = {}  # LED -> [last time seen, sightings] (in window)
         self.changes: list[MapChange] = []
 
     def activate(self, led: int, t: float) -> None:
         """Start re-estimating ``led`` (flagged): its prior released."""
         if led not in self.active:
-            self.active[led] = [self.positions[led].copy(), t, 0]
+            self.active[led] = [self.positions[led].copy(), t, 0, -np.inf]
             self.cov[led] = np.eye(3) * self.released_sigma_m**2
 
     def led_terms(
@@ -135,48 +141,58 @@ class MapRefinement:
                 pass
         return out
 
-    def apply(self, estimates: dict, t: float) -> list[MapChange]:
-        """Write LED estimates into the map, drop them from the window; returns the changes of
-        the LEDs that reached their target sigma (back into the map, no longer variables)."""
-        done = []
+    def apply(self, estimates: dict, t: float) -> None:
+        """Write LED estimates into the map, drop them from the window (their sightings counted
+        and their last sighting time kept for the end-of-pass rule, ``due``)."""
         for j, (after, cov) in estimates.items():
-            n_seen = self.window.pop(j)[1]
+            t_last, n_seen = self.window.pop(j)
             self.positions[j] = after
             self.positions_list[j] = after.tolist()
             self.cov[j] = cov
-            sig = np.sqrt(np.maximum(np.diag(cov), 0.0))
-            self.sigma[j] = sig
+            self.sigma[j] = np.sqrt(np.maximum(np.diag(cov), 0.0))
             act = self.active.get(j)
-            if act is None:
+            if act is not None:
+                act[2] += n_seen
+                act[3] = max(act[3], t_last)
+
+    def due(self, t: float, final: bool = False) -> list[MapChange]:
+        """The LEDs under re-estimation whose pass is over (out of the window and not sighted
+        for ``pass_gap_s`` before ``t``, or ``final``: the stream ended) and whose sigma meets
+        the rule (at most ``heal_sigma_m``, at least ``min_sightings``): back into the map, no
+        longer variables; returns their changes."""
+        cutoff = t - self.pass_gap_s
+        done = []
+        for j, act in list(self.active.items()):
+            if j in self.window or not (final or act[3] < cutoff) or act[2] < self.min_sightings:
                 continue
-            act[2] += n_seen
-            if act[2] >= self.min_sightings and sig.max() <= self.heal_sigma_m:
-                before = act[0]
-                change = MapChange(t, j, before, after.copy(), after - before, sig, act[2])
+            sig = self.sigma[j]
+            if sig.max() <= self.heal_sigma_m:
+                before, after = act[0], self.positions[j].copy()
+                change = MapChange(t, j, before, after, after - before, sig.copy(), act[2])
                 self.changes.append(change)
                 done.append(change)
                 del self.active[j]
         return done
 
-    def apply_gone(self, smoother, estimates: dict, t: float) -> list[MapChange]:
+    def apply_gone(self, smoother, estimates: dict, t: float) -> None:
         """``apply`` the estimates (from ``leaving``) of the LEDs the update did marginalize."""
-        if not estimates:
-            return []
-        held = smoother.timestamps()
-        return self.apply({k: e for k, e in estimates.items() if keys.L(k) not in held}, t)
+        if estimates:
+            held = smoother.timestamps()
+            self.apply({k: e for k, e in estimates.items() if keys.L(k) not in held}, t)
 
-    def commit(self, smoother, t: float) -> list[MapChange]:
-        """Read back and drop from the window every LED variable (end of stream, restart);
-        without a smoother (it failed) the window is only dropped."""
+    def commit(self, smoother, t: float, final: bool = False) -> list[MapChange]:
+        """Read back and drop from the window every LED variable (end of stream, restart;
+        without a smoother, it failed, the window is only dropped), then ``due``."""
         if smoother is None:
             self.window.clear()
-            return []
-        return self.apply(self.read(smoother, list(self.window)), t)
+        else:
+            self.apply(self.read(smoother, list(self.window)), t)
+        return self.due(t, final)
 
     def unfinished(self, t: float) -> list[MapChange]:
         """End of stream: the LEDs still under re-estimation, as "unfinished" changes."""
         out = []
-        for j, (before, _t0, n) in sorted(self.active.items()):
+        for j, (before, _t0, n, _t_last) in sorted(self.active.items()):
             after = self.positions[j].copy()
             out.append(
                 MapChange(
