@@ -206,3 +206,52 @@ def test_scaat_joint_leds_update_as_one_kalman_filter_with_the_pose():
             continue
         tr.process(sg)
     assert checked == {"joint": 20, "fixed": 20}, checked
+
+
+def test_isam2_refinement_puts_an_led_back_only_once_its_pass_is_over():
+    """The 0.15 mm rule of the iSAM2 refinement is checked at the end of an LED's pass of
+    sightings (not sighted for ``pass_gap_s``), as SCAAT checks it when its joint LED leaves
+    the state: an LED whose sigma crossed the threshold as it left the window, sighted again
+    within the pass, keeps being re-estimated; its change counts every sighting of the pass."""
+    from hiball_graph.tracking.refinement import MapRefinement
+
+    pos = np.zeros((3, 3))
+    pos[:, 2] = 1.0
+    sig = np.full((3, 3), 5e-5)
+    ref = MapRefinement(pos, pos.tolist(), sig, pass_gap_s=0.5)
+    ref.activate(1, 0.0)
+    assert ref.cov[1, 0, 0] == pytest.approx(0.01**2)  # its prior released
+    small = np.eye(3) * 1e-4**2  # 0.1 mm: under the 0.15 mm rule
+    after = np.array([0.0, 0.005, 1.0])
+    ref.window[1] = [1.00, 12]  # 12 sightings in the window, the last at 1.00 s
+    ref.apply({1: (after, small)}, 1.06)  # it left the window (0.05 s lag)
+    assert np.allclose(pos[1], after) and ref.active[1][2] == 12
+    assert ref.due(1.06) == [] and ref.due(1.49) == []  # the pass may go on: not yet
+    ref.window[1] = [1.30, 3]  # sighted again at 1.30 s: the same pass
+    assert ref.due(1.9) == []  # in the window: never put back from there
+    after2 = after + 1e-5
+    ref.apply({1: (after2, small * 0.8)}, 1.36)
+    assert ref.due(1.79) == []  # 0.49 s after its last sighting
+    (c,) = ref.due(1.81)
+    assert c.led_id == 1 and c.n_sightings == 15 and c.kind == "reestimated"
+    assert np.allclose(c.after, after2) and np.allclose(c.before, [0.0, 0.0, 1.0])
+    assert 1 not in ref.active and ref.leds_refined == 1
+    # at the end of the stream the pass is over: the rule is checked at once, and an LED
+    # that does not meet it is reported unfinished
+    ref.activate(2, 2.0)
+    ref.window[2] = [2.5, 11]
+    ref.apply({2: (pos[2] + 1e-3, small)}, 2.56)
+    ref.activate(0, 2.0)
+    ref.window[0] = [2.5, 20]
+    ref.apply({0: (pos[0] + 1e-3, np.eye(3) * 3e-4**2)}, 2.56)  # 0.3 mm: over the rule
+    assert ref.due(2.6) == []
+    (c2,) = ref.due(2.6, final=True)
+    assert c2.led_id == 2 and c2.n_sightings == 11
+    (u,) = ref.unfinished(2.6)
+    assert u.led_id == 0 and u.kind == "unfinished" and u.sigma.max() == pytest.approx(3e-4)
+    # with pass_gap_s 0 the rule is checked as soon as the LED is out of the window
+    ref0 = MapRefinement(pos.copy(), pos.tolist(), sig.copy(), pass_gap_s=0.0)
+    ref0.activate(1, 0.0)
+    ref0.window[1] = [1.00, 12]
+    ref0.apply({1: (after, small)}, 1.06)
+    assert len(ref0.due(1.06)) == 1
