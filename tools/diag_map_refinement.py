@@ -22,6 +22,7 @@ import argparse
 import math
 import os
 import sys
+import time
 
 import numpy as np
 
@@ -81,6 +82,7 @@ def run(seed, method, duration):
     moved = set(int(j) for j in sim.moved_leds)
     rec = {j: [] for j in moved}  # (t, reason, active_before, view, u, v, sigma)
     est_t, est_p = [], []
+    c0 = time.thread_time()
     for sg in iter_sightings(s.t, s.led_id, s.view, s.uv, s.sigma):
         j = sg.led_id
         if j in moved:
@@ -93,6 +95,7 @@ def run(seed, method, duration):
         if j in moved:
             rec[j].append((sg.t, int(tr.last_reason), a, sg.view, sg.u, sg.v, sg.sigma))
     tr.finish()
+    cpu = time.thread_time() - c0  # (includes this loop's bookkeeping: a lower bound)
     est_t = np.array(est_t)
     est_p = np.array(est_p)
     ref = tr.refined_map()
@@ -148,6 +151,7 @@ def run(seed, method, duration):
                 t_last=tt[-1] if len(tt) else math.nan,
                 oracle=np.linalg.norm(d_true - sim.leds_true[j]) * 1e3,
                 oracle_sig=math.sqrt(np.max(np.diag(cov_true))) * 1e3,
+                sightings_per_cpu_s=len(s) / cpu,
                 pose_err=float(np.sqrt(np.mean(pos_err**2)) * 1e3) if len(pos_err) else math.nan,
             )
         )
@@ -168,7 +172,8 @@ def pooled(rows: dict, methods: list[str], seeds: list[int]) -> None:
             f"{np.mean([r['sig'] for rr in R for r in rr]):.4f} mm, mean n_ch "
             f"{np.mean([r['n_ch'] for rr in R for r in rr]):.1f}, gated "
             f"{sum(r['n_gat'] for rr in R for r in rr)}, oracle RMS "
-            f"{np.sqrt(np.nanmean([r['oracle'] ** 2 for rr in R for r in rr])):.4f} mm"
+            f"{np.sqrt(np.nanmean([r['oracle'] ** 2 for rr in R for r in rr])):.4f} mm, "
+            f"{min(rr[0]['sightings_per_cpu_s'] for rr in R):.0f}+ sightings/s CPU"
         )
     base = methods[0]
     for m in methods[1:]:
