@@ -10,13 +10,15 @@ N(current estimate, current covariance) when it enters, its timestamp refreshed 
 sighting; when the smoother is about to marginalize it (last seen more than the lag ago) its
 estimate and marginal covariance are read back (the next time it is seen it re-enters with that
 as its prior: the LED-pose correlation is dropped then, as SCAAT's auto-calibration does). Once
-its pass of sightings is over (not sighted for ``pass_gap_s``) and its sigma is at most
+its pass of sightings is over (not sighted for ``pass_gap_s``, 2 s) and its sigma is at most
 ``heal_sigma_m`` (after at least ``min_sightings``) it goes back to the map as a fixed point with
-its new position and sigma, logged as a ``MapChange`` (before, after, sigma). The rule is checked
-at the end of a pass, as SCAAT checks it when its joint LED leaves the state, not each time the
-LED leaves the window: checked there, an LED went back mid-pass the first time its sigma crossed
-the threshold, from fewer sightings than SCAAT's (docs/tracking.md). Its sightings are gated with
-S including its covariance: a gate as wide as its uncertainty.
+its new position and sigma, logged as a ``MapChange`` (before, after, sigma). Checked each time
+the LED left the window instead, the rule put an LED back mid-pass the first time its sigma
+crossed the threshold: iSAM2's LED sigma is ~5 % smaller than SCAAT's for the same sightings
+(with the same error), so it stopped from fewer sightings than SCAAT and ended further off
+(docs/tracking.md). Between sightings the LED costs nothing (it is a variable only while sighted),
+so its pass can be longer than SCAAT's 0.5 s joint lag. Its sightings are gated with S including
+its covariance: a gate as wide as its uncertainty.
 """
 
 from __future__ import annotations
@@ -65,7 +67,7 @@ class MapRefinement:
         suspect_sigma_m: float = 5e-4,
         heal_sigma_m: float = 1.5e-4,
         min_sightings: int = 10,
-        pass_gap_s: float = 0.5,
+        pass_gap_s: float = 2.0,
     ) -> None:
         self.positions = positions
         self.positions_list = positions_list
