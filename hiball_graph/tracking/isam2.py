@@ -128,7 +128,7 @@ class Isam2Options:
     released_sigma_m: float = 0.01  # prior of a flagged LED when its re-estimation starts
     suspect_sigma_m: float = 5e-4  # LEDs whose map sigma exceeds this are re-estimated
     heal_sigma_m: float = 1.5e-4  # re-estimated LEDs go back to the map at this sigma
-    pass_gap_s: float = 2.0  # ... checked once not sighted for this long (0: as it leaves the window)
+    pass_gap_s: float = 2.0  # ... once not sighted for this long (0: as it leaves the window)
     regate: bool = True  # a gated sighting gets one more test against the next state
     robust_k: float | None = None  # Huber on the projection factors (in sigmas), off by default
     initial_velocity_sigma: tuple[float, float] = (1.0, math.pi)  # m/s, rad/s (initial_pose)
