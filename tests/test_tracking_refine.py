@@ -74,7 +74,7 @@ def test_refine_reestimates_only_suspect_leds_and_logs_the_change():
             tr = Isam2Tracker(sim.head_model, LedMap(pos, sig), Isam2Options(refine_map=True))
         else:
             tr = ScaatTracker(sim.head_model, LedMap(pos, sig), ScaatOptions(autocalibrate=True))
-        _run(tr, sim)
+        run = _run(tr, sim)
         summ = tr.summary()
         assert summ.usable and summ.initializations == 1
         e0 = np.linalg.norm(pos[j] - sim.leds_true[j])
@@ -92,6 +92,16 @@ def test_refine_reestimates_only_suspect_leds_and_logs_the_change():
         assert np.allclose(ref.positions[j], tr.leds[j]) and ref.sigma[j, 0] < 0.002
         if method == "isam2":  # a few LED variables at most, whatever the stream
             assert summ.max_window_variables <= 2 * (0.05 * 2000 / 4 + 2) + 3
+            # its change counts every sighting of it the smoother used (here at the stream's
+            # end: its depth, seen over 3 s, is not yet within the rule)
+            from hiball_graph.tracking.decisions import Reason
+
+            dec = run.decisions
+            n = dec.n
+            used = (dec.led_id[:n] == j) & (dec.reason[:n] == Reason.ACCEPTED)
+            t_used = s.t[:n][used]
+            c = mine[0]
+            assert c.n_sightings == np.sum(t_used <= c.t + 1e-9) > 10
 
 
 def test_refine_map_is_off_by_default_and_leaves_the_map_alone():
@@ -120,7 +130,7 @@ def test_moved_leds_are_reestimated_to_their_new_place(method):
         tr = Isam2Tracker(sim.head_model, leds, Isam2Options(refine_map=True))
     else:
         tr = ScaatTracker(sim.head_model, leds, ScaatOptions(autocalibrate=True))
-    _run(tr, sim)
+    run = _run(tr, sim)
     moved = sim.moved_leds
     assert set(tr.health.first_flag_times()) == set(moved.tolist())
     ref = tr.refined_map()
@@ -131,6 +141,23 @@ def test_moved_leds_are_reestimated_to_their_new_place(method):
         assert z2.mean() < 5.0, z2
     others = np.setdiff1d(np.arange(len(sim.leds_true)), moved)
     assert np.array_equal(tr.leds[others], sim.reference_map[others])
+    if method == "isam2":  # each LED put back only once its pass was over (2 s unseen)
+        from hiball_graph.tracking.decisions import Reason
+
+        dec = run.decisions
+        n = dec.n
+        t = sim.stream.t[:n]
+        flags = tr.health.first_flag_times()
+        first = {}
+        for c in tr.map_changes:
+            first.setdefault(c.led_id, c)
+        back = [c for c in first.values() if c.kind == "reestimated"]
+        assert len(back) >= 15
+        for c in back:
+            mine = (dec.led_id[:n] == c.led_id) & (dec.reason[:n] == Reason.ACCEPTED)
+            used = t[mine & (t > flags[c.led_id]) & (t <= c.t)]  # under re-estimation
+            assert c.t - used.max() >= tr.options.pass_gap_s - 0.01
+            assert c.n_sightings == len(used)
 
 
 def _dense_step(tr, s, joint):
