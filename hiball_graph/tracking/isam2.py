@@ -137,6 +137,7 @@ class Isam2Options:
     q_jerk_v: float = 10.0  # (m/s^3)^2/s, "ca" only (tuned as q_v, docs/tracking.md)
     q_jerk_omega: float = 30.0  # (rad/s^3)^2/s, "ca" only
     initial_acceleration_sigma: tuple[float, float] = (5.0, 15.0)  # m/s^2, rad/s^2 ("ca")
+    lam_power_v: float = 1.0  # translation densities scaled by lam ** this (rotation: by lam)
     confirm_after_s: float = 0.1  # a (re)start is declared tracking no sooner (its sigma settles)
     adaptive: AdaptiveOptions | None = None  # None: ``default_adaptive(motion_model)``
     health: HealthOptions = field(default_factory=HealthOptions)
@@ -156,6 +157,8 @@ class Isam2Options:
             raise ValueError("q_jerk_v and q_jerk_omega must be > 0")
         if not min(self.initial_acceleration_sigma) > 0:
             raise ValueError("initial_acceleration_sigma must be > 0")
+        if not 0 <= self.lam_power_v <= 1:
+            raise ValueError("lam_power_v must be in [0, 1]")
         if not 0 <= self.confirm_after_s <= 0.15:  # the start-up check refuses at 400 tested
             raise ValueError("confirm_after_s must be in [0, 0.15] s")
 
@@ -393,12 +396,10 @@ class Isam2Tracker:
         self.covariance_every = o.covariance_every or cov_every
         if self.ca:  # white-jerk densities; the gate's process term is then |tau|^5/20 q
             self.q = np.array([o.q_jerk_omega] * 3 + [o.q_jerk_v] * 3)
-            self._q_gate = np.diag([o.q_jerk_v] * 3 + [o.q_jerk_omega] * 3)
             sa_v, sa_w = o.initial_acceleration_sigma
             self._sigma_A = np.array([sa_w] * 3 + [sa_v] * 3)
         else:
             self.q = np.array([o.q_omega] * 3 + [o.q_v] * 3)
-            self._q_gate = np.diag([o.q_v] * 3 + [o.q_omega] * 3)  # [p_W, theta] order
             self._sigma_A = None
         self.init = BurstInitializer(
             model,
@@ -563,6 +564,19 @@ class Isam2Tracker:
         )
 
     # -- gating ---------------------------------------------------------------------------
+    def _q_scaled(self) -> np.ndarray:
+        """The motion densities (6,) [omega, v] scaled by the learnt factor: rotation by lam,
+        translation by lam ** ``lam_power_v``."""
+        lam = self.noise.lam
+        p = self.options.lam_power_v
+        s_v = lam if p == 1.0 else lam**p
+        return self.q * np.array([lam] * 3 + [s_v] * 3)
+
+    def _q_gate(self) -> np.ndarray:
+        """The scaled densities as a diagonal in the gate's [p_W, theta] order."""
+        q = self._q_scaled()
+        return np.diag(np.concatenate([q[3:], q[:3]]))
+
     def _gate_state(self) -> None:
         """Per-state constants of the gate: the latest state as a quaternion, position, body
         rate, W velocity, and its covariance in the [p_W, theta] order of ``project_one``'s H."""
@@ -637,13 +651,12 @@ class Isam2Tracker:
         H = np.array(Hl).reshape(2, 6)
         C = self._g_C0
         if tau and self.ca:
-            lam, t2 = self.noise.lam, tau * tau
+            t2 = tau * tau
             C = C + tau * self._g_C1 + t2 * self._g_C2 + (t2 * tau) * self._g_C3
-            C = C + (t2 * t2) * self._g_C4 + (lam * abs(tau) ** 5 / 20) * self._q_gate
+            C = C + (t2 * t2) * self._g_C4 + (abs(tau) ** 5 / 20) * self._q_gate()
         elif tau:
-            lam = self.noise.lam
             C = C + tau * self._g_C1 + (tau * tau) * self._g_C2
-            C = C + (lam * abs(tau) ** 3 / 3) * self._q_gate
+            C = C + (abs(tau) ** 3 / 3) * self._q_gate()
         S = H @ C @ H.T
         ref = self.refinement
         if ref is not None and s.led_id in ref.active:
@@ -800,7 +813,7 @@ class Isam2Tracker:
         ref = self.refinement
         act = [e for e in batch if ref is not None and e[0].led_id in ref.active]
         fixed = [e for e in batch if ref is None or e[0].led_id not in ref.active]
-        g = motion_graph(i, j, dt, self.q * self.noise.lam, o.motion_model)
+        g = motion_graph(i, j, dt, self._q_scaled(), o.motion_model)
         if fixed:
             ss = [e[0] for e in fixed]
             leds = self._led_points(ss)
