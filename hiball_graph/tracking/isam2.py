@@ -135,9 +135,11 @@ class Isam2Options:
     max_rate_rad_s: float = 6 * math.pi
     motion_model: str = "ca"  # "ca" constant acceleration (white jerk), "cv" constant velocity
     q_jerk_v: float = 10.0  # (m/s^3)^2/s, "ca" only (tuned as q_v, docs/tracking.md)
-    q_jerk_omega: float = 30.0  # (rad/s^3)^2/s, "ca" only
+    q_jerk_omega: float = 5.0  # (rad/s^3)^2/s, "ca" only
     initial_acceleration_sigma: tuple[float, float] = (5.0, 15.0)  # m/s^2, rad/s^2 ("ca")
-    lam_power_v: float = 1.0  # translation densities scaled by lam ** this (rotation: by lam)
+    # translation densities scaled by lam ** this, rotation by lam; None: the model's (ca 0.5,
+    # cv 1; ``MODEL_DEFAULTS``)
+    lam_power_v: float | None = None
     confirm_after_s: float = 0.1  # a (re)start is declared tracking no sooner (its sigma settles)
     adaptive: AdaptiveOptions | None = None  # None: ``default_adaptive(motion_model)``
     health: HealthOptions = field(default_factory=HealthOptions)
@@ -157,7 +159,7 @@ class Isam2Options:
             raise ValueError("q_jerk_v and q_jerk_omega must be > 0")
         if not min(self.initial_acceleration_sigma) > 0:
             raise ValueError("initial_acceleration_sigma must be > 0")
-        if not 0 <= self.lam_power_v <= 1:
+        if self.lam_power_v is not None and not 0 <= self.lam_power_v <= 1:
             raise ValueError("lam_power_v must be in [0, 1]")
         if not 0 <= self.confirm_after_s <= 0.15:  # the start-up check refuses at 400 tested
             raise ValueError("confirm_after_s must be in [0, 0.15] s")
@@ -187,12 +189,15 @@ class Isam2Summary:
 
 
 # per motion model: (sightings per state, covariance refresh every N states) when the options
-# say 0. "ca" puts 8 sightings (4 ms) in a state: over 2 ms the white-jerk information spans
-# so many orders of magnitude that Cholesky reports an indeterminate system (measured: every
-# start fails at 4 and 6 per state, none at 8 on the tuning seeds); its gate covariance is
-# refreshed every 2 states (8 ms, as "cv"'s 8 states of 2 ms would be too stale: agile RMS
-# 0.573 -> 0.562 mm from 4 to 2, tuning seed 2).
-MODEL_DEFAULTS = {"cv": (4, 8), "ca": (8, 2)}
+# say 0, and the power of lam on the translation densities. "ca" puts 8 sightings (4 ms) in a
+# state: over 2 ms the white-jerk information spans so many orders of magnitude that Cholesky
+# reports an indeterminate system (measured: every start fails at 4 and 6 per state, none at 8
+# on the tuning seeds); its gate covariance is refreshed every 2 states (8 ms, as "cv"'s 8
+# states of 2 ms would be too stale: agile RMS 0.573 -> 0.562 mm from 4 to 2, tuning seed 2).
+# "ca" scales its translation densities by sqrt(lam) (``Isam2Options.lam_power_v``): the agile
+# motion is 2.5 times faster than the hand-held in translation but 5 times in rotation, so one
+# lam that fits the rotation over-inflates the translation (docs/tracking.md).
+MODEL_DEFAULTS = {"cv": (4, 8, 1.0), "ca": (8, 2, 0.5)}
 
 
 def default_adaptive(motion_model: str) -> AdaptiveOptions:
@@ -391,7 +396,8 @@ class Isam2Tracker:
         self._centres = [list(map(float, c)) for c in model.view_centres]
         self._tables = TableConstants(model)
         self.ca = o.motion_model == "ca"
-        sps, cov_every = MODEL_DEFAULTS[o.motion_model]
+        sps, cov_every, lam_power_v = MODEL_DEFAULTS[o.motion_model]
+        self.lam_power_v = lam_power_v if o.lam_power_v is None else o.lam_power_v
         self.sightings_per_state = o.sightings_per_state or sps
         self.covariance_every = o.covariance_every or cov_every
         if self.ca:  # white-jerk densities; the gate's process term is then |tau|^5/20 q
@@ -568,7 +574,7 @@ class Isam2Tracker:
         """The motion densities (6,) [omega, v] scaled by the learnt factor: rotation by lam,
         translation by lam ** ``lam_power_v``."""
         lam = self.noise.lam
-        p = self.options.lam_power_v
+        p = self.lam_power_v
         s_v = lam if p == 1.0 else lam**p
         return self.q * np.array([lam] * 3 + [s_v] * 3)
 
