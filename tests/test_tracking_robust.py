@@ -132,7 +132,7 @@ def test_constant_acceleration_runs_on_cholesky_without_failure():
 def test_constant_acceleration_sigma_is_honest_on_agile_motion():
     """Tuning seed 2 (3 s agile, iSAM2 "ca"): 95-99.5 % of the errors inside the 3-sigma
     ellipsoid, the issue's band (measured 97.1 %; with the 0.25 s half-life of the shared
-    adaptation 95.4 % here and 92.8 % over 30 s), no loss, RMS under 0.7 mm (measured 0.62)."""
+    adaptation 95.4 % here and 92.8 % over 30 s), no loss, RMS under 0.7 mm (measured 0.59)."""
     sim = _agile(3.0, 2)
     tr, run, e = _track_opts(sim, motion_model="ca")
     late = run.t > 0.5
@@ -140,6 +140,40 @@ def test_constant_acceleration_sigma_is_honest_on_agile_motion():
     rms = np.sqrt(np.mean(np.sum(e[late] ** 2, axis=1)))
     assert tr.summary().losses == 0
     assert 0.95 <= np.mean(z2 <= 9.0) <= 0.995 and rms < 0.7e-3, (np.mean(z2 <= 9.0), rms)
+
+
+def test_constant_acceleration_scales_translation_noise_by_the_root_of_lam():
+    """"ca" scales its rotation densities by lam and its translation ones by sqrt(lam)
+    (``lam_power_v`` 0.5), in the motion factor and in the gate alike; "cv" by lam both."""
+    from hiball_graph.tracking.isam2 import Isam2Options, Isam2Tracker
+
+    sim = _sim(0.4, 51)
+    leds = LedMap(sim.reference_map, sim.reference_sigma)
+    ca = Isam2Tracker(sim.head_model, leds, Isam2Options(motion_model="ca"))
+    cv = Isam2Tracker(sim.head_model, leds, Isam2Options(motion_model="cv"))
+    for tr in (ca, cv):
+        tr.noise.lam = 16.0
+    np.testing.assert_allclose(ca._q_scaled(), [5.0 * 16] * 3 + [10.0 * 4] * 3)
+    np.testing.assert_allclose(cv._q_scaled(), [0.05 * 16] * 3 + [0.03 * 16] * 3)
+    np.testing.assert_allclose(np.diag(ca._q_gate()), [10.0 * 4] * 3 + [5.0 * 16] * 3)
+    with pytest.raises(ValueError, match="lam_power_v"):
+        Isam2Options(lam_power_v=1.5)
+
+
+def test_root_lam_translation_noise_beats_the_shared_factor_on_agile_motion():
+    """Tuning seed 2 (3 s agile): the "ca" defaults (q_jerk_omega 5, translation by sqrt(lam))
+    against the previous ones (q_jerk_omega 30, both by lam): a smaller error, no loss, sigma
+    still honest (measured 0.590 vs 0.622 mm, 97.0 vs 96.8 % inside 3 sigma)."""
+    sim = _agile(3.0, 2)
+    rms, inside = {}, {}
+    for name, opts in (("now", {}), ("before", {"q_jerk_omega": 30.0, "lam_power_v": 1.0})):
+        tr, run, e = _track_opts(sim, motion_model="ca", **opts)
+        late = run.t > 0.5
+        assert tr.summary().losses == 0
+        rms[name] = np.sqrt(np.mean(np.sum(e[late] ** 2, axis=1)))
+        inside[name] = np.mean(np.sum((e[late] / run.sigma_p[late]) ** 2, axis=1) <= 9.0)
+    assert rms["now"] < 0.98 * rms["before"], rms
+    assert 0.95 <= inside["now"] <= 0.995, inside
 
 
 def test_constant_acceleration_adaptation_is_not_ratcheted_by_reflections():
