@@ -204,10 +204,14 @@ def default_adaptive(motion_model: str) -> AdaptiveOptions:
     """The process-noise adaptation of a motion model: the shared defaults for "cv"; for "ca"
     (tuned on agile seeds 1-2 of both generators, hand-held seed 2, start-up seeds 1-6;
     docs/tracking.md):
-    - a wider range, a faster and earlier rise (lam_max 3000, up_gain 0.3, up_threshold 0.35):
-      the white-jerk densities are tuned on slow motion and agile motion needs them ~10-1000
-      times larger within a few sightings (threshold 0.4 -> 0.35: agile seed 2 95.7 -> 96.2 %
-      inside 3 sigma, RMS +1-2 %; 0.3 costs 4 % RMS);
+    - a wider range, a faster and earlier rise (lam_max 20000, up_gain 0.3, up_threshold
+      0.35): the white-jerk densities are tuned on slow motion and agile motion needs them
+      ~10-10000 times larger within a few sightings (threshold 0.4 -> 0.35: agile seed 2 95.7
+      -> 96.2 % inside 3 sigma, RMS +1-2 %; 0.3 costs 4 % RMS). lam_max was 3000 with
+      q_jerk_omega 30; with 5 and translation by sqrt(lam) a cap of 3000 held the rotation
+      density at a sixth of its earlier ceiling and a jerk-generator corner was lost (agile jerk
+      seed 2, 30 s: 40 sightings rejected in a row at lam 3000); 20000 keeps the rotation's
+      ceiling (100,000 against 90,000) and gives max errors 1.7-2.1 mm, no loss;
     - a slow decay (half-life 1 s) while the innovations are not clearly smaller than expected,
       a fast one (0.2 s) once they are (statistic under its mean - 0.1): the innovations are a
       weak signal of a too small q (the sensor noise dominates them), so with the shared 0.25 s
@@ -225,7 +229,7 @@ def default_adaptive(motion_model: str) -> AdaptiveOptions:
     if motion_model == "ca":
         return AdaptiveOptions(
             up_gain=0.3,
-            lam_max=3000.0,
+            lam_max=20000.0,
             halving_s=1.0,
             cap_d2=30.0,
             fast_halving_s=0.2,
