@@ -18,7 +18,9 @@ Graph (keys from ``hiball_graph.keys``; factors in ``factors.motion``, ``factors
   put back into the map once their sigma is small (``refinement``); every other LED is fixed;
 - the first state of a (re)start, at the burst's mean time, gets priors on its pose and twist
   from the robust burst fit (``initialization``); the burst is not replayed.
-- the motion factors' densities are scaled by the learnt factor lam (``adaptive.MotionNoise``).
+- the motion factors' densities are scaled by the learnt factor lam (``adaptive.MotionNoise``):
+  the rotation ones by lam, the translation ones by lam ** ``lam_power_v`` (0.5 under "ca", 1
+  under "cv"), in the gate alike.
 - ``motion_model="ca"`` (the default; ``"cv"``, ``--motion-model cv``, is the
   constant-velocity model above alone): each
   state also holds A(i) = [alpha (body, rad/s^2), a (W, m/s^2)]; the motion factor is a white
