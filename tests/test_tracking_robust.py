@@ -143,7 +143,7 @@ def test_constant_acceleration_sigma_is_honest_on_agile_motion():
 
 
 def test_constant_acceleration_scales_translation_noise_by_the_root_of_lam():
-    """"ca" scales its rotation densities by lam and its translation ones by sqrt(lam)
+    """Under "ca" the tracker scales its rotation densities by lam and its translation ones by sqrt(lam)
     (``lam_power_v`` 0.5), in the motion factor and in the gate alike; "cv" by lam both."""
     from hiball_graph.tracking.isam2 import Isam2Options, Isam2Tracker
 
