@@ -143,8 +143,9 @@ def test_constant_acceleration_sigma_is_honest_on_agile_motion():
 
 
 def test_constant_acceleration_scales_translation_noise_by_the_root_of_lam():
-    """Under "ca" the tracker scales its rotation densities by lam and its translation ones by sqrt(lam)
-    (``lam_power_v`` 0.5), in the motion factor and in the gate alike; "cv" by lam both."""
+    """Under "ca" the tracker scales its rotation densities by lam and its translation ones
+    by sqrt(lam) (``lam_power_v`` 0.5), in the motion factor and in the gate alike; under
+    "cv" both by lam."""
     from hiball_graph.tracking.isam2 import Isam2Options, Isam2Tracker
 
     sim = _sim(0.4, 51)
