@@ -252,6 +252,9 @@ def gauge_free_recovery(hc, truth_delta: np.ndarray, lens_centres: np.ndarray) -
     }
 
 
+PREVIOUS = "refined, previous first pass (30-iteration warm start, Cauchy first joint pass)"
+
+
 def part_c(args) -> dict:
     work = Path(tempfile.mkdtemp(prefix="bench-beyond-"))
     say(f"C: goniometer campaign (step {args.gonio_step} deg), intrinsics")
@@ -291,11 +294,16 @@ def part_c(args) -> dict:
         if change.active:
             heads.append(("stale goniometer head", gonio_head, False))
         heads.append(("refined from the goniometer head", gonio_head, True))
+        if args.previous_first_pass and change.active:
+            heads.append((PREVIOUS, gonio_head, True))
         for name, head, refine in heads:
             say(f"C: {label}: {name}")
-            r, wall, cpu = timed_calibrate(
-                campaign_data(camp, head), CalibrationOptions(refine_head=refine)
-            )
+            options = CalibrationOptions(refine_head=refine)
+            if name == PREVIOUS:
+                options = CalibrationOptions(
+                    refine_head=True, head_warm_start_max_iterations=30, head_widen_first_pass=False
+                )
+            r, wall, cpu = timed_calibrate(campaign_data(camp, head), options)
             use = r.head if refine else head
             row = {
                 **summary(r),
@@ -303,7 +311,26 @@ def part_c(args) -> dict:
                 "wall_s": wall,
                 "cpu_s": cpu,
             }
+            if name == PREVIOUS:
+                new = rows["refined from the goniometer head"]
+                row["same_solution"] = {
+                    "head_change_difference_over_sigma_max": float(
+                        np.max(
+                            np.abs(np.array(new["head_change"]) - r.head_change.change)
+                            / r.head_change.posterior_sigma
+                        )
+                    ),
+                    "led_difference_max_um": 1e6 * float(np.max(np.abs(new["leds"] - r.leds))),
+                    "final_cost": r.summary.final_error,
+                    "final_cost_new": new["final_cost"],
+                    "n_used": r.summary.n_used,
+                    "n_used_new": new["n_used"],
+                }
             if refine:
+                row["head_change"] = r.head_change.change.tolist()
+                row["leds"] = r.leds
+                row["final_cost"] = r.summary.final_error
+                row["n_used"] = r.summary.n_used
                 hc = r.head_change
                 err = (hc.change - truth_delta) / hc.posterior_sigma
                 n = len(err)
@@ -326,6 +353,8 @@ def part_c(args) -> dict:
                 row["significance"] = {k: v for k, v in hc.to_dict().items() if k != "parameters"}
                 row["frame_rotation_removed_urad"] = [1e6 * float(x) for x in hc.frame_rotation_rad]
             rows[name] = row
+        for row in rows.values():
+            row.pop("leds", None)
         ref = rows[heads[0][0]]["validation"]
         refined = rows["refined from the goniometer head"]["validation"]
         out[label] = {
@@ -365,6 +394,12 @@ def main() -> int:
     p.add_argument("--lens-shift", type=float, default=50e-6)
     p.add_argument("--rotation", type=float, default=0.5e-3)
     p.add_argument("--change-seed", type=int, default=11)
+    p.add_argument(
+        "--previous-first-pass",
+        action="store_true",
+        help="C: also refine the changed head as before (a 30-iteration point-LED warm start, "
+        "the first joint pass with the Cauchy kernel): the run time side by side",
+    )
     p.add_argument("--json", help="write the figures here")
     args = p.parse_args()
     t0 = time.perf_counter()

@@ -92,6 +92,12 @@ class CalibrationOptions:
     head_prior_principal: float = 1e-4  # u0, v0 (sensor units)
     head_test_alpha: float = 0.01  # family-wise level of the head-change tests
     head_bar_range_sigma_m: float = 3e-5  # refined head, free bar: the bar distances in the graph
+    # refined head: the point-LED warm start only has to bring the LEDs and poses near
+    head_warm_start_max_iterations: int = 5
+    # ... and when the head it came with does not fit (a changed head), the first joint pass
+    # uses a Huber kernel widened by the misfit (False: the ``robust`` kernel, as the later
+    # passes' rejection expects of a fitting model; slow on a changed head)
+    head_widen_first_pass: bool = True
 
     def __post_init__(self) -> None:
         checks = (
@@ -134,6 +140,8 @@ class CalibrationOptions:
             raise ValueError("CalibrationOptions.max_iterations must be >= 1")
         if self.robust_max_iterations < 1:
             raise ValueError("CalibrationOptions.robust_max_iterations must be >= 1")
+        if self.head_warm_start_max_iterations < 1:
+            raise ValueError("CalibrationOptions.head_warm_start_max_iterations must be >= 1")
         if self.max_passes < 1:
             raise ValueError("CalibrationOptions.max_passes must be >= 1")
         if self.gate_sigma is not None and self.gate_sigma < 0:

@@ -515,12 +515,22 @@ def bundle_adjust(
     n_rescaled = 0
     if not model.is_default:  # a model beyond point LEDs starts from the point-LED solution
         t0 = time.perf_counter()
+        warm_options = options
+        if model.refine_head:
+            warm_options = dataclasses.replace(
+                options,
+                robust_max_iterations=min(
+                    options.robust_max_iterations, options.head_warm_start_max_iterations
+                ),
+            )
         warm, _, seen = solve_pass(
-            data, options, cameras, state, 0, robust, t_start, progress, SM.SightingModel()
+            data, warm_options, cameras, state, 0, robust, t_start, progress, SM.SightingModel()
         )
         passes.append(warm)
         _take_poses_leds(state, warm.values, data, seen)
         runtime["warm_start_point_leds"] = time.perf_counter() - t0
+        if model.refine_head and robust != "none" and options.head_widen_first_pass:
+            robust = _head_first_kernel(data, state, robust, progress)
     for n_pass in range(options.max_passes):
         t0 = time.perf_counter()
         result, graph, seen = solve_pass(
@@ -622,6 +632,35 @@ def bundle_adjust(
         widened,
         state.mstate,
     )
+
+
+def _head_first_kernel(
+    data: CampaignData, state: SolveState, robust: str, progress: Progress | None
+) -> str:
+    """The kernel of the first joint pass of a refined head, from the point-LED warm start's
+    whitened residuals (through the head the campaign came with). When their robust spread is
+    above ``KERNEL_RESCALE_SPREAD`` the head does not fit the campaign (it changed): the
+    residuals are large because of it, not because they are outliers, and a kernel at a few
+    sigma would hold them all in its redescending tail (the solver then crawls: tens of
+    iterations). The pass is then solved with a Huber kernel (convex: every sighting keeps
+    pulling, a gross outlier only linearly) at the threshold times that spread
+    (``state.kernel_scale``); the plain passes that follow reject and re-admit as usual.
+    Otherwise ``robust`` unchanged."""
+    res, _ = SM.state_residuals(data, state.mstate, state.R, state.t, state.leds)
+    w = np.abs(res[state.used] / data.sigma[state.used])
+    w = w[np.all(np.isfinite(w), axis=1)]
+    spread = 1.4826 * float(np.median(w)) if w.size else 1.0
+    if spread <= KERNEL_RESCALE_SPREAD:
+        return robust
+    state.kernel_scale = spread
+    if progress:
+        progress(
+            f"point-LED warm start: whitened residuals {spread:.2f} x wider than their sigmas "
+            "(the head does not fit): the first joint pass with a Huber kernel widened as much",
+            0,
+            0.0,
+        )
+    return "huber"
 
 
 def _take_poses_leds(state: SolveState, values: gtsam.Values, data: CampaignData, seen) -> None:
