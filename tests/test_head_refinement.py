@@ -147,6 +147,58 @@ def test_a_changed_head_is_recovered_within_its_sigma():
     assert held.summary.whitened_rms > 3
 
 
+def test_the_first_joint_pass_is_widened_only_when_the_head_does_not_fit():
+    """At the true poses and LEDs the residuals through the true head are the noise: the
+    configured kernel stays; through the head before the change they are many sigma wide: a
+    Huber kernel widened by that spread."""
+    from hiball_graph.calibration import sighting_model as SM
+    from hiball_graph.calibration.solve import KERNEL_RESCALE_SPREAD, SolveState, _head_first_kernel
+
+    sim = simulate_static(
+        StaticOptions(layout=SMALL, n_bar_positions=14, seed=31, head_change=CHANGE)
+    )
+    for head, expect in ((sim.true_pinhole, "cauchy"), (nominal_head(), "huber")):
+        data = campaign_data(sim, head)
+        model = SM.SightingModel(refine_head=True)
+        n = data.n_sightings
+        state = SolveState(
+            sim.true_R.copy(), sim.true_t.copy(), sim.true_leds.copy(), {}, np.ones(n, bool),
+            np.zeros(n, bool), np.full(n, "", dtype=object), {},
+            mstate=SM.initial_state(data, model),
+        )  # fmt: skip
+        assert _head_first_kernel(data, state, "cauchy", None) == expect
+        if expect == "huber":
+            assert state.kernel_scale > 3 * KERNEL_RESCALE_SPREAD
+        else:
+            assert state.kernel_scale == 1.0
+
+
+@pytest.mark.slow
+def test_the_widened_first_pass_reaches_the_solution_of_the_robust_one():
+    """A changed head refined with the short warm start and the widened Huber first pass ends
+    where the 30-iteration warm start and the Cauchy first pass (the previous path) end: the
+    same sightings, the same head and map to a small fraction of their sigmas."""
+    sim = simulate_static(
+        StaticOptions(layout=SMALL, n_bar_positions=14, seed=31, head_change=CHANGE)
+    )
+    data = campaign_data(sim, nominal_head())
+    messages = []
+    fast = calibrate(data, CalibrationOptions(refine_head=True), lambda s, i, c: messages.append(s))
+    slow = calibrate(
+        data,
+        CalibrationOptions(
+            refine_head=True, head_warm_start_max_iterations=30, head_widen_first_pass=False
+        ),
+    )
+    assert any("Huber kernel" in m for m in messages)
+    assert np.array_equal(fast.used, slow.used)
+    hs, hf = slow.head_change, fast.head_change
+    assert np.max(np.abs(hf.change - hs.change) / hs.posterior_sigma) < 0.01
+    sig = np.sqrt(np.einsum("nii->n", slow.led_cov_shape[slow.led_seen]) / 3)
+    assert np.max(np.abs(fast.leds - slow.leds)[slow.led_seen] / sig[:, None]) < 0.01
+    assert fast.summary.final_error == pytest.approx(slow.summary.final_error, rel=1e-7)
+
+
 @pytest.mark.slow
 def test_an_unchanged_head_changes_nothing_significantly():
     _, _, r = _refine(HeadChange(), 32)

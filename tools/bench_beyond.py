@@ -23,6 +23,10 @@ with the true change applied (the reference: what a perfect correction gives), t
 goniometer head, and ``--refine-head`` from the goniometer head. Reported: recovery of every
 parameter against its posterior sigma, the validation figures with each head, the tests, and the
 joint problem's run time (wall and CPU). The same without a change: nothing significant.
+With ``--previous-first-pass`` the changed head is also refined as before the run-time fix (a
+30-iteration point-LED warm start, the first joint pass with the Cauchy kernel): its run time
+side by side, and how far its solution is from the default path's (head change over its sigma,
+LEDs, final cost, used sightings).
 
 Seeds: development used 3-5, 21, 22, 31, 32 (campaigns) and 103, 105, 5 (head changes); the
 defaults here (11, change seed 11, false-alarm seeds 201..) were not used while tuning; the

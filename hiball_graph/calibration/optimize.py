@@ -65,7 +65,8 @@ class PassResult:
 
 
 # variables every sighting factor may share (the head's, the LED coefficients): ordered last
-_BORDER_KINDS = ("lens_centre", "sensor_rotation", "view_calibration", "led_coefficient")
+_HEAD_KINDS = ("lens_centre", "sensor_rotation", "view_calibration")
+_BORDER_KINDS = (*_HEAD_KINDS, "led_coefficient")
 
 
 def _border_keys(graph: gtsam.NonlinearFactorGraph) -> list[int]:
@@ -84,16 +85,95 @@ def make_optimizer(
     else:
         params = gtsam.LevenbergMarquardtParams()
     border = _border_keys(graph)
+    ordering = None
     if border:
-        params.setOrdering(
-            gtsam.Ordering.ColamdConstrainedLastNonlinearFactorGraph(graph, gtsam.KeyVector(border))
+        ordering = gtsam.Ordering.ColamdConstrainedLastNonlinearFactorGraph(
+            graph, gtsam.KeyVector(border)
         )
+        params.setOrdering(ordering)
     params.setRelativeErrorTol(relative_tolerance)
     params.setAbsoluteErrorTol(options.absolute_tolerance)
     params.setMaxIterations(max_iterations)
     if options.optimizer == "dogleg":
+        if ordering is not None and any(keys.parse(k)[0] in _HEAD_KINDS for k in border):
+            return PythonDogleg(graph, values, ordering, options.delta_initial)
         return gtsam.DoglegOptimizer(graph, values, params)
     return gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+
+
+class PythonDogleg:
+    """Powell's Dog-Leg, one step per iteration, exactly as GTSAM's ``DoglegOptimizer``
+    (``DoglegOptimizerImpl::Iterate``, mode ONE_STEP_PER_ITERATION: the same gain ratio, trust
+    region updates and step), driven from Python on GTSAM's linearization and multifrontal
+    elimination. For graphs of Python factors (``factors.nonpoint``) GTSAM's own optimizer
+    spends about twice the CPU of these calls made from Python (thesis scale, refined head:
+    5-6.5 s an iteration against 2.5 s; measured, cause not found), so the refined head is
+    solved with this one. Same interface as the GTSAM optimizers that ``iterate`` uses."""
+
+    def __init__(self, graph, values, ordering: gtsam.Ordering, delta: float) -> None:
+        self._graph = graph
+        self._ordering = ordering
+        self._values = gtsam.Values(values)
+        self._error = graph.error(self._values)
+        self._delta = float(delta)
+
+    def values(self) -> gtsam.Values:
+        return self._values
+
+    def error(self) -> float:
+        return self._error
+
+    @staticmethod
+    def _dogleg_point(delta: float, dx_u, dx_n):
+        uu, nn = dx_u.squaredNorm(), dx_n.squaredNorm()
+        if delta * delta < uu:  # the trust region inside the steepest-descent point
+            return dx_u.scale(math.sqrt(delta * delta / uu))
+        if delta * delta >= nn:  # the Gauss-Newton point inside it
+            return dx_n
+        un = dx_u.dot(dx_n)
+        a, b, c = uu - 2.0 * un + nn, 2.0 * (un - uu), uu - delta * delta
+        root = math.sqrt(b * b - 4.0 * a * c)
+        eps = 2.220446049250313e-16
+        tau = None
+        for cand in ((-b + root) / (2.0 * a), (-b - root) / (2.0 * a)):
+            if -eps <= cand <= 1.0 + eps:
+                tau = cand
+                break
+        if tau is None:
+            raise RuntimeError("Failed to find tau in the Dog-Leg blend")
+        return dx_u.scale(1.0 - tau).add(dx_n.scale(tau))
+
+    def iterate(self) -> None:
+        lin = self._graph.linearize(self._values)
+        bt = lin.eliminateMultifrontal(self._ordering)
+        dx_u = bt.optimizeGradientSearch()
+        dx_n = bt.optimize()
+        m_error = bt.error(gtsam.VectorValues.Zero(dx_u))
+        f_error = self._error
+        delta = self._delta
+        while True:
+            dx_d = self._dogleg_point(delta, dx_u, dx_n)
+            x_d = self._values.retract(dx_d)
+            new_f = self._graph.error(x_d)
+            new_m = bt.error(dx_d)
+            if abs(f_error - new_f) < 1e-15 or abs(m_error - new_m) < 1e-15:
+                rho = 0.5
+            else:
+                rho = (f_error - new_f) / (m_error - new_m)
+            if rho >= 0.75:
+                delta = max(delta, 3.0 * dx_d.norm())
+                break
+            if rho >= 0.25:
+                break
+            if rho >= 0.0:
+                delta = 0.5 * delta if delta > 1e-5 else delta
+                break
+            if delta > 1e-5:  # the cost went up (or is not finite): a smaller step
+                delta *= 0.5
+                continue
+            x_d, new_f = self._values, f_error  # no step lowers the cost: stay
+            break
+        self._values, self._error, self._delta = x_d, new_f, delta
 
 
 def _solver_error(exc: RuntimeError, values, records) -> Exception:
