@@ -18,7 +18,9 @@ Graph (keys from ``hiball_graph.keys``; factors in ``factors.motion``, ``factors
   put back into the map once their sigma is small (``refinement``); every other LED is fixed;
 - the first state of a (re)start, at the burst's mean time, gets priors on its pose and twist
   from the robust burst fit (``initialization``); the burst is not replayed.
-- the motion factors' densities are scaled by the learnt factor lam (``adaptive.MotionNoise``).
+- the motion factors' densities are scaled by the learnt factor lam (``adaptive.MotionNoise``):
+  the rotation ones by lam, the translation ones by lam ** ``lam_power_v`` (0.5 under "ca", 1
+  under "cv"), in the gate alike.
 - ``motion_model="ca"`` (the default; ``"cv"``, ``--motion-model cv``, is the
   constant-velocity model above alone): each
   state also holds A(i) = [alpha (body, rad/s^2), a (W, m/s^2)]; the motion factor is a white
@@ -135,8 +137,11 @@ class Isam2Options:
     max_rate_rad_s: float = 6 * math.pi
     motion_model: str = "ca"  # "ca" constant acceleration (white jerk), "cv" constant velocity
     q_jerk_v: float = 10.0  # (m/s^3)^2/s, "ca" only (tuned as q_v, docs/tracking.md)
-    q_jerk_omega: float = 30.0  # (rad/s^3)^2/s, "ca" only
+    q_jerk_omega: float = 5.0  # (rad/s^3)^2/s, "ca" only
     initial_acceleration_sigma: tuple[float, float] = (5.0, 15.0)  # m/s^2, rad/s^2 ("ca")
+    # translation densities scaled by lam ** this, rotation by lam; None: the model's (ca 0.5,
+    # cv 1; ``MODEL_DEFAULTS``)
+    lam_power_v: float | None = None
     confirm_after_s: float = 0.1  # a (re)start is declared tracking no sooner (its sigma settles)
     adaptive: AdaptiveOptions | None = None  # None: ``default_adaptive(motion_model)``
     health: HealthOptions = field(default_factory=HealthOptions)
@@ -156,6 +161,8 @@ class Isam2Options:
             raise ValueError("q_jerk_v and q_jerk_omega must be > 0")
         if not min(self.initial_acceleration_sigma) > 0:
             raise ValueError("initial_acceleration_sigma must be > 0")
+        if self.lam_power_v is not None and not 0 <= self.lam_power_v <= 1:
+            raise ValueError("lam_power_v must be in [0, 1]")
         if not 0 <= self.confirm_after_s <= 0.15:  # the start-up check refuses at 400 tested
             raise ValueError("confirm_after_s must be in [0, 0.15] s")
 
@@ -184,22 +191,29 @@ class Isam2Summary:
 
 
 # per motion model: (sightings per state, covariance refresh every N states) when the options
-# say 0. "ca" puts 8 sightings (4 ms) in a state: over 2 ms the white-jerk information spans
-# so many orders of magnitude that Cholesky reports an indeterminate system (measured: every
-# start fails at 4 and 6 per state, none at 8 on the tuning seeds); its gate covariance is
-# refreshed every 2 states (8 ms, as "cv"'s 8 states of 2 ms would be too stale: agile RMS
-# 0.573 -> 0.562 mm from 4 to 2, tuning seed 2).
-MODEL_DEFAULTS = {"cv": (4, 8), "ca": (8, 2)}
+# say 0, and the power of lam on the translation densities. "ca" puts 8 sightings (4 ms) in a
+# state: over 2 ms the white-jerk information spans so many orders of magnitude that Cholesky
+# reports an indeterminate system (measured: every start fails at 4 and 6 per state, none at 8
+# on the tuning seeds); its gate covariance is refreshed every 2 states (8 ms, as "cv"'s 8
+# states of 2 ms would be too stale: agile RMS 0.573 -> 0.562 mm from 4 to 2, tuning seed 2).
+# "ca" scales its translation densities by sqrt(lam) (``Isam2Options.lam_power_v``): the agile
+# motion is 2.5 times faster than the hand-held in translation but 5 times in rotation, so one
+# lam that fits the rotation over-inflates the translation (docs/tracking.md).
+MODEL_DEFAULTS = {"cv": (4, 8, 1.0), "ca": (8, 2, 0.5)}
 
 
 def default_adaptive(motion_model: str) -> AdaptiveOptions:
     """The process-noise adaptation of a motion model: the shared defaults for "cv"; for "ca"
     (tuned on agile seeds 1-2 of both generators, hand-held seed 2, start-up seeds 1-6;
     docs/tracking.md):
-    - a wider range, a faster and earlier rise (lam_max 3000, up_gain 0.3, up_threshold 0.35):
-      the white-jerk densities are tuned on slow motion and agile motion needs them ~10-1000
-      times larger within a few sightings (threshold 0.4 -> 0.35: agile seed 2 95.7 -> 96.2 %
-      inside 3 sigma, RMS +1-2 %; 0.3 costs 4 % RMS);
+    - a wider range, a faster and earlier rise (lam_max 20000, up_gain 0.3, up_threshold
+      0.35): the white-jerk densities are tuned on slow motion and agile motion needs them
+      ~10-10000 times larger within a few sightings (threshold 0.4 -> 0.35: agile seed 2 95.7
+      -> 96.2 % inside 3 sigma, RMS +1-2 %; 0.3 costs 4 % RMS). lam_max was 3000 with
+      q_jerk_omega 30; with 5 and translation by sqrt(lam) a cap of 3000 held the rotation
+      density at a sixth of its earlier ceiling and a jerk-generator corner was lost (agile jerk
+      seed 2, 30 s: 40 sightings rejected in a row at lam 3000); 20000 keeps the rotation's
+      ceiling (100,000 against 90,000) and gives max errors 1.7-2.1 mm, no loss;
     - a slow decay (half-life 1 s) while the innovations are not clearly smaller than expected,
       a fast one (0.2 s) once they are (statistic under its mean - 0.1): the innovations are a
       weak signal of a too small q (the sensor noise dominates them), so with the shared 0.25 s
@@ -217,7 +231,7 @@ def default_adaptive(motion_model: str) -> AdaptiveOptions:
     if motion_model == "ca":
         return AdaptiveOptions(
             up_gain=0.3,
-            lam_max=3000.0,
+            lam_max=20000.0,
             halving_s=1.0,
             cap_d2=30.0,
             fast_halving_s=0.2,
@@ -388,17 +402,16 @@ class Isam2Tracker:
         self._centres = [list(map(float, c)) for c in model.view_centres]
         self._tables = TableConstants(model)
         self.ca = o.motion_model == "ca"
-        sps, cov_every = MODEL_DEFAULTS[o.motion_model]
+        sps, cov_every, lam_power_v = MODEL_DEFAULTS[o.motion_model]
+        self.lam_power_v = lam_power_v if o.lam_power_v is None else o.lam_power_v
         self.sightings_per_state = o.sightings_per_state or sps
         self.covariance_every = o.covariance_every or cov_every
         if self.ca:  # white-jerk densities; the gate's process term is then |tau|^5/20 q
             self.q = np.array([o.q_jerk_omega] * 3 + [o.q_jerk_v] * 3)
-            self._q_gate = np.diag([o.q_jerk_v] * 3 + [o.q_jerk_omega] * 3)
             sa_v, sa_w = o.initial_acceleration_sigma
             self._sigma_A = np.array([sa_w] * 3 + [sa_v] * 3)
         else:
             self.q = np.array([o.q_omega] * 3 + [o.q_v] * 3)
-            self._q_gate = np.diag([o.q_v] * 3 + [o.q_omega] * 3)  # [p_W, theta] order
             self._sigma_A = None
         self.init = BurstInitializer(
             model,
@@ -563,6 +576,19 @@ class Isam2Tracker:
         )
 
     # -- gating ---------------------------------------------------------------------------
+    def _q_scaled(self) -> np.ndarray:
+        """The motion densities (6,) [omega, v] scaled by the learnt factor: rotation by lam,
+        translation by lam ** ``lam_power_v``."""
+        lam = self.noise.lam
+        p = self.lam_power_v
+        s_v = lam if p == 1.0 else lam**p
+        return self.q * np.array([lam] * 3 + [s_v] * 3)
+
+    def _q_gate(self) -> np.ndarray:
+        """The scaled densities as a diagonal in the gate's [p_W, theta] order."""
+        q = self._q_scaled()
+        return np.diag(np.concatenate([q[3:], q[:3]]))
+
     def _gate_state(self) -> None:
         """Per-state constants of the gate: the latest state as a quaternion, position, body
         rate, W velocity, and its covariance in the [p_W, theta] order of ``project_one``'s H."""
@@ -637,13 +663,12 @@ class Isam2Tracker:
         H = np.array(Hl).reshape(2, 6)
         C = self._g_C0
         if tau and self.ca:
-            lam, t2 = self.noise.lam, tau * tau
+            t2 = tau * tau
             C = C + tau * self._g_C1 + t2 * self._g_C2 + (t2 * tau) * self._g_C3
-            C = C + (t2 * t2) * self._g_C4 + (lam * abs(tau) ** 5 / 20) * self._q_gate
+            C = C + (t2 * t2) * self._g_C4 + (abs(tau) ** 5 / 20) * self._q_gate()
         elif tau:
-            lam = self.noise.lam
             C = C + tau * self._g_C1 + (tau * tau) * self._g_C2
-            C = C + (lam * abs(tau) ** 3 / 3) * self._q_gate
+            C = C + (abs(tau) ** 3 / 3) * self._q_gate()
         S = H @ C @ H.T
         ref = self.refinement
         if ref is not None and s.led_id in ref.active:
@@ -800,7 +825,7 @@ class Isam2Tracker:
         ref = self.refinement
         act = [e for e in batch if ref is not None and e[0].led_id in ref.active]
         fixed = [e for e in batch if ref is None or e[0].led_id not in ref.active]
-        g = motion_graph(i, j, dt, self.q * self.noise.lam, o.motion_model)
+        g = motion_graph(i, j, dt, self._q_scaled(), o.motion_model)
         if fixed:
             ss = [e[0] for e in fixed]
             leds = self._led_points(ss)
