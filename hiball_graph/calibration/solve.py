@@ -18,6 +18,9 @@ campaign, in stages that each take and return typed values:
 3. ``solve_pass``: Powell's Dog-Leg (Δ0 = 1, thesis §4.1.1) or Levenberg-Marquardt, one
    iteration at a time (``optimize``). The first pass uses a robust kernel (default Cauchy at
    3 σ, which redescends: a gross outlier's pull vanishes); the later ones plain least squares.
+   With ``refine_head`` the point-LED warm start is short and, when the head does not fit it,
+   the first joint pass uses a widened Huber kernel instead (``_head_first_kernel``,
+   docs/head_refinement.md); its passes use ``optimize.PythonDogleg``.
    An indeterminate system is recovered by *removing* the sightings that made it so (those
    putting the named LED, or pose, within ``MIN_DEPTH_M`` of a camera plane; else every
    sighting of that LED) and solving again; a non-finite cost stops the calibration
