@@ -173,7 +173,6 @@ def test_the_first_joint_pass_is_widened_only_when_the_head_does_not_fit():
             assert state.kernel_scale == 1.0
 
 
-@pytest.mark.slow
 def test_the_widened_first_pass_reaches_the_solution_of_the_robust_one():
     """A changed head refined with the short warm start and the widened Huber first pass ends
     where the 30-iteration warm start and the Cauchy first pass (the previous path) end: the
