@@ -144,6 +144,14 @@ INSTALL_MIN_LEDS = 100  # well-determined LEDs needed to measure the installatio
 INSTALL_WIDEN = 1.05  # the prior is widened when the scatter exceeds it by more than this
 
 
+def robust_spread(whitened: np.ndarray) -> float:
+    """1.4826 median |w| over the rows of ``whitened`` (n, 2) that are finite: the robust
+    standard deviation of whitened residuals (1 when they follow N(0, 1)); 1 with no row."""
+    aw = np.abs(whitened)
+    aw = aw[np.all(np.isfinite(aw), axis=1)]
+    return 1.4826 * float(np.median(aw)) if aw.size else 1.0
+
+
 # -- 2. graph -------------------------------------------------------------------------------------
 def build_graph(
     data: CampaignData,
@@ -359,8 +367,7 @@ def review_sightings(
     # the threshold is reject_sigma sigmas, or as many robust standard deviations of the
     # whitened residuals when they are wider than N(0, 1) (a model that does not fit, e.g.
     # the constrained bar on a real bar, must not lose most of its sightings)
-    pool = ~excluded & np.all(np.isfinite(aw), axis=1)
-    spread = 1.4826 * float(np.median(aw[pool])) if np.any(pool) else 1.0
+    spread = robust_spread(w[~excluded])
     threshold = reject_sigma * max(1.0, spread)
     fits = np.all(np.isfinite(aw), axis=1) & (np.max(aw, axis=1) <= threshold)
     fits &= depth >= MIN_DEPTH_M
@@ -550,7 +557,7 @@ def bundle_adjust(
         state.leds = refit_unseen_leds(data, state, seen, state.prior_sigma)
         res, depth = SM.state_residuals(data, state.mstate, state.R, state.t, state.leds)
         rev = review_sightings(data, res, depth, state.used, state.excluded, options.reject_sigma)
-        spread_used = 1.4826 * float(np.median(np.abs(rev.whitened[state.used])))
+        spread_used = robust_spread(rev.whitened[state.used])
         widen = spread_used > max(KERNEL_RESCALE_SPREAD, 1.1 * state.kernel_scale)
         if robust != "none" and widen and n_rescaled < MAX_KERNEL_RESCALES:
             n_rescaled += 1
@@ -650,9 +657,7 @@ def _head_first_kernel(
     (``state.kernel_scale``); the plain passes that follow reject and re-admit as usual.
     Otherwise ``robust`` unchanged."""
     res, _ = SM.state_residuals(data, state.mstate, state.R, state.t, state.leds)
-    w = np.abs(res[state.used] / data.sigma[state.used])
-    w = w[np.all(np.isfinite(w), axis=1)]
-    spread = 1.4826 * float(np.median(w)) if w.size else 1.0
+    spread = robust_spread(res[state.used] / data.sigma[state.used])
     if spread <= KERNEL_RESCALE_SPREAD:
         return robust
     state.kernel_scale = spread

@@ -84,6 +84,10 @@ class MapRefinement:
             self.active[int(j)] = [positions[j].copy(), 0.0, 0, -np.inf]
         self.window: dict[int, list] = {}  # LED -> [last time seen, sightings] (in window)
         self.changes: list[MapChange] = []
+        # ``due`` scans the LEDs only once ``pass_gap_s`` has passed since this time: the
+        # earliest last sighting that an ``apply`` registered since the last scan (a scan of
+        # every LED under re-estimation would otherwise run at every state)
+        self._first_last_seen = np.inf
 
     def activate(self, led: int, t: float) -> None:
         """Start re-estimating ``led`` (flagged): its prior released."""
@@ -156,6 +160,8 @@ class MapRefinement:
             if act is not None:
                 act[2] += n_seen
                 act[3] = max(act[3], t_last)
+                if act[2] >= self.min_sightings:
+                    self._first_last_seen = min(self._first_last_seen, act[3])
 
     def due(self, t: float, final: bool = False) -> list[MapChange]:
         """The LEDs under re-estimation whose pass is over (out of the window and not sighted
@@ -163,6 +169,13 @@ class MapRefinement:
         the rule (at most ``heal_sigma_m``, at least ``min_sightings``): back into the map, no
         longer variables; returns their changes."""
         cutoff = t - self.pass_gap_s
+        if not final and not self._first_last_seen < cutoff:
+            return []
+        # an LED checked now and left (in the window, or its sigma over the rule) is scanned
+        # again once an ``apply`` registers it; those whose pass may still end, from then on
+        self._first_last_seen = min(
+            (a[3] for a in self.active.values() if a[3] >= cutoff), default=np.inf
+        )
         done = []
         for j, act in list(self.active.items()):
             if j in self.window or not (final or act[3] < cutoff) or act[2] < self.min_sightings:
